@@ -1,0 +1,169 @@
+"""The agent's controller: a sans-I/O object (data in, data out), Algorithms 1 and 2.
+
+`on_tick(tick, x)` is the only entry point of the loop.  At a sampling instant
+(tick % feedback_rate == 0) it solves the DFHOCP from the propagated nominal
+state and returns its new plan; between instants it returns the tube feedback
+u = u_bar - k (x - x_bar), eq. (15)/(20).  Neighbour plans arrive through
+`receive_plan`; which plan is used for which neighbour is decided here, so the
+in-process loop and the multi-process runtime behave identically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from agents import models
+from agents.ocp import NominalOCP, Solution, rk4
+from agents.tube import Design
+from protocol.messages import Plan, SolveInfo
+from tubempc.scenario import Scenario
+
+
+class InfeasibleStart(RuntimeError):
+    """The t=0 problem has no feasible point: Theorem 1 needs it feasible."""
+
+
+@dataclass
+class Output:
+    tick: int
+    u: np.ndarray
+    x_bar: np.ndarray
+    u_bar: np.ndarray
+    plan: Plan | None = None
+    solve: SolveInfo | None = None
+
+
+def neighbour_limits(design: Design, i: int) -> list[float]:
+    return [design.limit(i, j) for j in design.agents[i].neighbours]
+
+
+class AgentController:
+    def __init__(self, scn: Scenario, design: Design, agent_id: int, neighbours: tuple[int, ...] | None = None,
+                 solver: str | None = None):
+        a, d = scn.agent(agent_id), design.agents[agent_id]
+        self.id, self.scn, self.d = agent_id, scn, d
+        self.neighbours = tuple(sorted(neighbours if neighbours is not None else d.neighbours))
+        self.rate, self.delta, self.N = scn.feedback_rate, scn.delta, scn.N
+        self.k, self.z_tilde = d.k, d.z_tilde
+        self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
+        f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
+        x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
+        limits = [scn.agent(agent_id).sensing_range - scn.epsilon - d.z_tilde - design.agents[j].z_tilde
+                  for j in self.neighbours]
+        self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
+                              P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
+                              limits=limits, cost=scn.cost, solver=solver or scn.solver)
+        x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
+        h = self.delta / self.rate
+        sub, xk = [], x
+        for _ in range(self.rate - 1):  # x_bar at the feedback ticks between two instants
+            xk = rk4(f, xk, u, h)
+            sub.append(xk.T)
+        self._interval = ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)])
+        K = ca.DM(d.terminal.K)
+        self._loc_step = ca.Function("loc_step", [x], [rk4(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
+                                                            self.delta)])
+        self.inbox: dict[int, Plan] = {}
+        self.plan: Plan | None = None
+        self._sol: Solution | None = None
+        self._x_bar_ticks = np.zeros((self.rate, a.n))
+        self._x_bar = np.zeros(a.n)
+        self._u_bar = np.zeros(a.m)
+        self.fallbacks = 0
+        self.late_plans = 0
+
+    # ------------------------------------------------------------ inputs
+    def receive_plan(self, plan: Plan) -> None:
+        """Keep the newest plan of each neighbour (others are ignored)."""
+        if plan.agent_id in self.neighbours:
+            old = self.inbox.get(plan.agent_id)
+            if old is None or plan.step > old.step:
+                self.inbox[plan.agent_id] = plan
+
+    def waiting_for(self, step: int) -> tuple[int, ...]:
+        """Higher-priority neighbours whose step-`step` plan has not arrived (Algorithm 1)."""
+        return tuple(j for j in self.neighbours if j < self.id
+                     and (j not in self.inbox or self.inbox[j].step < step))
+
+    def consumers(self, positions: dict[int, np.ndarray], ranges: dict[int, float]) -> tuple[int, ...]:
+        """Agents j with i in N_j: those that need this agent's plan."""
+        xi = positions[self.id]
+        return tuple(sorted(j for j in positions if j != self.id and np.linalg.norm(positions[j] - xi) < ranges[j]))
+
+    # ------------------------------------------------------------ the loop
+    def on_tick(self, tick: int, x: np.ndarray) -> Output:
+        x = np.asarray(x, dtype=float)
+        step, sub = divmod(tick, self.rate)
+        if sub == 0:
+            return self._sample(step, tick, x)
+        self._x_bar = self._x_bar_ticks[sub]
+        return Output(tick, self._feedback(x), self._x_bar.copy(), self._u_bar.copy())
+
+    def _feedback(self, x: np.ndarray) -> np.ndarray:
+        return self._u_bar - self.k * (x - self._x_bar)  # kappa_i = -k_i (e - e_bar), eq. (15)
+
+    def _neighbour_trajectories(self, step: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones."""
+        N, n = self.N, self.n
+        Y = np.zeros((len(self.neighbours), N + 1, n))
+        active = np.zeros(len(self.neighbours), dtype=bool)
+        late = 0
+        for c, j in enumerate(self.neighbours):
+            p = self.inbox.get(j)
+            if j < self.id and (p is None or p.step < step):
+                late += 1
+            if p is None or p.step > step:
+                Y[c] = self.x_des
+                continue
+            s = step - p.step
+            idx = np.minimum(np.arange(N + 1) + s, p.x_bar.shape[0] - 1)  # shift, holding the last point
+            Y[c] = p.x_bar[idx]
+            active[c] = True
+        return Y, active, late
+
+    def _candidate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Appendix B: tail of the previous plan followed by u_loc on the terminal set."""
+        x, u = self._sol.x_bar, self._sol.u_bar
+        xN = x[-1]
+        u_loc = self.u_ss - self.d.terminal.K @ (xN - self.x_des)
+        xn = np.asarray(self._loc_step(xN)).ravel()
+        return np.vstack([x[1:], xn]), np.vstack([u[1:], u_loc])
+
+    def _sample(self, step: int, tick: int, x: np.ndarray) -> Output:
+        if self._sol is None:
+            x_init = x.copy()  # Algorithm 2, step 0: e(0) = e_bar(0)
+            xs = np.tile(x_init, (self.N + 1, 1))
+            w0 = NominalOCP.pack(xs, np.tile(self.u_ss, (self.N, 1)))
+            lam = (None, None)
+        else:
+            xc, uc = self._candidate()
+            x_init = xc[0]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            w0 = NominalOCP.pack(xc, uc)
+            lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
+        Y, active, late = self._neighbour_trajectories(step)
+        self.late_plans += late
+        sol = self.ocp.solve(x_init, Y, active, w0, *lam)
+        fallback = False
+        if not sol.accepted:
+            if self._sol is None:
+                worst = self.ocp.violations(sol.w, Y, active, x_init)
+                what = worst[0][1] if worst else f"solver status {sol.status}"
+                for c, j in enumerate(self.neighbours):
+                    what = what.replace(f"neighbour #{c}", f"agent {j}")
+                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({sol.status}); "
+                                      f"most violated: {what}")
+            xc, uc = self._candidate()
+            sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
+                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False)
+            fallback = True
+            self.fallbacks += 1
+        self._sol = sol
+        self._x_bar, self._u_bar = sol.x_bar[0].copy(), sol.u_bar[0].copy()
+        self._x_bar_ticks = np.asarray(self._interval(self._x_bar, self._u_bar))
+        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, delta=self.delta, z_tilde=self.z_tilde,
+                         x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
+        info = SolveInfo(step=step, status=sol.status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                         fallback=fallback, late_plans=late, rejected=0)
+        return Output(tick, self._feedback(x), self._x_bar.copy(), self._u_bar.copy(), self.plan, info)
