@@ -16,7 +16,7 @@ import numpy as np
 
 from agents import models
 from agents.ocp import NominalOCP, Solution, rk4
-from agents.tube import Design
+from agents.tube import AgentDesign, Design
 from protocol.messages import Plan, SolveInfo
 from tubempc.scenario import Scenario
 
@@ -35,23 +35,28 @@ class Output:
     solve: SolveInfo | None = None
 
 
-def neighbour_limits(design: Design, i: int) -> list[float]:
-    return [design.limit(i, j) for j in design.agents[i].neighbours]
+def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict[int, "AgentController"]:
+    """All controllers of a scenario, for the in-process loop."""
+    return {i: AgentController(scn, d, {j: design.agents[j].z_tilde for j in d.neighbours}, solver)
+            for i, d in design.agents.items()}
 
 
 class AgentController:
-    def __init__(self, scn: Scenario, design: Design, agent_id: int, neighbours: tuple[int, ...] | None = None,
-                 solver: str | None = None):
-        a, d = scn.agent(agent_id), design.agents[agent_id]
+    """Agent i's controller.  `neighbour_z` maps each j in N_i to its tube radius z_j
+    (announced by j over the network, or taken from a full design in-process)."""
+
+    def __init__(self, scn: Scenario, d: AgentDesign, neighbour_z: dict[int, float], solver: str | None = None):
+        agent_id = d.id
+        a = scn.agent(agent_id)
         self.id, self.scn, self.d = agent_id, scn, d
-        self.neighbours = tuple(sorted(neighbours if neighbours is not None else d.neighbours))
+        self.neighbours = tuple(sorted(neighbour_z))
         self.rate, self.delta, self.N = scn.feedback_rate, scn.delta, scn.N
         self.k, self.z_tilde = d.k, d.z_tilde
         self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
         f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
         x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
-        limits = [scn.agent(agent_id).sensing_range - scn.epsilon - d.z_tilde - design.agents[j].z_tilde
-                  for j in self.neighbours]
+        # both tubes, so the real positions keep ||x_i - x_j|| <= d_i - eps
+        limits = [a.sensing_range - scn.epsilon - d.z_tilde - neighbour_z[j] for j in self.neighbours]
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
                               limits=limits, cost=scn.cost, solver=solver or scn.solver)
@@ -65,7 +70,7 @@ class AgentController:
         K = ca.DM(d.terminal.K)
         self._loc_step = ca.Function("loc_step", [x], [rk4(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
                                                             self.delta)])
-        self.inbox: dict[int, Plan] = {}
+        self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None
         self._sol: Solution | None = None
         self._x_bar_ticks = np.zeros((self.rate, a.n))
@@ -76,21 +81,29 @@ class AgentController:
 
     # ------------------------------------------------------------ inputs
     def receive_plan(self, plan: Plan) -> None:
-        """Keep the newest plan of each neighbour (others are ignored)."""
-        if plan.agent_id in self.neighbours:
-            old = self.inbox.get(plan.agent_id)
-            if old is None or plan.step > old.step:
-                self.inbox[plan.agent_id] = plan
+        """Keep the last few plans of each neighbour (plans of non-neighbours are ignored)."""
+        box = self.inbox.get(plan.agent_id)
+        if box is not None:
+            box[plan.step] = plan
+            for old in [s for s in box if s < plan.step - 2]:
+                del box[old]
+
+    def _usable(self, j: int, step: int) -> Plan | None:
+        """Algorithm 1: the step-k plan of a higher-priority neighbour, the newest plan before
+        step k of a lower-priority one, whatever the order in which they arrived."""
+        newest = step if j < self.id else step - 1
+        steps = [s for s in self.inbox[j] if s <= newest]
+        return self.inbox[j][max(steps)] if steps else None
 
     def waiting_for(self, step: int) -> tuple[int, ...]:
-        """Higher-priority neighbours whose step-`step` plan has not arrived (Algorithm 1)."""
-        return tuple(j for j in self.neighbours if j < self.id
-                     and (j not in self.inbox or self.inbox[j].step < step))
-
-    def consumers(self, positions: dict[int, np.ndarray], ranges: dict[int, float]) -> tuple[int, ...]:
-        """Agents j with i in N_j: those that need this agent's plan."""
-        xi = positions[self.id]
-        return tuple(sorted(j for j in positions if j != self.id and np.linalg.norm(positions[j] - xi) < ranges[j]))
+        """Neighbours whose plan for this instant is missing: step k of higher-priority ones,
+        step k-1 of lower-priority ones (published before the previous command)."""
+        out = []
+        for j in self.neighbours:
+            need = step if j < self.id else step - 1
+            if need >= 0 and need not in self.inbox[j]:
+                out.append(j)
+        return tuple(out)
 
     # ------------------------------------------------------------ the loop
     def on_tick(self, tick: int, x: np.ndarray) -> Output:
@@ -111,10 +124,10 @@ class AgentController:
         active = np.zeros(len(self.neighbours), dtype=bool)
         late = 0
         for c, j in enumerate(self.neighbours):
-            p = self.inbox.get(j)
+            p = self._usable(j, step)
             if j < self.id and (p is None or p.step < step):
                 late += 1
-            if p is None or p.step > step:
+            if p is None:
                 Y[c] = self.x_des
                 continue
             s = step - p.step

@@ -97,6 +97,8 @@ def cmd_design(args) -> int:
 
 
 def _observer(args, scn, d, out_dir):
+    if args.rerun == "off":
+        return None  # and rerun is never imported
     from plant.rerun_log import RerunObserver, parse_mode
     try:
         mode, url = parse_mode(args.rerun)
@@ -149,12 +151,111 @@ def cmd_report(args) -> int:
     return 0
 
 
+class RunFailure(Exception):
+    """A run that started but could not finish; exit code 1."""
+
+
+def _setup_process(verbose: bool) -> None:
+    import logging
+    import signal
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s")
+
+    def term(signum, frame):
+        raise KeyboardInterrupt  # unwinds through the finally blocks that close the Zenoh session
+    signal.signal(signal.SIGTERM, term)
+
+
+def _run_name(args) -> str:
+    from protocol.keys import validate_run_name
+    try:
+        return validate_run_name(args.run)
+    except ValueError as exc:
+        raise UserError(f"--run: {exc}") from None
+
+
+def cmd_agent(args) -> int:
+    from agents.process import AgentFailure, main as agent_main
+    from tubempc.net import NetError
+    _setup_process(args.verbose)
+    scn = _load(args.scenario)
+    try:
+        agent_main(scn, args.id, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
+                   args.solver, args.join_timeout)
+    except NetError as exc:
+        raise UserError(str(exc)) from None
+    except AgentFailure as exc:
+        raise RunFailure(str(exc)) from None
+    return 0
+
+
+def cmd_plant(args) -> int:
+    import time
+    from plant.process import PlantFailure, PlantProcess
+    from tubempc.net import NetError, config, open_session
+    from tubempc.sim import Progress
+    _setup_process(args.verbose)
+    scn = _load(args.scenario)
+    run = _run_name(args)
+    d = runnable_design(scn)
+    try:
+        session = open_session(config(args.listen, args.connect, args.zenoh_config, args.mode))
+    except NetError as exc:
+        raise UserError(str(exc)) from None
+    obs = plant = None
+    t_launch = time.monotonic()
+    try:
+        obs = _observer(args, scn, d, args.out)
+        plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
+        progress = Progress(plant.world.ticks, f"plant ({args.clock})")
+        loop = plant.run(progress)
+        progress.close()
+        tt = sorted(plant.tick_times)
+        summary = plant.rec.write(args.out, {
+            "wall_time_s": loop, "mode": f"plant-{args.clock}", "run": run,
+            "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
+            "tick_time_median_s": tt[len(tt) // 2] if tt else None,
+            "tick_time_p95_s": tt[int(0.95 * (len(tt) - 1))] if tt else None,
+        })
+    except PlantFailure as exc:
+        if plant:
+            plant.abort(str(exc))
+        raise RunFailure(str(exc)) from None
+    except KeyboardInterrupt:
+        if plant:
+            plant.abort("the plant was interrupted")
+        raise
+    finally:
+        if obs:
+            obs.close()
+        if plant:
+            plant.close()
+        session.close()
+    if not args.quiet:
+        print_summary(summary, args.out)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from tubempc.launcher import LaunchFailure, launch
+    scn = _load(args.scenario)
+    runnable_design(scn)  # fail here, once, rather than in every child
+    try:
+        summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
+                         run=args.run, verbose=args.verbose)
+    except LaunchFailure as exc:
+        raise RunFailure(str(exc)) from None
+    print_summary(summary, args.out)
+    return 0
+
+
 def _net_args(p) -> None:
+    p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--run", default="default", help="run name: the root of every key (default: %(default)s)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="repeatable")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config (else $ZENOH_CONFIG)")
     p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
+    p.add_argument("-v", "--verbose", action="store_true")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -173,11 +274,30 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="PNG figures and report.md from a run directory")
     p.add_argument("dir")
     p.set_defaults(fn=cmd_report)
-    try:
-        from tubempc import runtime_cli
-        runtime_cli.add_parsers(sub, _net_args)
-    except ImportError:
-        pass
+    p = sub.add_parser("agent", help="one agent as a standalone Zenoh process")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--id", required=True, type=int)
+    p.add_argument("--solver", default=None)
+    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the plant and peers")
+    _net_args(p)
+    p.set_defaults(fn=cmd_agent)
+    p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--out", default="out/run")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
+    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for every agent")
+    _net_args(p)
+    p.set_defaults(fn=cmd_plant)
+    p = sub.add_parser("run", help="the plant and one process per agent on this machine (localhost peers)")
+    p.add_argument("scenario")
+    p.add_argument("--out", default="out/run")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
+    p.add_argument("--solver", default=None)
+    p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(fn=cmd_run)
     return ap
 
 
@@ -189,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"tubempc {args.cmd}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RunFailure as exc:
+        print(f"tubempc {args.cmd}: failed: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"tubempc {args.cmd}: interrupted", file=sys.stderr)
         return 130

@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 import time
 
-from agents.controller import AgentController
+from agents.controller import AgentController, in_process
 from agents.tube import Design
 from plant.recorder import Recorder
 from plant.world import World
@@ -38,10 +38,6 @@ class Progress:
             self.stream.write("\n")
 
 
-def build_controllers(scn: Scenario, design: Design, solver: str | None = None) -> dict[int, AgentController]:
-    return {i: AgentController(scn, design, i, solver=solver) for i in scn.ids}
-
-
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Progress | None = None) -> None:
     order = sorted(controllers)
@@ -69,7 +65,7 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
 
 
 def run(scn: Scenario, design: Design, out_dir, observer=None, solver: str | None = None) -> dict:
-    controllers = build_controllers(scn, design, solver)
+    controllers = in_process(scn, design, solver)
     world = World(scn)
     rec = Recorder(scn, design)
     progress = Progress(world.ticks, "sim")

@@ -1,0 +1,547 @@
+"""Tests for protocol: keys, messages, codec."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pickle
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import protocol
+from protocol import (
+    MAX_PAYLOAD,
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    Announce,
+    Command,
+    Control,
+    Plan,
+    ProtocolError,
+    Ready,
+    RejectCounter,
+    SolveInfo,
+    State,
+    agent_id_of,
+    decode,
+    encode,
+    keys,
+    validate_run_name,
+)
+
+SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FEW = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+SPECIAL = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308,
+           -1.7976931348623157e308, 1e-310, 1.0, -1.0, math.pi]
+
+finite = st.one_of(
+    st.floats(allow_nan=False, allow_infinity=False, width=64),
+    st.sampled_from(SPECIAL),
+)
+nonneg = finite.map(abs)
+positive = st.floats(min_value=5e-324, allow_nan=False, allow_infinity=False) | st.sampled_from(
+    [5e-324, 1e-300, 1.0, 1.7976931348623157e308]
+)
+ids = st.integers(min_value=1, max_value=2**63 - 1) | st.integers(min_value=1, max_value=50)
+counts = st.integers(min_value=0, max_value=2**63 - 1) | st.integers(min_value=0, max_value=1000)
+dims = st.integers(min_value=1, max_value=6)
+
+
+def arrays(shape: Any) -> st.SearchStrategy[np.ndarray]:
+    return hnp.arrays(np.float64, shape, elements=finite)
+
+
+@st.composite
+def announces(draw: st.DrawFn) -> Announce:
+    x0 = draw(arrays(draw(dims)))
+    return Announce(draw(ids), x0, draw(positive), draw(positive), draw(finite))
+
+
+@st.composite
+def states(draw: st.DrawFn) -> State:
+    return State(draw(ids), draw(counts), draw(finite), draw(arrays(draw(dims))))
+
+
+@st.composite
+def plans(draw: st.DrawFn) -> Plan:
+    h = draw(st.integers(min_value=1, max_value=25))
+    n, m = draw(dims), draw(dims)
+    return Plan(draw(ids), draw(counts), draw(finite), draw(finite), draw(finite),
+                draw(arrays((h + 1, n))), draw(arrays((h, m))))
+
+
+solve_infos = st.builds(
+    SolveInfo, counts, st.text(max_size=20), counts, nonneg, st.booleans(), counts, counts
+)
+
+
+@st.composite
+def commands(draw: st.DrawFn) -> Command:
+    n, m = draw(dims), draw(dims)
+    return Command(draw(ids), draw(counts), draw(arrays(m)), draw(arrays(n)), draw(arrays(m)),
+                   draw(st.none() | solve_infos))
+
+
+@st.composite
+def readies(draw: st.DrawFn) -> Ready:
+    me = draw(ids)
+    nb = draw(st.lists(ids.filter(lambda x: x != me), unique=True, max_size=10))
+    return Ready(me, tuple(nb))
+
+
+controls = st.builds(
+    Control,
+    st.sampled_from(sorted(protocol.CONTROL_KINDS)),
+    st.lists(ids, unique=True, max_size=10).map(tuple),
+    st.text(max_size=40),
+)
+
+messages = st.one_of(announces(), states(), plans(), commands(), readies(), controls)
+
+
+def assert_bit_exact(a: Any, b: Any) -> None:
+    assert type(a) is type(b)
+    assert a == b
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert y.dtype == np.float64 and x.shape == y.shape
+            assert x.astype("<f8").tobytes() == y.astype("<f8").tobytes()
+        elif isinstance(x, float):
+            assert type(y) is float and math.copysign(1.0, x) == math.copysign(1.0, y)
+        elif isinstance(x, SolveInfo):
+            assert_bit_exact(x, y)
+
+
+# ---------------------------------------------------------------- round trips
+
+
+@SETTINGS
+@given(messages)
+def test_round_trip_exact(msg: Any) -> None:
+    data = encode(msg)
+    assert len(data) <= MAX_PAYLOAD
+    out = decode(data, expect=type(msg))
+    assert_bit_exact(msg, out)
+    assert encode(out) == data
+
+
+@SETTINGS
+@given(messages)
+def test_encoding_deterministic(msg: Any) -> None:
+    copy = dataclasses.replace(msg)
+    assert encode(msg) == encode(msg) == encode(copy)
+
+
+@SETTINGS
+@given(messages)
+def test_key_and_after_accept_valid(msg: Any) -> None:
+    aid = getattr(msg, "agent_id", None)
+    step = getattr(msg, "step", getattr(msg, "tick", None))
+    after = None if step is None or step == 0 else step - 1
+    assert decode(encode(msg), key_agent_id=aid, after=after) == msg
+
+
+def test_wire_layout() -> None:
+    p = Plan(3, 7, 1.5, 0.25, 0.1, np.zeros((3, 2)), np.ones((2, 1)))
+    wire = msgpack.unpackb(encode(p), raw=False)
+    assert list(wire)[:2] == ["v", "k"]
+    assert wire["v"] == SCHEMA_VERSION and wire["k"] == "plan"
+    assert wire["x_bar"] == {"shape": [3, 2], "data": np.zeros((3, 2)).astype("<f8").tobytes()}
+    assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "cmd", "ready", "control"}
+
+
+def test_messages_copy_and_freeze() -> None:
+    x = np.array([1.0, 2.0])
+    s = State(1, 0, 0.0, x)
+    x[0] = 99.0
+    assert s.x[0] == 1.0
+    with pytest.raises(ValueError):
+        s.x[0] = 5.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.tick = 3  # type: ignore[misc]
+    assert State(1, 0, 0.0, [1, 2]) == State(1, 0, 0.0, np.array([1.0, 2.0]))
+    assert State(1, 0, 0.0, [1, 2]) != State(1, 0, 0.0, [1, 2, 3])
+    assert State(1, 0, 0.0, [1, 2]) != State(2, 0, 0.0, [1, 2])
+
+
+def test_int_for_float_field_accepted() -> None:
+    wire = _wire(State(1, 0, 0.0, [1.0]))
+    wire["t"] = 3
+    out = decode(_pack(wire))
+    assert type(out.t) is float and out.t == 3.0
+
+
+# --------------------------------------------------------------- robustness
+
+
+@SETTINGS
+@given(st.binary(max_size=600))
+def test_random_bytes_only_protocol_error(data: bytes) -> None:
+    try:
+        msg = decode(data)
+    except ProtocolError as e:
+        assert e.reason
+    else:
+        assert encode(msg)
+
+
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(width=64) | st.text(max_size=10) | st.binary(max_size=24),
+    lambda inner: st.lists(inner, max_size=5)
+    | st.dictionaries(
+        st.text(max_size=8) | st.sampled_from(["v", "k", "shape", "data"]), inner, max_size=5
+    ),
+    max_leaves=20,
+)
+
+
+@SETTINGS
+@given(msgpack_values)
+def test_random_msgpack_only_protocol_error(obj: Any) -> None:
+    with pytest.raises(ProtocolError):
+        decode(msgpack.packb(obj))
+
+
+@SETTINGS
+@given(messages, st.data())
+def test_field_garbage_only_protocol_error(msg: Any, data: st.DataObject) -> None:
+    wire = _wire(msg)
+    name = data.draw(st.sampled_from(sorted(wire)))
+    wire[name] = data.draw(msgpack_values)
+    try:
+        out = decode(_pack(wire))
+    except ProtocolError:
+        return
+    assert encode(out)
+
+
+mutation = st.one_of(
+    st.tuples(st.just("flip"), st.integers(min_value=0), st.integers(min_value=0, max_value=7)),
+    st.tuples(st.just("set"), st.integers(min_value=0), st.integers(min_value=0, max_value=255)),
+    st.tuples(st.just("insert"), st.integers(min_value=0), st.integers(min_value=0, max_value=255)),
+    st.tuples(st.just("delete"), st.integers(min_value=0), st.just(0)),
+    st.tuples(st.just("truncate"), st.integers(min_value=0), st.just(0)),
+)
+
+
+def _mutate(data: bytearray, op: tuple[str, int, int]) -> bytearray:
+    kind, pos, val = op
+    if not data:
+        return data
+    i = pos % len(data)
+    if kind == "flip":
+        data[i] ^= 1 << val
+    elif kind == "set":
+        data[i] = val
+    elif kind == "insert":
+        data.insert(i, val)
+    elif kind == "delete":
+        del data[i]
+    else:
+        del data[i:]
+    return data
+
+
+@SETTINGS
+@given(messages, st.lists(mutation, min_size=1, max_size=4))
+def test_mutated_payloads(msg: Any, ops: list[tuple[str, int, int]]) -> None:
+    data = bytearray(encode(msg))
+    for op in ops:
+        data = _mutate(data, op)
+    try:
+        out = decode(bytes(data))
+    except ProtocolError as e:
+        assert isinstance(e.reason, str) and e.reason
+        return
+    assert type(out) in MESSAGE_TYPES.values()
+    assert decode(encode(out)) == out
+
+
+def test_pathological_inputs() -> None:
+    cases = [
+        b"", b"\xc1", b"\x91" * 60000, b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff",
+        b"\xc6\xff\xff\xff\xff", b"\xd4\x01\x00", b"\xd6\xff\x00\x00\x00\x00",
+        msgpack.packb(2**64 - 1), msgpack.packb({b"v": 1}), msgpack.packb({1: 2}),
+        encode(Control("start", (1,))) + b"\x00",
+    ]
+    for data in cases:
+        with pytest.raises(ProtocolError):
+            decode(data)
+    for bad in [None, "text", 3, [1, 2]]:
+        with pytest.raises(ProtocolError):
+            decode(bad)  # type: ignore[arg-type]
+    assert decode(memoryview(encode(Control("stop", ())))) == Control("stop", ())
+    assert decode(bytearray(encode(Control("stop", ())))) == Control("stop", ())
+
+
+# ---------------------------------------------------------- specific rejects
+
+
+def _wire(msg: Any) -> dict[str, Any]:
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def _pack(wire: Any) -> bytes:
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def _arr(shape: list[int], values: list[float]) -> dict[str, Any]:
+    return {"shape": shape, "data": np.array(values, dtype="<f8").tobytes()}
+
+
+PLAN = Plan(2, 4, 0.4, 0.1, 0.05, np.arange(6.0).reshape(3, 2), np.ones((2, 1)))
+STATE = State(2, 4, 0.4, np.array([1.0, 2.0]))
+CMD = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([0.0]),
+              SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
+
+
+def _reject(
+    wire_or_bytes: Any, fragment: str, category: str | None = None, **kw: Any
+) -> ProtocolError:
+    data = wire_or_bytes if isinstance(wire_or_bytes, bytes) else _pack(wire_or_bytes)
+    with pytest.raises(ProtocolError) as info:
+        decode(data, **kw)
+    assert fragment in info.value.reason, info.value.reason
+    assert str(info.value) == info.value.reason
+    if category is not None:
+        assert info.value.category == category
+    return info.value
+
+
+def test_reject_wrong_version() -> None:
+    _reject({**_wire(PLAN), "v": 2}, "unsupported schema version 2 (expected 1)", "version")
+    _reject({k: v for k, v in _wire(PLAN).items() if k != "v"}, "missing schema version", "version")
+    _reject({**_wire(PLAN), "v": True}, "schema version must be int, got bool", "version")
+
+
+def test_reject_unknown_tag() -> None:
+    _reject({**_wire(PLAN), "k": "solve"}, "unknown message tag 'solve'", "tag")
+    _reject({k: v for k, v in _wire(PLAN).items() if k != "k"}, "missing message tag", "tag")
+
+
+def test_reject_wrong_expect() -> None:
+    _reject(encode(PLAN), "expected State, got Plan", "tag", expect=State)
+    with pytest.raises(TypeError):
+        decode(encode(PLAN), expect=SolveInfo)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_reject_non_finite(bad: float) -> None:
+    w = _wire(PLAN)
+    w["x_bar"] = _arr([3, 2], [0, 1, 2, bad, 4, 5])
+    _reject(w, f"Plan.x_bar: non-finite value {bad} at index (1, 1)", "nonfinite")
+    _reject({**_wire(PLAN), "t": bad}, f"Plan.t: non-finite value {bad}", "nonfinite")
+    w = _wire(CMD)
+    w["solve"]["solve_time_s"] = bad
+    _reject(w, "Command.solve.solve_time_s: non-finite", "nonfinite")
+    with pytest.raises(ProtocolError, match="non-finite"):
+        encode(dataclasses.replace(STATE, x=np.array([1.0, bad])))
+    with pytest.raises(ProtocolError, match="non-finite"):
+        encode(dataclasses.replace(STATE, t=bad))
+
+
+def test_reject_wrong_shape() -> None:
+    _reject({**_wire(PLAN), "x_bar": _arr([3], [1, 2, 3])},
+            "Plan.x_bar: expected 2-D float64 array, got shape (3,)", "shape")
+    _reject({**_wire(PLAN), "x_bar": _arr([3, 2], [1, 2, 3])},
+            "Plan.x_bar: shape (3, 2) needs 48 bytes, got 24", "shape")
+    _reject({**_wire(PLAN), "x_bar": _arr([2, 2], [1, 2, 3, 4])},
+            "Plan: x_bar has 2 rows, expected u_bar rows + 1 = 3", "shape")
+    _reject({**_wire(PLAN), "x_bar": _arr([0, 2], [])}, "empty or negative dimension", "shape")
+    _reject({**_wire(PLAN), "x_bar": [1.0, 2.0]}, "Plan.x_bar: expected array map", "type")
+    _reject({**_wire(PLAN), "x_bar": {"shape": [1, True], "data": b"\0" * 8}},
+            "shape must be a list of ints", "type")
+    _reject({**_wire(PLAN), "x_bar": {"shape": [3, 2], "data": "x" * 48}},
+            "data must be bin", "type")
+    _reject({**_wire(PLAN), "x_bar": {"shape": [3, 2], "data": b"\0" * 48, "dtype": "f8"}},
+            "expected array map", "type")
+    _reject({**_wire(CMD), "u_bar": _arr([2], [1, 2])},
+            "Command: u has shape (1,), u_bar has shape (2,)", "shape")
+    with pytest.raises(ProtocolError, match="expected 1-D"):
+        encode(dataclasses.replace(STATE, x=np.zeros((2, 2))))
+
+
+def test_reject_agent_id_vs_key() -> None:
+    _reject(encode(PLAN), "agent id 2 arrived on key of agent 3", "agent_id", key_agent_id=3)
+    assert decode(encode(PLAN), key_agent_id=2) == PLAN
+    assert decode(encode(Control("abort", (1,))), key_agent_id=9) == Control("abort", (1,))
+    _reject({**_wire(PLAN), "agent_id": 0}, "Plan.agent_id: 0 out of range", "range")
+    _reject({**_wire(PLAN), "agent_id": -1}, "Plan.agent_id: -1 out of range", "range")
+
+
+def test_reject_stale_step() -> None:
+    _reject(encode(PLAN), "stale step 4 <= last accepted 4", "stale", after=4)
+    _reject(encode(PLAN), "stale step 4 <= last accepted 9", "stale", after=9)
+    _reject(encode(STATE), "stale tick 4 <= last accepted 4", "stale", after=4)
+    _reject(encode(CMD), "stale tick 4 <= last accepted 5", "stale", after=5)
+    assert decode(encode(PLAN), after=3) == PLAN
+    assert decode(encode(Ready(1, (2,))), after=100) == Ready(1, (2,))
+
+
+def test_reject_negative_step() -> None:
+    _reject({**_wire(PLAN), "step": -1}, "Plan.step: -1 out of range", "range")
+    _reject({**_wire(STATE), "tick": 2**63},
+            "State.tick: 9223372036854775808 out of range", "range")
+
+
+def test_reject_oversize() -> None:
+    _reject(b"\x00" * (MAX_PAYLOAD + 1), "payload of 65537 bytes exceeds MAX_PAYLOAD 65536", "size")
+    big = Plan(1, 0, 0.0, 0.0, 0.0, np.zeros((1001, 10)), np.zeros((1000, 1)))
+    with pytest.raises(ProtocolError, match="exceeds MAX_PAYLOAD") as info:
+        encode(big)
+    assert info.value.category == "size"
+
+
+def test_reject_bool_as_int() -> None:
+    _reject({**_wire(PLAN), "agent_id": True}, "Plan.agent_id: expected int, got bool", "type")
+    _reject({**_wire(STATE), "tick": False}, "State.tick: expected int, got bool", "type")
+    _reject({**_wire(STATE), "t": True}, "State.t: expected float, got bool", "type")
+    with pytest.raises(ProtocolError, match="expected int, got bool"):
+        encode(dataclasses.replace(STATE, agent_id=True))
+    w = _wire(CMD)
+    w["solve"]["fallback"] = 0
+    _reject(w, "Command.solve.fallback: expected bool, got int", "type")
+
+
+def test_reject_missing_field() -> None:
+    w = _wire(PLAN)
+    del w["u_bar"]
+    _reject(w, "Plan: missing field 'u_bar'", "field")
+    w = _wire(CMD)
+    del w["solve"]["status"]
+    _reject(w, "Command.solve: missing field 'status'", "field")
+
+
+def test_reject_extra_field() -> None:
+    _reject({**_wire(PLAN), "extra": 1}, "Plan: unexpected field 'extra'", "field")
+    w = _wire(CMD)
+    w["solve"]["oops"] = 1
+    _reject(w, "Command.solve: unexpected field 'oops'", "field")
+
+
+def test_reject_misc() -> None:
+    _reject(_pack([1, 2]), "top level must be a map, got list", "malformed")
+    _reject(b"\xc1", "not valid msgpack", "malformed")
+    _reject(b"\x82\xa1v\x01\xa1v\x01", "duplicate key in map", "malformed")
+    _reject({**_wire(Control("start", (1,))), "kind": "pause"}, "Control.kind: 'pause' not one of")
+    _reject({**_wire(Control("start", (1,))), "roster": [1, 1]},
+            "Control.roster: duplicate agent ids")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, 1]}, "Ready.neighbours: contains own id 1")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, "3"]}, "expected agent id int, got str")
+    ann = Announce(1, np.zeros(2), 0.5, 2.0, 0.1)
+    _reject({**_wire(ann), "radius": 0.0}, "Announce.radius: must be > 0", "range")
+    _reject({**_wire(ann), "sensing_range": -1.0}, "Announce.sensing_range: must be > 0", "range")
+    _reject({**_wire(CMD), "solve": [1]}, "Command.solve: expected SolveInfo map or nil", "type")
+    with pytest.raises(ProtocolError, match="not a top-level message"):
+        encode(SolveInfo(0, "ok", 0, 0.0, False, 0, 0))  # type: ignore[arg-type]
+    assert decode(encode(dataclasses.replace(CMD, solve=None))).solve is None
+
+
+def test_error_pickles_and_counter() -> None:
+    err = ProtocolError("Plan.t: bad", "nonfinite")
+    again = pickle.loads(pickle.dumps(err))
+    assert (again.reason, again.category) == (err.reason, err.category)
+    counter = RejectCounter()
+    for data in [encode(PLAN), b"\xc1", b"\xc1"]:
+        try:
+            decode(data, after=10)
+        except ProtocolError as e:
+            counter.reject("tubempc/r/agent/2/plan", e)
+    counter.reject("k", RuntimeError("boom"))
+    assert counter.total == 4
+    assert counter.by_reason == {"stale": 1, "malformed": 2, "RuntimeError": 1}
+    assert counter.last_reason == "boom" and counter.last_key == "k"
+    assert counter.as_dict()["total"] == 4
+
+
+# ---------------------------------------------------------------------- keys
+
+run_names = st.text(alphabet="abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-",
+                    min_size=1, max_size=64)
+AGENT_KEYS = [keys.agent_alive, keys.announce, keys.plan, keys.state, keys.cmd, keys.ready]
+
+
+@SETTINGS
+@given(run_names, ids, ids)
+def test_keys_round_trip(run: str, i: int, j: int) -> None:
+    for fn in AGENT_KEYS:
+        key = fn(run, i)
+        assert key.startswith(f"tubempc/{run}/")
+        assert agent_id_of(key) == i
+    assert agent_id_of(keys.subscribed(run, i, j)) == i
+    assert keys.subscribed(run, i, j) == f"tubempc/{run}/alive/sub/{i}/{j}"
+
+
+def test_key_strings() -> None:
+    r = "run-1"
+    assert keys.agent_alive(r, 3) == "tubempc/run-1/alive/agent/3"
+    assert keys.agent_alive_all(r) == "tubempc/run-1/alive/agent/*"
+    assert keys.plant_alive(r) == "tubempc/run-1/alive/plant"
+    assert keys.subscribed_to(r, 4) == "tubempc/run-1/alive/sub/*/4"
+    assert keys.announce(r, 3) == "tubempc/run-1/agent/3/announce"
+    assert keys.announce_all(r) == "tubempc/run-1/agent/*/announce"
+    assert keys.plan(r, 3) == "tubempc/run-1/agent/3/plan"
+    assert keys.plan_all(r) == "tubempc/run-1/agent/*/plan"
+    assert keys.state(r, 3) == "tubempc/run-1/agent/3/state"
+    assert keys.state_all(r) == "tubempc/run-1/agent/*/state"
+    assert keys.cmd(r, 3) == "tubempc/run-1/agent/3/cmd"
+    assert keys.cmd_all(r) == "tubempc/run-1/agent/*/cmd"
+    assert keys.ready(r, 3) == "tubempc/run-1/agent/3/ready"
+    assert keys.ready_all(r) == "tubempc/run-1/agent/*/ready"
+    assert keys.control(r) == "tubempc/run-1/control"
+
+
+def test_agent_id_of_rejects() -> None:
+    r = "r"
+    bad = [keys.agent_alive_all(r), keys.plant_alive(r), keys.subscribed_to(r, 2),
+           keys.announce_all(r), keys.plan_all(r), keys.cmd_all(r), keys.ready_all(r),
+           keys.control(r), "tubempc/r/agent/0/plan", "tubempc/r/agent/03/plan",
+           "tubempc/r/agent/-1/plan", "tubempc/r/agent/3/other", "other/r/agent/3/plan",
+           "tubempc/r/agent/3/plan/extra", "tubempc/r/agent/99999999999999999999/plan",
+           "tubempc/r/agent/9223372036854775808/plan", "", "tubempc/a/b/agent/3/plan"]
+    for key in bad:
+        with pytest.raises(ProtocolError):
+            agent_id_of(key)
+    assert agent_id_of("tubempc/r/agent/9223372036854775807/plan") == 2**63 - 1
+
+
+def test_run_name_validation() -> None:
+    for ok in ["a", "A-b_9", "x" * 64]:
+        assert validate_run_name(ok) == ok
+    for bad in ["", "x" * 65, "a/b", "a*", "a b", "é", "a\n", "$*", None, 3]:
+        with pytest.raises(ValueError, match="invalid run name"):
+            validate_run_name(bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError):
+            keys.plan(bad, 1)  # type: ignore[arg-type]
+    for bad_id in [0, -1, True, 1.0, "1", 2**63]:
+        with pytest.raises(ValueError, match="invalid agent id"):
+            keys.plan("r", bad_id)  # type: ignore[arg-type]
+    assert keys.plan("r", np.int64(5)) == "tubempc/r/agent/5/plan"
+
+
+@FEW
+@given(run_names, ids)
+def test_keys_valid_for_zenoh(run: str, i: int) -> None:
+    zenoh = pytest.importorskip("zenoh")
+    pairs = [(keys.agent_alive_all, keys.agent_alive), (keys.announce_all, keys.announce),
+             (keys.plan_all, keys.plan), (keys.state_all, keys.state),
+             (keys.cmd_all, keys.cmd), (keys.ready_all, keys.ready)]
+    for wild, concrete in pairs:
+        w, c = zenoh.KeyExpr(wild(run)), zenoh.KeyExpr(concrete(run, i))
+        assert str(c) == concrete(run, i)
+        assert w.includes(c)
+        assert not zenoh.KeyExpr(wild(run + "x")).intersects(c)
+    sub = zenoh.KeyExpr(keys.subscribed(run, 7, i))
+    assert zenoh.KeyExpr(keys.subscribed_to(run, i)).includes(sub)
+    assert agent_id_of(zenoh.KeyExpr(keys.plan(run, i))) == i
+    zenoh.KeyExpr(keys.control(run))
+    zenoh.KeyExpr(keys.plant_alive(run))
