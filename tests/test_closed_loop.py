@@ -1,0 +1,190 @@
+"""The in-process closed loop (`tubempc sim`) and the OCP, on the paper scenario."""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from agents import models
+from agents.controller import AgentController, InfeasibleStart, in_process
+from agents.ocp import rk4
+from agents.tube import design
+from protocol.messages import Plan
+from tubempc import scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+CERTIFIED = ROOT / "scenarios" / "paper-certified.toml"
+
+
+def sim(path, out: Path) -> dict:
+    r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", str(path), "--out", str(out), "--rerun", "off"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "summary.json").read_text())
+
+
+def load_traj(out: Path) -> tuple[list[str], np.ndarray]:
+    with open(out / "trajectory.csv") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+def check_acceptance(summary: dict, out: Path, scn) -> None:
+    header, T = load_traj(out)
+    n = 2
+    for a in scn.agents:
+        s = summary["agents"][str(a.id)]
+        r = T[T[:, 1] == a.id]
+        x, xb = r[:, 2:2 + n], r[:, 2 + n:2 + 2 * n]
+        u = r[:, header.index("u_0"):header.index("u_0") + 2]
+        assert np.linalg.norm(x[-1] - a.x_des) <= 0.1, f"agent {a.id} did not reach its target"
+        assert np.linalg.norm(x - xb, axis=1).max() <= s["tube_radius"], f"agent {a.id} left its tube"
+        assert np.all(x >= scn.workspace[:, 0]) and np.all(x <= scn.workspace[:, 1])
+        assert np.all(u >= a.input_box[:, 0]) and np.all(u <= a.input_box[:, 1])
+        assert s["fallbacks"] == 0
+        assert s["max_neighbour_distance"] < a.sensing_range - scn.epsilon
+        for j in (1, 2, 3):
+            if j != a.id and np.linalg.norm(a.x0 - scn.agent(j).x0) < a.sensing_range:
+                xj = T[T[:, 1] == j][:, 2:2 + n]
+                assert np.linalg.norm(x - xj, axis=1).max() < a.sensing_range - scn.epsilon
+    assert len(T) == 3 * (scn.steps * scn.feedback_rate + 1)
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    return sim(PAPER, out), out
+
+
+def test_paper_scenario_meets_every_objective(paper_run):
+    summary, out = paper_run
+    check_acceptance(summary, out, scenario.load(PAPER))
+    assert summary["run"]["certified"] is False
+    solves = list(csv.DictReader(open(out / "solves.csv")))
+    assert len(solves) == 3 * 101 and all(s["fallback"] == "0" for s in solves)
+
+
+def test_certified_scenario_converges(tmp_path):
+    summary = sim(CERTIFIED, tmp_path)
+    check_acceptance(summary, tmp_path, scenario.load(CERTIFIED))
+    assert summary["run"]["certified"] is True
+    assert all(a["tube_radius"] == pytest.approx(0.3125) for a in summary["agents"].values())
+
+
+def test_paper_cost_leaves_agent_2_offset(tmp_path):
+    text = PAPER.read_text().replace('cost = "tracking"', 'cost = "paper"')
+    p = tmp_path / "paper-cost.toml"
+    p.write_text(text)
+    summary = sim(p, tmp_path / "out")
+    e2 = summary["agents"]["2"]["final_error"]
+    assert 0.35 < e2 < 0.7, e2  # u'Ru pulls u towards 0 while holding x_des needs u_ss = (-0.5, -0.92)
+    assert summary["agents"]["1"]["final_error"] < 0.1
+
+
+def test_trajectory_header(paper_run):
+    header, _ = load_traj(paper_run[1])
+    assert header == ["t", "agent", "x_0", "x_1", "xbar_0", "xbar_1", "ubar_0", "ubar_1", "u_0", "u_1", "w_0", "w_1"]
+
+
+def test_feedback_rate_one_is_algorithm_2_zero_order_hold(tmp_path):
+    text = PAPER.read_text().replace("feedback_rate = 10", "feedback_rate = 1").replace("duration = 10.0",
+                                                                                        "duration = 3.0")
+    p = tmp_path / "zoh.toml"
+    p.write_text(text)
+    sim(p, tmp_path / "out")
+    _, T = load_traj(tmp_path / "out")
+    assert len(T) == 3 * 31
+    r = T[T[:, 1] == 1]
+    # one command per sampling period: u = u_bar - k (x - x_bar) evaluated at t_k
+    assert np.allclose(r[:, 8:10], r[:, 6:8] - 3.75 * (r[:, 2:4] - r[:, 4:6]), atol=1e-12)
+
+
+# ------------------------------------------------------------------ OCP and controller units
+
+@pytest.fixture(scope="module")
+def paper():
+    scn = scenario.load(PAPER)
+    return scn, design(scn)
+
+
+def test_plan_respects_every_constraint(paper):
+    scn, d = paper
+    ctrls = in_process(scn, d)
+    out1 = ctrls[1].on_tick(0, scn.agent(1).x0)
+    ctrls[2].receive_plan(out1.plan)
+    out2 = ctrls[2].on_tick(0, scn.agent(2).x0)
+    a, dd = scn.agent(2), d.agents[2]
+    xb, ub = out2.plan.x_bar, out2.plan.u_bar
+    box = scn.workspace + np.array([dd.z_tilde, -dd.z_tilde])
+    assert np.all(xb >= box[:, 0] - 1e-9) and np.all(xb <= box[:, 1] + 1e-9)
+    assert np.all(ub >= dd.input_box_tightened[:, 0] - 1e-9) and np.all(ub <= dd.input_box_tightened[:, 1] + 1e-9)
+    e = xb[-1] - a.x_des
+    assert e @ dd.terminal.P @ e <= dd.terminal.eta + 1e-7
+    lim = d.limit(2, 1)
+    assert np.linalg.norm(xb[1:] - out1.plan.x_bar[1:], axis=1).max() <= lim + 1e-7
+    f = models.casadi_function(models.resolve(a.model), a.model_params, 2, 2)
+    for k in range(scn.N):
+        nxt = np.asarray(rk4(f, ca.DM(xb[k]), ca.DM(ub[k]), scn.delta)).ravel()
+        assert np.allclose(nxt, xb[k + 1], atol=1e-8)
+    assert np.array_equal(xb[0], a.x0)  # e(0) = e_bar(0)
+
+
+def test_warm_start_reproduces_previous_optimum(paper):
+    scn, d = paper
+    c = in_process(scn, d)[1]
+    c.on_tick(0, scn.agent(1).x0)
+    sol = c._sol
+    again = c.ocp.solve(sol.x_bar[0], np.zeros((1, scn.N + 1, 2)), np.array([False]), sol.w, sol.lam_x, sol.lam_g)
+    assert again.accepted and again.iterations <= 1
+    assert np.abs(again.w - sol.w).max() < 1e-7
+
+
+def test_fallback_when_solver_fails(paper):
+    scn, d = paper
+    c = in_process(scn, d)[3]
+    c.on_tick(0, scn.agent(3).x0)
+    prev = c.plan
+    far = Plan(agent_id=2, step=1, t=0.1, delta=0.1, z_tilde=0.3, x_bar=np.full((scn.N + 1, 2), 40.0),
+               u_bar=np.zeros((scn.N, 2)))
+    c.receive_plan(far)  # agent 2 "plans" 40 m away: the coupling constraint cannot hold
+    out = c.on_tick(scn.feedback_rate, scn.agent(3).x0)
+    assert out.solve.fallback and c.fallbacks == 1
+    assert np.array_equal(out.plan.x_bar[:-1], prev.x_bar[1:])  # Appendix B: tail of the previous plan...
+    K, u_ss = d.agents[3].terminal.K, d.agents[3].u_ss
+    assert np.allclose(out.plan.u_bar[-1], u_ss - K @ (prev.x_bar[-1] - scn.agent(3).x_des))  # ...then u_loc
+
+
+def test_infeasible_start_names_agent_and_constraint(tmp_path):
+    text = PAPER.read_text().replace("horizon = 2.5", "horizon = 0.5")
+    scn = scenario.parse(__import__("tomllib").loads(text), "short.toml")
+    d = design(scn)
+    c = AgentController(scn, d.agents[2], {1: 0.3, 3: 0.3})
+    with pytest.raises(InfeasibleStart, match=r"agent 2: .*terminal set"):
+        c.on_tick(0, scn.agent(2).x0)
+    p = tmp_path / "short.toml"
+    p.write_text(text)
+    r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", str(p), "--out", str(tmp_path / "o"),
+                        "--rerun", "off"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "terminal set" in r.stderr
+
+
+def test_lower_priority_plan_of_this_step_is_not_used(paper):
+    """Algorithm 1: agent 2 uses the shifted step-(k-1) plan of agent 3 even if step k already arrived."""
+    scn, d = paper
+    c = in_process(scn, d)[2]
+    p_old = Plan(agent_id=3, step=0, t=0.0, delta=0.1, z_tilde=0.3, x_bar=np.tile([1.0, -3.0], (scn.N + 1, 1)),
+                 u_bar=np.zeros((scn.N, 2)))
+    p_new = Plan(agent_id=3, step=1, t=0.1, delta=0.1, z_tilde=0.3, x_bar=np.tile([9.0, 9.0], (scn.N + 1, 1)),
+                 u_bar=np.zeros((scn.N, 2)))
+    c.receive_plan(p_old)
+    c.receive_plan(p_new)
+    Y, active, _ = c._neighbour_trajectories(1)
+    assert active[1] and np.allclose(Y[1], [1.0, -3.0])
+    assert c.waiting_for(1) == (1,)
