@@ -22,7 +22,7 @@ from tubempc.scenario import Scenario
 
 log = logging.getLogger("tubempc.plant")
 LOCKSTEP_TIMEOUT = 60.0
-REALTIME_BUDGET = 0.9  # share of a tick within which commands must arrive
+REALTIME_BUDGET = 1.0  # share of a tick within which commands must arrive
 
 
 class PlantFailure(RuntimeError):
@@ -94,8 +94,10 @@ class PlantProcess:
                 c = decode(data, expect=Command, key_agent_id=i, after=self.last_tick.get(i, -1))
                 if i not in self.scn.ids:
                     raise ProtocolError(f"command from agent {i}, who is not in the scenario", "agent_id")
-                if c.tick != self.world.tick:
-                    raise ProtocolError(f"command for tick {c.tick} arrived during tick {self.world.tick}", "stale")
+                if c.tick != self.world.tick:  # too late for its tick: already counted as missed
+                    self._event(f"agent {i}: command for tick {c.tick} arrived during tick {self.world.tick}", "WARN")
+                    self.last_tick[i] = c.tick
+                    return
                 self.last_tick[i] = c.tick
                 self.cmds[i] = c
         except ProtocolError as exc:
@@ -134,7 +136,9 @@ class PlantProcess:
         for i, pub in self.state_pub.items():
             pub.put(encode(State(agent_id=i, tick=tick, t=t, x=w.x[i])))
         ids = set(self.scn.ids)
-        if self.clock == "lockstep":
+        if self.clock == "lockstep" or tick == 0:
+            # in realtime too, tick 0 waits for everyone: it holds each agent's first solve and
+            # the last of the handshake, one-off costs; the wall clock starts after it
             ok = self._pump(lambda: ids <= set(self.cmds) or not ids <= self.alive, t0 + LOCKSTEP_TIMEOUT)
             if not ids <= self.alive:
                 raise PlantFailure(f"agents {sorted(ids - self.alive)} left the run at t = {t:.2f} s")
@@ -164,6 +168,8 @@ class PlantProcess:
                 if self.observer and i in self.plans:
                     self.observer.plan(self.plans[i], c.solve)
         self.last.update(self.cmds)
+        if tick == 0:
+            self._t_start = time.monotonic() - w.h
         disturbances = {i: w.disturbance(i) for i in self.scn.ids}
         self.rec.record(tick, t, w.x, self.cmds, disturbances)
         if self.observer:
@@ -172,6 +178,8 @@ class PlantProcess:
         if w.done:
             return True
         w.step({i: c.u for i, c in self.cmds.items()})
+        if self.clock == "realtime":  # the next tick starts on the wall clock
+            self._pump(lambda: False, self._t_start + w.tick * w.h)
         return False
 
     def run(self, progress=None) -> float:

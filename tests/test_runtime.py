@@ -1,0 +1,177 @@
+"""The distributed runtime: real processes, real Zenoh sessions on loopback, ports of their own."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from tubempc.net import free_ports
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+EXE = [sys.executable, "-m", "tubempc.cli"]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def read(out: Path) -> np.ndarray:
+    with open(out / "trajectory.csv") as fh:
+        rows = list(csv.reader(fh))
+    return np.array(rows[1:], dtype=float)
+
+
+@pytest.fixture(scope="module")
+def sim_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    subprocess.run(EXE + ["sim", str(PAPER), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
+                   capture_output=True)
+    return out
+
+
+class Cluster:
+    """Plant and agents started by hand as separate commands, each with its own port."""
+
+    def __init__(self, tmp: Path, scenario: Path = PAPER, ids=(1, 2, 3), run: str | None = None, clock="lockstep"):
+        self.ids, self.scenario, self.clock = ids, scenario, clock
+        self.run = run or f"t{os.getpid()}-{time.monotonic_ns() % 10**9}"
+        ports = free_ports(len(ids) + 1)
+        self.eps = {name: f"tcp/127.0.0.1:{p}" for name, p in zip(["plant", *ids], ports)}
+        self.out = tmp / "out"
+        self.procs: dict = {}
+
+    def net(self, me) -> list[str]:
+        args = ["--run", self.run, "--listen", self.eps[me]]
+        for name, ep in self.eps.items():
+            if name != me:
+                args += ["--connect", ep]
+        return args
+
+    def start(self, who) -> None:
+        if who == "plant":
+            cmd = EXE + ["plant", "--scenario", str(self.scenario), "--out", str(self.out), "--clock", self.clock,
+                         "--rerun", "off", "--join-timeout", "60"] + self.net("plant")
+        else:
+            cmd = EXE + ["agent", "--scenario", str(self.scenario), "--id", str(who), "--join-timeout", "60"] \
+                + self.net(who)
+        self.procs[who] = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           start_new_session=True, text=True)
+
+    def wait(self, timeout=120) -> dict:
+        deadline = time.monotonic() + timeout
+        for who, p in self.procs.items():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 1))
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{who} did not finish: {p.stderr.read() if p.stderr else ''}")
+            assert p.returncode == 0, f"{who} exited {p.returncode}: {p.stderr.read()}"
+        return json.loads((self.out / "summary.json").read_text())
+
+    def kill(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            for s in (p.stdout, p.stderr):
+                if s:
+                    s.close()
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    made = []
+
+    def make(**kw):
+        c = Cluster(tmp_path / f"c{len(made)}", **kw)
+        made.append(c)
+        return c
+    yield make
+    for c in made:
+        c.kill()
+
+
+def test_run_lockstep_equals_sim(tmp_path, sim_out):
+    out = tmp_path / "run"
+    r = subprocess.run(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "plant-lockstep" in r.stdout
+    a, b = read(sim_out), read(out)
+    assert a.shape == b.shape
+    assert np.abs(a - b).max() <= 1e-9
+    s = json.loads((out / "summary.json").read_text())
+    for i, ag in s["agents"].items():
+        assert ag["final_error"] <= 0.1 and ag["max_tube_deviation"] <= ag["tube_radius"]
+        assert ag["max_neighbour_distance"] < ag["distance_limit"]
+        assert ag["workspace_violation"] == 0 and ag["input_violation"] == 0 and ag["fallbacks"] == 0
+    assert s["run"]["missed_commands"] == 0 and s["run"]["rejected_messages"] == 0
+
+
+@pytest.mark.parametrize("order", [("1", "2", "3", "plant"), ("plant", "1", "2", "3"), ("3", "2", "1", "plant")],
+                         ids=["plant-last", "plant-first", "agents-reversed"])
+def test_start_order_does_not_matter(cluster, sim_out, order):
+    c = cluster()
+    for who in order:
+        c.start("plant" if who == "plant" else int(who))
+        time.sleep(0.3)
+    c.wait()
+    assert np.abs(read(sim_out) - read(c.out)).max() <= 1e-9
+
+
+def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
+    c = cluster()
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(c.eps.values())))
+    s = zenoh.open(conf)
+    try:
+        time.sleep(2.0)
+        for _ in range(5):
+            s.put(f"tubempc/{c.run}/agent/1/plan", b"\x93garbage")
+            s.put(f"tubempc/{c.run}/agent/2/cmd", b"\xc1")
+            s.put(f"tubempc/{c.run}/agent/3/state", b"not msgpack at all")
+            time.sleep(0.05)
+        summary = c.wait()
+    finally:
+        s.close()
+    assert summary["run"]["rejected_messages"] >= 5
+    # the run went on and stayed bit-identical to the in-process loop
+    assert np.abs(read(sim_out) - read(c.out)).max() <= 1e-9
+
+
+def test_realtime_meets_every_deadline(cluster, tmp_path):
+    # feedback_rate = 1 is Algorithm 2's zero-order hold: one tick per sampling period (100 ms), which
+    # must hold the whole sequential chain of Algorithm 1 (three solves and their messages)
+    p = tmp_path / "rt.toml"
+    p.write_text(PAPER.read_text().replace("duration = 10.0", "duration = 3.0")
+                 .replace("feedback_rate = 10", "feedback_rate = 1"))
+    c = cluster(scenario=p, clock="realtime")
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    s = c.wait()
+    assert s["run"]["mode"] == "plant-realtime"
+    assert s["run"]["sim_time_s"] == pytest.approx(3.0)
+    assert s["run"]["wall_time_s"] >= 3.0 - 0.05  # ticks followed the wall clock
+    assert s["run"]["missed_commands"] == 0
+    for ag in s["agents"].values():
+        assert ag["max_tube_deviation"] <= ag["tube_radius"]
+
+
+def test_child_failure_stops_the_run_and_names_it(tmp_path):
+    bad = tmp_path / "bad.toml"
+    # agent 2 is told to use a solver that cannot be built, so its process fails after joining
+    bad.write_text(PAPER.read_text())
+    r = subprocess.run(EXE + ["run", str(bad), "--out", str(tmp_path / "o"), "--rerun", "off", "--solver", "nope"],
+                       cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr.splitlines()[-1]
