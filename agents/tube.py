@@ -229,7 +229,7 @@ def terminal_ingredients(f: ca.Function, a: AgentSpec, u_ss: np.ndarray, E_bar: 
     F = ca.bilin(ca.DM(a.Q), e, e) + ca.bilin(ca.DM(a.R), du, du)
     phi = ca.Function("phi", [e], [2 * ca.mtimes([e.T, ca.DM(P), f(ca.DM(a.x_des) + e, ul)]) + F])
     rng = np.random.default_rng(a.id)
-    dirs = rng.standard_normal((512, n)) if n > 2 else np.array(
+    dirs = rng.standard_normal((512, n)) if n != 2 else np.array(
         [[math.cos(t), math.sin(t)] for t in np.linspace(0, 2 * math.pi, 512, endpoint=False)])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     L = np.linalg.cholesky(Pi)
@@ -328,10 +328,11 @@ def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesig
     if scn.constants == "declared":
         if a.w_bound < w_c:
             frac = _exceed_fraction(a, a.w_bound)
-            checks.append(f"declared w_bound = {a.w_bound} < computed sup ||w(t)|| = {w_c:.6g} "
-                          f"(exceeded {100 * frac:.0f}% of the time)")
+            checks.append(f"declared w_bound = {a.w_bound} < computed sup ||w(t)|| = {w_c:.6g}"
+                          + ("" if frac is None else f" (exceeded {100 * frac:.0f}% of the time)"))
         if a.L < Los:
-            checks.append(f"declared L = {a.L} < computed Lipschitz constant {L2:.6g} (2-norm; one-sided {Los:.6g})")
+            checks.append(f"declared L = {a.L} < computed Lipschitz constant {L2:.6g} (2-norm), and even below the "
+                          f"one-sided constant {Los:.6g} that the proof of Lemma 2 also admits")
         if a.J_lower > Jl:
             checks.append(f"declared J_lower = {a.J_lower} > computed inf lambda_min(sym df/du) = {Jl:.6g}")
         if not with_computed["u_ss_in_input_box_tightened"]:
@@ -353,7 +354,12 @@ def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesig
     )
 
 
-def _exceed_fraction(a: AgentSpec, w: float) -> float:
+def _exceed_fraction(a: AgentSpec, w: float) -> float | None:
+    """Share of one period with ||w(t)|| > w (None for the random model: no period)."""
+    if a.disturbance.name in ("constant", "zero"):
+        return 1.0
+    if a.disturbance.name not in ("sinusoid", "paper_sinusoid"):
+        return None
     t = ca.SX.sym("t")
     fn = ca.Function("w", [t], [ca.norm_2(a.disturbance.expr(t, None))])
     ts = np.linspace(0, a.disturbance._period(), 10001)

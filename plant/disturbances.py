@@ -104,6 +104,13 @@ KNOWN = {
 VECTOR_PARAMS = {"amplitude", "frequency", "phase", "value"}
 
 
+def _finite(x) -> bool:
+    try:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def make(spec: dict, n: int, where: str) -> Disturbance:
     """Build and validate a disturbance from its scenario table."""
     if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
@@ -120,11 +127,11 @@ def make(spec: dict, n: int, where: str) -> Disturbance:
     for key, v in params.items():
         if key in VECTOR_PARAMS:
             arr = np.asarray(v, dtype=object)
-            if arr.shape != (n,) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in arr):
-                raise DisturbanceError(f"{where}.{key}: expected a list of {n} numbers, got {v!r}")
+            if arr.shape != (n,) or not all(_finite(x) for x in arr):
+                raise DisturbanceError(f"{where}.{key}: expected a list of {n} finite numbers, got {v!r}")
         elif key == "bound":
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
-                raise DisturbanceError(f"{where}.bound: expected a positive number, got {v!r}")
+            if not _finite(v) or not v > 0:
+                raise DisturbanceError(f"{where}.bound: expected a finite positive number, got {v!r}")
         elif key == "seed":
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise DisturbanceError(f"{where}.seed: expected a non-negative integer, got {v!r}")

@@ -49,8 +49,9 @@ def print_design(d, out=sys.stdout) -> None:
     for msg in d.warnings:
         w(f"! {msg}\n")
     if d.certified:
-        w("\nCERTIFIED: every constant used bounds the computed one, u_ss lies in U_bar and the terminal "
-          "conditions hold, so Lemma 2 and Theorem 1 apply.\n")
+        w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
+          "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
+          "Lemma 2 and Theorem 1 apply.\n")
     else:
         w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
           "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")
@@ -315,6 +316,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tubempc {args.cmd}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `tubempc design --json | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

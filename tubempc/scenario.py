@@ -101,8 +101,13 @@ def neighbours(i: int, positions: dict[int, np.ndarray], d_i: float) -> tuple[in
 # ---------------------------------------------------------------- parsing helpers
 
 def _num(v, where: str, *, positive=False, nonneg=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ScenarioError(where, f"expected a finite number, got {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v))
+    except OverflowError:
+        ok = False
+    if not ok:
+        shown = repr(v) if len(repr(v)) < 40 else repr(v)[:37] + "..."
+        raise ScenarioError(where, f"expected a finite number, got {shown}")
     if positive and not v > 0:
         raise ScenarioError(where, f"must be positive, got {v!r}")
     if nonneg and v < 0:
