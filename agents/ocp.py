@@ -34,8 +34,6 @@ SOLVERS = {
                                   "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
                                   "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
                         "print_time": False, "error_on_fail": False}),
-    "fatrop": ("fatrop", {"fatrop": {"print_level": 0, "tol": 1e-8}, "structure_detection": "auto",
-                          "print_time": False, "error_on_fail": False}),
 }
 
 
@@ -111,9 +109,11 @@ class NominalOCP:
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        self.solver = ca.nlpsol(f"ocp_{solver}", plugin, nlp, opts)
+        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, nlp, opts)
         self._g = ca.Function("g", [nlp["x"], Y], [nlp["g"]])
         self.solver_name = solver
 

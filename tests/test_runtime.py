@@ -167,11 +167,45 @@ def test_realtime_meets_every_deadline(cluster, tmp_path):
         assert ag["max_tube_deviation"] <= ag["tube_radius"]
 
 
-def test_child_failure_stops_the_run_and_names_it(tmp_path):
-    bad = tmp_path / "bad.toml"
-    # agent 2 is told to use a solver that cannot be built, so its process fails after joining
-    bad.write_text(PAPER.read_text())
-    r = subprocess.run(EXE + ["run", str(bad), "--out", str(tmp_path / "o"), "--rerun", "off", "--solver", "nope"],
-                       cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
-    assert r.returncode != 0
-    assert "Traceback" not in r.stderr.splitlines()[-1]
+def test_an_agent_that_dies_stops_the_run_and_is_named(tmp_path):
+    import psutil
+    out = tmp_path / "o"
+    p = subprocess.Popen(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off"], cwd=ROOT, env=ENV,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        victim = None
+        deadline = time.monotonic() + 60
+        while victim is None and time.monotonic() < deadline:
+            for ch in psutil.Process(p.pid).children():
+                if "--id" in ch.cmdline() and ch.cmdline()[ch.cmdline().index("--id") + 1] == "2":
+                    victim = ch
+            time.sleep(0.1)
+        time.sleep(1.0)
+        victim.kill()
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 1
+        assert "agent 2 exited with code -9; the run was stopped" in err
+        assert "Traceback" not in err
+        time.sleep(0.5)
+        assert not any(c.is_running() and c.status() != psutil.STATUS_ZOMBIE
+                       for c in psutil.Process().children(recursive=True) if c.pid != p.pid)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def test_plant_names_the_agent_that_left(cluster, tmp_path):
+    long = tmp_path / "long.toml"  # long enough (~20 s of loop) not to finish before the kill
+    long.write_text(PAPER.read_text().replace("duration = 10.0", "duration = 100.0"))
+    c = cluster(scenario=long)
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    time.sleep(5.0)
+    os.killpg(c.procs[3].pid, signal.SIGKILL)
+    c.procs[3].wait()
+    c.procs["plant"].wait(timeout=60)
+    err = c.procs["plant"].stderr.read()
+    assert c.procs["plant"].returncode == 1 and "agents [3] left the run" in err, err
+    for i in (1, 2):  # the others are told to stop (abort) and exit on their own
+        c.procs[i].wait(timeout=30)

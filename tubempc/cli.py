@@ -9,6 +9,7 @@ import json
 import sys
 
 EXIT_USAGE = 2
+SOLVERS = ("sqpmethod", "ipopt", "sqpmethod-osqp")  # agents.ocp.SOLVERS, without importing casadi
 
 
 class UserError(Exception):
@@ -270,7 +271,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("scenario")
     p.add_argument("--out", default="out/sim")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
-    p.add_argument("--solver", default=None, help="override the scenario's solver")
+    p.add_argument("--solver", default=None, choices=SOLVERS, help="override the scenario's solver")
     p.set_defaults(fn=cmd_sim)
     p = sub.add_parser("report", help="PNG figures and report.md from a run directory")
     p.add_argument("dir")
@@ -278,7 +279,7 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="one agent as a standalone Zenoh process")
     p.add_argument("--scenario", required=True)
     p.add_argument("--id", required=True, type=int)
-    p.add_argument("--solver", default=None)
+    p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
@@ -295,7 +296,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/run")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
-    p.add_argument("--solver", default=None)
+    p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)

@@ -17,7 +17,7 @@ from plant import disturbances
 
 CONSTANTS = ("declared", "computed", "one_sided")
 COSTS = ("tracking", "paper")
-SOLVERS = ("sqpmethod", "ipopt", "sqpmethod-osqp", "fatrop")
+SOLVERS = ("sqpmethod", "ipopt", "sqpmethod-osqp")
 
 
 class ScenarioError(ValueError):

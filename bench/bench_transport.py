@@ -1,0 +1,110 @@
+"""Round-trip latency over Zenoh on loopback between two processes (peers, explicit endpoints).
+
+    .venv/bin/python bench/bench_transport.py [--n 2000]
+
+Modes: `raw`  - a 2 KB payload echoed by a callback (the transport floor);
+       `plan` - an encoded 2 KB Plan, decoded and re-encoded by the echo through the same
+                Inbox/queue path the agent and plant processes use.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+
+from protocol.codec import decode, encode  # noqa: E402
+from protocol.messages import Plan  # noqa: E402
+from tubempc.net import Inbox, config, free_ports, open_session  # noqa: E402
+
+
+def plan_msg(step: int) -> Plan:
+    H = 60  # 61 x 2 + 60 x 2 floats: about 2 KB on the wire
+    return Plan(agent_id=1, step=step, t=0.1 * step, delta=0.1, z_tilde=0.3, x_bar=np.random.rand(H + 1, 2),
+                u_bar=np.random.rand(H, 2))
+
+
+def echo(listen: str, mode: str) -> None:
+    s = open_session(config([listen], [], None, None))
+    inbox = Inbox()
+    sub = s.declare_subscriber("bench/ping", inbox.sink("ping"))
+    pub = s.declare_publisher("bench/pong")
+    token = s.liveliness().declare_token("bench/echo")
+    try:
+        while True:
+            ev = inbox.get(5.0)
+            if ev is None:
+                break
+            data = ev[2]
+            if data == b"stop":
+                break
+            if mode == "plan":
+                data = encode(decode(data, expect=Plan))
+            pub.put(data)
+    finally:
+        token.undeclare()
+        sub.undeclare()
+        s.close()
+
+
+def measure(mode: str, n: int) -> dict:
+    p_echo, p_me = free_ports(2)
+    child = subprocess.Popen([sys.executable, __file__, "--echo", f"tcp/127.0.0.1:{p_echo}", "--mode", mode])
+    s = open_session(config([f"tcp/127.0.0.1:{p_me}"], [f"tcp/127.0.0.1:{p_echo}"], None, None))
+    inbox = Inbox()
+    sub = s.declare_subscriber("bench/pong", inbox.sink("pong"))
+    alive = s.liveliness().declare_subscriber("bench/echo", inbox.sink("alive"), history=True)
+    pub = s.declare_publisher("bench/ping")
+    try:
+        while (ev := inbox.get(10.0)) is not None and ev[0] != "alive":
+            pass
+        time.sleep(0.5)
+        rtts = []
+        raw = encode(plan_msg(0)) if mode == "raw" else None
+        for k in range(n + 100):
+            data = raw if mode == "raw" else encode(plan_msg(k))
+            t0 = time.perf_counter()
+            pub.put(data)
+            ev = inbox.get(5.0)
+            if ev is None:
+                raise SystemExit("echo did not answer")
+            if mode == "plan":
+                decode(ev[2], expect=Plan)
+            if k >= 100:  # warm-up excluded
+                rtts.append(time.perf_counter() - t0)
+        rtts.sort()
+        return {"mode": mode, "payload_bytes": len(encode(plan_msg(0))), "n": n,
+                "rtt_median_ms": 1e3 * statistics.median(rtts), "rtt_p95_ms": 1e3 * rtts[int(0.95 * (n - 1))],
+                "one_way_median_ms": 0.5e3 * statistics.median(rtts)}
+    finally:
+        pub.put(b"stop")
+        child.wait(timeout=10)
+        alive.undeclare()
+        sub.undeclare()
+        s.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--echo")
+    ap.add_argument("--mode", default="plan")
+    ap.add_argument("--n", type=int, default=2000)
+    args = ap.parse_args()
+    if args.echo:
+        echo(args.echo, args.mode)
+        return
+    for mode in ("raw", "plan"):
+        print(json.dumps(measure(mode, args.n)))
+
+
+if __name__ == "__main__":
+    main()
