@@ -59,9 +59,9 @@ class PlantProcess:
         self.decls += list(self.state_pub.values()) + [self.control_pub]
         self.decls.append(s.liveliness().declare_token(keys.plant_alive(run)))
 
-    def _event(self, text: str, level: str = "INFO") -> None:
-        getattr(log, level.lower(), log.info)("plant: %s", text)
-        if self.observer:
+    def _event(self, text: str, level: str = "INFO", observe: bool = True) -> None:
+        getattr(log, {"WARN": "warning"}.get(level, level.lower()), log.info)("plant: %s", text)
+        if self.observer and observe:
             self.observer.event(text, level, t=self.world.t)
 
     def _handle(self, ev) -> None:
@@ -161,10 +161,11 @@ class PlantProcess:
                 if self.first_solve_at is None:
                     self.first_solve_at = time.monotonic()
                 if c.solve.fallback:
-                    self._event(f"agent {i}: fallback at step {c.solve.step} ({c.solve.status})", "WARN")
+                    self._event(f"agent {i}: fallback at step {c.solve.step} ({c.solve.status})", "WARN",
+                                observe=False)  # the observer logs it with the plan
                 if c.solve.late_plans:
                     self._event(f"agent {i}: {c.solve.late_plans} late neighbour plan(s) at step {c.solve.step}",
-                                "WARN")
+                                "WARN", observe=False)
                 if self.observer and i in self.plans:
                     self.observer.plan(self.plans[i], c.solve)
         self.last.update(self.cmds)

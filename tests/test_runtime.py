@@ -209,3 +209,21 @@ def test_plant_names_the_agent_that_left(cluster, tmp_path):
     assert c.procs["plant"].returncode == 1 and "agents [3] left the run" in err, err
     for i in (1, 2):  # the others are told to stop (abort) and exit on their own
         c.procs[i].wait(timeout=30)
+
+
+def test_agents_never_import_rerun_and_off_writes_no_recording(tmp_path, sim_out):
+    r = subprocess.run([sys.executable, "-c", "import sys, agents.process, tubempc.cli as c; "
+                        "c.parser().parse_args(['agent', '--scenario', 'x', '--id', '1']); "
+                        "print('rerun' in sys.modules)"], cwd=ROOT, env=ENV, capture_output=True, text=True)
+    assert r.stdout.strip() == "False", r.stderr
+    assert not (sim_out / "run.rrd").exists()  # sim_out ran with --rerun off
+
+
+def test_run_with_rerun_save_writes_a_valid_recording(tmp_path):
+    out = tmp_path / "rr"
+    r = subprocess.run(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "save"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(out / "run.rrd")],
+                       capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
