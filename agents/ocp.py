@@ -109,6 +109,9 @@ class NominalOCP:
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
+        self._lbg_list = self._lbg.tolist()
+        self._no_p = np.zeros(0)
+        self._zeros = ([0.0] * self.nw, [0.0] * self.ng)
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
@@ -143,22 +146,23 @@ class NominalOCP:
         ubg = self._ubg.copy()
         if self.n_nb:
             ubg[self._coupling_rows[:, ~active]] = np.inf
-        p = Y.reshape(-1) if self.n_nb else np.zeros(0)
-        args = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self._lbg, "ubg": ubg}
-        if lam_x0 is not None:
-            args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
+        p = Y.reshape(-1) if self.n_nb else self._no_p
+        zeros_x, zeros_g = self._zeros
+        # positional call with lists: numpy -> DM conversion costs more than the solve itself
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        r = self.solver(**args)
+        r = self.solver.call([w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
+                              zeros_x if lam_x0 is None else lam_x0.tolist(),
+                              zeros_g if lam_g0 is None else lam_g0.tolist()])
         elapsed = time.perf_counter() - t0
         st = self.solver.stats()
-        w = np.asarray(r["x"]).ravel()
-        g = np.asarray(r["g"]).ravel()
+        w = np.array(r[0].nonzeros())
+        g = np.array(r[2].nonzeros())
         viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
                          np.max(self._lbg - g, initial=0), np.max(g - ubg, initial=0)))
         x, u = self.unpack(w)
         finite = bool(np.all(np.isfinite(w)))
         accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
-        return Solution(w, np.asarray(r["lam_x"]).ravel(), np.asarray(r["lam_g"]).ravel(), x, u,
+        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u,
                         str(st.get("return_status", "")), int(st.get("iter_count", -1)),
                         elapsed, viol, accepted)
 

@@ -79,9 +79,11 @@ class World:
         """Integrate all agents over [t, t + h] with the commands held; return the new states."""
         for i, u in commands.items():
             self.u_held[i] = np.asarray(u, dtype=float)
-        xn = np.asarray(self._fn(self._stack(self.x), self._stack(self.u_held), self.t, self._params())).ravel()
+        # lists, not arrays, into CasADi: the conversion is cheaper than from numpy
+        xn = np.array(self._fn.call([self._stack(self.x).tolist(), self._stack(self.u_held).tolist(), self.t,
+                                     self._params().tolist()])[0].nonzeros())
         self.tick += 1
-        self._w_now = np.asarray(self._wfn(self.t, self._params())).ravel()
+        self._w_now = np.array(self._wfn.call([self.t, self._params().tolist()])[0].nonzeros())
         for i in self.x:
             self.x[i] = xn[self._slices[i]]
         return {i: x.copy() for i, x in self.x.items()}
