@@ -215,6 +215,7 @@ def cmd_plant(args) -> int:
         summary = plant.rec.write(args.out, {
             "wall_time_s": loop, "mode": f"plant-{args.clock}", "run": run,
             "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
+            "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
             "tick_time_median_s": tt[len(tt) // 2] if tt else None,
             "tick_time_p95_s": tt[int(0.95 * (len(tt) - 1))] if tt else None,
         })
