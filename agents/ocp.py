@@ -102,7 +102,7 @@ class NominalOCP:
                                        dtype=int).reshape(N, self.n_nb)
         x_box, u_box = np.asarray(x_box, float), np.asarray(u_box, float)
         lbw, ubw = [], []
-        for k in range(N):
+        for _ in range(N):
             lbw += list(x_box[:, 0]) + list(u_box[:, 0])
             ubw += list(x_box[:, 1]) + list(u_box[:, 1])
         lbw += list(x_box[:, 0])

@@ -22,7 +22,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
 
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.messages import Command, Plan, State  # noqa: E402

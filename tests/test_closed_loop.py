@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import casadi as ca
@@ -18,14 +16,11 @@ from agents.tube import design
 from protocol.messages import Plan
 from tubempc import scenario
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
-CERTIFIED = ROOT / "scenarios" / "paper-certified.toml"
+from common import CERTIFIED, PAPER, run_cli
 
 
 def sim(path, out: Path) -> dict:
-    r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", str(path), "--out", str(out), "--rerun", "off"],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = run_cli("sim", path, "--out", out, "--rerun", "off")
     assert r.returncode == 0, r.stderr
     return json.loads((out / "summary.json").read_text())
 
@@ -170,8 +165,7 @@ def test_infeasible_start_names_agent_and_constraint(tmp_path):
         c.on_tick(0, scn.agent(2).x0)
     p = tmp_path / "short.toml"
     p.write_text(text)
-    r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", str(p), "--out", str(tmp_path / "o"),
-                        "--rerun", "off"], capture_output=True, text=True, cwd=ROOT)
+    r = run_cli("sim", p, "--out", tmp_path / "o", "--rerun", "off")
     assert r.returncode == 2 and "Traceback" not in r.stderr and "terminal set" in r.stderr
 
 
@@ -188,3 +182,12 @@ def test_lower_priority_plan_of_this_step_is_not_used(paper):
     Y, active, _ = c._neighbour_trajectories(1)
     assert active[1] and np.allclose(Y[1], [1.0, -3.0])
     assert c.waiting_for(1) == (1,)
+
+
+def test_report_draws_every_figure_of_the_paper_run(paper_run):
+    from plant.report import write_report
+    paths = write_report(paper_run[1])
+    names = {p.name for p in paths}
+    assert {"workspace.png", "distances.png", "inputs.png", "report.md"} <= names
+    assert {f"agent_{i}_{k}.png" for i in (1, 2, 3) for k in ("tube", "error")} <= names
+    assert all(p.stat().st_size > 10_000 for p in paths if p.suffix == ".png")

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -21,9 +18,8 @@ from agents import models
 from agents.tube import DesignError, design
 from tubempc.scenario import load, parse
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "scenarios" / "paper.toml"
-CERTIFIED = ROOT / "scenarios" / "paper-certified.toml"
+from common import CERTIFIED, PAPER, run_cli
+
 TOL = 1e-3
 
 X_DES = {1: [0.1206, 1.1155], 2: [2.0, 0.0], 3: [0.9, -2.8]}
@@ -37,14 +33,6 @@ E_BAR = {
 NEIGHBOURS = {1: (2,), 2: (1, 3), 3: (2,)}
 
 
-def _cli() -> list[str]:
-    exe = Path(sys.executable).parent / "tubempc"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "tubempc.cli"]
-
-
-def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*_cli(), *args], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **(env or {})})
 
 
 def _variant(path: Path, *edits: tuple[str, str]):

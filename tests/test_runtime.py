@@ -16,10 +16,7 @@ import zenoh
 
 from tubempc.net import free_ports
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
-EXE = [sys.executable, "-m", "tubempc.cli"]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+from common import ENV, EXE, PAPER, ROOT
 
 
 def read(out: Path) -> np.ndarray:

@@ -7,32 +7,21 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tubempc.scenario import ScenarioError, load, neighbours, parse
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "scenarios" / "paper.toml"
+from common import PAPER, run_cli
+
 PAPER_TEXT = PAPER.read_text()
 
 AGENT3 = "id = 3\nx0 = [-2.9, -4.0]\n"
 AGENT1 = "id = 1\nx0 = [-3.0, 2.9]\n"
 
 
-def _cli() -> list[str]:
-    exe = Path(sys.executable).parent / "tubempc"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "tubempc.cli"]
-
-
-def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*_cli(), *args], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **(env or {})})
 
 
 def edited(*edits: tuple[str, str]) -> str:
