@@ -157,7 +157,7 @@ def test_fallback_when_solver_fails(paper):
 
 
 def test_infeasible_start_names_agent_and_constraint(tmp_path):
-    text = PAPER.read_text().replace("horizon = 2.5", "horizon = 0.5")
+    text = PAPER.read_text().replace("horizon = 2.0", "horizon = 0.5")
     scn = scenario.parse(__import__("tomllib").loads(text), "short.toml")
     d = design(scn)
     c = AgentController(scn, d.agents[2], {1: 0.3, 3: 0.3})

@@ -224,3 +224,75 @@ def test_run_with_rerun_save_writes_a_valid_recording(tmp_path):
     v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(out / "run.rrd")],
                        capture_output=True, text=True)
     assert v.returncode == 0, v.stderr
+
+
+def test_ctrl_c_stops_every_process_cleanly(tmp_path):
+    import psutil
+    long = tmp_path / "long.toml"
+    long.write_text(PAPER.read_text().replace("duration = 10.0", "duration = 100.0"))
+    p = subprocess.Popen(EXE + ["run", str(long), "--out", str(tmp_path / "o"), "--rerun", "off"], cwd=ROOT,
+                         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(5.0)  # in the middle of the run
+        children = psutil.Process(p.pid).children(recursive=True)
+        assert len(children) == 4
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 1 and "interrupted; every process was stopped" in err
+        assert "Traceback" not in err, err
+        gone, alive = psutil.wait_procs(children, timeout=10)
+        assert not alive
+        # each child closed its session and said so; none had to be killed
+        assert err.count("tubempc agent: interrupted") == 3 and "tubempc plant: interrupted" in err, err
+        assert "was killed" not in err
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def test_clients_of_a_router_with_config_files(tmp_path, sim_out):
+    """As with a zenohd router: a Python session in router mode; every process a client of it.
+    The plant takes a --zenoh-config file, agent 1 the ZENOH_CONFIG variable, the others flags."""
+    (port,) = free_ports(1)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    router = zenoh.open(conf)
+    cfg = tmp_path / "client.json5"
+    cfg.write_text('{ mode: "client", // a JSON5 file, comments allowed\n'
+                   f'  connect: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}\n')
+    run, out = f"router{os.getpid()}", tmp_path / "out"
+    procs = []
+    try:
+        procs.append(subprocess.Popen(EXE + ["plant", "--scenario", str(PAPER), "--out", str(out), "--run", run,
+                                             "--rerun", "off", "--zenoh-config", str(cfg)], cwd=ROOT, env=ENV,
+                                      stderr=subprocess.PIPE, text=True))
+        procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(PAPER), "--id", "1", "--run", run], cwd=ROOT,
+                                      env={**ENV, "ZENOH_CONFIG": str(cfg)}, stderr=subprocess.PIPE, text=True))
+        for i in (2, 3):
+            procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(PAPER), "--id", str(i), "--run", run,
+                                                 "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"],
+                                          cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
+        for p in procs:
+            p.wait(timeout=120)
+            assert p.returncode == 0, p.stderr.read()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            p.stderr.close()
+        router.close()
+    assert np.abs(read(sim_out) - read(out)).max() <= 1e-9
+
+
+def test_bad_network_options_are_one_line_errors(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    for args in (["--zenoh-config", str(bad)], ["--listen", "nonsense"], ["--run", "has spaces"]):
+        r = subprocess.run(EXE + ["agent", "--scenario", str(PAPER), "--id", "1", "--join-timeout", "1"] + args,
+                           cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

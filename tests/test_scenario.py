@@ -35,7 +35,7 @@ def edited(*edits: tuple[str, str]) -> str:
 
 def test_paper_is_valid():
     scn = parse(tomllib.loads(PAPER_TEXT), str(PAPER))
-    assert scn.ids == (1, 2, 3) and scn.N == 25 and scn.steps == 100
+    assert scn.ids == (1, 2, 3) and scn.N == 20 and scn.steps == 100
     assert scn.constants == "declared" and scn.cost == "tracking"
     a = scn.agent(2)
     assert a.n == a.m == 2 and a.P is None
@@ -69,7 +69,7 @@ MALFORMED = [
     ("unknown_disturbance", edited(('disturbance = { name = "paper_sinusoid" }', 'disturbance = { name = "gale" }')),
      "agent[id=1].disturbance.name"),
     ("duplicate_id", edited((AGENT3, "id = 1\nx0 = [-2.9, -4.0]\n")), "agent[id=1].id"),
-    ("horizon_not_multiple", edited(("horizon = 2.5", "horizon = 2.55")), "problem.horizon"),
+    ("horizon_not_multiple", edited(("horizon = 2.0", "horizon = 2.05")), "problem.horizon"),
     ("unknown_agent_key", edited((AGENT1, AGENT1 + "colour = 1\n")), "agent[0].colour"),
     ("user_model_no_module", edited(('model = { name = "paper_nonaffine" }', 'model = { name = "nosuchmodule:f" }')),
      "agent[id=1].model"),
@@ -157,7 +157,7 @@ def test_sensing_range_exactly_max_radius_sum_is_rejected():
 
 def test_load_prefixes_path(tmp_path):
     p = tmp_path / "bad.toml"
-    p.write_text(edited(("horizon = 2.5", "horizon = 2.55")))
+    p.write_text(edited(("horizon = 2.0", "horizon = 2.05")))
     with pytest.raises(ScenarioError) as exc:
         load(p)
     assert exc.value.where == f"{p}: problem.horizon"

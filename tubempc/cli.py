@@ -158,13 +158,19 @@ class RunFailure(Exception):
 
 
 def _setup_process(verbose: bool) -> None:
+    """Logging, and signals that stop the process at its next wait (so every Zenoh session is
+    closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
     import logging
     import signal
+    from tubempc.net import STOP
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s")
 
-    def term(signum, frame):
-        raise KeyboardInterrupt  # unwinds through the finally blocks that close the Zenoh session
-    signal.signal(signal.SIGTERM, term)
+    def stop(signum, frame):
+        if STOP.is_set():
+            raise KeyboardInterrupt
+        STOP.set()
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
 
 
 def _run_name(args) -> str:
@@ -223,7 +229,7 @@ def cmd_plant(args) -> int:
         if plant:
             plant.abort(str(exc))
         raise RunFailure(str(exc)) from None
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # also Stopped, from a signal
         if plant:
             plant.abort("the plant was interrupted")
         raise

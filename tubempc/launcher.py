@@ -44,16 +44,18 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
 
 
 def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
+    """SIGTERM (each child closes its Zenoh session and exits), then SIGKILL after `grace` s."""
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + grace
-    for p in procs.values():
+    for name, p in procs.items():
         try:
             p.wait(timeout=max(deadline - time.monotonic(), 0.1))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+            print(f"tubempc run: {name} did not stop within {grace:.0f} s and was killed", file=sys.stderr)
 
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,

@@ -7,9 +7,11 @@ rejected message is counted in one place.
 from __future__ import annotations
 
 import json
+import re
 import os
 import queue
 import socket
+import threading
 from contextlib import closing
 
 import zenoh
@@ -17,6 +19,19 @@ import zenoh
 
 class NetError(RuntimeError):
     pass
+
+
+STOP = threading.Event()  # set by SIGTERM/SIGINT; the main loops stop at their next wait
+
+
+class Stopped(KeyboardInterrupt):
+    """The process was asked to stop (signal); raised only at a wait, never mid-computation."""
+
+
+def _why(exc: Exception) -> str:
+    """Zenoh's error text on one line, without the Rust source locations."""
+    text = " ".join(str(exc).split())
+    return re.sub(r"\s*at /\S+\.rs:\d+\.?", "", text).strip() or type(exc).__name__
 
 
 def config(listen: list[str], connect: list[str], config_file: str | None = None,
@@ -28,7 +43,7 @@ def config(listen: list[str], connect: list[str], config_file: str | None = None
         try:
             conf = zenoh.Config.from_file(path)
         except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type
-            raise NetError(f"cannot load Zenoh config '{path}': {exc}") from None
+            raise NetError(f"cannot load Zenoh config '{path}': {_why(exc)}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
@@ -41,7 +56,7 @@ def config(listen: list[str], connect: list[str], config_file: str | None = None
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
     except Exception as exc:  # noqa: BLE001
-        raise NetError(f"invalid endpoint in --listen/--connect: {exc}") from None
+        raise NetError(f"invalid --listen/--connect/--mode: {_why(exc)}") from None
     return conf
 
 
@@ -49,7 +64,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:  # noqa: BLE001
-        raise NetError(f"cannot open a Zenoh session: {exc}") from None
+        raise NetError(f"cannot open a Zenoh session: {_why(exc)}") from None
 
 
 class Inbox:
@@ -67,6 +82,8 @@ class Inbox:
         return cb
 
     def get(self, timeout: float):
+        if STOP.is_set():
+            raise Stopped("interrupted")
         try:
             return self.q.get(timeout=max(timeout, 0.0))
         except queue.Empty:
