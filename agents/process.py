@@ -22,7 +22,7 @@ from agents.tube import DesignError, design_agent
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Announce, Command, Control, Plan, Ready, State
-from tubempc.net import Inbox, NetError, config, open_session
+from tubempc.net import Inbox, NetError, config, open_session, publisher
 from tubempc.scenario import Scenario, neighbours
 
 log = logging.getLogger("tubempc.agent")
@@ -72,9 +72,9 @@ class AgentProcess:
         self.decls.append(lv.declare_subscriber(keys.subscribed_to(run, i), self.inbox.sink("sub"), history=True))
         self.decls.append(lv.declare_subscriber(keys.plant_alive(run), self.inbox.sink("plant"), history=True))
         self.decls.append(lv.declare_token(keys.agent_alive(run, i)))
-        self.cmd_pub = s.declare_publisher(keys.cmd(run, i), express=True)
-        self.plan_pub = s.declare_publisher(keys.plan(run, i), express=True)
-        self.ready_pub = s.declare_publisher(keys.ready(run, i), express=True)
+        self.cmd_pub = publisher(s, keys.cmd(run, i))
+        self.plan_pub = publisher(s, keys.plan(run, i))
+        self.ready_pub = publisher(s, keys.ready(run, i))
         self.decls += [self.cmd_pub, self.plan_pub, self.ready_pub]
 
     def _discover(self, roster: tuple[int, ...]) -> dict[int, Announce]:

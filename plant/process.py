@@ -17,7 +17,7 @@ from plant.world import World
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Command, Control, Plan, Ready, State
-from tubempc.net import Inbox
+from tubempc.net import Inbox, publisher
 from tubempc.scenario import Scenario
 
 log = logging.getLogger("tubempc.plant")
@@ -54,8 +54,8 @@ class PlantProcess:
         self.decls.append(s.declare_subscriber(keys.ready_all(run), self.inbox.sink("ready")))
         self.decls.append(s.liveliness().declare_subscriber(keys.agent_alive_all(run), self.inbox.sink("alive"),
                                                             history=True))
-        self.state_pub = {i: s.declare_publisher(keys.state(run, i), express=True) for i in self.scn.ids}
-        self.control_pub = s.declare_publisher(keys.control(run), express=True)
+        self.state_pub = {i: publisher(s, keys.state(run, i)) for i in self.scn.ids}
+        self.control_pub = publisher(s, keys.control(run))
         self.decls += list(self.state_pub.values()) + [self.control_pub]
         self.decls.append(s.liveliness().declare_token(keys.plant_alive(run)))
 

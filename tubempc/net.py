@@ -67,6 +67,12 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise NetError(f"cannot open a Zenoh session: {_why(exc)}") from None
 
 
+def publisher(session: zenoh.Session, key: str):
+    """A publisher that never drops: BLOCK congestion control (the default DROP loses messages when a
+    router's queue fills, which stalls a lockstep run) and express (no batching delay)."""
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 class Inbox:
     """One FIFO of raw events from every Zenoh callback of a process."""
 
