@@ -59,6 +59,7 @@ class AgentProcess:
         self.pending: list[State] = []
         self.stopped = False
         self.plant_alive = False
+        self.alive: set[int] = set()  # agents whose liveliness token is up
 
     # ------------------------------------------------------------ set-up
     def _declare(self) -> None:
@@ -71,6 +72,7 @@ class AgentProcess:
         lv = s.liveliness()
         self.decls.append(lv.declare_subscriber(keys.subscribed_to(run, i), self.inbox.sink("sub"), history=True))
         self.decls.append(lv.declare_subscriber(keys.plant_alive(run), self.inbox.sink("plant"), history=True))
+        self.decls.append(lv.declare_subscriber(keys.agent_alive_all(run), self.inbox.sink("alive"), history=True))
         self.decls.append(lv.declare_token(keys.agent_alive(run, i)))
         self.cmd_pub = publisher(s, keys.cmd(run, i))
         self.plan_pub = publisher(s, keys.plan(run, i))
@@ -78,9 +80,12 @@ class AgentProcess:
         self.decls += [self.cmd_pub, self.plan_pub, self.ready_pub]
 
     def _discover(self, roster: tuple[int, ...]) -> dict[int, Announce]:
-        """Query the announcements of every roster agent (retrying until all answered)."""
+        """Wait until every roster agent's liveliness token is seen, then query their announcements
+        (retrying until all have answered)."""
         found: dict[int, Announce] = {}
         deadline = time.monotonic() + self.join_timeout
+        if not self._pump_until(lambda: set(roster) <= self.alive, deadline, "agents"):
+            raise AgentFailure(f"agent {self.id}: agents {sorted(set(roster) - self.alive)} never appeared")
         while set(roster) - set(found):
             for reply in self.s.get(keys.announce_all(self.run_name), timeout=2.0):
                 if reply.ok is None:
@@ -147,6 +152,14 @@ class AgentProcess:
                     self.subscribers_seen.add(j)
                 else:
                     self.subscribers_seen.discard(j)
+            elif kind == "alive":
+                j = keys.agent_id_of(key)
+                if sample_kind == zenoh.SampleKind.PUT:
+                    self.alive.add(j)
+                else:
+                    self.alive.discard(j)
+                    if self.ctrl is not None and j in self.ctrl.neighbours and not self.stopped:
+                        log.warning("agent %d: neighbour %d left the run", self.id, j)
             elif kind == "plant":
                 if sample_kind == zenoh.SampleKind.PUT:
                     self.plant_alive = True

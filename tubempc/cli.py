@@ -98,7 +98,8 @@ def cmd_design(args) -> int:
     return 0
 
 
-def _observer(args, scn, d, out_dir):
+def _observer(args, scn, d, out_dir, recording_id=None):
+    """The Rerun observer of --rerun; one recording per run (its id is the run name)."""
     if args.rerun == "off":
         return None  # and rerun is never imported
     from plant.rerun_log import RerunObserver, parse_mode
@@ -108,7 +109,20 @@ def _observer(args, scn, d, out_dir):
         raise UserError(f"--rerun: {exc}") from None
     if mode == "off":
         return None
-    return RerunObserver(scn, d, mode, out_dir, url=url)
+    return RerunObserver(scn, d, mode, out_dir, url=url, recording_id=recording_id)
+
+
+def _out_dir(path):
+    """Create the output directory now, so a bad --out fails before the run, in one line."""
+    from pathlib import Path
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        probe = Path(path) / ".tubempc-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(f"--out: cannot write to '{path}': {exc.strerror}") from None
+    return path
 
 
 def cmd_sim(args) -> int:
@@ -116,6 +130,7 @@ def cmd_sim(args) -> int:
     from tubempc import sim
     scn = _load(args.scenario)
     d = runnable_design(scn)
+    _out_dir(args.out)
     obs = _observer(args, scn, d, args.out)
     try:
         summary = sim.run(scn, d, args.out, observer=obs, solver=args.solver)
@@ -205,6 +220,7 @@ def cmd_plant(args) -> int:
     scn = _load(args.scenario)
     run = _run_name(args)
     d = runnable_design(scn)
+    _out_dir(args.out)
     try:
         session = open_session(config(args.listen, args.connect, args.zenoh_config, args.mode))
     except NetError as exc:
@@ -212,7 +228,7 @@ def cmd_plant(args) -> int:
     obs = plant = None
     t_launch = time.monotonic()
     try:
-        obs = _observer(args, scn, d, args.out)
+        obs = _observer(args, scn, d, args.out, recording_id=run)
         plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
         progress = Progress(plant.world.ticks, f"plant ({args.clock})")
         loop = plant.run(progress)
@@ -248,6 +264,7 @@ def cmd_run(args) -> int:
     from tubempc.launcher import LaunchFailure, launch
     scn = _load(args.scenario)
     runnable_design(scn)  # fail here, once, rather than in every child
+    _out_dir(args.out)
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
                          run=args.run, verbose=args.verbose)
