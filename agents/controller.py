@@ -16,7 +16,7 @@ import numpy as np
 
 from agents import models
 from agents.ocp import NominalOCP, Solution, rk4
-from agents.tube import AgentDesign, Design
+from agents.tube import AgentDesign, Design, coupling_limit
 from protocol.messages import Plan, SolveInfo
 from tubempc.scenario import Scenario
 
@@ -55,8 +55,7 @@ class AgentController:
         self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
         f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
         x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
-        # both tubes, so the real positions keep ||x_i - x_j|| <= d_i - eps
-        limits = [a.sensing_range - scn.epsilon - d.z_tilde - neighbour_z[j] for j in self.neighbours]
+        limits = [coupling_limit(a.sensing_range, scn.epsilon, d.z_tilde, neighbour_z[j]) for j in self.neighbours]
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
                               limits=limits, cost=scn.cost, solver=solver or scn.solver)

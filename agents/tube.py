@@ -268,6 +268,11 @@ def terminal_ingredients(f: ca.Function, a: AgentSpec, u_ss: np.ndarray, E_bar: 
 
 # ------------------------------------------------------------------ design
 
+def coupling_limit(d_i: float, epsilon: float, z_i: float, z_j: float) -> float:
+    """d_i - eps - z_i - z_j: both tubes, so that the real positions keep ||x_i - x_j|| <= d_i - eps."""
+    return d_i - epsilon - z_i - z_j
+
+
 def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[float, float]:
     k = k_under + (L + 1.0 / (4.0 * rho)) / J  # eq. (16)
     z = math.sqrt(rho) * w / math.sqrt(k_under * J)  # eq. (17)
@@ -372,7 +377,7 @@ def design(scn: Scenario) -> Design:
     coupling, warnings = [], []
     for a in scn.agents:
         for j in agents[a.id].neighbours:
-            lim = a.sensing_range - scn.epsilon - agents[a.id].z_tilde - agents[j].z_tilde
+            lim = coupling_limit(a.sensing_range, scn.epsilon, agents[a.id].z_tilde, agents[j].z_tilde)
             coupling.append({"i": a.id, "j": j, "limit": lim})
             d_des = float(np.linalg.norm(a.x_des - scn.agent(j).x_des))
             d0 = float(np.linalg.norm(a.x0 - scn.agent(j).x0))
