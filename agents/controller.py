@@ -55,10 +55,9 @@ class AgentController:
         self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
         f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
         x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
-        limits = [coupling_limit(a.sensing_range, scn.epsilon, d.z_tilde, neighbour_z[j]) for j in self.neighbours]
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
-                              limits=limits, cost=scn.cost, solver=solver or scn.solver)
+                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver)
         x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
         h = self.delta / self.rate
         sub, xk = [], x
@@ -77,6 +76,15 @@ class AgentController:
         self._u_bar = np.zeros(a.m)
         self.fallbacks = 0
         self.late_plans = 0
+        self.set_neighbour_z(neighbour_z)
+
+    def set_neighbour_z(self, neighbour_z: dict[int, float]) -> None:
+        """The neighbours' announced tube radii, for a controller built before they were known."""
+        if set(neighbour_z) != set(self.neighbours):
+            raise ValueError(f"neighbours {sorted(neighbour_z)} differ from {list(self.neighbours)}")
+        a = self.scn.agent(self.id)
+        self.ocp.set_limits([coupling_limit(a.sensing_range, self.scn.epsilon, self.z_tilde, neighbour_z[j])
+                             for j in self.neighbours])
 
     # ------------------------------------------------------------ inputs
     def receive_plan(self, plan: Plan) -> None:

@@ -120,6 +120,12 @@ class NominalOCP:
         self._g = ca.Function("g", [nlp["x"], Y], [nlp["g"]])
         self.solver_name = solver
 
+    def set_limits(self, limits) -> None:
+        """New coupling limits (they enter only the constraint bounds, so nothing is rebuilt)."""
+        self.limits = np.asarray(limits, dtype=float)
+        if self.n_nb:
+            self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
+
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, m, N = self.n, self.m, self.N
         xu = w[:N * (n + m)].reshape(N, n + m)

@@ -48,6 +48,10 @@ class AgentProcess:
             self.design = design_agent(scn, self.spec, neighbours(agent_id, positions, self.spec.sensing_range))
         except DesignError as exc:
             raise AgentFailure(str(exc)) from None
+        # built now, with the scenario's neighbour set, so that the solver build is off the
+        # critical path; the discovered neighbours and their announced tubes are checked at start
+        self.ctrl_ready = AgentController(scn, self.design, {j: self.design.z_tilde for j in self.design.neighbours},
+                                          solver)
         self.inbox = Inbox()
         self.rejected = RejectCounter()
         self.decls: list = []
@@ -114,7 +118,14 @@ class AgentProcess:
                                f"{self.spec.sensing_range} of x0 = {self.spec.x0.tolist()}")
         self.consumers = {j for j, a in anns.items() if j != self.id and j in ctl.roster
                           and float(np.linalg.norm(a.x0 - self.spec.x0)) < a.sensing_range}
-        self.ctrl = AgentController(self.scn, self.design, {j: anns[j].z_tilde for j in nb}, self.solver)
+        z = {j: anns[j].z_tilde for j in nb}
+        if set(nb) == set(self.ctrl_ready.neighbours):
+            self.ctrl_ready.set_neighbour_z(z)
+            self.ctrl = self.ctrl_ready
+        else:
+            log.warning("agent %d: discovered neighbours %s, the scenario gives %s", self.id, list(nb),
+                        list(self.ctrl_ready.neighbours))
+            self.ctrl = AgentController(self.scn, self.design, z, self.solver)
         for j in nb:
             self.decls.append(self.s.declare_subscriber(keys.plan(self.run_name, j), self.inbox.sink("plan")))
             self.decls.append(self.s.liveliness().declare_token(keys.subscribed(self.run_name, self.id, j)))
