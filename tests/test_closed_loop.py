@@ -78,8 +78,11 @@ def test_paper_cost_leaves_agent_2_offset(tmp_path):
     p = tmp_path / "paper-cost.toml"
     p.write_text(text)
     summary = sim(p, tmp_path / "out")
-    e2 = summary["agents"]["2"]["final_error"]
-    assert 0.35 < e2 < 0.7, e2  # u'Ru pulls u towards 0 while holding x_des needs u_ss = (-0.5, -0.92)
+    _, T = load_traj(tmp_path / "out")
+    last = T[T[:, 1] == 2][-1]
+    nominal_offset = np.linalg.norm(last[4:6] - [2.0, 0.0])
+    assert 0.45 < nominal_offset < 0.52, nominal_offset  # u'Ru pulls u to 0; holding x_des needs (-0.5, -0.92)
+    assert summary["agents"]["2"]["final_error"] > 0.4
     assert summary["agents"]["1"]["final_error"] < 0.1
 
 
