@@ -194,3 +194,18 @@ def test_report_draws_every_figure_of_the_paper_run(paper_run):
     assert {"workspace.png", "distances.png", "inputs.png", "report.md"} <= names
     assert {f"agent_{i}_{k}.png" for i in (1, 2, 3) for k in ("tube", "error")} <= names
     assert all(p.stat().st_size > 10_000 for p in paths if p.suffix == ".png")
+
+
+def test_late_higher_priority_plan_is_replaced_by_its_shifted_previous_plan(paper):
+    scn, d = paper
+    ctrls = in_process(scn, d)
+    out1 = ctrls[1].on_tick(0, scn.agent(1).x0)
+    c2 = ctrls[2]
+    c2.receive_plan(out1.plan)
+    c2.on_tick(0, scn.agent(2).x0)
+    assert c2.waiting_for(1) == (1, 3)  # agent 1's step-1 plan and agent 3's step-0 plan are missing
+    Y, active, late = c2._neighbour_trajectories(1)  # as if the deadline passed without agent 1's plan
+    assert late == 1 and active[0] and not active[1]
+    assert np.array_equal(Y[0][:-1], out1.plan.x_bar[1:]) and np.array_equal(Y[0][-1], out1.plan.x_bar[-1])
+    out = c2.on_tick(scn.feedback_rate, c2.plan.x_bar[1])
+    assert out.solve.late_plans == 1 and c2.late_plans == 1
