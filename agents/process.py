@@ -169,7 +169,8 @@ class AgentProcess:
                     self.alive.add(j)
                 else:
                     self.alive.discard(j)
-                    if self.ctrl is not None and j in self.ctrl.neighbours and not self.stopped:
+                    final = self.scn.steps * self.scn.feedback_rate
+                    if self.ctrl is not None and j in self.ctrl.neighbours and self.last_tick < final:
                         log.warning("agent %d: neighbour %d left the run", self.id, j)
             elif kind == "plant":
                 if sample_kind == zenoh.SampleKind.PUT:
