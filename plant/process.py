@@ -166,8 +166,12 @@ class PlantProcess:
                 if c.solve.late_plans:
                     self._event(f"agent {i}: {c.solve.late_plans} late neighbour plan(s) at step {c.solve.step}",
                                 "WARN", observe=False)
-                if self.observer and i in self.plans:
-                    self.observer.plan(self.plans[i], c.solve)
+                if self.observer:
+                    p = self.plans.get(i)
+                    if p is not None and p.step == c.solve.step:
+                        self.observer.plan(p, c.solve)
+                    else:
+                        self._event(f"agent {i}: its step-{c.solve.step} plan never reached the plant", "WARN")
         self.last.update(self.cmds)
         if tick == 0:
             self._t_start = time.monotonic() - w.h
@@ -187,11 +191,11 @@ class PlantProcess:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record)."""
         self._declare()
         self._start()
-        self._t_start = time.monotonic()
+        t0 = self._t_start = time.monotonic()
         while not self._tick():
             if progress:
                 progress.update(self.world.tick)
-        loop = time.monotonic() - self._t_start
+        loop = time.monotonic() - t0
         self.control_pub.put(encode(Control(kind="stop", roster=tuple(self.scn.ids), clock=self.clock)))
         self.rec.counters["rejected_messages"] = self.rejected.total + sum(self.agent_rejected.values())
         return loop
