@@ -40,6 +40,7 @@ class PlantProcess:
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
         self.plans: dict[int, Plan] = {}
+        self.unlogged: dict = {}  # agent -> SolveInfo whose plan has not arrived yet
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self.last_tick = {i: -1 for i in scn.ids}
@@ -89,6 +90,7 @@ class PlantProcess:
                 prev = self.plans.get(j)
                 p = decode(data, expect=Plan, key_agent_id=j, after=prev.step if prev else -1)
                 self.plans[j] = p
+                self._log_plan(j)
             elif kind == "cmd":
                 i = keys.agent_id_of(key)
                 c = decode(data, expect=Command, key_agent_id=i, after=self.last_tick.get(i, -1))
@@ -103,6 +105,14 @@ class PlantProcess:
         except ProtocolError as exc:
             self.rejected.reject(key, exc)
             self._event(f"rejected message on {key}: {exc.reason}", "WARN")
+
+    def _log_plan(self, i: int) -> None:
+        """Log a plan with its solve info once both have arrived: they travel as two messages,
+        and over several links their order is not guaranteed."""
+        solve, plan = self.unlogged.get(i), self.plans.get(i)
+        if self.observer and solve is not None and plan is not None and plan.step == solve.step:
+            self.observer.plan(plan, solve)
+            del self.unlogged[i]
 
     def _pump(self, done, deadline: float) -> bool:
         while not done():
@@ -166,12 +176,8 @@ class PlantProcess:
                 if c.solve.late_plans:
                     self._event(f"agent {i}: {c.solve.late_plans} late neighbour plan(s) at step {c.solve.step}",
                                 "WARN", observe=False)
-                if self.observer:
-                    p = self.plans.get(i)
-                    if p is not None and p.step == c.solve.step:
-                        self.observer.plan(p, c.solve)
-                    else:
-                        self._event(f"agent {i}: its step-{c.solve.step} plan never reached the plant", "WARN")
+                self.unlogged[i] = c.solve
+                self._log_plan(i)
         self.last.update(self.cmds)
         if tick == 0:
             self._t_start = time.monotonic() - w.h
@@ -196,6 +202,9 @@ class PlantProcess:
             if progress:
                 progress.update(self.world.tick)
         loop = time.monotonic() - t0
+        self._pump(lambda: not self.unlogged, time.monotonic() + 1.0)  # plans still on their way
+        for i, solve in self.unlogged.items():
+            self._event(f"agent {i}: its step-{solve.step} plan never reached the plant", "WARN")
         self.control_pub.put(encode(Control(kind="stop", roster=tuple(self.scn.ids), clock=self.clock)))
         self.rec.counters["rejected_messages"] = self.rejected.total + sum(self.agent_rejected.values())
         return loop

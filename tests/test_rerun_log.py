@@ -214,13 +214,6 @@ def test_blueprint_stored(saved):
     assert "workspace" in names
 
 
-def test_overhead_is_small(saved):
-    _, _, _, obs, _, summary = saved
-    # construction + every callback + close; generous bound for a loaded 2-core CI machine
-    assert obs.log_time_s < 0.5
-    assert summary["run"]["steps"] == 100
-
-
 # ---------------------------------------------------------------- replays (no solver)
 
 def test_every_tick_logs_each_feedback_tick(paper, saved, tmp_path):

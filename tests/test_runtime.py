@@ -158,7 +158,8 @@ def test_realtime_meets_every_deadline(cluster, tmp_path):
     s = c.wait()
     assert s["run"]["mode"] == "plant-realtime"
     assert s["run"]["sim_time_s"] == pytest.approx(3.0)
-    assert s["run"]["wall_time_s"] >= 3.0 - 0.05  # ticks followed the wall clock
+    # ticks 1..30 followed the wall clock (tick n starts (n - 1) * 0.1 s after tick 0 ended)
+    assert s["run"]["wall_time_s"] >= 2.9 - 0.02
     assert s["run"]["missed_commands"] == 0
     for ag in s["agents"].values():
         assert ag["max_tube_deviation"] <= ag["tube_radius"]
@@ -224,6 +225,13 @@ def test_run_with_rerun_save_writes_a_valid_recording(tmp_path):
     v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(out / "run.rrd")],
                        capture_output=True, text=True)
     assert v.returncode == 0, v.stderr
+    # the plant logged what the agents sent: every agent's plan and tube at every step
+    from test_rerun_log import assert_one_row_per_step, read_chunks
+    chunks = read_chunks(out / "run.rrd")
+    for i in (1, 2, 3):
+        assert_one_row_per_step(chunks, f"/workspace/agent/{i}/plan", "LineStrips2D:strips", 0.1)
+        assert_one_row_per_step(chunks, f"/workspace/agent/{i}/tube", "Ellipses2D:centers", 0.1)
+    assert "never reached the plant" not in r.stderr
 
 
 def test_ctrl_c_stops_every_process_cleanly(tmp_path):

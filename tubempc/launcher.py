@@ -1,7 +1,7 @@
 """`tubempc run`: the plant and one OS process per agent on this machine, as Zenoh peers on loopback.
 
-Every process listens on its own free port and connects to every other one
-(explicit endpoints, multicast scouting off): no router and no configuration.
+Every process listens on its own free port and connects to the ones started before it
+(explicit endpoints, multicast scouting off, one link per pair): no router and no configuration.
 A child that fails stops the run, and the failing process is named.
 """
 from __future__ import annotations
@@ -30,10 +30,10 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
     exe = [sys.executable, "-m", "tubempc.cli"]
 
     def net(k: int) -> list[str]:
+        # a full mesh with one link per pair: each process connects to those before it
         out_args = ["--run", run, "--listen", eps[k]]
-        for j, ep in enumerate(eps):
-            if j != k:
-                out_args += ["--connect", ep]
+        for ep in eps[:k]:
+            out_args += ["--connect", ep]
         return out_args + (["-v"] if verbose else [])
     cmds = {"plant": exe + ["plant", "--scenario", scenario_path, "--out", str(out), "--clock", clock,
                             "--rerun", rerun, "--quiet"] + net(0)}
