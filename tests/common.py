@@ -17,3 +17,23 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 120) -> subpro
     """`tubempc ARGS` in a fresh process, from the repository root."""
     return subprocess.run([*EXE, *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                           env={**ENV, **(env or {})})
+
+
+def wait_all(procs: list[subprocess.Popen], timeout: float = 120) -> None:
+    """Wait for every process; each must exit 0 (its stderr is the failure message)."""
+    import time
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        p.wait(timeout=max(deadline - time.monotonic(), 1))
+        assert p.returncode == 0, p.stderr.read() if p.stderr else p.returncode
+
+
+def reap(procs: list[subprocess.Popen]) -> None:
+    """Leave no process behind: kill what still runs, close the pipes."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        for stream in (p.stdout, p.stderr):
+            if stream:
+                stream.close()

@@ -10,12 +10,11 @@ import csv
 import os
 import shutil
 import subprocess
-import time
 
 import numpy as np
 import pytest
 
-from common import ENV, EXE, PAPER, ROOT
+from common import ENV, EXE, PAPER, ROOT, reap, wait_all
 
 
 def ip(*args: str, ns: str | None = None) -> None:
@@ -78,17 +77,9 @@ def test_plant_and_agents_on_four_hosts(hosts, tmp_path):
                 "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", f"tcp/{addr}:7448",
                 "--connect", plant_ep, "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE,
                 text=True))
-        deadline = time.monotonic() + 120
-        for p in procs:
-            p.wait(timeout=max(deadline - time.monotonic(), 1))
-            assert p.returncode == 0, p.stderr.read()
+        wait_all(procs)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            if p.stderr:
-                p.stderr.close()
+        reap(procs)
     sim_out = tmp_path / "sim"
     subprocess.run(EXE + ["sim", str(PAPER), "--out", str(sim_out), "--rerun", "off"], cwd=ROOT, env=ENV,
                    check=True, capture_output=True)

@@ -16,7 +16,7 @@ import zenoh
 
 from tubempc.net import free_ports
 
-from common import ENV, EXE, PAPER, ROOT
+from common import ENV, EXE, PAPER, ROOT, reap, wait_all
 
 
 def read(out: Path) -> np.ndarray:
@@ -284,15 +284,9 @@ def test_clients_of_a_router_with_config_files(tmp_path, sim_out):
             procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(PAPER), "--id", str(i), "--run", run,
                                                  "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"],
                                           cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
-        for p in procs:
-            p.wait(timeout=120)
-            assert p.returncode == 0, p.stderr.read()
+        wait_all(procs)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            p.stderr.close()
+        reap(procs)
         router.close()
     assert np.abs(read(sim_out) - read(out)).max() <= 1e-9
 
