@@ -266,3 +266,12 @@ def test_cli_assumption3_failure(tmp_path):
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "Assumption 3" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_papers_terminal_weight_fails_the_decrease_condition():
+    """The paper's P = 0.5 I: no level set of V satisfies dV/de f + F <= 0 (Section 4.3)."""
+    text = PAPER.read_text().replace('P = "auto"', "P = 0.5")
+    d = design(parse(tomllib.loads(text), "p05.toml"))
+    for a in d.agents.values():
+        assert a.terminal.eta == 0 and not a.certified
+        assert any("decrease condition" in w for w in a.warnings)
