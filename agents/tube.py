@@ -111,11 +111,12 @@ def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int) -> tu
     pts = lo + np.vstack([corners, rng.random((N_SAMPLES, dim))]) * (hi - lo)
     vals = sense * fn(pts)
     best_v, best_p = -np.inf, pts[0]
+    moves = np.vstack([np.eye(dim), -np.eye(dim)])  # +-1 along each coordinate
     for idx in np.argsort(-vals)[:N_STARTS]:
         p, v = pts[idx].copy(), vals[idx]
         step = 0.05 * (hi - lo)
         while step.max() > 1e-10 * max(1.0, (hi - lo).max()):
-            trial = np.vstack([np.clip(p + s * np.eye(dim)[d] * step[d], lo, hi) for d in range(dim) for s in (1, -1)])
+            trial = np.clip(p + moves * step, lo, hi)
             tv = sense * fn(trial)
             k = int(np.argmax(tv))
             if tv[k] > v:
@@ -135,8 +136,10 @@ def _jacobians(f: ca.Function, n: int, m: int):
 
 def _batched(jac: ca.Function, n: int, m: int, reduce):
     """Evaluate reduce(J) for a batch of stacked (x, u) rows."""
+    maps: dict[int, ca.Function] = {}
+
     def fn(pts: np.ndarray) -> np.ndarray:
-        mapped = jac.map(pts.shape[0])
+        mapped = maps.get(pts.shape[0]) or maps.setdefault(pts.shape[0], jac.map(pts.shape[0]))
         J = np.asarray(mapped(pts[:, :n].T, pts[:, n:].T))  # (rows, cols * batch)
         cols = J.shape[1] // pts.shape[0]
         Js = J.reshape(J.shape[0], pts.shape[0], cols).transpose(1, 0, 2)

@@ -110,8 +110,9 @@ class PlantProcess:
         """Log a plan with its solve info once both have arrived: they travel as two messages,
         and over several links their order is not guaranteed."""
         solve, plan = self.unlogged.get(i), self.plans.get(i)
-        if self.observer and solve is not None and plan is not None and plan.step == solve.step:
-            self.observer.plan(plan, solve)
+        if solve is not None and plan is not None and plan.step == solve.step:
+            if self.observer:
+                self.observer.plan(plan, solve)
             del self.unlogged[i]
 
     def _pump(self, done, deadline: float) -> bool:

@@ -178,7 +178,8 @@ def _setup_process(verbose: bool) -> None:
     import logging
     import signal
     from tubempc.net import STOP
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s")
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(relativeCreated)6.0f ms  %(message)s" if verbose else "%(message)s")
 
     def stop(signum, frame):
         if STOP.is_set():
