@@ -75,7 +75,8 @@ def _design(scn):
 
 
 def runnable_design(scn):
-    """A design that `sim`/`run` can execute: u_ss must fit U_bar for the constants used."""
+    """A design that `sim`/`run` can execute: every agent has a terminal set (eta > 0), which
+    needs u_ss inside U_bar and x_des inside the tightened workspace."""
     d = _design(scn)
     for a in d.agents.values():
         if a.terminal.eta <= 0:
