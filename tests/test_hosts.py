@@ -1,7 +1,7 @@
 """Agents on separate hosts: four Linux network namespaces on a bridge, one process each.
 
-The plant listens on its host's address; every agent knows only that address (as on
-separate machines); Zenoh gossip links the agents to each other. Needs root and iproute2,
+Every process listens on 0.0.0.0 as in docker-compose.yml; every agent knows only the plant's
+address (as on separate machines); Zenoh gossip links the agents to each other. Needs root and iproute2,
 as on CI; elsewhere the test says why it cannot run.
 """
 from __future__ import annotations
@@ -71,10 +71,10 @@ def test_plant_and_agents_on_four_hosts(hosts, tmp_path):
     try:
         procs.append(subprocess.Popen(["ip", "netns", "exec", ns0] + EXE + [
             "plant", "--scenario", str(PAPER), "--out", str(out), "--run", run, "--rerun", "off",
-            "--listen", plant_ep, "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
+            "--listen", "tcp/0.0.0.0:7447", "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
         for i, (ns, addr) in enumerate(agents, start=1):
             procs.append(subprocess.Popen(["ip", "netns", "exec", ns] + EXE + [
-                "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", f"tcp/{addr}:7448",
+                "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", "tcp/0.0.0.0:7448",
                 "--connect", plant_ep, "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE,
                 text=True))
         wait_all(procs)
