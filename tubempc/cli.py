@@ -156,7 +156,9 @@ def print_summary(s: dict, out_dir) -> None:
               f"{_fmt(a['min_neighbour_distance']):>9} {_fmt(a['max_neighbour_distance']):>9} "
               f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
               f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")
-    print(f"written to {out_dir}/ (trajectory.csv, solves.csv, summary.json)")
+    from pathlib import Path
+    files = [f for f in ("trajectory.csv", "solves.csv", "summary.json", "run.rrd") if (Path(out_dir) / f).exists()]
+    print(f"written to {out_dir}/ ({', '.join(files)})")
 
 
 def cmd_report(args) -> int:
