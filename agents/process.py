@@ -88,7 +88,7 @@ class AgentProcess:
         (retrying until all have answered)."""
         found: dict[int, Announce] = {}
         deadline = time.monotonic() + self.join_timeout
-        if not self._pump_until(lambda: set(roster) <= self.alive, deadline, "agents"):
+        if not self._pump_until(lambda: set(roster) <= self.alive, deadline):
             raise AgentFailure(f"agent {self.id}: agents {sorted(set(roster) - self.alive)} never appeared")
         while set(roster) - set(found):
             for reply in self.s.get(keys.announce_all(self.run_name), timeout=2.0):
@@ -181,7 +181,7 @@ class AgentProcess:
             self.rejected.reject(key, exc)
             log.warning("agent %d: rejected message on %s: %s", self.id, key, exc.reason)
 
-    def _pump_until(self, done, deadline: float | None, what: str) -> bool:
+    def _pump_until(self, done, deadline: float | None) -> bool:
         """Process events until done() or the deadline; False if the deadline passed."""
         while not done():
             if self.stopped:
@@ -201,12 +201,12 @@ class AgentProcess:
         if sub == 0:
             if step == 0:
                 ok = self._pump_until(lambda: self.consumers <= self.subscribers_seen,
-                                      time.monotonic() + self.join_timeout, "subscriptions")
+                                      time.monotonic() + self.join_timeout)
                 if not ok and not self.stopped:
                     raise AgentFailure(f"agent {self.id}: agents {sorted(self.consumers - self.subscribers_seen)} "
                                        "never subscribed to its plans")
             wait = self.scn.plan_deadline if self.clock == "realtime" else LOCKSTEP_PLAN_TIMEOUT
-            ok = self._pump_until(lambda: not ctrl.waiting_for(step), time.monotonic() + wait, "plans")
+            ok = self._pump_until(lambda: not ctrl.waiting_for(step), time.monotonic() + wait)
             if not ok and self.clock == "lockstep" and not self.stopped:
                 raise AgentFailure(f"agent {self.id}: no step-{step} plan from agents {list(ctrl.waiting_for(step))} "
                                    f"within {wait:.0f} s")

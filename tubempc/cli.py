@@ -9,7 +9,6 @@ import json
 import sys
 
 EXIT_USAGE = 2
-SOLVERS = ("sqpmethod", "ipopt", "sqpmethod-osqp")  # agents.ocp.SOLVERS, without importing casadi
 
 
 class UserError(Exception):
@@ -289,6 +288,7 @@ def _net_args(p) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
+    from agents.ocp import SOLVERS
     ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from agents import models
+from agents.ocp import SOLVERS
 from plant import disturbances
 
 CONSTANTS = ("declared", "computed", "one_sided")
 COSTS = ("tracking", "paper")
-SOLVERS = ("sqpmethod", "ipopt", "sqpmethod-osqp")
 
 
 class ScenarioError(ValueError):
@@ -281,7 +281,7 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         cost=_choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
         feedback_rate=_int(prob.get("feedback_rate", 10), "problem.feedback_rate"),
         world_substeps=_int(prob.get("world_substeps", 4), "problem.world_substeps"),
-        solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
+        solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", tuple(SOLVERS)),
         plan_deadline=_num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
         agents=tuple(agents),
     )
