@@ -22,7 +22,7 @@ from agents.tube import DesignError, design_agent
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Announce, Command, Control, Plan, Ready, State
-from tubempc.net import Inbox, NetError, config, open_session, publisher
+from tubempc.net import Inbox, NetError, config, open_session, publisher, worth_logging
 from tubempc.scenario import Scenario, neighbours
 
 log = logging.getLogger("tubempc.agent")
@@ -179,7 +179,8 @@ class AgentProcess:
                     raise AgentFailure(f"agent {self.id}: the plant left the run")
         except ProtocolError as exc:
             self.rejected.reject(key, exc)
-            log.warning("agent %d: rejected message on %s: %s", self.id, key, exc.reason)
+            if worth_logging(self.rejected.total):
+                log.warning("agent %d: rejected message #%d on %s: %s", self.id, self.rejected.total, key, exc.reason)
 
     def _pump_until(self, done, deadline: float | None) -> bool:
         """Process events until done() or the deadline; False if the deadline passed."""

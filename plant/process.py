@@ -17,7 +17,7 @@ from plant.world import World
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Command, Control, Plan, Ready, State
-from tubempc.net import Inbox, publisher
+from tubempc.net import Inbox, publisher, worth_logging
 from tubempc.scenario import Scenario
 
 log = logging.getLogger("tubempc.plant")
@@ -104,7 +104,8 @@ class PlantProcess:
                 self.cmds[i] = c
         except ProtocolError as exc:
             self.rejected.reject(key, exc)
-            self._event(f"rejected message on {key}: {exc.reason}", "WARN")
+            if worth_logging(self.rejected.total):
+                self._event(f"rejected message #{self.rejected.total} on {key}: {exc.reason}", "WARN")
 
     def _log_plan(self, i: int) -> None:
         """Log a plan with its solve info once both have arrived: they travel as two messages,

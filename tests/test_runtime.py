@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -131,15 +132,20 @@ def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(list(c.eps.values())))
     s = zenoh.open(conf)
-    try:
-        time.sleep(2.0)
-        for _ in range(5):
+    done = threading.Event()
+
+    def inject():  # garbage on three keys every 20 ms, for as long as the run lasts
+        while not done.wait(0.02):
             s.put(f"tubempc/{c.run}/agent/1/plan", b"\x93garbage")
             s.put(f"tubempc/{c.run}/agent/2/cmd", b"\xc1")
             s.put(f"tubempc/{c.run}/agent/3/state", b"not msgpack at all")
-            time.sleep(0.05)
+    injector = threading.Thread(target=inject)
+    injector.start()
+    try:
         summary = c.wait()
     finally:
+        done.set()
+        injector.join()
         s.close()
     assert summary["run"]["rejected_messages"] >= 5
     # the run went on and stayed bit-identical to the in-process loop

@@ -73,6 +73,11 @@ def publisher(session: zenoh.Session, key: str):
     return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
+def worth_logging(count: int) -> bool:
+    """Log the first ten rejected messages, then every hundredth: a flood must not flood the log."""
+    return count <= 10 or count % 100 == 0
+
+
 class Inbox:
     """One FIFO of raw events from every Zenoh callback of a process."""
 
