@@ -34,6 +34,15 @@ class AgentFailure(RuntimeError):
     pass
 
 
+def _track(ids: set[int], j: int, sample_kind) -> bool:
+    """Follow a liveliness token: add j on PUT, drop it on DELETE; True if it is up."""
+    if sample_kind == zenoh.SampleKind.PUT:
+        ids.add(j)
+        return True
+    ids.discard(j)
+    return False
+
+
 class AgentProcess:
     def __init__(self, scn: Scenario, agent_id: int, run: str, session: zenoh.Session, solver: str | None = None,
                  join_timeout: float = JOIN_TIMEOUT):
@@ -158,17 +167,10 @@ class AgentProcess:
                     if ctl.kind == "abort":
                         raise AgentFailure(f"agent {self.id}: the plant aborted the run: {ctl.reason}")
             elif kind == "sub":
-                j = keys.agent_id_of(key)
-                if sample_kind == zenoh.SampleKind.PUT:
-                    self.subscribers_seen.add(j)
-                else:
-                    self.subscribers_seen.discard(j)
+                _track(self.subscribers_seen, keys.agent_id_of(key), sample_kind)
             elif kind == "alive":
                 j = keys.agent_id_of(key)
-                if sample_kind == zenoh.SampleKind.PUT:
-                    self.alive.add(j)
-                else:
-                    self.alive.discard(j)
+                if not _track(self.alive, j, sample_kind):
                     final = self.scn.steps * self.scn.feedback_rate
                     if self.ctrl is not None and j in self.ctrl.neighbours and self.last_tick < final:
                         log.warning("agent %d: neighbour %d left the run", self.id, j)

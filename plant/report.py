@@ -73,6 +73,16 @@ class AgentSeries:
     w: np.ndarray  # (K, n_w)
 
 
+def _agent_entry(section: dict[str, Any], agent_id: int) -> dict[str, Any]:
+    """section["agents"][id] if it is a table, else {} (keys may be str or int)."""
+    agents = section.get("agents")
+    if isinstance(agents, dict):
+        a = agents.get(str(agent_id), agents.get(agent_id))
+        if isinstance(a, dict):
+            return a
+    return {}
+
+
 @dataclass
 class RunData:
     run_dir: Path
@@ -92,20 +102,10 @@ class RunData:
         return s if isinstance(s, dict) else {}
 
     def scenario_agent(self, agent_id: int) -> dict[str, Any]:
-        agents = self.scenario.get("agents")
-        if isinstance(agents, dict):
-            a = agents.get(str(agent_id), agents.get(agent_id))
-            if isinstance(a, dict):
-                return a
-        return {}
+        return _agent_entry(self.scenario, agent_id)
 
     def summary_agent(self, agent_id: int) -> dict[str, Any]:
-        agents = self.summary.get("agents")
-        if isinstance(agents, dict):
-            a = agents.get(str(agent_id), agents.get(agent_id))
-            if isinstance(a, dict):
-                return a
-        return {}
+        return _agent_entry(self.summary, agent_id)
 
     @property
     def run_info(self) -> dict[str, Any]:
