@@ -17,7 +17,7 @@ from plant.world import World
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Command, Control, Plan, Ready, State
-from tubempc.net import Inbox, publisher, worth_logging
+from tubempc.net import STOP, Inbox, Stopped, publisher, worth_logging
 from tubempc.scenario import Scenario
 
 log = logging.getLogger("tubempc.plant")
@@ -153,6 +153,8 @@ class PlantProcess:
             # the last of the handshake, one-off costs; the wall clock starts after it
             ok = self._pump(lambda: ids <= set(self.cmds) or not ids <= self.alive, t0 + LOCKSTEP_TIMEOUT)
             if not ids <= self.alive:
+                if STOP.is_set():  # stopped together with its agents (Ctrl-C, SIGTERM): not their failure
+                    raise Stopped("interrupted")
                 raise PlantFailure(f"agents {sorted(ids - self.alive)} left the run at t = {t:.2f} s")
             if not ok:
                 raise PlantFailure(f"no command from agents {sorted(ids - set(self.cmds))} for tick {tick} within "
