@@ -14,11 +14,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from agents import models
-from agents.ocp import NominalOCP, Solution, rk4
-from agents.tube import AgentDesign, Design, coupling_limit
-from protocol.messages import Plan, SolveInfo
-from tubempc.scenario import Scenario
+from tubempc.agents.ocp import NominalOCP, Solution
+from tubempc.agents.tube import AgentDesign, Design
+from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
+from tubempc.problem.graph import coupling_limit
+from tubempc.protocol.messages import Plan, SolveInfo
+from tubempc.problem.scenario import Scenario
 
 
 class InfeasibleStart(RuntimeError):
@@ -53,7 +54,7 @@ class AgentController:
         self.rate, self.delta, self.N = scn.feedback_rate, scn.delta, scn.N
         self.k, self.z_tilde = d.k, d.z_tilde
         self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
-        f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
+        f = agent_dynamics(a)
         x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
@@ -62,11 +63,11 @@ class AgentController:
         h = self.delta / self.rate
         sub, xk = [], x
         for _ in range(self.rate - 1):  # x_bar at the feedback ticks between two instants
-            xk = rk4(f, xk, u, h)
+            xk = rk4_fixed_u(f, xk, u, h)
             sub.append(xk.T)
         self._interval = ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)])
         K = ca.DM(d.terminal.K)
-        self._loc_step = ca.Function("loc_step", [x], [rk4(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
+        self._loc_step = ca.Function("loc_step", [x], [rk4_fixed_u(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
                                                             self.delta)])
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None

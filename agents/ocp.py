@@ -15,6 +15,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from tubempc.problem import scenario
+from tubempc.problem.dynamics import rk4_fixed_u
+
 FEAS_TOL = 1e-6
 
 SOLVERS = {
@@ -35,6 +38,7 @@ SOLVERS = {
                                   "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
                         "print_time": False, "error_on_fail": False}),
 }
+assert tuple(SOLVERS) == scenario.SOLVERS
 
 
 @dataclass
@@ -49,17 +53,6 @@ class Solution:
     solve_time_s: float
     violation: float
     accepted: bool
-
-
-def rk4(f: ca.Function, x, u, h: float, steps: int = 1):
-    dt = h / steps
-    for _ in range(steps):
-        k1 = f(x, u)
-        k2 = f(x + dt / 2 * k1, u)
-        k3 = f(x + dt / 2 * k2, u)
-        k4 = f(x + dt * k3, u)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
 
 
 class NominalOCP:
@@ -79,7 +72,7 @@ class NominalOCP:
         for k in range(N):
             e, du = xs[k] - xd, us[k] - uref
             J += delta * (ca.bilin(Qd, e, e) + ca.bilin(Rd, du, du))  # F_i, eq. (19a)
-            g.append(xs[k + 1] - rk4(f, xs[k], us[k], delta))  # eq. (19b)
+            g.append(xs[k + 1] - rk4_fixed_u(f, xs[k], us[k], delta))  # eq. (19b)
             lbg += [0.0] * n
             ubg += [0.0] * n
             for j in range(self.n_nb):  # coupling with the neighbour's prediction at stage k+1

@@ -17,13 +17,13 @@ from dataclasses import replace
 import numpy as np
 import zenoh
 
-from agents.controller import AgentController, InfeasibleStart
-from agents.tube import DesignError, design_agent
-from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, decode, encode
-from protocol.messages import Announce, Command, Control, Plan, Ready, State
+from tubempc.agents.controller import AgentController, InfeasibleStart
+from tubempc.agents.tube import DesignError, design_agent
+from tubempc.protocol import keys
+from tubempc.protocol.codec import ProtocolError, RejectCounter, decode, encode
+from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
 from tubempc.net import Inbox, NetError, config, open_session, publisher, worth_logging
-from tubempc.scenario import Scenario, neighbours
+from tubempc.problem.scenario import Scenario, neighbours
 
 log = logging.getLogger("tubempc.agent")
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged

@@ -14,18 +14,12 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from agents import models
-from tubempc.scenario import AgentSpec, Scenario, neighbours
+from tubempc.problem.dynamics import agent_dynamics
+from tubempc.problem.graph import coupling_limit
+from tubempc.problem.scenario import AgentSpec, Scenario
 
 N_SAMPLES = 4096
 N_STARTS = 6
-
-
-@dataclass
-class Extremum:
-    value: float
-    x: list[float]
-    u: list[float]
 
 
 @dataclass
@@ -84,12 +78,6 @@ class Design:
     @property
     def certified(self) -> bool:
         return all(a.certified for a in self.agents.values()) and not self.warnings
-
-    def limit(self, i: int, j: int) -> float:
-        for c in self.coupling:
-            if c["i"] == i and c["j"] == j:
-                return c["limit"]
-        raise KeyError((i, j))
 
     def to_json(self) -> dict:
         return {"scenario": self.scenario.name, "constants": self.scenario.constants,
@@ -271,11 +259,6 @@ def terminal_ingredients(f: ca.Function, a: AgentSpec, u_ss: np.ndarray, E_bar: 
 
 # ------------------------------------------------------------------ design
 
-def coupling_limit(d_i: float, epsilon: float, z_i: float, z_j: float) -> float:
-    """d_i - eps - z_i - z_j: both tubes, so that the real positions keep ||x_i - x_j|| <= d_i - eps."""
-    return d_i - epsilon - z_i - z_j
-
-
 def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[float, float]:
     k = k_under + (L + 1.0 / (4.0 * rho)) / J  # eq. (16)
     z = math.sqrt(rho) * w / math.sqrt(k_under * J)  # eq. (17)
@@ -283,7 +266,7 @@ def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[flo
 
 
 def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
-    f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
+    f = agent_dynamics(a)
     n, m = a.n, a.m
     D, U = scn.workspace, a.input_box
     warnings: list[str] = []
@@ -375,8 +358,7 @@ def _exceed_fraction(a: AgentSpec, w: float) -> float | None:
 
 
 def design(scn: Scenario) -> Design:
-    positions = {a.id: a.x0 for a in scn.agents}
-    agents = {a.id: design_agent(scn, a, neighbours(a.id, positions, a.sensing_range)) for a in scn.agents}
+    agents = {a.id: design_agent(scn, a, scn.graph[a.id]) for a in scn.agents}
     coupling, warnings = [], []
     for a in scn.agents:
         for j in agents[a.id].neighbours:

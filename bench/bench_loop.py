@@ -20,11 +20,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.controller import in_process  # noqa: E402
-from agents.tube import design  # noqa: E402
-from plant.recorder import Recorder  # noqa: E402
-from plant.world import World  # noqa: E402
-from tubempc import scenario  # noqa: E402
+from tubempc.agents.controller import in_process  # noqa: E402
+from tubempc.agents.tube import design  # noqa: E402
+from tubempc.plant.recorder import Recorder  # noqa: E402
+from tubempc.plant.world import World  # noqa: E402
+from tubempc.problem import scenario  # noqa: E402
 from tubempc.sim import closed_loop  # noqa: E402
 
 

@@ -20,12 +20,12 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from agents.controller import InfeasibleStart, in_process  # noqa: E402
-from agents.ocp import SOLVERS  # noqa: E402
-from agents.tube import design  # noqa: E402
-from plant.recorder import Recorder  # noqa: E402
-from plant.world import World  # noqa: E402
-from tubempc import scenario  # noqa: E402
+from tubempc.agents.controller import InfeasibleStart, in_process  # noqa: E402
+from tubempc.agents.ocp import SOLVERS  # noqa: E402
+from tubempc.agents.tube import design  # noqa: E402
+from tubempc.plant.recorder import Recorder  # noqa: E402
+from tubempc.plant.world import World  # noqa: E402
+from tubempc.problem import scenario  # noqa: E402
 from tubempc.sim import closed_loop  # noqa: E402
 
 

@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from protocol.codec import decode, encode  # noqa: E402
-from protocol.messages import Command, Plan, State  # noqa: E402
+from tubempc.protocol.codec import decode, encode  # noqa: E402
+from tubempc.protocol.messages import Command, Plan, State  # noqa: E402
 from tubempc.net import Inbox, config, free_ports, open_session  # noqa: E402
 
 

@@ -18,15 +18,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
-from agents import models  # noqa: E402
-from agents.ocp import rk4  # noqa: E402
-from agents.tube import design  # noqa: E402
-from tubempc import scenario  # noqa: E402
+from tubempc.problem.dynamics import agent_dynamics  # noqa: E402
+from tubempc.problem.dynamics import rk4_fixed_u as rk4  # noqa: E402
+from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem import scenario  # noqa: E402
 
 
 def min_terminal_level(scn, d, aid: int, T: float) -> float:
     a, dd = scn.agent(aid), d.agents[aid]
-    f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
+    f = agent_dynamics(a)
     N = int(round(T / scn.delta))
     opti = ca.Opti()
     X, U = opti.variable(a.n, N + 1), opti.variable(a.m, N)

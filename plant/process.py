@@ -11,14 +11,14 @@ import time
 
 import zenoh
 
-from agents.tube import Design
-from plant.recorder import Recorder
-from plant.world import World
-from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, decode, encode
-from protocol.messages import Command, Control, Plan, Ready, State
+from tubempc.agents.tube import Design
+from tubempc.plant.recorder import Recorder
+from tubempc.plant.world import World
+from tubempc.protocol import keys
+from tubempc.protocol.codec import ProtocolError, RejectCounter, decode, encode
+from tubempc.protocol.messages import Command, Control, Plan, Ready, State
 from tubempc.net import STOP, Inbox, Stopped, publisher, worth_logging
-from tubempc.scenario import Scenario
+from tubempc.problem.scenario import Scenario
 
 log = logging.getLogger("tubempc.plant")
 LOCKSTEP_TIMEOUT = 60.0

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.tube import Design
+from tubempc.agents.tube import Design
+from tubempc.problem.graph import coupling_limit, pairs
 
 
 class Recorder:
@@ -59,7 +60,7 @@ class Recorder:
                 "tube_radius": d.z_tilde,
                 "min_neighbour_distance": float(min(v.min() for v in dists)) if dists else None,
                 "max_neighbour_distance": float(max(v.max() for v in dists)) if dists else None,
-                "distance_limit": a.sensing_range - scn.epsilon,
+                "distance_limit": coupling_limit(a.sensing_range, scn.epsilon),
                 "workspace_violation": float(max(0.0, (D[:, 0] - x).max(), (x - D[:, 1]).max())),
                 "input_violation": float(max(0.0, (U[:, 0] - u).max(), (u - U[:, 1]).max())),
                 "solve_time_median_s": float(np.median(st)) if st.size else None,
@@ -71,6 +72,7 @@ class Recorder:
             "run": {**run, "sim_time_s": float(self.t[c - 1]) if c else 0.0, "steps": scn.steps,
                     "certified": self.design.certified, **self.counters},
             "scenario": {
+                "pairs": [{"i": i, "j": j, "limit": scn.pair_limit(i, j)} for i, j in pairs(scn.graph)],
                 "name": scn.name, "workspace": scn.workspace.tolist(), "epsilon": scn.epsilon,
                 "constants": scn.constants, "cost": scn.cost,
                 "agents": {str(a.id): {"x0": a.x0.tolist(), "x_des": a.x_des.tolist(), "radius": a.radius,

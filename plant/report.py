@@ -3,7 +3,7 @@
 Reads ``DIR/trajectory.csv`` and ``DIR/summary.json`` and writes PNG figures
 plus ``report.md`` into ``DIR/report/``::
 
-    from plant.report import write_report, ReportError
+    from tubempc.plant.report import write_report, ReportError
     paths = write_report("runs/paper")
 
 Every figure is built by a function returning a :class:`matplotlib.figure.Figure`
@@ -496,16 +496,14 @@ def _pair_distance(data: RunData, i: int, j: int) -> tuple[np.ndarray, np.ndarra
 
 
 def _pair_limit(data: RunData, i: int, j: int) -> tuple[float | None, float | None]:
-    """(d, d - epsilon) for a pair; d is the smaller sensing range of the two."""
+    """(d, limit) for a pair: the smaller sensing range, and the limit the run recorded for it."""
     ds = [v for v in (data.sensing_range(i), data.sensing_range(j)) if v is not None]
-    d = min(ds) if ds else None
-    eps = data.epsilon
-    if d is not None and eps is not None:
-        return d, d - eps
-    # fall back to the summary's distance limit (already d - epsilon)
-    lims = [v for v in (_num(data.summary_agent(i).get("distance_limit")),
-                        _num(data.summary_agent(j).get("distance_limit"))) if v is not None]
-    return d, (min(lims) if lims else None)
+    pairs = data.scenario.get("pairs")
+    lim = None
+    if isinstance(pairs, list):
+        lim = next((_num(p.get("limit")) for p in pairs if isinstance(p, dict)
+                    and {p.get("i"), p.get("j")} == {i, j}), None)
+    return (min(ds) if ds else None), lim
 
 
 def fig_distances(data: RunData) -> Figure:

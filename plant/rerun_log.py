@@ -37,6 +37,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.encodings import Vec2DBatch
 
+from tubempc.problem.graph import pairs
+
 log = logging.getLogger(__name__)
 
 MODES = ("auto", "spawn", "connect", "serve", "save", "off")
@@ -221,9 +223,8 @@ class RerunObserver:
         self.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
 
         self._spec = {a.id: a for a in scn.agents}
-        self.pairs = sorted({(min(i, j), max(i, j)) for i in self.ids for j in design.agents[i].neighbours})
-        self.pair_limit = {(i, j): min(self._spec[i].sensing_range, self._spec[j].sensing_range) - scn.epsilon
-                           for i, j in self.pairs}
+        self.pairs = pairs(scn.graph)
+        self.pair_limit = {(i, j): scn.pair_limit(i, j) for i, j in self.pairs}
         per_step = self.rate if self.every_tick else 1
         self._real = {i: _History(scn.steps * per_step + 1) for i in self.ids}
         self._nominal = {i: _History(scn.steps * per_step + 1) for i in self.ids}

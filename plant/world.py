@@ -9,8 +9,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from agents import models
-from tubempc.scenario import Scenario
+from tubempc.problem.dynamics import agent_dynamics, rk4
+from tubempc.problem.scenario import Scenario
 
 
 class World:
@@ -25,21 +25,13 @@ class World:
         t0 = ca.SX.sym("t0")
         self._random = [a.id for a in scn.agents if a.disturbance.name == "uniform_ball"]
         for a in scn.agents:
-            f = models.casadi_function(models.resolve(a.model), a.model_params, a.n, a.m)
+            f = agent_dynamics(a)
             x, u, p = ca.SX.sym(f"x{a.id}", a.n), ca.SX.sym(f"u{a.id}", a.m), ca.SX.sym(f"p{a.id}", a.n)
             dist = a.disturbance
 
             def rhs(xx, tt, f=f, u=u, p=p, dist=dist):
                 return f(xx, u) + dist.expr(tt, p)  # eq. (1)
-            dt = self.h / scn.world_substeps
-            xk = x
-            for s in range(scn.world_substeps):
-                ts = t0 + s * dt
-                k1 = rhs(xk, ts)
-                k2 = rhs(xk + dt / 2 * k1, ts + dt / 2)
-                k3 = rhs(xk + dt / 2 * k2, ts + dt / 2)
-                k4 = rhs(xk + dt * k3, ts + dt)
-                xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            xk = rk4(rhs, x, t0, self.h, scn.world_substeps)
             ins += [x, u, p]
             outs_x.append(xk)
             outs_w.append(dist.expr(t0, p))

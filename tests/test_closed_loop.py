@@ -9,12 +9,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from agents import models
-from agents.controller import AgentController, InfeasibleStart, in_process
-from agents.ocp import rk4
-from agents.tube import design
-from protocol.messages import Plan
-from tubempc import scenario
+from tubempc.problem import models
+from tubempc.problem.dynamics import agent_dynamics
+from tubempc.problem.graph import coupling_limit
+from tubempc.agents.controller import AgentController, InfeasibleStart, in_process
+from tubempc.problem.dynamics import rk4_fixed_u
+from tubempc.agents.tube import design
+from tubempc.protocol.messages import Plan
+from tubempc.problem import scenario
 
 from common import CERTIFIED, PAPER, run_cli
 
@@ -125,11 +127,11 @@ def test_plan_respects_every_constraint(paper):
     assert np.all(ub >= dd.input_box_tightened[:, 0] - 1e-9) and np.all(ub <= dd.input_box_tightened[:, 1] + 1e-9)
     e = xb[-1] - a.x_des
     assert e @ dd.terminal.P @ e <= dd.terminal.eta + 1e-7
-    lim = d.limit(2, 1)
+    lim = coupling_limit(a.sensing_range, scn.epsilon, dd.z_tilde, d.agents[1].z_tilde)
     assert np.linalg.norm(xb[1:] - out1.plan.x_bar[1:], axis=1).max() <= lim + 1e-7
     f = models.casadi_function(models.resolve(a.model), a.model_params, 2, 2)
     for k in range(scn.N):
-        nxt = np.asarray(rk4(f, ca.DM(xb[k]), ca.DM(ub[k]), scn.delta)).ravel()
+        nxt = np.asarray(rk4_fixed_u(f, ca.DM(xb[k]), ca.DM(ub[k]), scn.delta)).ravel()
         assert np.allclose(nxt, xb[k + 1], atol=1e-8)
     assert np.array_equal(xb[0], a.x0)  # e(0) = e_bar(0)
 
@@ -188,7 +190,7 @@ def test_lower_priority_plan_of_this_step_is_not_used(paper):
 
 
 def test_report_draws_every_figure_of_the_paper_run(paper_run):
-    from plant.report import write_report
+    from tubempc.plant.report import write_report
     paths = write_report(paper_run[1])
     names = {p.name for p in paths}
     assert {"workspace.png", "distances.png", "inputs.png", "report.md"} <= names

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import models
-from agents.tube import DesignError, design
-from tubempc.scenario import load, parse
+from tubempc.problem import models
+from tubempc.agents.tube import DesignError, design
+from tubempc.problem.scenario import load, parse
 
 from common import CERTIFIED, PAPER, run_cli
 
@@ -128,7 +128,6 @@ def test_neighbours_and_coupling(paper):
     assert pairs == {(1, 2), (2, 1), (2, 3), (3, 2)}
     for c in paper.coupling:
         assert c["limit"] == pytest.approx(5 - 0.01 - 0.3 - 0.3, abs=1e-12)  # 4.39
-        assert paper.limit(c["i"], c["j"]) == c["limit"]
     assert paper.warnings == []  # desired and initial distances are inside the limits
 
 

@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-import protocol
-from protocol import (
+import tubempc.protocol as protocol
+from tubempc.protocol import (
     MAX_PAYLOAD,
     MESSAGE_TYPES,
     SCHEMA_VERSION,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from matplotlib.patches import Circle
 
-from plant.report import (
+from tubempc.plant.report import (
     ReportError,
     fig_distances,
     fig_error,
@@ -89,6 +89,8 @@ def make_run(tmp_path: Path, agents=(1, 2, 3), ticks=300, summary_override=None)
         "scenario": {
             "workspace": [[-5.0, 5.0], [-5.0, 5.0]],
             "epsilon": EPS,
+            "pairs": [{"i": i, "j": j, "limit": D_RANGE - EPS} for i in agents for j in NEIGHBOURS[i]
+                      if j in agents and i < j],
             "agents": {
                 str(aid): {
                     "x0": X0[aid], "x_des": XDES[aid], "radius": 1.0,

@@ -17,10 +17,11 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from agents import tube  # noqa: E402
-from plant import rerun_log  # noqa: E402
-from plant.rerun_log import DEFAULT_URL, MODES, RerunObserver, parse_mode  # noqa: E402
-from tubempc import scenario, sim  # noqa: E402
+from tubempc.agents import tube  # noqa: E402
+from tubempc.plant import rerun_log  # noqa: E402
+from tubempc.plant.rerun_log import DEFAULT_URL, MODES, RerunObserver, parse_mode  # noqa: E402
+from tubempc import sim  # noqa: E402
+from tubempc.problem import scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"

@@ -58,7 +58,7 @@ def print_design(d, out=sys.stdout) -> None:
 
 
 def _load(path):
-    from tubempc.scenario import ScenarioError, load
+    from tubempc.problem.scenario import ScenarioError, load
     try:
         return load(path)
     except ScenarioError as exc:
@@ -66,7 +66,7 @@ def _load(path):
 
 
 def _design(scn):
-    from agents.tube import DesignError, design
+    from tubempc.agents.tube import DesignError, design
     try:
         return design(scn)
     except DesignError as exc:
@@ -102,7 +102,7 @@ def _observer(args, scn, d, out_dir, recording_id=None):
     """The Rerun observer of --rerun; one recording per run (its id is the run name)."""
     if args.rerun == "off":
         return None  # and rerun is never imported
-    from plant.rerun_log import RerunObserver, parse_mode
+    from tubempc.plant.rerun_log import RerunObserver, parse_mode
     try:
         mode, url = parse_mode(args.rerun)
     except ValueError as exc:
@@ -126,7 +126,7 @@ def _out_dir(path):
 
 
 def cmd_sim(args) -> int:
-    from agents.controller import InfeasibleStart
+    from tubempc.agents.controller import InfeasibleStart
     from tubempc import sim
     scn = _load(args.scenario)
     d = runnable_design(scn)
@@ -161,7 +161,7 @@ def print_summary(s: dict, out_dir) -> None:
 
 
 def cmd_report(args) -> int:
-    from plant.report import ReportError, write_report
+    from tubempc.plant.report import ReportError, write_report
     try:
         paths = write_report(args.dir)
     except ReportError as exc:
@@ -192,7 +192,7 @@ def _setup_process(verbose: bool) -> None:
 
 
 def _run_name(args) -> str:
-    from protocol.keys import validate_run_name
+    from tubempc.protocol.keys import validate_run_name
     try:
         return validate_run_name(args.run)
     except ValueError as exc:
@@ -200,7 +200,7 @@ def _run_name(args) -> str:
 
 
 def cmd_agent(args) -> int:
-    from agents.process import AgentFailure, main as agent_main
+    from tubempc.agents.process import AgentFailure, main as agent_main
     from tubempc.net import NetError
     _setup_process(args.verbose)
     scn = _load(args.scenario)
@@ -216,7 +216,7 @@ def cmd_agent(args) -> int:
 
 def cmd_plant(args) -> int:
     import time
-    from plant.process import PlantFailure, PlantProcess
+    from tubempc.plant.process import PlantFailure, PlantProcess
     from tubempc.net import NetError, config, open_session
     from tubempc.sim import Progress
     _setup_process(args.verbose)
@@ -288,7 +288,7 @@ def _net_args(p) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    from agents.ocp import SOLVERS
+    from tubempc.agents.ocp import SOLVERS
     ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")

@@ -8,11 +8,11 @@ from __future__ import annotations
 import sys
 import time
 
-from agents.controller import AgentController, in_process
-from agents.tube import Design
-from plant.recorder import Recorder
-from plant.world import World
-from tubempc.scenario import Scenario
+from tubempc.agents.controller import AgentController, in_process
+from tubempc.agents.tube import Design
+from tubempc.plant.recorder import Recorder
+from tubempc.plant.world import World
+from tubempc.problem.scenario import Scenario
 
 
 class Progress:

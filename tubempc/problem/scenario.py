@@ -8,15 +8,17 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from agents import models
-from agents.ocp import SOLVERS
-from plant import disturbances
+from tubempc.problem import models
+from tubempc.problem import disturbances
+from tubempc.problem.graph import neighbours, pair_limit
 
 CONSTANTS = ("declared", "computed", "one_sided")
+SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
 
 
@@ -85,17 +87,21 @@ class Scenario:
     def ids(self) -> tuple[int, ...]:
         return tuple(a.id for a in self.agents)
 
+    @cached_property
+    def graph(self) -> dict[int, tuple[int, ...]]:
+        """N_i of every agent, from the initial positions (Section 3.2)."""
+        positions = {a.id: a.x0 for a in self.agents}
+        return {a.id: neighbours(a.id, positions, a.sensing_range) for a in self.agents}
+
+    def pair_limit(self, i: int, j: int) -> float:
+        """The real distance limit of the pair (i, j): d - eps of whoever enforces it."""
+        return pair_limit({a.id: a.sensing_range for a in self.agents}, self.graph, self.epsilon, i, j)
+
     def agent(self, i: int) -> AgentSpec:
         for a in self.agents:
             if a.id == i:
                 return a
         raise KeyError(i)
-
-
-def neighbours(i: int, positions: dict[int, np.ndarray], d_i: float) -> tuple[int, ...]:
-    """N_i = {j != i : ||x_i(0) - x_j(0)|| < d_i} (Section 3.2), sorted by priority."""
-    xi = positions[i]
-    return tuple(sorted(j for j, xj in positions.items() if j != i and float(np.linalg.norm(xi - xj)) < d_i))
 
 
 # ---------------------------------------------------------------- parsing helpers
@@ -262,7 +268,7 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
                 raise ScenarioError(f"{w}.{key}", f"component {c} = {v[c]} lies outside the workspace [{D[c, 0]}, {D[c, 1]}]")
     rmax = max(a.radius + b.radius for a in agents for b in agents if a.id != b.id)
     positions = {a.id: a.x0 for a in agents}
-    des = positions_des(agents)
+    des = {a.id: a.x_des for a in agents}
     for a in agents:
         w = f"agent[id={a.id}]"
         if not a.sensing_range > rmax:  # eq. (6)
@@ -281,14 +287,10 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         cost=_choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
         feedback_rate=_int(prob.get("feedback_rate", 10), "problem.feedback_rate"),
         world_substeps=_int(prob.get("world_substeps", 4), "problem.world_substeps"),
-        solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", tuple(SOLVERS)),
+        solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
         plan_deadline=_num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
         agents=tuple(agents),
     )
-
-
-def positions_des(agents) -> dict[int, np.ndarray]:
-    return {a.id: a.x_des for a in agents}
 
 
 def load(path: str | Path) -> Scenario:
