@@ -1,276 +1,148 @@
-"""`tubempc agent`: one agent as a standalone process over Zenoh.
+"""`tubempc agent`: one or several agents in one process over Zenoh; transport only.
 
-Transport, discovery and timing only; every control decision is the controller's.
-Handshake: declare the state/control subscribers, the announce queryable and the
-liveliness token (in that order, so whoever sees the token can already reach
-them); on the plant's `start`, query every roster agent's announcement, take
-N_i = {j : ||x_j(0) - x_i(0)|| < d_i}, subscribe to those plans, declare one
-`alive/sub/<i>/<j>` token per subscription, and answer `ready`.  The first plan
-is published only once every agent that needs it has declared its subscription.
+Each hosted agent is an `AgentSession` with its own keys, liveliness token and
+controller, so moving one to another host changes nothing.  The loop: drain every
+event into the sessions, answer the newest states (`respond`: microseconds), then
+one solve (`work`) if nothing is waiting, round robin over the hosted agents.
 """
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import replace
 
-import numpy as np
 import zenoh
 
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.agents.tube import DesignError, design_agent
+from tubempc.net import NetError, Shell, config, open_session
+from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.codec import ProtocolError, RejectCounter, decode, encode
-from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
-from tubempc.net import Inbox, NetError, config, open_session, publisher, worth_logging
-from tubempc.problem.scenario import Scenario, neighbours
+from tubempc.protocol.agent_session import JOIN_TIMEOUT, AgentSession
 
 log = logging.getLogger("tubempc.agent")
-LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
-JOIN_TIMEOUT = 120.0
 
 
 class AgentFailure(RuntimeError):
     pass
 
 
-def _track(ids: set[int], j: int, sample_kind) -> bool:
-    """Follow a liveliness token: add j on PUT, drop it on DELETE; True if it is up."""
-    if sample_kind == zenoh.SampleKind.PUT:
-        ids.add(j)
-        return True
-    ids.discard(j)
-    return False
+def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, join_timeout: float) -> AgentSession:
+    """Agent i's design and controller, built before the start so that the solver build is off the critical
+    path (the discovered neighbours and their announced tubes are checked at the start)."""
+    try:
+        spec = scn.agent(agent_id)
+    except KeyError:
+        raise AgentFailure(f"agent id {agent_id} is not in {scn.path} (ids: {list(scn.ids)})") from None
+    try:
+        d = design_agent(scn, spec, scn.graph[agent_id])
+    except DesignError as exc:
+        raise AgentFailure(str(exc)) from None
+    ctrl = AgentController(scn, d, {j: d.z_tilde for j in d.neighbours}, solver)
+
+    def make(z, rank):
+        return AgentController(scn, d, z, solver, rank)
+    return AgentSession(scn, d, ctrl, run, make, join_timeout)
 
 
-class AgentProcess:
-    def __init__(self, scn: Scenario, agent_id: int, run: str, session: zenoh.Session, solver: str | None = None,
-                 join_timeout: float = JOIN_TIMEOUT):
+class AgentHost:
+    def __init__(self, sessions: list[AgentSession], shell: Shell):
+        self.sessions, self.shell = sessions, shell
+        self.by_id = {s.id: s for s in sessions}
+        self.done: dict[int, object] = {}
+        self._next = 0
+
+    def _route(self, ev, now: float) -> None:
+        kind, key, value = ev
+        for s in self._targets(key):
+            if s.id in self.done:
+                continue
+            acts = s.receive_message(key, value, now) if kind == "msg" else s.receive_liveliness(key, value, now)
+            self._perform(s, acts)
+
+    def _targets(self, key: str) -> list[AgentSession]:
+        """The hosted sessions an event is for: states to their agent, plans to the agents that
+        subscribed to them, a token alive/sub/<s>/<p> to p, the rest to all (a stray message goes
+        to one session, which rejects and counts it)."""
+        parts = key.split("/")
         try:
-            self.spec = scn.agent(agent_id)
-        except KeyError:
-            raise AgentFailure(f"agent id {agent_id} is not in {scn.path} (ids: {list(scn.ids)})") from None
-        self.scn, self.id, self.run_name, self.s, self.solver = scn, agent_id, run, session, solver
-        self.join_timeout = join_timeout
-        positions = {a.id: a.x0 for a in scn.agents}
-        try:
-            self.design = design_agent(scn, self.spec, neighbours(agent_id, positions, self.spec.sensing_range))
-        except DesignError as exc:
-            raise AgentFailure(str(exc)) from None
-        # built now, with the scenario's neighbour set, so that the solver build is off the
-        # critical path; the discovered neighbours and their announced tubes are checked at start
-        self.ctrl_ready = AgentController(scn, self.design, {j: self.design.z_tilde for j in self.design.neighbours},
-                                          solver)
-        self.inbox = Inbox()
-        self.rejected = RejectCounter()
-        self.decls: list = []
-        self.ctrl: AgentController | None = None
-        self.subscribers_seen: set[int] = set()
-        self.last_plan_step: dict[int, int] = {}
-        self.last_tick = -1
-        self.clock = "lockstep"
-        self.pending: list[State] = []
-        self.stopped = False
-        self.plant_alive = False
-        self.alive: set[int] = set()  # agents whose liveliness token is up
+            if len(parts) == 5 and parts[2] == "agent" and parts[4] in ("state", "plan"):
+                j = int(parts[3])
+                if parts[4] == "state":
+                    return [self.by_id[j]] if j in self.by_id else self.sessions[:1]
+                subs = [s for s in self.sessions if s.ctrl is not None and j in s.ctrl.neighbours]
+                return subs or self.sessions[:1]
+            if len(parts) == 6 and parts[2:4] == ["alive", "sub"] and int(parts[5]) in self.by_id:
+                return [self.by_id[int(parts[5])]]
+        except ValueError:
+            return self.sessions[:1]
+        return self.sessions
 
-    # ------------------------------------------------------------ set-up
-    def _declare(self) -> None:
-        s, run, i = self.s, self.run_name, self.id
-        self.decls.append(s.declare_subscriber(keys.state(run, i), self.inbox.sink("state")))
-        self.decls.append(s.declare_subscriber(keys.control(run), self.inbox.sink("control")))
-        ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
-                              sensing_range=self.spec.sensing_range, z_tilde=self.design.z_tilde))
-        self.decls.append(s.declare_queryable(keys.announce(run, i), lambda q: q.reply(keys.announce(run, i), ann)))
-        lv = s.liveliness()
-        self.decls.append(lv.declare_subscriber(keys.subscribed_to(run, i), self.inbox.sink("sub"), history=True))
-        self.decls.append(lv.declare_subscriber(keys.plant_alive(run), self.inbox.sink("plant"), history=True))
-        self.decls.append(lv.declare_subscriber(keys.agent_alive_all(run), self.inbox.sink("alive"), history=True))
-        self.decls.append(lv.declare_token(keys.agent_alive(run, i)))
-        self.cmd_pub = publisher(s, keys.cmd(run, i))
-        self.plan_pub = publisher(s, keys.plan(run, i))
-        self.ready_pub = publisher(s, keys.ready(run, i))
-        self.decls += [self.cmd_pub, self.plan_pub, self.ready_pub]
-
-    def _discover(self, roster: tuple[int, ...]) -> dict[int, Announce]:
-        """Wait until every roster agent's liveliness token is seen, then query their announcements
-        (retrying until all have answered)."""
-        found: dict[int, Announce] = {}
-        deadline = time.monotonic() + self.join_timeout
-        if not self._pump_until(lambda: set(roster) <= self.alive, deadline):
-            raise AgentFailure(f"agent {self.id}: agents {sorted(set(roster) - self.alive)} never appeared")
-        while set(roster) - set(found):
-            for reply in self.s.get(keys.announce_all(self.run_name), timeout=2.0):
-                if reply.ok is None:
-                    continue
-                key = str(reply.ok.key_expr)
-                try:
-                    a = decode(reply.ok.payload.to_bytes(), expect=Announce, key_agent_id=keys.agent_id_of(key))
-                except ProtocolError as exc:
-                    self.rejected.reject(key, exc)
-                    continue
-                found[a.agent_id] = a
-            if time.monotonic() > deadline:
-                raise AgentFailure(f"agent {self.id}: no announcement from agents "
-                                   f"{sorted(set(roster) - set(found))} within {self.join_timeout:.0f} s")
-        return found
-
-    def _join(self, ctl: Control) -> None:
-        self.clock = ctl.clock
-        if self.id not in ctl.roster:
-            raise AgentFailure(f"agent {self.id} is not in the plant's roster {list(ctl.roster)}")
-        anns = self._discover(ctl.roster)
-        positions = {j: a.x0 for j, a in anns.items() if j in ctl.roster}
-        nb = neighbours(self.id, positions, self.spec.sensing_range)
-        if not nb:
-            raise AgentFailure(f"agent {self.id}: no announced agent lies within sensing range "
-                               f"{self.spec.sensing_range} of x0 = {self.spec.x0.tolist()}")
-        self.consumers = {j for j, a in anns.items() if j != self.id and j in ctl.roster
-                          and float(np.linalg.norm(a.x0 - self.spec.x0)) < a.sensing_range}
-        z = {j: anns[j].z_tilde for j in nb}
-        if set(nb) == set(self.ctrl_ready.neighbours):
-            self.ctrl_ready.set_neighbour_z(z)
-            self.ctrl = self.ctrl_ready
-        else:
-            log.warning("agent %d: discovered neighbours %s, the scenario gives %s", self.id, list(nb),
-                        list(self.ctrl_ready.neighbours))
-            self.ctrl = AgentController(self.scn, self.design, z, self.solver)
-        for j in nb:
-            self.decls.append(self.s.declare_subscriber(keys.plan(self.run_name, j), self.inbox.sink("plan")))
-            self.decls.append(self.s.liveliness().declare_token(keys.subscribed(self.run_name, self.id, j)))
-        log.info("agent %d: neighbours %s, consumers %s", self.id, list(nb), sorted(self.consumers))
-        self.ready_pub.put(encode(Ready(agent_id=self.id, neighbours=nb)))
-
-    # ------------------------------------------------------------ events
-    def _handle(self, ev) -> None:
-        kind, key, data, sample_kind = ev
-        try:
-            if kind == "state":
-                st = decode(data, expect=State, key_agent_id=self.id, after=self.last_tick)
-                self.last_tick = st.tick
-                self.pending.append(st)
-            elif kind == "plan":
-                j = keys.agent_id_of(key)
-                p = decode(data, expect=Plan, key_agent_id=j, after=self.last_plan_step.get(j, -1))
-                self.last_plan_step[j] = p.step
-                if self.ctrl is not None:
-                    self.ctrl.receive_plan(p)
-            elif kind == "control":
-                ctl = decode(data, expect=Control)
-                if ctl.kind == "start":
-                    if self.ctrl is None:
-                        self._join(ctl)
-                    else:  # the plant repeats `start` until everyone is ready
-                        self.ready_pub.put(encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours)))
-                else:
-                    self.stopped = True
-                    if ctl.kind == "abort":
-                        raise AgentFailure(f"agent {self.id}: the plant aborted the run: {ctl.reason}")
-            elif kind == "sub":
-                _track(self.subscribers_seen, keys.agent_id_of(key), sample_kind)
-            elif kind == "alive":
-                j = keys.agent_id_of(key)
-                if not _track(self.alive, j, sample_kind):
-                    final = self.scn.steps * self.scn.feedback_rate
-                    if self.ctrl is not None and j in self.ctrl.neighbours and self.last_tick < final:
-                        log.warning("agent %d: neighbour %d left the run", self.id, j)
-            elif kind == "plant":
-                if sample_kind == zenoh.SampleKind.PUT:
-                    self.plant_alive = True
-                elif self.plant_alive and not self.stopped:
-                    raise AgentFailure(f"agent {self.id}: the plant left the run")
-        except ProtocolError as exc:
-            self.rejected.reject(key, exc)
-            if worth_logging(self.rejected.total):
-                log.warning("agent %d: rejected message #%d on %s: %s", self.id, self.rejected.total, key, exc.reason)
-
-    def _pump_until(self, done, deadline: float | None) -> bool:
-        """Process events until done() or the deadline; False if the deadline passed."""
-        while not done():
-            if self.stopped:
-                return False
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
-                return False
-            ev = self.inbox.get(0.5 if left is None else min(left, 0.5))
-            if ev is not None:
-                self._handle(ev)
-        return True
-
-    # ------------------------------------------------------------ the loop
-    def _act(self, st: State) -> None:
-        ctrl = self.ctrl
-        step, sub = divmod(st.tick, ctrl.rate)
-        if sub == 0:
-            if step == 0:
-                ok = self._pump_until(lambda: self.consumers <= self.subscribers_seen,
-                                      time.monotonic() + self.join_timeout)
-                if not ok and not self.stopped:
-                    raise AgentFailure(f"agent {self.id}: agents {sorted(self.consumers - self.subscribers_seen)} "
-                                       "never subscribed to its plans")
-            wait = self.scn.plan_deadline if self.clock == "realtime" else LOCKSTEP_PLAN_TIMEOUT
-            ok = self._pump_until(lambda: not ctrl.waiting_for(step), time.monotonic() + wait)
-            if not ok and self.clock == "lockstep" and not self.stopped:
-                raise AgentFailure(f"agent {self.id}: no step-{step} plan from agents {list(ctrl.waiting_for(step))} "
-                                   f"within {wait:.0f} s")
-        out = ctrl.on_tick(st.tick, st.x)
-        solve = out.solve
-        if out.plan is not None:
-            self.plan_pub.put(encode(out.plan))
-            solve = replace(solve, rejected=self.rejected.total)
-            if solve.late_plans:
-                log.warning("agent %d: step %d: %d neighbour plan(s) late, shifted previous plans used",
-                            self.id, step, solve.late_plans)
-            if solve.fallback:
-                log.warning("agent %d: step %d: solver failed (%s), fallback candidate of Appendix B applied",
-                            self.id, step, solve.status)
-        self.cmd_pub.put(encode(Command(agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar,
-                                        solve=solve)))
+    def _perform(self, s: AgentSession, acts) -> None:
+        self.shell.finished = None
+        self.shell.perform(acts, lambda replies: s.receive_replies(replies, time.monotonic()))
+        if self.shell.finished is not None:
+            self.done[s.id] = self.shell.finished
 
     def run(self) -> None:
-        self._declare()
-        log.info("agent %d: waiting for the plant's start on run '%s'", self.id, self.run_name)
-        deadline = time.monotonic() + self.join_timeout
-        while self.ctrl is None:
-            if self.stopped:
-                return
-            if time.monotonic() > deadline:
-                raise AgentFailure(f"agent {self.id}: no start from a plant on run '{self.run_name}' within "
-                                   f"{self.join_timeout:.0f} s")
-            ev = self.inbox.get(0.5)
-            if ev is not None:
-                self._handle(ev)
-        while not self.stopped:
-            if self.pending:
-                self._act(self.pending.pop(0))
-                continue
-            ev = self.inbox.get(0.5)
-            if ev is not None:
-                self._handle(ev)
+        for s in self.sessions:
+            self._perform(s, s.start(time.monotonic()))
+        while len(self.done) < len(self.sessions):
+            live = [s for s in self.sessions if s.id not in self.done]
+            deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
+            wait = (min(deadlines) - time.monotonic()) if deadlines else 0.5
+            busy = any(s.can_work() for s in live)
+            ev = self.shell.inbox.get(None if busy else max(wait, 0.0))
+            while ev is not None:  # drain: newest state wins
+                self._route(ev, time.monotonic())
+                ev = self.shell.inbox.get(None)
+            now = time.monotonic()
+            for s in live:
+                if s.id not in self.done:
+                    self._perform(s, s.respond(now) + s.advance(now))
+            live = [s for s in self.sessions if s.id not in self.done]
+            for k in range(len(live)):  # one solve, round robin
+                s = live[(self._next + k) % len(live)]
+                if s.can_work():
+                    self._next = (self._next + k + 1) % len(live)
+                    try:
+                        self._perform(s, s.work(time.monotonic()))
+                    except InfeasibleStart as exc:
+                        raise AgentFailure(str(exc)) from None
+                    self._perform(s, s.respond(time.monotonic()))
+                    break
+        failed = [f for f in self.done.values() if f.status != "completed"]
+        if failed:
+            raise AgentFailure(failed[0].reason)
 
-    def close(self) -> None:
-        for d in reversed(self.decls):
-            try:
-                d.undeclare()
-            except Exception:  # noqa: BLE001 - already gone with the session
-                pass
-        self.decls.clear()
+
+def parse_ids(text: str) -> list[int]:
+    """'3', '1-25' or '1,4,7-9' -> ids."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            a, b = int(lo), int(hi or lo)
+            if a < 1 or b < a:
+                raise ValueError
+            out += range(a, b + 1)
+    except ValueError:
+        raise ValueError(f"invalid agent ids {text!r}: expected e.g. 3, 1-25 or 1,4,7-9") from None
+    if len(set(out)) != len(out):
+        raise ValueError(f"invalid agent ids {text!r}: an id appears twice")
+    return out
 
 
-def main(scn: Scenario, agent_id: int, run: str, listen, connect, zenoh_config, mode, solver=None,
+def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_config, mode, solver=None,
          join_timeout: float = JOIN_TIMEOUT) -> None:
+    sessions = [build_session(scn, i, run, solver, join_timeout) for i in agent_ids]
     conf = config(listen, connect, zenoh_config, mode)
     session = open_session(conf)
-    proc = None
+    shell = Shell(session, log)
     try:
-        proc = AgentProcess(scn, agent_id, run, session, solver, join_timeout)
-        proc.run()
-    except InfeasibleStart as exc:
-        raise AgentFailure(str(exc)) from None
+        AgentHost(sessions, shell).run()
     finally:
-        if proc is not None:
-            proc.close()
+        shell.close()
         session.close()
 
 
-__all__ = ["AgentFailure", "AgentProcess", "main", "NetError"]
+__all__ = ["AgentFailure", "AgentHost", "main", "NetError", "parse_ids", "zenoh"]

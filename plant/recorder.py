@@ -33,7 +33,9 @@ class Recorder:
             self.rows[i][tick] = np.concatenate([states[i], o.x_bar, o.u_bar, o.u, w[i]])
         self.count = max(self.count, tick + 1)
 
-    def solve(self, agent: int, info, t: float) -> None:
+    def solve(self, agent: int, info) -> None:
+        """A solve of `agent`, recorded at its instant whenever it arrives."""
+        t = info.step * self.scn.feedback_rate * (self.scn.delta / self.scn.feedback_rate)  # = World.t of its tick
         self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback)))
         self.counters["late_plans"] += info.late_plans
         self.counters["fallbacks"] += int(info.fallback)

@@ -200,12 +200,16 @@ def _run_name(args) -> str:
 
 
 def cmd_agent(args) -> int:
-    from tubempc.agents.process import AgentFailure, main as agent_main
+    from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.net import NetError
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     try:
-        agent_main(scn, args.id, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
+        ids = parse_ids(args.id)
+    except ValueError as exc:
+        raise UserError(f"--id: {exc}") from None
+    try:
+        agent_main(scn, ids, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
                    args.solver, args.join_timeout)
     except NetError as exc:
         raise UserError(str(exc)) from None
@@ -288,7 +292,8 @@ def _net_args(p) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    from tubempc.agents.ocp import SOLVERS
+    from tubempc.problem.scenario import SOLVERS
+    from tubempc.protocol.agent_session import JOIN_TIMEOUT
     ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")
@@ -306,9 +311,9 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_report)
     p = sub.add_parser("agent", help="one agent as a standalone Zenoh process")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--id", required=True, type=int)
+    p.add_argument("--id", required=True, help="agent id(s) hosted by this process: 3, 1-25 or 1,4,7-9")
     p.add_argument("--solver", default=None, choices=SOLVERS)
-    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the plant and peers")
+    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
     p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
@@ -316,7 +321,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/run")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
-    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for every agent")
+    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for every agent")
     _net_args(p)
     p.set_defaults(fn=cmd_plant)
     p = sub.add_parser("run", help="the plant and one process per agent on this machine (localhost peers)")

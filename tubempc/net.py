@@ -73,32 +73,98 @@ def publisher(session: zenoh.Session, key: str):
     return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-def worth_logging(count: int) -> bool:
-    """Log the first ten rejected messages, then every hundredth: a flood must not flood the log."""
-    return count <= 10 or count % 100 == 0
-
-
 class Inbox:
-    """One FIFO of raw events from every Zenoh callback of a process."""
+    """One FIFO of raw events from every Zenoh callback of a process: ("msg", key, bytes) or
+    ("live", key, alive)."""
 
     def __init__(self):
         self.q: queue.Queue = queue.Queue()
 
-    def sink(self, kind: str):
-        def cb(sample):
-            try:
-                self.q.put((kind, str(sample.key_expr), sample.payload.to_bytes(), sample.kind))
-            except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
-                pass
-        return cb
+    def message_sink(self, sample) -> None:
+        try:
+            self.q.put(("msg", str(sample.key_expr), sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
+            pass
 
-    def get(self, timeout: float):
+    def liveliness_sink(self, sample) -> None:
+        try:
+            self.q.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        except Exception:  # noqa: BLE001
+            pass
+
+    def get(self, timeout: float | None):
+        """The next event, waiting at most `timeout` s (None: do not wait)."""
         if STOP.is_set():
             raise Stopped("interrupted")
         try:
-            return self.q.get(timeout=max(timeout, 0.0))
+            if timeout is None:
+                return self.q.get_nowait()
+            return self.q.get(timeout=min(max(timeout, 0.0), 0.5))
         except queue.Empty:
             return None
+
+
+class Shell:
+    """Carries out a protocol session's actions on one Zenoh session (transport only)."""
+
+    QUERY_TIMEOUT = 2.0
+
+    def __init__(self, session: zenoh.Session, log, observer=None):
+        self.s, self.log, self.observer = session, log, observer
+        self.inbox = Inbox()
+        self.decls: list = []
+        self.pubs: dict[str, object] = {}
+        self.subscribed: set[str] = set()
+        self.finished = None  # the first Finish action
+
+    def perform(self, actions, on_replies=None) -> list:
+        """Carry out `actions` in order; replies of a Query go to on_replies(replies) whose
+        actions are carried out too."""
+        for a in actions:
+            kind = type(a).__name__
+            if kind == "Publish":
+                pub = self.pubs.get(a.key)
+                if pub is None:
+                    pub = self.pubs[a.key] = publisher(self.s, a.key)
+                    self.decls.append(pub)
+                pub.put(a.data)
+            elif kind == "Subscribe":
+                if a.key not in self.subscribed:
+                    self.subscribed.add(a.key)
+                    self.decls.append(self.s.declare_subscriber(a.key, self.inbox.message_sink))
+            elif kind == "Watch":
+                self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
+                                                                         history=True))
+            elif kind == "Token":
+                self.decls.append(self.s.liveliness().declare_token(a.key))
+            elif kind == "Serve":
+                self.decls.append(self.s.declare_queryable(a.key, lambda q, k=a.key, d=a.data: q.reply(k, d)))
+            elif kind == "Query":
+                replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                           for r in self.s.get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
+                if on_replies is not None:
+                    self.perform(on_replies(replies), on_replies)
+            elif kind == "Log":
+                getattr(self.log, "warning" if a.level == "WARN" else "info")("%s", a.text)
+                if self.observer is not None and a.observe:
+                    self.observer.event(a.text.removeprefix("plant: "), a.level, t=a.t)
+            elif kind == "Observe":
+                if self.observer is not None:
+                    getattr(self.observer, a.what)(*a.args)
+            elif kind == "Finish":
+                if self.finished is None:
+                    self.finished = a
+            else:
+                raise TypeError(f"unknown action {a!r}")
+
+    def close(self) -> None:
+        for d in reversed(self.decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        self.decls.clear()
+        self.pubs.clear()
 
 
 def free_ports(n: int) -> list[int]:

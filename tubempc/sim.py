@@ -1,7 +1,7 @@
 """`tubempc sim`: the closed loop in one process, a thin shell around the controllers and the world.
 
-Algorithm 1 in one pass per tick: agents act in priority order (smaller id first)
-and each new plan is delivered to every other controller before the next one acts.
+Algorithm 1 in one pass per tick: agents act in the scenario's priority order and
+each new plan is delivered to every other controller before the next one acts.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ class Progress:
 
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Progress | None = None) -> None:
-    order = sorted(controllers)
+    order = sorted(controllers, key=scn.rank.__getitem__)
     while True:
         tick, t = world.tick, world.t
         outputs = {}
@@ -50,7 +50,7 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
             if out.plan is not None:
                 for j in order:
                     controllers[j].receive_plan(out.plan)
-                recorder.solve(i, out.solve, t)
+                recorder.solve(i, out.solve)
                 if observer:
                     observer.plan(out.plan, out.solve)
         w = {i: world.disturbance(i) for i in order}

@@ -30,3 +30,47 @@ def pair_limit(d: dict[int, float], nb: dict[int, tuple[int, ...]], epsilon: flo
 def pairs(nb: dict[int, tuple[int, ...]]) -> list[tuple[int, int]]:
     """Unordered neighbour pairs (i < j) of a graph."""
     return sorted({(min(i, j), max(i, j)) for i, js in nb.items() for j in js})
+
+
+def colouring(nb: dict[int, tuple[int, ...]]) -> dict[int, int]:
+    """A proper colouring of the neighbour graph by DSatur (ties: higher degree, then smaller id).
+
+    The coupling is symmetrised: i and j conflict if either senses the other."""
+    adj = {i: set(js) for i, js in nb.items()}
+    for i, js in nb.items():
+        for j in js:
+            adj.setdefault(j, set()).add(i)
+    colour: dict[int, int] = {}
+    while len(colour) < len(adj):
+        def key(i):
+            return (-len({colour[j] for j in adj[i] if j in colour}), -len(adj[i]), i)
+        i = min((v for v in adj if v not in colour), key=key)
+        used = {colour[j] for j in adj[i] if j in colour}
+        colour[i] = next(c for c in range(len(adj) + 1) if c not in used)
+    return colour
+
+
+PRIORITIES = ("id", "colour")
+
+
+def priority_rank(nb: dict[int, tuple[int, ...]], priority: str = "id") -> dict[int, int]:
+    """Algorithm 1's fixed priority order as a rank (0 solves first): by id (the paper), or by
+    (colour, id), so that agents of one colour, never neighbours, solve in parallel."""
+    if priority == "id":
+        order = sorted(nb)
+    elif priority == "colour":
+        c = colouring(nb)
+        order = sorted(nb, key=lambda i: (c[i], i))
+    else:
+        raise ValueError(f"unknown priority {priority!r} (known: {', '.join(PRIORITIES)})")
+    return {i: r for r, i in enumerate(order)}
+
+
+def chain_length(nb: dict[int, tuple[int, ...]], rank: dict[int, int]) -> int:
+    """Rounds of Algorithm 1 per sampling step: the longest path of the coupling DAG oriented by rank
+    (Scheffe, Kahle & Alrifaee), in agents."""
+    longest: dict[int, int] = {}
+    for i in sorted(nb, key=rank.__getitem__):
+        before = [longest[j] for j in set(nb[i]) | {j for j in nb if i in nb[j]} if rank[j] < rank[i]]
+        longest[i] = 1 + max(before, default=0)
+    return max(longest.values(), default=0)

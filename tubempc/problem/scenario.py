@@ -15,7 +15,7 @@ import numpy as np
 
 from tubempc.problem import models
 from tubempc.problem import disturbances
-from tubempc.problem.graph import neighbours, pair_limit
+from tubempc.problem.graph import PRIORITIES, neighbours, pair_limit, priority_rank
 
 CONSTANTS = ("declared", "computed", "one_sided")
 SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt")  # built by agents/ocp.py
@@ -72,6 +72,7 @@ class Scenario:
     world_substeps: int
     solver: str
     plan_deadline: float
+    priority: str = "id"
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
 
     @property
@@ -92,6 +93,11 @@ class Scenario:
         """N_i of every agent, from the initial positions (Section 3.2)."""
         positions = {a.id: a.x0 for a in self.agents}
         return {a.id: neighbours(a.id, positions, a.sensing_range) for a in self.agents}
+
+    @cached_property
+    def rank(self) -> dict[int, int]:
+        """Algorithm 1's priority order (0 solves first)."""
+        return priority_rank(self.graph, self.priority)
 
     def pair_limit(self, i: int, j: int) -> float:
         """The real distance limit of the pair (i, j): d - eps of whoever enforces it."""
@@ -175,7 +181,7 @@ def _choice(v, where: str, options) -> str:
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
-                "feedback_rate", "world_substeps", "solver", "plan_deadline"}
+                "feedback_rate", "world_substeps", "solver", "plan_deadline", "priority"}
 
 
 def _agent(raw: dict, k: int, n_ws: int) -> AgentSpec:
@@ -289,6 +295,7 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         world_substeps=_int(prob.get("world_substeps", 4), "problem.world_substeps"),
         solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
         plan_deadline=_num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
+        priority=_choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
         agents=tuple(agents),
     )
 
