@@ -39,8 +39,8 @@ class PlantSession:
         self.phase = "joining"
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
-        self.plans: dict[int, Plan] = {}
-        self.unlogged: dict[int, object] = {}  # agent -> SolveInfo whose plan has not arrived yet
+        self.plans: dict[tuple[int, int], Plan] = {}  # (agent, step) -> plan not yet observed
+        self.unlogged: dict[tuple[int, int], object] = {}  # (agent, step) -> SolveInfo whose plan is not here
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self.last_tick = {i: -1 for i in scn.ids}
@@ -107,9 +107,7 @@ class PlantSession:
             if kind == "ready":
                 return self._ready(decode(data, expect=Ready, key_agent_id=i))
             if kind == "plan":
-                prev = self.plans.get(i)
-                self.plans[i] = decode(data, expect=Plan, key_agent_id=i, after=prev.step if prev else -1)
-                return self._log_plan(i)
+                return self._plan(decode(data, expect=Plan, key_agent_id=i))
             if kind == "cmd":
                 return self._command(decode(data, expect=Command, key_agent_id=i, after=self.last_tick[i]), now)
             raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
@@ -124,6 +122,15 @@ class PlantSession:
                               f"{list(want)}", "WARN")
         self.ready[r.agent_id] = r.neighbours
         return out
+
+    def _plan(self, p: Plan) -> list:
+        spec, newest = self.scn.agent(p.agent_id), self.world.tick // self.scn.feedback_rate
+        if not newest - 2 <= p.step <= newest + 2:  # plans are made one sampling period ahead
+            raise ProtocolError(f"plan for step {p.step} during step {newest}", "range")
+        if (p.x_bar.shape, p.u_bar.shape) != ((self.scn.N + 1, spec.n), (self.scn.N, spec.m)):
+            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape} for agent {p.agent_id}", "shape")
+        self.plans[(p.agent_id, p.step)] = p
+        return self._log_plan(p.agent_id, p.step)
 
     def _command(self, c: Command, now: float) -> list:
         spec = self.scn.agent(c.agent_id)
@@ -155,16 +162,18 @@ class PlantSession:
         if solve.late_plans:
             out += self._event(f"agent {i}: {solve.late_plans} late neighbour plan(s) at step {solve.step}", "WARN",
                                observe=False)
-        self.unlogged[i] = solve
-        return out + self._log_plan(i)
+        self.unlogged[(i, solve.step)] = solve
+        return out + self._log_plan(i, solve.step)
 
-    def _log_plan(self, i: int) -> list:
+    def _log_plan(self, i: int, step: int) -> list:
         """Observe a plan with its solve info once both are here (two messages, in any order)."""
-        solve, plan = self.unlogged.get(i), self.plans.get(i)
-        if solve is not None and plan is not None and plan.step == solve.step:
-            del self.unlogged[i]
-            return [Observe("plan", (plan, solve))]
-        return []
+        solve, plan = self.unlogged.get((i, step)), self.plans.get((i, step))
+        if solve is None or plan is None:
+            return []
+        del self.unlogged[(i, step)], self.plans[(i, step)]
+        for old in [k for k in self.plans if k[0] == i and k[1] < step]:
+            del self.plans[old]
+        return [Observe("plan", (plan, solve))]
 
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:
@@ -266,8 +275,8 @@ class PlantSession:
     def _draining(self, now: float, out: list) -> bool:
         if self.unlogged and now < self.deadline:
             return False
-        for i, solve in self.unlogged.items():
-            out += self._event(f"agent {i}: its step-{solve.step} plan never reached the plant", "WARN")
+        for (i, step) in self.unlogged:
+            out += self._event(f"agent {i}: its step-{step} plan never reached the plant", "WARN")
         out.append(Publish(keys.control(self.run), self._control("stop")))
         self.rec.counters["rejected_messages"] = self.rejected + sum(self.agent_rejected.values())
         self.phase = "done"

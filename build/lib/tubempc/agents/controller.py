@@ -1,0 +1,244 @@
+"""The agent's controller: a sans-I/O object (data in, data out), Algorithms 1 and 2.
+
+Two halves, so that a feedback tick never waits for a solve:
+`make_plan(step)` solves the DFHOCP of a sampling instant from the propagated nominal
+state (Algorithm 2 never resets it to the measurement, so only step 0 needs x(0))
+and can run during the previous sampling period; `feedback(tick, x)` evaluates
+u = u_bar - k (x - x_bar), eqs. (15)/(20), from the plan of the tick's instant.
+`candidate(step)` is the Appendix B replacement of a plan that is not ready in
+time.  `on_tick` = plan if due + feedback, the in-process loop's one call.
+Neighbour plans arrive through `receive_plan`; which plan is used for which
+neighbour is decided here (Algorithm 1 with the priority `rank`), so the
+in-process loop and the multi-process runtime behave identically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tubempc.agents.ocp import NominalOCP, Solution
+from tubempc.agents.tube import AgentDesign, Design
+from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
+from tubempc.problem.graph import coupling_limit
+from tubempc.protocol.messages import Plan, SolveInfo
+from tubempc.problem.scenario import Scenario
+
+
+class InfeasibleStart(RuntimeError):
+    """The t=0 problem has no feasible point: Theorem 1 needs it feasible."""
+
+
+@dataclass
+class Output:
+    tick: int
+    u: np.ndarray
+    x_bar: np.ndarray
+    u_bar: np.ndarray
+    plan: Plan | None = None
+    solve: SolveInfo | None = None
+
+
+def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict[int, "AgentController"]:
+    """All controllers of a scenario, for the in-process loop."""
+    return {i: AgentController(scn, d, {j: design.agents[j].z_tilde for j in d.neighbours}, solver, scn.rank)
+            for i, d in design.agents.items()}
+
+
+class AgentController:
+    """Agent i's controller.  `neighbour_z` maps each j in N_i to its tube radius z_j
+    (announced by j over the network, or taken from a full design in-process)."""
+
+    def __init__(self, scn: Scenario, d: AgentDesign, neighbour_z: dict[int, float], solver: str | None = None,
+                 rank: dict[int, int] | None = None):
+        agent_id = d.id
+        self.rank = rank or scn.rank  # Algorithm 1's priority: a smaller rank solves first
+        a = scn.agent(agent_id)
+        self.id, self.scn, self.d = agent_id, scn, d
+        self.neighbours = tuple(sorted(neighbour_z))
+        self.rate, self.delta, self.N = scn.feedback_rate, scn.delta, scn.N
+        self.k, self.z_tilde = d.k, d.z_tilde
+        self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
+        f = agent_dynamics(a)
+        x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
+        self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
+                              P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
+                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver)
+        x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
+        h = self.delta / self.rate
+        sub, xk = [], x
+        for _ in range(self.rate - 1):  # x_bar at the feedback ticks between two instants
+            xk = rk4_fixed_u(f, xk, u, h)
+            sub.append(xk.T)
+        self._interval = ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)])
+        K = ca.DM(d.terminal.K)
+        self._loc_step = ca.Function("loc_step", [x], [rk4_fixed_u(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
+                                                            self.delta)])
+        self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
+        self.plan: Plan | None = None  # the newest plan
+        self.plans: dict[int, tuple[Plan, np.ndarray]] = {}  # step -> (plan, x_bar at its feedback ticks)
+        self._sol: Solution | None = None
+        self.lost: set[int] = set()  # neighbours that left the run: no longer coupled
+        self.fallbacks = 0
+        self.late_plans = 0
+        self.set_neighbour_z(neighbour_z)
+
+    def set_neighbour_z(self, neighbour_z: dict[int, float]) -> None:
+        """The neighbours' announced tube radii, for a controller built before they were known."""
+        if set(neighbour_z) != set(self.neighbours):
+            raise ValueError(f"neighbours {sorted(neighbour_z)} differ from {list(self.neighbours)}")
+        a = self.scn.agent(self.id)
+        self.ocp.set_limits([coupling_limit(a.sensing_range, self.scn.epsilon, self.z_tilde, neighbour_z[j])
+                             for j in self.neighbours])
+
+    # ------------------------------------------------------------ inputs
+    def receive_plan(self, plan: Plan) -> None:
+        """Keep the last few plans of each neighbour (plans of non-neighbours are ignored)."""
+        box = self.inbox.get(plan.agent_id)
+        if box is not None:
+            box[plan.step] = plan
+            for old in [s for s in box if s < plan.step - 2]:
+                del box[old]
+
+    def _higher(self, j: int) -> bool:
+        return self.rank[j] < self.rank[self.id]
+
+    def _usable(self, j: int, step: int) -> Plan | None:
+        """Algorithm 1: the step-k plan of a higher-priority neighbour, the newest plan before
+        step k of a lower-priority one, whatever the order in which they arrived."""
+        newest = step if self._higher(j) else step - 1
+        steps = [s for s in self.inbox[j] if s <= newest]
+        return self.inbox[j][max(steps)] if steps else None
+
+    def waiting_for(self, step: int) -> tuple[int, ...]:
+        """Neighbours whose plan for this instant is missing: step k of higher-priority ones,
+        step k-1 of lower-priority ones (published before the previous command)."""
+        out = []
+        for j in self.neighbours:
+            if j in self.lost:
+                continue
+            need = step if self._higher(j) else step - 1
+            if need >= 0 and need not in self.inbox[j]:
+                out.append(j)
+        return tuple(out)
+
+    def drop(self, j: int) -> None:
+        """Neighbour j left the run: its coupling constraint is dropped, nobody waits for its plans."""
+        self.lost.add(j)
+
+    # ------------------------------------------------------------ the loop
+    def on_tick(self, tick: int, x: np.ndarray) -> Output:
+        """The in-process loop's call: the plan of this instant if it is due, then the feedback."""
+        step, sub = divmod(tick, self.rate)
+        solve = None
+        if sub == 0 and step not in self.plans:
+            _, solve = self.make_plan(step, x)
+        out = self.feedback(tick, x)
+        if solve is not None:
+            out.plan, out.solve = self.plans[step][0], solve
+        return out
+
+    @property
+    def next_step(self) -> int:
+        """The next instant to plan for."""
+        return 0 if self.plan is None else self.plan.step + 1
+
+    def has_plan(self, step: int) -> bool:
+        return step in self.plans
+
+    def feedback(self, tick: int, x: np.ndarray) -> Output:
+        """u = u_bar - k (x - x_bar) at a feedback tick, from the plan of its instant (eq. 15)."""
+        step, sub = divmod(tick, self.rate)
+        plan, x_ticks = self.plans[step]
+        x_bar, u_bar = x_ticks[sub], plan.u_bar[0]
+        u = u_bar - self.k * (np.asarray(x, dtype=float) - x_bar)  # kappa_i = -k_i (e - e_bar)
+        return Output(tick, u, x_bar.copy(), u_bar.copy())
+
+    def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
+        """Solve the DFHOCP of instant `step` (x0: the measurement, used at step 0 only)."""
+        if step != self.next_step:
+            raise ValueError(f"agent {self.id}: asked to plan step {step}, the next is {self.next_step}")
+        return self._sample(step, None if x0 is None else np.asarray(x0, dtype=float))
+
+    def candidate(self, step: int) -> tuple[Plan, SolveInfo]:
+        """Appendix B's candidate as the plan of `step`: for a plan not ready in time."""
+        if step != self.next_step or self._sol is None:
+            raise ValueError(f"agent {self.id}: no candidate for step {step}")
+        xc, uc = self._candidate()
+        sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
+                       "not ready in time", 0, 0.0, 0.0, False)
+        return self._adopt(step, sol, fallback=True, late=0, status="candidate: not ready in time")
+
+    def _neighbour_trajectories(self, step: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones."""
+        N, n = self.N, self.n
+        Y = np.zeros((len(self.neighbours), N + 1, n))
+        active = np.zeros(len(self.neighbours), dtype=bool)
+        late = 0
+        for c, j in enumerate(self.neighbours):
+            if j in self.lost:
+                continue
+            p = self._usable(j, step)
+            if self._higher(j) and (p is None or p.step < step):
+                late += 1
+            if p is None:
+                Y[c] = self.x_des
+                continue
+            s = step - p.step
+            idx = np.minimum(np.arange(N + 1) + s, p.x_bar.shape[0] - 1)  # shift, holding the last point
+            Y[c] = p.x_bar[idx]
+            active[c] = True
+        return Y, active, late
+
+    def _candidate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Appendix B: tail of the previous plan followed by u_loc on the terminal set."""
+        x, u = self._sol.x_bar, self._sol.u_bar
+        xN = x[-1]
+        u_loc = self.u_ss - self.d.terminal.K @ (xN - self.x_des)
+        xn = np.asarray(self._loc_step(xN)).ravel()
+        return np.vstack([x[1:], xn]), np.vstack([u[1:], u_loc])
+
+    def _sample(self, step: int, x: np.ndarray | None) -> tuple[Plan, SolveInfo]:
+        if self._sol is None:
+            if x is None:
+                raise ValueError(f"agent {self.id}: the first plan needs the measured x(0)")
+            x_init = x.copy()  # Algorithm 2, step 0: e(0) = e_bar(0)
+            xs = np.tile(x_init, (self.N + 1, 1))
+            w0 = NominalOCP.pack(xs, np.tile(self.u_ss, (self.N, 1)))
+            lam = (None, None)
+        else:
+            xc, uc = self._candidate()
+            x_init = xc[0]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            w0 = NominalOCP.pack(xc, uc)
+            lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
+        Y, active, late = self._neighbour_trajectories(step)
+        self.late_plans += late
+        sol = self.ocp.solve(x_init, Y, active, w0, *lam)
+        fallback = False
+        if not sol.accepted:
+            if self._sol is None:
+                worst = self.ocp.violations(sol.w, Y, active, x_init)
+                what = worst[0][1] if worst else f"solver status {sol.status}"
+                for c, j in enumerate(self.neighbours):
+                    what = what.replace(f"neighbour #{c}", f"agent {j}")
+                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({sol.status}); "
+                                      f"most violated: {what}")
+            xc, uc = self._candidate()
+            sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
+                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False)
+            fallback = True
+        return self._adopt(step, sol, fallback, late, sol.status)
+
+    def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
+        self.fallbacks += int(fallback)
+        self._sol = sol
+        x_ticks = np.asarray(self._interval(sol.x_bar[0], sol.u_bar[0])).reshape(self.rate, self.n)
+        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, delta=self.delta, z_tilde=self.z_tilde,
+                         x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
+        self.plans[step] = (self.plan, x_ticks)
+        for old in [s for s in self.plans if s < step - 1]:
+            del self.plans[old]
+        info = SolveInfo(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                         fallback=fallback, late_plans=late, rejected=0)
+        return self.plan, info

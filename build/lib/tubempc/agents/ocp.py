@@ -1,0 +1,195 @@
+"""The nominal DFHOCP of agent i, eqs. (19a)-(19d), built once as a compiled CasADi solver.
+
+Multiple shooting over N = T / delta intervals with an RK4 step of the nominal
+dynamics (19b); decision variables stage by stage w = [x_0, u_0, x_1, ..., u_{N-1}, x_N].
+Constraints: x_k in x_des + E_bar_i and u_k in U_bar_i (19c) as simple bounds,
+V_i(x_N - x_des) <= eta_i (19d), and per neighbour j the coupling
+||x_k - y_{j,k}||^2 <= (d_i - eps - z_i - z_j)^2 at every predicted stage,
+with the neighbour's predicted trajectory y_j as a parameter (Algorithm 1).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tubempc.problem import scenario
+from tubempc.problem.dynamics import rk4_fixed_u
+
+FEAS_TOL = 1e-6
+
+SOLVERS = {
+    "sqpmethod": ("sqpmethod", {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
+                                                                   "print_info": False, "error_on_fail": False},
+                                "print_header": False, "print_iteration": False, "print_status": False,
+                                "print_time": False, "max_iter": 50, "tol_pr": 1e-8, "tol_du": 1e-6,
+                                "min_step_size": 1e-12, "convexify_strategy": "regularize",
+                                "error_on_fail": False}),
+    "sqpmethod-osqp": ("sqpmethod", {"qpsol": "osqp", "qpsol_options": {"osqp": {"verbose": False, "eps_abs": 1e-9,
+                                                                                   "eps_rel": 1e-9, "polish": True},
+                                                                          "error_on_fail": False},
+                                     "print_header": False, "print_iteration": False, "print_status": False,
+                                     "print_time": False, "max_iter": 50, "convexify_strategy": "regularize",
+                                     "error_on_fail": False}),
+    "ipopt": ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 200,
+                                  "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
+                                  "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
+                        "print_time": False, "error_on_fail": False}),
+}
+assert tuple(SOLVERS) == scenario.SOLVERS
+
+
+@dataclass
+class Solution:
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    x_bar: np.ndarray  # (N+1, n)
+    u_bar: np.ndarray  # (N, m)
+    status: str
+    iterations: int
+    solve_time_s: float
+    violation: float
+    accepted: bool
+
+
+class NominalOCP:
+    """One agent's tightened nominal OCP with `n_nb` neighbour trajectories as parameters."""
+
+    def __init__(self, f: ca.Function, *, n: int, m: int, N: int, delta: float, x_des, u_ss, Q, R, P, eta: float,
+                 x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod"):
+        self.n, self.m, self.N, self.n_nb = n, m, N, len(limits)
+        self.limits = np.asarray(limits, dtype=float)
+        xs = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
+        us = [ca.SX.sym(f"u{k}", m) for k in range(N)]
+        Y = ca.SX.sym("Y", self.n_nb * (N + 1) * n)
+        xd, uref = ca.DM(x_des), ca.DM(u_ss) if cost == "tracking" else ca.DM.zeros(m)
+        Qd, Rd, Pd = ca.DM(Q), ca.DM(R), ca.DM(P)
+        J = 0
+        g, lbg, ubg = [], [], []
+        for k in range(N):
+            e, du = xs[k] - xd, us[k] - uref
+            J += delta * (ca.bilin(Qd, e, e) + ca.bilin(Rd, du, du))  # F_i, eq. (19a)
+            g.append(xs[k + 1] - rk4_fixed_u(f, xs[k], us[k], delta))  # eq. (19b)
+            lbg += [0.0] * n
+            ubg += [0.0] * n
+            for j in range(self.n_nb):  # coupling with the neighbour's prediction at stage k+1
+                y = Y[(j * (N + 1) + k + 1) * n:(j * (N + 1) + k + 2) * n]
+                d = xs[k + 1] - y
+                g.append(ca.dot(d, d))
+                lbg.append(-ca.inf)
+                ubg.append(float(self.limits[j]) ** 2)
+        eN = xs[N] - xd
+        J += ca.bilin(Pd, eN, eN)  # V_i, eq. (19a)
+        g.append(ca.bilin(Pd, eN, eN))  # terminal set F_i, eq. (19d)
+        lbg.append(-ca.inf)
+        ubg.append(float(eta))
+        w = []
+        for k in range(N):
+            w += [xs[k], us[k]]
+        w.append(xs[N])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._coupling_rows = np.array([[k * (n + self.n_nb) + n + j for j in range(self.n_nb)] for k in range(N)],
+                                       dtype=int).reshape(N, self.n_nb)
+        x_box, u_box = np.asarray(x_box, float), np.asarray(u_box, float)
+        lbw, ubw = [], []
+        for _ in range(N):
+            lbw += list(x_box[:, 0]) + list(u_box[:, 0])
+            ubw += list(x_box[:, 1]) + list(u_box[:, 1])
+        lbw += list(x_box[:, 0])
+        ubw += list(x_box[:, 1])
+        self._lbw, self._ubw = np.array(lbw), np.array(ubw)
+        self.nw, self.ng = len(lbw), len(lbg)
+        self._lbg_list = self._lbg.tolist()
+        self._no_p = np.zeros(0)
+        self._zeros = ([0.0] * self.nw, [0.0] * self.ng)
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
+        plugin, opts = SOLVERS[solver]
+        nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
+        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, nlp, opts)
+        self._g = ca.Function("g", [nlp["x"], Y], [nlp["g"]])
+        self.solver_name = solver
+
+    def set_limits(self, limits) -> None:
+        """New coupling limits (they enter only the constraint bounds, so nothing is rebuilt)."""
+        self.limits = np.asarray(limits, dtype=float)
+        if self.n_nb:
+            self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n, m, N = self.n, self.m, self.N
+        xu = w[:N * (n + m)].reshape(N, n + m)
+        x = np.vstack([xu[:, :n], w[N * (n + m):][None, :]])
+        return x, xu[:, n:].copy()
+
+    @staticmethod
+    def pack(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.hstack([x[:-1], u]).ravel(), x[-1]])
+
+    def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start."""
+        sw, sg = self.n + self.m, self.n + self.n_nb
+        lx = np.concatenate([lam_x[sw:self.N * sw], lam_x[(self.N - 1) * sw:self.N * sw], lam_x[self.N * sw:]])
+        lx[:self.n] = 0.0  # x_0 is fixed by its bounds
+        lg = np.concatenate([lam_g[sg:self.N * sg], lam_g[(self.N - 1) * sg:self.N * sg], lam_g[self.N * sg:]])
+        return lx, lg
+
+    def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
+              lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> Solution:
+        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve."""
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
+        ubg = self._ubg.copy()
+        if self.n_nb:
+            ubg[self._coupling_rows[:, ~active]] = np.inf
+        p = Y.reshape(-1) if self.n_nb else self._no_p
+        zeros_x, zeros_g = self._zeros
+        # positional call with lists: numpy -> DM conversion costs more than the solve itself
+        t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
+        r = self.solver.call([w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
+                              zeros_x if lam_x0 is None else lam_x0.tolist(),
+                              zeros_g if lam_g0 is None else lam_g0.tolist()])
+        elapsed = time.perf_counter() - t0
+        st = self.solver.stats()
+        w = np.array(r[0].nonzeros())
+        g = np.array(r[2].nonzeros())
+        viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
+                         np.max(self._lbg - g, initial=0), np.max(g - ubg, initial=0)))
+        x, u = self.unpack(w)
+        finite = bool(np.all(np.isfinite(w)))
+        accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
+        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u,
+                        str(st.get("return_status", "")), int(st.get("iter_count", -1)),
+                        elapsed, viol, accepted)
+
+    def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray) -> list[tuple[float, str]]:
+        """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""
+        n, N = self.n, self.N
+        out = []
+        g = np.asarray(self._g(w, Y.reshape(-1) if self.n_nb else np.zeros(0))).ravel()
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        lbw[:n] = ubw[:n] = x_init
+        sg = n + self.n_nb
+        for k in range(N):
+            dv = np.abs(g[k * sg:k * sg + n]).max()
+            if dv > FEAS_TOL:
+                out.append((dv, f"dynamics (19b) at stage {k}"))
+            for j in range(self.n_nb):
+                v = g[k * sg + n + j] - self.limits[j] ** 2
+                if active[j] and v > FEAS_TOL:
+                    out.append((float(np.sqrt(g[k * sg + n + j]) - self.limits[j]),
+                                f"coupling with neighbour #{j} at stage {k + 1}: distance beyond "
+                                f"{self.limits[j]:.4g}"))
+        v = g[-1] - self._ubg[-1]
+        if v > FEAS_TOL:
+            out.append((float(v), f"terminal set (19d): V(e_bar(T)) = {g[-1]:.4g} > eta = {self._ubg[-1]:.4g}"))
+        bv = np.maximum(lbw - w, w - ubw)
+        if bv.max() > FEAS_TOL:
+            idx = int(np.argmax(bv))
+            k, r = divmod(idx, n + self.m)
+            kind = "state box E_bar (19c)" if r < n or k == N else "input box U_bar (19c)"
+            out.append((float(bv.max()), f"{kind} at stage {k}"))
+        return sorted(out, reverse=True)

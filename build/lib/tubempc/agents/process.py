@@ -1,0 +1,148 @@
+"""`tubempc agent`: one or several agents in one process over Zenoh; transport only.
+
+Each hosted agent is an `AgentSession` with its own keys, liveliness token and
+controller, so moving one to another host changes nothing.  The loop: drain every
+event into the sessions, answer the newest states (`respond`: microseconds), then
+one solve (`work`) if nothing is waiting, round robin over the hosted agents.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import zenoh
+
+from tubempc.agents.controller import AgentController, InfeasibleStart
+from tubempc.agents.tube import DesignError, design_agent
+from tubempc.net import NetError, Shell, config, open_session
+from tubempc.problem.scenario import Scenario
+from tubempc.protocol import keys
+from tubempc.protocol.agent_session import JOIN_TIMEOUT, AgentSession
+
+log = logging.getLogger("tubempc.agent")
+
+
+class AgentFailure(RuntimeError):
+    pass
+
+
+def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, join_timeout: float) -> AgentSession:
+    """Agent i's design and controller, built before the start so that the solver build is off the critical
+    path (the discovered neighbours and their announced tubes are checked at the start)."""
+    try:
+        spec = scn.agent(agent_id)
+    except KeyError:
+        raise AgentFailure(f"agent id {agent_id} is not in {scn.path} (ids: {list(scn.ids)})") from None
+    try:
+        d = design_agent(scn, spec, scn.graph[agent_id])
+    except DesignError as exc:
+        raise AgentFailure(str(exc)) from None
+    ctrl = AgentController(scn, d, {j: d.z_tilde for j in d.neighbours}, solver)
+
+    def make(z, rank):
+        return AgentController(scn, d, z, solver, rank)
+    return AgentSession(scn, d, ctrl, run, make, join_timeout)
+
+
+class AgentHost:
+    def __init__(self, sessions: list[AgentSession], shell: Shell):
+        self.sessions, self.shell = sessions, shell
+        self.by_id = {s.id: s for s in sessions}
+        self.done: dict[int, object] = {}
+        self._next = 0
+
+    def _route(self, ev, now: float) -> None:
+        kind, key, value = ev
+        for s in self._targets(key):
+            if s.id in self.done:
+                continue
+            acts = s.receive_message(key, value, now) if kind == "msg" else s.receive_liveliness(key, value, now)
+            self._perform(s, acts)
+
+    def _targets(self, key: str) -> list[AgentSession]:
+        """The hosted sessions an event is for: states to their agent, plans to the agents that
+        subscribed to them, a token alive/sub/<s>/<p> to p, the rest to all (a stray message goes
+        to one session, which rejects and counts it)."""
+        parts = key.split("/")
+        try:
+            if len(parts) == 5 and parts[2] == "agent" and parts[4] in ("state", "plan"):
+                j = int(parts[3])
+                if parts[4] == "state":
+                    return [self.by_id[j]] if j in self.by_id else self.sessions[:1]
+                subs = [s for s in self.sessions if s.ctrl is not None and j in s.ctrl.neighbours]
+                return subs or self.sessions[:1]
+            if len(parts) == 6 and parts[2:4] == ["alive", "sub"] and int(parts[5]) in self.by_id:
+                return [self.by_id[int(parts[5])]]
+        except ValueError:
+            return self.sessions[:1]
+        return self.sessions
+
+    def _perform(self, s: AgentSession, acts) -> None:
+        self.shell.finished = None
+        self.shell.perform(acts, lambda replies: s.receive_replies(replies, time.monotonic()))
+        if self.shell.finished is not None:
+            self.done[s.id] = self.shell.finished
+
+    def run(self) -> None:
+        for s in self.sessions:
+            self._perform(s, s.start(time.monotonic()))
+        while len(self.done) < len(self.sessions):
+            live = [s for s in self.sessions if s.id not in self.done]
+            deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
+            wait = (min(deadlines) - time.monotonic()) if deadlines else 0.5
+            busy = any(s.can_work() for s in live)
+            ev = self.shell.inbox.get(None if busy else max(wait, 0.0))
+            while ev is not None:  # drain: newest state wins
+                self._route(ev, time.monotonic())
+                ev = self.shell.inbox.get(None)
+            now = time.monotonic()
+            for s in live:
+                if s.id not in self.done:
+                    self._perform(s, s.respond(now) + s.advance(now))
+            live = [s for s in self.sessions if s.id not in self.done]
+            for k in range(len(live)):  # one solve, round robin
+                s = live[(self._next + k) % len(live)]
+                if s.can_work():
+                    self._next = (self._next + k + 1) % len(live)
+                    try:
+                        self._perform(s, s.work(time.monotonic()))
+                    except InfeasibleStart as exc:
+                        raise AgentFailure(str(exc)) from None
+                    self._perform(s, s.respond(time.monotonic()))
+                    break
+        failed = [f for f in self.done.values() if f.status != "completed"]
+        if failed:
+            raise AgentFailure(failed[0].reason)
+
+
+def parse_ids(text: str) -> list[int]:
+    """'3', '1-25' or '1,4,7-9' -> ids."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            a, b = int(lo), int(hi or lo)
+            if a < 1 or b < a:
+                raise ValueError
+            out += range(a, b + 1)
+    except ValueError:
+        raise ValueError(f"invalid agent ids {text!r}: expected e.g. 3, 1-25 or 1,4,7-9") from None
+    if len(set(out)) != len(out):
+        raise ValueError(f"invalid agent ids {text!r}: an id appears twice")
+    return out
+
+
+def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_config, mode, solver=None,
+         join_timeout: float = JOIN_TIMEOUT) -> None:
+    sessions = [build_session(scn, i, run, solver, join_timeout) for i in agent_ids]
+    conf = config(listen, connect, zenoh_config, mode)
+    session = open_session(conf)
+    shell = Shell(session, log)
+    try:
+        AgentHost(sessions, shell).run()
+    finally:
+        shell.close()
+        session.close()
+
+
+__all__ = ["AgentFailure", "AgentHost", "main", "NetError", "parse_ids", "zenoh"]

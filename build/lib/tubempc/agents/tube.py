@@ -1,0 +1,375 @@
+"""Certified tube design (Section 4.2, Lemma 2) and terminal ingredients (Section 4.3).
+
+The paper assumes its constants; here they are computed over D x U and compared
+with the declared ones, and the design says plainly when the guarantee of
+Lemma 2 / Theorem 1 does not hold.  Sups and infs are found by sampling plus a
+local pattern search from the best samples: they are attained values, i.e.
+lower bounds of the true sup (upper bounds of the inf), not interval proofs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from tubempc.problem.dynamics import agent_dynamics
+from tubempc.problem.graph import coupling_limit
+from tubempc.problem.scenario import AgentSpec, Scenario
+
+N_SAMPLES = 4096
+N_STARTS = 6
+
+
+@dataclass
+class Terminal:
+    P: np.ndarray
+    K: np.ndarray  # u_loc = u_ss - K e
+    eta: float
+    kappa: float
+    limited_by: str
+    decrease_verified: bool
+
+
+@dataclass
+class AgentDesign:
+    id: int
+    w_bound: dict
+    lipschitz: dict
+    j_lower: dict
+    used: dict  # the constants the design uses: w, L, J
+    k: float  # eq. (16)
+    z_tilde: float  # eq. (17)
+    error_box: np.ndarray
+    error_box_tightened: np.ndarray
+    input_box: np.ndarray
+    input_box_tightened: np.ndarray
+    u_ss: np.ndarray
+    terminal: Terminal
+    neighbours: tuple[int, ...]
+    with_computed: dict
+    certified: bool = False
+    warnings: list[str] = field(default_factory=list)
+    attained: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "id": self.id, "w_bound": self.w_bound, "lipschitz": self.lipschitz, "j_lower": self.j_lower,
+            "used": self.used, "k": self.k, "z_tilde": self.z_tilde,
+            "error_box": self.error_box.tolist(), "error_box_tightened": self.error_box_tightened.tolist(),
+            "input_box": self.input_box.tolist(), "input_box_tightened": self.input_box_tightened.tolist(),
+            "u_ss": self.u_ss.tolist(),
+            "terminal": {"P": self.terminal.P.tolist(), "K": self.terminal.K.tolist(), "eta": self.terminal.eta,
+                         "kappa": self.terminal.kappa, "limited_by": self.terminal.limited_by,
+                         "decrease_verified": self.terminal.decrease_verified},
+            "neighbours": list(self.neighbours), "with_computed": self.with_computed,
+            "certified": self.certified, "warnings": self.warnings, "attained": self.attained,
+        }
+
+
+@dataclass
+class Design:
+    scenario: Scenario
+    agents: dict[int, AgentDesign]
+    coupling: list[dict]
+    warnings: list[str]
+
+    @property
+    def certified(self) -> bool:
+        return all(a.certified for a in self.agents.values()) and not self.warnings
+
+    def to_json(self) -> dict:
+        return {"scenario": self.scenario.name, "constants": self.scenario.constants,
+                "certified": self.certified, "agents": [a.to_json() for a in self.agents.values()],
+                "coupling": self.coupling, "warnings": self.warnings}
+
+
+class DesignError(ValueError):
+    pass
+
+
+# ------------------------------------------------------------------ numerics
+
+def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int) -> tuple[float, np.ndarray]:
+    """sup (sense=+1) or inf (sense=-1) of fn over the box [lo, hi]: samples + pattern search."""
+    rng = np.random.default_rng(seed)
+    dim = lo.size
+    corners = np.array(np.meshgrid(*[[0.0, 0.5, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
+    pts = lo + np.vstack([corners, rng.random((N_SAMPLES, dim))]) * (hi - lo)
+    vals = sense * fn(pts)
+    best_v, best_p = -np.inf, pts[0]
+    moves = np.vstack([np.eye(dim), -np.eye(dim)])  # +-1 along each coordinate
+    for idx in np.argsort(-vals)[:N_STARTS]:
+        p, v = pts[idx].copy(), vals[idx]
+        step = 0.05 * (hi - lo)
+        while step.max() > 1e-10 * max(1.0, (hi - lo).max()):
+            trial = np.clip(p + moves * step, lo, hi)
+            tv = sense * fn(trial)
+            k = int(np.argmax(tv))
+            if tv[k] > v:
+                p, v = trial[k], tv[k]
+            else:
+                step = step / 2
+        if v > best_v:
+            best_v, best_p = v, p
+    return float(sense * best_v), best_p
+
+
+def _jacobians(f: ca.Function, n: int, m: int):
+    x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
+    y = f(x, u)
+    return ca.Function("jx", [x, u], [ca.jacobian(y, x)]), ca.Function("ju", [x, u], [ca.jacobian(y, u)])
+
+
+def _batched(jac: ca.Function, n: int, m: int, reduce):
+    """Evaluate reduce(J) for a batch of stacked (x, u) rows."""
+    maps: dict[int, ca.Function] = {}
+
+    def fn(pts: np.ndarray) -> np.ndarray:
+        mapped = maps.get(pts.shape[0]) or maps.setdefault(pts.shape[0], jac.map(pts.shape[0]))
+        J = np.asarray(mapped(pts[:, :n].T, pts[:, n:].T))  # (rows, cols * batch)
+        cols = J.shape[1] // pts.shape[0]
+        Js = J.reshape(J.shape[0], pts.shape[0], cols).transpose(1, 0, 2)
+        return reduce(Js)
+    return fn
+
+
+def _care(A, B, Q, R) -> np.ndarray:
+    """Stabilising solution of A'P + PA - P B R^-1 B' P + Q = 0 (Hamiltonian eigenvectors)."""
+    n = A.shape[0]
+    Ri = np.linalg.inv(R)
+    H = np.block([[A, -B @ Ri @ B.T], [-Q, -A.T]])
+    lam, V = np.linalg.eig(H)
+    Vs = V[:, lam.real < 0]
+    if Vs.shape[1] != n:
+        raise DesignError("the linearisation at (x_des, u_ss) is not stabilisable (Assumption 2 fails)")
+    P = np.real(Vs[n:] @ np.linalg.inv(Vs[:n]))
+    return 0.5 * (P + P.T)
+
+
+def _lyap(Ac, W) -> np.ndarray:
+    """P with Ac'P + P Ac = -W."""
+    n = Ac.shape[0]
+    M = np.kron(np.eye(n), Ac.T) + np.kron(Ac.T, np.eye(n))
+    P = np.linalg.solve(M, -W.reshape(-1, order="F")).reshape(n, n, order="F")
+    return 0.5 * (P + P.T)
+
+
+def steady_input(f: ca.Function, x_des: np.ndarray, U: np.ndarray) -> np.ndarray | None:
+    """u_ss with f(x_des, u_ss) = 0, by damped Newton from the centre of U."""
+    m = U.shape[0]
+    u = ca.SX.sym("u", m)
+    r = f(ca.DM(x_des), u)
+    if r.shape[0] != m:
+        return None
+    F = ca.Function("r", [u], [r, ca.jacobian(r, u)])
+    best = None
+    for start in (U.mean(axis=1), np.zeros(m), U[:, 0] * 0.5, U[:, 1] * 0.5):
+        uk = start.astype(float).copy()
+        for _ in range(100):
+            rv, Jv = (np.asarray(v, dtype=float) for v in F(uk))
+            rv = rv.ravel()
+            if np.linalg.norm(rv) < 1e-13:
+                break
+            try:
+                d = np.linalg.solve(Jv, -rv)
+            except np.linalg.LinAlgError:
+                break
+            t = 1.0
+            while t > 1e-6 and np.linalg.norm(np.asarray(F(uk + t * d)[0]).ravel()) >= np.linalg.norm(rv):
+                t /= 2
+            uk = uk + t * d
+        if np.linalg.norm(np.asarray(F(uk)[0]).ravel()) < 1e-10:
+            if best is None or np.linalg.norm(uk - U.mean(axis=1)) < np.linalg.norm(best - U.mean(axis=1)):
+                best = uk
+    return best
+
+
+def terminal_ingredients(f: ca.Function, a: AgentSpec, u_ss: np.ndarray, E_bar: np.ndarray,
+                         U_bar: np.ndarray, cost: str) -> tuple[Terminal, list[str]]:
+    """Chen & Allgower [frank_1998_quasi_infinite]: P, u_loc = u_ss - K e, and the largest eta."""
+    warnings: list[str] = []
+    n, m = a.n, a.m
+    x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
+    y = f(x, u)
+    A = np.asarray(ca.Function("A", [x, u], [ca.jacobian(y, x)])(a.x_des, u_ss))
+    B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(y, u)])(a.x_des, u_ss))
+    Pc = _care(A, B, a.Q, a.R)
+    K = np.linalg.solve(a.R, B.T @ Pc)
+    Ak = A - B @ K
+    margin = -float(np.linalg.eigvals(Ak).real.max())
+    kappa = 0.5 * margin
+    P = a.P if a.P is not None else _lyap(Ak + kappa * np.eye(n), a.Q + K.T @ a.R @ K)
+    Pi = np.linalg.inv(P)
+    # admissibility: u_loc in U_bar and {V <= eta} inside E_bar (support functions of the ellipsoid)
+    c = np.einsum("ij,jk,ik->i", K, Pi, K)
+    room_u = np.minimum(U_bar[:, 1] - u_ss, u_ss - U_bar[:, 0])
+    room_e = np.minimum(E_bar[:, 1], -E_bar[:, 0])
+    if room_u.min() <= 0:
+        return Terminal(P, K, 0.0, kappa, "u_ss outside U_bar", False), warnings
+    if room_e.min() <= 0:
+        return Terminal(P, K, 0.0, kappa, "x_des outside the tightened workspace", False), warnings
+    eta_u = float(np.min(room_u ** 2 / np.maximum(c, 1e-300)))
+    eta_e = float(np.min(room_e ** 2 / np.diag(Pi)))
+    eta_max, limited = (eta_u, "input box") if eta_u <= eta_e else (eta_e, "error box")
+    # decrease: dV/de f(e, u_loc) + F(e, u_loc) <= 0 on samples of {V <= eta}
+    e = ca.SX.sym("e", n)
+    ul = ca.DM(u_ss) - ca.DM(K) @ e
+    du = ul - (ca.DM(u_ss) if cost == "tracking" else 0)
+    F = ca.bilin(ca.DM(a.Q), e, e) + ca.bilin(ca.DM(a.R), du, du)
+    phi = ca.Function("phi", [e], [2 * ca.mtimes([e.T, ca.DM(P), f(ca.DM(a.x_des) + e, ul)]) + F])
+    rng = np.random.default_rng(a.id)
+    dirs = rng.standard_normal((512, n)) if n != 2 else np.array(
+        [[math.cos(t), math.sin(t)] for t in np.linspace(0, 2 * math.pi, 512, endpoint=False)])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    L = np.linalg.cholesky(Pi)
+    shape = (dirs @ L.T)  # points with V = 1
+    radii = np.array([1.0, 0.9, 0.75, 0.5, 0.3, 0.15, 0.05])
+    unit = np.vstack([r * shape for r in radii])
+    phimap = phi.map(unit.shape[0])
+
+    def ok(eta: float) -> bool:
+        vals = np.asarray(phimap((math.sqrt(eta) * unit).T)).ravel()
+        return bool(np.all(vals <= 0))
+
+    if ok(eta_max):
+        return Terminal(P, K, eta_max, kappa, limited, True), warnings
+    lo, hi = 0.0, eta_max
+    for _ in range(60):
+        mid = 0.5 * (lo + hi) if lo > 0 else hi / 4
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+        if lo > 0 and hi - lo < 1e-4 * hi:
+            break
+        if lo == 0 and hi < 1e-12 * eta_max:
+            break
+    if lo == 0:
+        if cost == "paper":
+            warnings.append(f"cost = 'paper': F(0, u_ss) = u_ss'R u_ss = {float(u_ss @ a.R @ u_ss):.4g} > 0, so no "
+                            "terminal set satisfies the decrease condition of Section 4.3; eta is set by "
+                            "admissibility alone and the stability argument of Theorem 1 does not apply")
+            return Terminal(P, K, eta_max, kappa, limited, False), warnings
+        warnings.append("no level set of V satisfies the terminal decrease condition of Section 4.3")
+        return Terminal(P, K, 0.0, kappa, "decrease condition", False), warnings
+    return Terminal(P, K, lo, kappa, "decrease condition", True), warnings
+
+
+# ------------------------------------------------------------------ design
+
+def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[float, float]:
+    k = k_under + (L + 1.0 / (4.0 * rho)) / J  # eq. (16)
+    z = math.sqrt(rho) * w / math.sqrt(k_under * J)  # eq. (17)
+    return k, z
+
+
+def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
+    f = agent_dynamics(a)
+    n, m = a.n, a.m
+    D, U = scn.workspace, a.input_box
+    warnings: list[str] = []
+    jx, ju = _jacobians(f, n, m)
+    lo, hi = np.concatenate([D[:, 0], U[:, 0]]), np.concatenate([D[:, 1], U[:, 1]])
+    L2, pL = _extremum(_batched(jx, n, m, lambda J: np.linalg.norm(J, 2, axis=(1, 2))), lo, hi, +1, a.id)  # eq. (14)
+    Los, pO = _extremum(_batched(jx, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, -1]),
+                        lo, hi, +1, a.id + 1)
+    if m != n:
+        raise DesignError(f"agent {a.id}: Assumption 3 needs as many inputs as states (n = {n}, m = {m})")
+    Jl, pJ = _extremum(_batched(ju, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, 0]),
+                       lo, hi, -1, a.id + 2)
+    if Jl <= 0:
+        raise DesignError(f"agent {a.id}: Assumption 3 fails: lambda_min(sym df/du) = {Jl:.4g} <= 0 at "
+                          f"x = {np.round(pJ[:n], 4).tolist()}, u = {np.round(pJ[n:], 4).tolist()}")
+    w_c, t_w = a.disturbance.sup_norm()
+    declared = {"w": a.w_bound, "L": a.L, "J": a.J_lower}
+    if scn.constants == "declared":
+        missing = [k for k, v in (("w_bound", a.w_bound), ("L", a.L), ("J_lower", a.J_lower)) if v is None]
+        if missing:
+            raise DesignError(f"agent {a.id}: constants = 'declared' but {', '.join(missing)} not declared")
+        used = dict(declared)
+    else:
+        used = {"w": w_c, "L": Los if scn.constants == "one_sided" else L2, "J": Jl}
+    k, z = _tube(used["L"], used["J"], used["w"], a.rho, a.k_under)
+    E = D - a.x_des[:, None]
+    E_bar = E + np.array([z, -z])  # E_i (-) Z_i, box shrunk by z in every coordinate
+    U_bar = U + np.array([k * z, -k * z])  # U_i (-) k_i Z_i
+    u_ss = steady_input(f, a.x_des, U)
+    if u_ss is None:
+        raise DesignError(f"agent {a.id}: no steady-state input u_ss with f(x_des, u_ss) = 0 exists in U = "
+                          f"{U.tolist()}: x_des = {a.x_des.tolist()} cannot be held")
+
+    def inside(v, box):
+        return bool(np.all(v >= box[:, 0]) and np.all(v <= box[:, 1]))
+    kc, zc = _tube(L2, Jl, w_c, a.rho, a.k_under)
+    Uc = U + np.array([kc * zc, -kc * zc])
+    with_computed = {"k": kc, "z_tilde": zc, "input_box_tightened": Uc.tolist(),
+                     "u_ss_in_input_box_tightened": inside(u_ss, Uc) and bool(np.all(Uc[:, 0] < Uc[:, 1]))}
+    if not np.all(U_bar[:, 0] < U_bar[:, 1]):
+        warnings.append(f"the tube feedback k z = {k * z:.4g} uses up the whole input box: U_bar is empty")
+    if not inside(u_ss, U_bar):
+        warnings.append(f"u_ss = {np.round(u_ss, 4).tolist()} lies outside U_bar = {np.round(U_bar, 4).tolist()}: "
+                        "x_des cannot be held with the tightened inputs")
+    if not inside(np.zeros(n), E_bar):
+        warnings.append("x_des lies outside the workspace shrunk by the tube radius")
+    terminal, tw = terminal_ingredients(f, a, u_ss, E_bar, U_bar, scn.cost)
+    warnings += tw
+    checks = []
+    if scn.constants == "declared":
+        if a.w_bound < w_c:
+            frac = _exceed_fraction(a, a.w_bound)
+            checks.append(f"declared w_bound = {a.w_bound} < computed sup ||w(t)|| = {w_c:.6g}"
+                          + ("" if frac is None else f" (exceeded {100 * frac:.0f}% of the time)"))
+        if a.L < Los:
+            checks.append(f"declared L = {a.L} < computed Lipschitz constant {L2:.6g} (2-norm), and even below the "
+                          f"one-sided constant {Los:.6g} that the proof of Lemma 2 also admits")
+        if a.J_lower > Jl:
+            checks.append(f"declared J_lower = {a.J_lower} > computed inf lambda_min(sym df/du) = {Jl:.6g}")
+        if not with_computed["u_ss_in_input_box_tightened"]:
+            checks.append(f"with the computed constants k = {kc:.4g}, z_tilde = {zc:.4g} and U_bar shrinks to "
+                          f"{np.round(Uc, 4).tolist()}, which does not contain u_ss = {np.round(u_ss, 4).tolist()}")
+    warnings = checks + warnings
+    certified = not warnings and terminal.decrease_verified and terminal.eta > 0
+    return AgentDesign(
+        id=a.id,
+        w_bound={"declared": a.w_bound, "computed": w_c},
+        lipschitz={"declared": a.L, "computed": L2, "one_sided": Los},
+        j_lower={"declared": a.J_lower, "computed": Jl},
+        used=used, k=k, z_tilde=z, error_box=E, error_box_tightened=E_bar, input_box=U.copy(),
+        input_box_tightened=U_bar, u_ss=u_ss, terminal=terminal, neighbours=nb, with_computed=with_computed,
+        certified=certified, warnings=warnings,
+        attained={"lipschitz": {"x": pL[:n].tolist(), "u": pL[n:].tolist()},
+                  "one_sided": {"x": pO[:n].tolist(), "u": pO[n:].tolist()},
+                  "j_lower": {"x": pJ[:n].tolist(), "u": pJ[n:].tolist()}, "w_bound": {"t": t_w}},
+    )
+
+
+def _exceed_fraction(a: AgentSpec, w: float) -> float | None:
+    """Share of one period with ||w(t)|| > w (None for the random model: no period)."""
+    if a.disturbance.name in ("constant", "zero"):
+        return 1.0
+    if a.disturbance.name not in ("sinusoid", "paper_sinusoid"):
+        return None
+    t = ca.SX.sym("t")
+    fn = ca.Function("w", [t], [ca.norm_2(a.disturbance.expr(t, None))])
+    ts = np.linspace(0, a.disturbance._period(), 10001)
+    return float(np.mean(np.asarray(fn.map(ts.size)(ts.reshape(1, -1))).ravel() > w))
+
+
+def design(scn: Scenario) -> Design:
+    agents = {a.id: design_agent(scn, a, scn.graph[a.id]) for a in scn.agents}
+    coupling, warnings = [], []
+    for a in scn.agents:
+        for j in agents[a.id].neighbours:
+            lim = coupling_limit(a.sensing_range, scn.epsilon, agents[a.id].z_tilde, agents[j].z_tilde)
+            coupling.append({"i": a.id, "j": j, "limit": lim})
+            d_des = float(np.linalg.norm(a.x_des - scn.agent(j).x_des))
+            d0 = float(np.linalg.norm(a.x0 - scn.agent(j).x0))
+            if not d_des < lim:
+                warnings.append(f"agents {a.id}-{j}: desired configurations are {d_des:.4g} apart, beyond the "
+                                f"tightened coupling limit d_i - eps - z_i - z_j = {lim:.4g}")
+            if not d0 <= lim:
+                warnings.append(f"agents {a.id}-{j}: initial positions are {d0:.4g} apart, beyond the tightened "
+                                f"coupling limit {lim:.4g}: t=0 is infeasible")
+    return Design(scn, agents, coupling, warnings)

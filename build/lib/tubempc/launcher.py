@@ -1,0 +1,94 @@
+"""`tubempc run`: the plant and one OS process per agent on this machine, as Zenoh peers on loopback.
+
+Every process listens on its own free port and connects to the ones started before it
+(explicit endpoints, multicast scouting off, one link per pair): no router and no configuration.
+A child that fails stops the run, and the failing process is named.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+from tubempc.net import free_ports
+
+
+class LaunchFailure(RuntimeError):
+    pass
+
+
+def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
+             verbose: bool = False) -> dict[str, list[str]]:
+    """The command line of every process, keyed by a readable name."""
+    ports = free_ports(len(ids) + 1)
+    eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+    exe = [sys.executable, "-m", "tubempc.cli"]
+
+    def net(k: int) -> list[str]:
+        # a full mesh with one link per pair: each process connects to those before it
+        out_args = ["--run", run, "--listen", eps[k]]
+        for ep in eps[:k]:
+            out_args += ["--connect", ep]
+        return out_args + (["-v"] if verbose else [])
+    cmds = {"plant": exe + ["plant", "--scenario", scenario_path, "--out", str(out), "--clock", clock,
+                            "--rerun", rerun, "--quiet"] + net(0)}
+    for k, i in enumerate(ids, start=1):
+        cmds[f"agent {i}"] = exe + ["agent", "--scenario", scenario_path, "--id", str(i)] + net(k) + (
+            ["--solver", solver] if solver else [])
+    return cmds
+
+
+def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
+    """SIGTERM (each child closes its Zenoh session and exits), then SIGKILL after `grace` s."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for name, p in procs.items():
+        try:
+            p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            print(f"tubempc run: {name} did not stop within {grace:.0f} s and was killed", file=sys.stderr)
+
+
+def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
+           run: str | None = None, verbose: bool = False, timeout: float | None = None) -> dict:
+    run = run or f"run-{uuid.uuid4().hex[:12]}"
+    out = Path(out)
+    (out / "summary.json").unlink(missing_ok=True)
+    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose)
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    procs: dict[str, subprocess.Popen] = {}
+    t0 = time.monotonic()
+    try:
+        for name, cmd in cmds.items():
+            procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True)
+        while True:
+            codes = {name: p.poll() for name, p in procs.items()}
+            failed = {n: c for n, c in codes.items() if c not in (None, 0)}
+            if failed:
+                name, code = sorted(failed.items())[0]
+                raise LaunchFailure(f"{name} exited with code {code}; the run was stopped")
+            if all(c == 0 for c in codes.values()):
+                break
+            if timeout is not None and time.monotonic() - t0 > timeout:
+                raise LaunchFailure(f"the run did not finish within {timeout:.0f} s")
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        raise LaunchFailure("interrupted; every process was stopped") from None
+    finally:
+        stop_all(procs)
+    try:
+        return json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise LaunchFailure(f"the plant finished but wrote no readable {out / 'summary.json'}: {exc}") from None

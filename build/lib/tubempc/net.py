@@ -1,0 +1,182 @@
+"""Zenoh sessions for the agent and plant processes: configuration and a single event inbox.
+
+Every Zenoh callback only pushes (kind, key, bytes) into one queue; the process's
+main thread decodes and acts, so all control runs on one thread and every
+rejected message is counted in one place.
+"""
+from __future__ import annotations
+
+import json
+import re
+import os
+import queue
+import socket
+import threading
+from contextlib import closing
+
+import zenoh
+
+
+class NetError(RuntimeError):
+    pass
+
+
+STOP = threading.Event()  # set by SIGTERM/SIGINT; the main loops stop at their next wait
+
+
+class Stopped(KeyboardInterrupt):
+    """The process was asked to stop (signal); raised only at a wait, never mid-computation."""
+
+
+def _why(exc: Exception) -> str:
+    """Zenoh's error text on one line, without the Rust source locations."""
+    text = " ".join(str(exc).split())
+    return re.sub(r"\s*at /\S+\.rs:\d+\.?", "", text).strip() or type(exc).__name__
+
+
+def config(listen: list[str], connect: list[str], config_file: str | None = None,
+           mode: str | None = None) -> zenoh.Config:
+    """A Zenoh config: the JSON5 file (or $ZENOH_CONFIG) if given, else an embedded default
+    (peer, multicast scouting off); --listen/--connect/--mode override either."""
+    path = config_file or os.environ.get("ZENOH_CONFIG")
+    if path:
+        try:
+            conf = zenoh.Config.from_file(path)
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type
+            raise NetError(f"cannot load Zenoh config '{path}': {_why(exc)}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        if mode:
+            conf.insert_json5("mode", json.dumps(mode))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+    except Exception as exc:  # noqa: BLE001
+        raise NetError(f"invalid --listen/--connect/--mode: {_why(exc)}") from None
+    return conf
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # noqa: BLE001
+        raise NetError(f"cannot open a Zenoh session: {_why(exc)}") from None
+
+
+def publisher(session: zenoh.Session, key: str):
+    """A publisher that never drops: BLOCK congestion control (the default DROP loses messages when a
+    router's queue fills, which stalls a lockstep run) and express (no batching delay)."""
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+class Inbox:
+    """One FIFO of raw events from every Zenoh callback of a process: ("msg", key, bytes) or
+    ("live", key, alive)."""
+
+    def __init__(self):
+        self.q: queue.Queue = queue.Queue()
+
+    def message_sink(self, sample) -> None:
+        try:
+            self.q.put(("msg", str(sample.key_expr), sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
+            pass
+
+    def liveliness_sink(self, sample) -> None:
+        try:
+            self.q.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        except Exception:  # noqa: BLE001
+            pass
+
+    def get(self, timeout: float | None):
+        """The next event, waiting at most `timeout` s (None: do not wait)."""
+        if STOP.is_set():
+            raise Stopped("interrupted")
+        try:
+            if timeout is None:
+                return self.q.get_nowait()
+            return self.q.get(timeout=min(max(timeout, 0.0), 0.5))
+        except queue.Empty:
+            return None
+
+
+class Shell:
+    """Carries out a protocol session's actions on one Zenoh session (transport only)."""
+
+    QUERY_TIMEOUT = 2.0
+
+    def __init__(self, session: zenoh.Session, log, observer=None):
+        self.s, self.log, self.observer = session, log, observer
+        self.inbox = Inbox()
+        self.decls: list = []
+        self.pubs: dict[str, object] = {}
+        self.subscribed: set[str] = set()
+        self.finished = None  # the first Finish action
+
+    def perform(self, actions, on_replies=None) -> list:
+        """Carry out `actions` in order; replies of a Query go to on_replies(replies) whose
+        actions are carried out too."""
+        for a in actions:
+            kind = type(a).__name__
+            if kind == "Publish":
+                pub = self.pubs.get(a.key)
+                if pub is None:
+                    pub = self.pubs[a.key] = publisher(self.s, a.key)
+                    self.decls.append(pub)
+                pub.put(a.data)
+            elif kind == "Subscribe":
+                if a.key not in self.subscribed:
+                    self.subscribed.add(a.key)
+                    self.decls.append(self.s.declare_subscriber(a.key, self.inbox.message_sink))
+            elif kind == "Watch":
+                self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
+                                                                         history=True))
+            elif kind == "Token":
+                self.decls.append(self.s.liveliness().declare_token(a.key))
+            elif kind == "Serve":
+                self.decls.append(self.s.declare_queryable(a.key, lambda q, k=a.key, d=a.data: q.reply(k, d)))
+            elif kind == "Query":
+                replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                           for r in self.s.get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
+                if on_replies is not None:
+                    self.perform(on_replies(replies), on_replies)
+            elif kind == "Log":
+                getattr(self.log, "warning" if a.level == "WARN" else "info")("%s", a.text)
+                if self.observer is not None and a.observe:
+                    self.observer.event(a.text.removeprefix("plant: "), a.level, t=a.t)
+            elif kind == "Observe":
+                if self.observer is not None:
+                    getattr(self.observer, a.what)(*a.args)
+            elif kind == "Finish":
+                if self.finished is None:
+                    self.finished = a
+            else:
+                raise TypeError(f"unknown action {a!r}")
+
+    def close(self) -> None:
+        for d in reversed(self.decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        self.decls.clear()
+        self.pubs.clear()
+
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free TCP ports on loopback."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            with closing(s):
+                pass

@@ -1,0 +1,66 @@
+"""`tubempc plant`: the plant's protocol session on a Zenoh session; transport and the wall clock only."""
+from __future__ import annotations
+
+import logging
+import time
+
+import zenoh
+
+from tubempc.agents.tube import Design
+from tubempc.net import STOP, Shell, Stopped
+from tubempc.problem.scenario import Scenario
+from tubempc.protocol.agent_session import JOIN_TIMEOUT
+from tubempc.protocol.plant_session import PlantSession
+
+log = logging.getLogger("tubempc.plant")
+
+
+class PlantFailure(RuntimeError):
+    pass
+
+
+class PlantProcess:
+    def __init__(self, scn: Scenario, design: Design, run: str, session: zenoh.Session, clock: str = "lockstep",
+                 observer=None, join_timeout: float = JOIN_TIMEOUT):
+        self.session = PlantSession(scn, design, run, clock, join_timeout)
+        self.shell = Shell(session, log, observer)
+        self.world, self.rec = self.session.world, self.session.rec
+
+    def run(self, progress=None) -> float:
+        """Run to the end; returns the loop's wall time (start of tick 0 to the last record)."""
+        ps, shell = self.session, self.shell
+        shell.perform(ps.start(time.monotonic()))
+        while shell.finished is None:
+            dl = ps.next_deadline()
+            ev = shell.inbox.get(max(dl - time.monotonic(), 0.0) if dl is not None else 0.5)
+            while ev is not None:
+                kind, key, value = ev
+                now = time.monotonic()
+                shell.perform(ps.receive_message(key, value, now) if kind == "msg"
+                              else ps.receive_liveliness(key, value, now))
+                ev = shell.inbox.get(None)
+            shell.perform(ps.advance(time.monotonic()))
+            if progress:
+                progress.update(self.world.tick)
+            if STOP.is_set() and ps.phase == "running" and not ps.ids <= ps.alive:
+                raise Stopped("interrupted")  # stopped together with its agents (Ctrl-C): not their failure
+        if shell.finished.status != "completed":
+            raise PlantFailure(shell.finished.reason)
+        return ps.loop_time
+
+    @property
+    def first_solve_at(self):
+        return self.session.first_solve_at
+
+    @property
+    def tick_times(self):
+        return self.session.tick_times
+
+    def abort(self, reason: str) -> None:
+        try:
+            self.shell.perform(self.session.abort(reason))
+        except Exception:  # noqa: BLE001 - best effort on the way out
+            pass
+
+    def close(self) -> None:
+        self.shell.close()

@@ -1,0 +1,106 @@
+"""Run records: trajectory.csv, solves.csv and summary.json, shared by `sim` and the plant process."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.agents.tube import Design
+from tubempc.problem.graph import coupling_limit, pairs
+
+
+class Recorder:
+    def __init__(self, scn, design: Design):
+        self.scn, self.design = scn, design
+        self.ids = scn.ids
+        ticks = scn.steps * scn.feedback_rate + 1
+        a0 = scn.agents[0]
+        self.n, self.m = a0.n, a0.m
+        self.width = 2 * self.n + 2 * self.m + self.n  # x, xbar, ubar, u, w
+        self.rows = {i: np.full((ticks, self.width), np.nan) for i in self.ids}
+        self.t = np.full(ticks, np.nan)
+        self.count = 0
+        self.solves: list[tuple] = []
+        self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0}
+
+    def record(self, tick: int, t: float, states: dict, outputs: dict, w: dict) -> None:
+        """One feedback tick: the state at its start and the command applied over it."""
+        self.t[tick] = t
+        for i in self.ids:
+            o = outputs[i]
+            self.rows[i][tick] = np.concatenate([states[i], o.x_bar, o.u_bar, o.u, w[i]])
+        self.count = max(self.count, tick + 1)
+
+    def solve(self, agent: int, info) -> None:
+        """A solve of `agent`, recorded at its instant whenever it arrives."""
+        t = info.step * self.scn.feedback_rate * (self.scn.delta / self.scn.feedback_rate)  # = World.t of its tick
+        self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback)))
+        self.counters["late_plans"] += info.late_plans
+        self.counters["fallbacks"] += int(info.fallback)
+
+    def header(self) -> list[str]:
+        n, m = self.n, self.m
+        return (["t", "agent"] + [f"x_{k}" for k in range(n)] + [f"xbar_{k}" for k in range(n)]
+                + [f"ubar_{k}" for k in range(m)] + [f"u_{k}" for k in range(m)] + [f"w_{k}" for k in range(n)])
+
+    def summary(self, run: dict) -> dict:
+        scn, c, n, m = self.scn, self.count, self.n, self.m
+        D = scn.workspace
+        agents = {}
+        for a in scn.agents:
+            r = self.rows[a.id][:c]
+            x, xb, u = r[:, :n], r[:, n:2 * n], r[:, 2 * n + m:2 * n + 2 * m]
+            d = self.design.agents[a.id]
+            dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours]
+            st = np.array([s[5] for s in self.solves if s[0] == a.id]) if self.solves else np.zeros(0)
+            U = a.input_box
+            agents[str(a.id)] = {
+                "final_error": float(np.linalg.norm(x[-1] - a.x_des)),
+                "max_tube_deviation": float(np.linalg.norm(x - xb, axis=1).max()),
+                "tube_radius": d.z_tilde,
+                "min_neighbour_distance": float(min(v.min() for v in dists)) if dists else None,
+                "max_neighbour_distance": float(max(v.max() for v in dists)) if dists else None,
+                "distance_limit": coupling_limit(a.sensing_range, scn.epsilon),
+                "workspace_violation": float(max(0.0, (D[:, 0] - x).max(), (x - D[:, 1]).max())),
+                "input_violation": float(max(0.0, (U[:, 0] - u).max(), (u - U[:, 1]).max())),
+                "solve_time_median_s": float(np.median(st)) if st.size else None,
+                "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
+                "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),
+            }
+        return {
+            "agents": agents,
+            "run": {**run, "sim_time_s": float(self.t[c - 1]) if c else 0.0, "steps": scn.steps,
+                    "certified": self.design.certified, **self.counters},
+            "scenario": {
+                "pairs": [{"i": i, "j": j, "limit": scn.pair_limit(i, j)} for i, j in pairs(scn.graph)],
+                "name": scn.name, "workspace": scn.workspace.tolist(), "epsilon": scn.epsilon,
+                "constants": scn.constants, "cost": scn.cost,
+                "agents": {str(a.id): {"x0": a.x0.tolist(), "x_des": a.x_des.tolist(), "radius": a.radius,
+                                       "sensing_range": a.sensing_range, "input_box": a.input_box.tolist(),
+                                       "input_box_tightened": self.design.agents[a.id].input_box_tightened.tolist(),
+                                       "z_tilde": self.design.agents[a.id].z_tilde,
+                                       "neighbours": list(self.design.agents[a.id].neighbours)}
+                           for a in scn.agents},
+            },
+        }
+
+    def write(self, out: str | Path, run: dict) -> dict:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        c = self.count
+        with open(out / "trajectory.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(self.header())
+            for k in range(c):
+                for i in self.ids:
+                    w.writerow([repr(float(self.t[k])), i] + [repr(float(v)) for v in self.rows[i][k]])
+        with open(out / "solves.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback"])
+            for s in sorted(self.solves, key=lambda s: (s[1], s[0])):
+                w.writerow([s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]])
+        summary = self.summary(run)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary

@@ -1,0 +1,140 @@
+"""Disturbance models w_i(t), bounded as in eq. (2) of the paper.
+
+Each model gives a CasADi expression w(t, p) so that the world's integrator
+evaluates it at every RK4 stage time; ``p`` is a per-tick parameter vector
+(a fresh random sample for the random model, unused otherwise).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+
+class DisturbanceError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    name: str
+    n: int
+    params: dict
+
+    def expr(self, t, p):
+        """w(t, p) as a CasADi expression."""
+        if self.name == "paper_sinusoid":  # Section 5: w = [0.3 cos t, 0.2 sin 2t]
+            return ca.vertcat(0.3 * ca.cos(t), 0.2 * ca.sin(2 * t))
+        if self.name == "sinusoid":  # w_k = a_k cos(omega_k t + phi_k)
+            a, om, ph = self._sinusoid()
+            return ca.vertcat(*[a[k] * ca.cos(om[k] * t + ph[k]) for k in range(self.n)])
+        if self.name == "constant":
+            return ca.DM(self._vec("value"))
+        if self.name == "uniform_ball":
+            return p
+        if self.name == "zero":
+            return ca.DM.zeros(self.n)
+        raise DisturbanceError(f"unknown disturbance '{self.name}'")
+
+    def tick_params(self, agent_id: int, tick: int) -> np.ndarray:
+        """Per-tick parameter: a uniform sample in the ball of radius `bound` (seeded)."""
+        if self.name != "uniform_ball":
+            return np.zeros(self.n)
+        rng = np.random.default_rng([int(self.params.get("seed", 0)), agent_id, tick])
+        d = rng.standard_normal(self.n)
+        d /= max(np.linalg.norm(d), 1e-300)
+        r = float(self.params["bound"]) * rng.random() ** (1.0 / self.n)
+        return r * d
+
+    def sup_norm(self) -> tuple[float, float | None]:
+        """(sup_t ||w(t)||, a time where it is attained or None)."""
+        if self.name in ("constant", "zero"):
+            return float(np.linalg.norm(self._vec("value") if self.name == "constant" else 0.0)), 0.0
+        if self.name == "uniform_ball":
+            return float(self.params["bound"]), None
+        t = ca.SX.sym("t")
+        f = ca.Function("w", [t], [ca.norm_2(self.expr(t, None))])
+        period = self._period()
+        ts = np.linspace(0.0, period, 20001)
+        vals = np.asarray(f.map(ts.size)(ts.reshape(1, -1))).ravel()
+        k = int(np.argmax(vals))
+        lo, hi = ts[max(k - 1, 0)], ts[min(k + 1, ts.size - 1)]
+        for _ in range(80):  # golden-section refinement of the best sample
+            a = hi - (hi - lo) / 1.618033988749895
+            b = lo + (hi - lo) / 1.618033988749895
+            if float(f(a)) > float(f(b)):
+                hi = b
+            else:
+                lo = a
+        tm = 0.5 * (lo + hi)
+        return max(float(f(tm)), float(vals[k])), float(tm)
+
+    def _sinusoid(self):
+        return (self._vec("amplitude"), self._vec("frequency"),
+                self._vec("phase") if "phase" in self.params else np.zeros(self.n))
+
+    def _period(self) -> float:
+        if self.name == "paper_sinusoid":
+            return 2 * math.pi
+        _, om, _ = self._sinusoid()
+        om = [abs(w) for w in om if w != 0]
+        if not om:
+            return 1.0
+        # common period of commensurate frequencies (to 1e-6), else a long window
+        base = min(om)
+        ratios = [w / base for w in om]
+        for q in range(1, 65):
+            if all(abs(r * q - round(r * q)) < 1e-6 for r in ratios):
+                return 2 * math.pi * q / base
+        return 200.0 * 2 * math.pi / base
+
+    def _vec(self, key: str) -> np.ndarray:
+        return np.asarray(self.params[key], dtype=float)
+
+
+KNOWN = {
+    "paper_sinusoid": (),
+    "sinusoid": ("amplitude", "frequency"),
+    "constant": ("value",),
+    "uniform_ball": ("bound",),
+    "zero": (),
+}
+VECTOR_PARAMS = {"amplitude", "frequency", "phase", "value"}
+
+
+def _finite(x) -> bool:
+    try:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
+def make(spec: dict, n: int, where: str) -> Disturbance:
+    """Build and validate a disturbance from its scenario table."""
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        raise DisturbanceError(f"{where}: expected a table with a string 'name'")
+    name = spec["name"]
+    if name not in KNOWN:
+        raise DisturbanceError(f"{where}.name: unknown disturbance '{name}' (known: {', '.join(sorted(KNOWN))})")
+    if name == "paper_sinusoid" and n != 2:
+        raise DisturbanceError(f"{where}: '{name}' is two-dimensional but the state has dimension {n}")
+    params = {k: v for k, v in spec.items() if k != "name"}
+    for key in KNOWN[name]:
+        if key not in params:
+            raise DisturbanceError(f"{where}.{key}: missing (required by '{name}')")
+    for key, v in params.items():
+        if key in VECTOR_PARAMS:
+            arr = np.asarray(v, dtype=object)
+            if arr.shape != (n,) or not all(_finite(x) for x in arr):
+                raise DisturbanceError(f"{where}.{key}: expected a list of {n} finite numbers, got {v!r}")
+        elif key == "bound":
+            if not _finite(v) or not v > 0:
+                raise DisturbanceError(f"{where}.bound: expected a finite positive number, got {v!r}")
+        elif key == "seed":
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise DisturbanceError(f"{where}.seed: expected a non-negative integer, got {v!r}")
+        else:
+            raise DisturbanceError(f"{where}.{key}: unknown parameter for '{name}'")
+    return Disturbance(name, n, params)

@@ -1,0 +1,83 @@
+"""Dynamics models f_i(x, u, params) -> xdot, written with CasADi operations.
+
+A model is a plain function of CasADi (SX/MX) or numeric vectors, so the OCP,
+the tube design and the world all get exact Jacobians from one definition.
+Register a built-in with ``@model("name")`` or point a scenario at a user's
+function with ``model = { name = "package.module:function", ... }``.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Callable
+
+import casadi as ca
+
+ModelFn = Callable[..., object]
+_REGISTRY: dict[str, ModelFn] = {}
+
+
+class ModelError(ValueError):
+    pass
+
+
+def model(name: str):
+    def deco(fn: ModelFn) -> ModelFn:
+        _REGISTRY[name] = fn
+        return fn
+    return deco
+
+
+@model("paper_nonaffine")
+def paper_nonaffine(x, u, params):
+    """Section 5 of the paper: non-affine in u, Assumption 3 holds with J_lower = 1."""
+    s = ca.exp(-x[1])
+    return ca.vertcat(
+        (0.1 - 0.1 * s) / (1 + s) + 0.25 * x[0] ** 2 + 2 * u[0],
+        0.25 * x[0] ** 2 + u[1] + 0.1 * u[1] ** 3,
+    )
+
+
+@model("single_integrator")
+def single_integrator(x, u, params):
+    """x' = gain * u (gain defaults to 1)."""
+    return params.get("gain", 1.0) * u
+
+
+@model("damped_integrator")
+def damped_integrator(x, u, params):
+    """x' = -a x + b u: a heterogeneous, well-conditioned second example."""
+    return -params.get("a", 0.5) * x + params.get("b", 1.0) * u
+
+
+def names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def resolve(name: str) -> ModelFn:
+    """A registered name, or ``module:function`` for a user's own model."""
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if ":" in name:
+        mod_name, _, fn_name = name.partition(":")
+        try:
+            mod = importlib.import_module(mod_name)
+        except Exception as exc:  # noqa: BLE001 - any import failure is the user's to see
+            raise ModelError(f"cannot import module '{mod_name}': {exc}") from None
+        fn = getattr(mod, fn_name, None)
+        if not callable(fn):
+            raise ModelError(f"module '{mod_name}' has no function '{fn_name}'")
+        return fn
+    raise ModelError(f"unknown model '{name}' (known: {', '.join(names())}; or use 'module:function')")
+
+
+def casadi_function(fn: ModelFn, params: dict, n: int, m: int, name: str = "f") -> ca.Function:
+    """Wrap f as a CasADi Function f(x, u) -> xdot, checking its output shape."""
+    x = ca.SX.sym("x", n)
+    u = ca.SX.sym("u", m)
+    try:
+        xdot = ca.vertcat(fn(x, u, params))
+    except Exception as exc:  # noqa: BLE001
+        raise ModelError(f"model raised {type(exc).__name__}: {exc}") from None
+    if xdot.shape != (n, 1):
+        raise ModelError(f"model returns shape {xdot.shape}, expected ({n}, 1) for a state of dimension {n}")
+    return ca.Function(name, [x, u], [xdot], ["x", "u"], ["xdot"])

@@ -1,0 +1,71 @@
+"""What a protocol session asks its shell to do: plain data, no I/O.
+
+A session (`AgentSession`, `PlantSession`) takes decoded events and the time and
+returns a list of these; the Zenoh shell carries them out in order.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Subscribe:
+    key: str
+
+
+@dataclass(frozen=True)
+class Watch:
+    """Follow the liveliness tokens under `key` (with history)."""
+    key: str
+
+
+@dataclass(frozen=True)
+class Token:
+    """Declare a liveliness token."""
+    key: str
+
+
+@dataclass(frozen=True)
+class Serve:
+    """Declare a queryable on `key` that answers with `data`."""
+    key: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Query:
+    """Get `selector`; the replies go back through `receive_replies`."""
+    selector: str
+
+
+@dataclass(frozen=True)
+class Publish:
+    key: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Log:
+    level: str  # "INFO" | "WARN"
+    text: str
+    observe: bool = True  # also an event in the Rerun log (plant)
+    t: float | None = None  # simulated time of the event, if known
+
+
+@dataclass(frozen=True)
+class Observe:
+    """For the plant's observer: ("plan", plan, solve) or ("tick", tick, t, states, outputs)."""
+    what: str
+    args: tuple = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class Finish:
+    """The session is over: `status` is "completed", "aborted" or "failed"."""
+    status: str
+    reason: str = ""
+    detail: Any = None
+
+
+Action = Subscribe | Watch | Token | Serve | Query | Publish | Log | Observe | Finish

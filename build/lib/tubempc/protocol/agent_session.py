@@ -1,0 +1,307 @@
+"""Agent i's side of the protocol as a sans-I/O state machine (no Zenoh, no clock, no threads).
+
+The shell feeds it what arrives (`receive_message`, `receive_liveliness`,
+`receive_replies`) and the time, and carries out the actions it returns; it calls
+`respond` after each batch of events (answer the newest state: microseconds) and
+`work` when nothing is waiting (one solve).  Phases:
+
+joining      declared; waits for the plant's `start`
+discovering  every roster agent alive -> query their announcements
+ready        neighbours from the announced x0, plans subscribed, `ready` sent
+running      answers states; plans step k+1 as soon as Algorithm 1 allows it
+done         a Finish action was returned
+
+Plan one period ahead: Algorithm 2 never resets the nominal state, so the OCP of
+step k+1 needs only stage 1 of plan k and the neighbours' plans; it is solved
+during [t_k, t_{k+1}) and a feedback tick only evaluates u = u_bar - k (x - x_bar).
+In realtime a plan still missing when the state of its first tick arrives is
+replaced by the Appendix B candidate, published as this agent's plan of that step.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from tubempc.agents.controller import AgentController
+from tubempc.agents.tube import AgentDesign
+from tubempc.problem.graph import neighbours, priority_rank
+from tubempc.problem.scenario import Scenario
+from tubempc.protocol import keys
+from tubempc.protocol.actions import Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
+
+JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
+LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
+PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
+
+
+def worth_logging(count: int) -> bool:
+    """Log the first ten rejected messages, then every hundredth: a flood must not flood the log."""
+    return count <= 10 or count % 100 == 0
+
+
+class AgentSession:
+    def __init__(self, scn: Scenario, design: AgentDesign, controller: AgentController, run: str,
+                 make_controller=None, join_timeout: float = JOIN_TIMEOUT):
+        self.scn, self.d, self.run, self.id = scn, design, run, design.id
+        self.spec = scn.agent(self.id)
+        self.ctrl_ready, self.make_controller = controller, make_controller
+        self.join_timeout = join_timeout
+        self.phase = "joining"
+        self.ctrl: AgentController | None = None
+        self.clock = "lockstep"
+        self.roster: tuple[int, ...] = ()
+        self.alive: set[int] = set()
+        self.subscribers: set[int] = set()
+        self.consumers: set[int] = set()
+        self.lost: set[int] = set()
+        self.plant_alive = False
+        self.querying = False
+        self.deadline: float | None = None
+        self.state: State | None = None  # the newest unanswered state
+        self.last_tick = -1
+        self.waiting_since: float | None = None
+        self.unsent_solves: list = []
+        self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0}
+
+    # ------------------------------------------------------------ set-up
+    def start(self, now: float) -> list:
+        """Declarations, in an order where whoever sees the token can already reach the rest."""
+        run, i = self.run, self.id
+        self.deadline = now + self.join_timeout
+        ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
+                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde))
+        return [Subscribe(keys.state(run, i)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
+                Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
+                Token(keys.agent_alive(run, i))]
+
+    def _reject(self, key: str, exc: ProtocolError) -> list:
+        self.counters["rejected"] += 1
+        n = self.counters["rejected"]
+        return [Log("WARN", f"agent {self.id}: rejected message #{n} on {key}: {exc.reason}")] if worth_logging(n) \
+            else []
+
+    def _fail(self, reason: str) -> list:
+        self.phase = "done"
+        return [Finish("failed", f"agent {self.id}: {reason}")]
+
+    # ------------------------------------------------------------ events
+    def receive_message(self, key: str, data: bytes, now: float) -> list:
+        if self.phase == "done":
+            return []
+        try:
+            if key == keys.control(self.run):
+                return self._control(decode(data, expect=Control), now)
+            if key == keys.state(self.run, self.id):
+                return self._state(decode(data, expect=State, key_agent_id=self.id), now)
+            j = keys.agent_id_of(key)
+            return self._plan(decode(data, expect=Plan, key_agent_id=j))
+        except ProtocolError as exc:
+            return self._reject(key, exc)
+
+    def _control(self, ctl: Control, now: float) -> list:
+        if ctl.kind == "start":
+            if self.phase == "joining":
+                if self.id not in ctl.roster:
+                    return self._fail(f"not in the plant's roster {list(ctl.roster)}")
+                self.roster, self.clock, self.phase = ctl.roster, ctl.clock, "discovering"
+                return self._maybe_query()
+            if self.phase in ("ready", "running"):  # the plant repeats `start` until everyone is ready
+                return [Publish(keys.ready(self.run, self.id), self._ready())]
+            return []
+        self.phase = "done"
+        if ctl.kind == "abort":
+            return [Finish("aborted", f"agent {self.id}: the plant aborted the run: {ctl.reason}")]
+        return [Finish("completed")]
+
+    def _ready(self) -> bytes:
+        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours))
+
+    def _maybe_query(self) -> list:
+        if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
+            self.querying = True
+            return [Query(keys.announce_all(self.run))]
+        return []
+
+    def _state(self, st: State, now: float) -> list:
+        if self.ctrl is None:
+            raise ProtocolError(f"state for tick {st.tick} before the start", "stale")
+        if st.tick <= self.last_tick:
+            raise ProtocolError(f"state for tick {st.tick}, not after {self.last_tick}", "stale")
+        if st.tick > self.scn.steps * self.scn.feedback_rate:
+            raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
+        if self.clock == "lockstep" and st.tick != self.last_tick + 1:
+            raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
+        if st.x.shape != (self.spec.n,):
+            raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
+        if self.state is not None:  # newest state wins: the older one is never answered
+            self.counters["dropped_states"] += 1
+        self.last_tick, self.state, self.phase = st.tick, st, "running"
+        return []
+
+    def _plan(self, p: Plan) -> list:
+        if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
+            raise ProtocolError(f"plan of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
+        newest = max(self.last_tick, 0) // self.scn.feedback_rate
+        if p.step > newest + PLAN_WINDOW:
+            raise ProtocolError(f"plan for step {p.step} while step {newest} is the newest", "range")
+        spec = self.scn.agent(p.agent_id)
+        want = ((self.scn.N + 1, spec.n), (self.scn.N, spec.m))
+        if (p.x_bar.shape, p.u_bar.shape) != want:
+            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
+                                "shape")
+        self.ctrl.receive_plan(p)
+        return []
+
+    def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
+        if self.phase == "done":
+            return []
+        if key == keys.plant_alive(self.run):
+            if alive:
+                self.plant_alive = True
+            elif self.plant_alive and self.phase != "joining":
+                return self._fail("the plant left the run")
+            return []
+        try:
+            j = keys.agent_id_of(key)
+        except ProtocolError as exc:
+            return self._reject(key, exc)
+        if "/alive/sub/" in key:  # "agent j has subscribed to my plans"
+            (self.subscribers.add if alive else self.subscribers.discard)(j)
+            return []
+        if alive:
+            self.alive.add(j)
+            self.lost.discard(j)
+            return self._maybe_query()
+        self.alive.discard(j)
+        if self.ctrl is not None and j in self.ctrl.neighbours and self.last_tick < self.scn.steps * self.scn.feedback_rate:
+            self.lost.add(j)
+            self.ctrl.drop(j)
+            return [Log("WARN", f"agent {self.id}: neighbour {j} left the run; its coupling constraint is dropped")]
+        return []
+
+    def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
+        """Announcements of the roster (the replies of a Query)."""
+        self.querying = False
+        out, found = [], {}
+        for key, data in replies:
+            try:
+                a = decode(data, expect=Announce, key_agent_id=keys.agent_id_of(key))
+            except ProtocolError as exc:
+                out += self._reject(key, exc)
+                continue
+            if a.agent_id in self.roster:
+                found[a.agent_id] = a
+        missing = set(self.roster) - set(found)
+        if missing or self.phase != "discovering":
+            return out + self._maybe_query()
+        return out + self._join(found)
+
+    def _join(self, anns: dict[int, Announce]) -> list:
+        positions = {j: a.x0 for j, a in anns.items()}
+        graph = {j: neighbours(j, positions, anns[j].sensing_range) for j in anns}
+        nb = graph[self.id]
+        if not nb:
+            return self._fail(f"no announced agent lies within sensing range {self.spec.sensing_range} of "
+                              f"x0 = {self.spec.x0.tolist()}")
+        self.consumers = {j for j in anns if self.id in graph[j]}
+        rank = priority_rank(graph, self.scn.priority)
+        z = {j: anns[j].z_tilde for j in nb}
+        out = []
+        if set(nb) == set(self.ctrl_ready.neighbours) and rank == self.ctrl_ready.rank:
+            self.ctrl_ready.set_neighbour_z(z)
+            self.ctrl = self.ctrl_ready
+        else:
+            out.append(Log("WARN", f"agent {self.id}: discovered neighbours {list(nb)}, the scenario gives "
+                                   f"{list(self.ctrl_ready.neighbours)}"))
+            self.ctrl = self.make_controller(z, rank)
+        for j in nb:
+            out += [Subscribe(keys.plan(self.run, j)), Token(keys.subscribed(self.run, self.id, j))]
+        out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
+        out.append(Publish(keys.ready(self.run, self.id), self._ready()))
+        self.phase = "ready"
+        return out
+
+    # ------------------------------------------------------------ the loop
+    def _command(self, st: State) -> list:
+        out = self.ctrl.feedback(st.tick, st.x)
+        solve = self.unsent_solves.pop(0) if self.unsent_solves else None
+        if solve is not None:
+            solve = replace(solve, rejected=self.counters["rejected"])
+        return [Publish(keys.cmd(self.run, self.id), encode(Command(
+            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve)))]
+
+    def _publish_plan(self, plan: Plan, solve) -> list:
+        self.unsent_solves.append(solve)
+        out = [Publish(keys.plan(self.run, self.id), encode(plan))]
+        if solve.late_plans:
+            self.counters["late_plans"] += solve.late_plans
+            out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "
+                                   "shifted previous plans used"))
+        if solve.fallback:
+            out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.status}; the Appendix B candidate "
+                                   "is its plan"))
+        return out
+
+    def respond(self, now: float) -> list:
+        """Answer the newest state if its plan exists; in realtime, replace a missing plan by the candidate."""
+        st = self.state
+        if self.phase != "running" or st is None:
+            return []
+        step = st.tick // self.ctrl.rate
+        out = []
+        if not self.ctrl.has_plan(step):
+            if self.clock != "realtime" or step == 0:
+                if self.waiting_since is None:
+                    self.waiting_since = now
+                return []
+            while self.ctrl.next_step <= step:  # not ready in time: Appendix B's candidate is the plan
+                self.counters["candidates"] += 1
+                out += self._publish_plan(*self.ctrl.candidate(self.ctrl.next_step))
+        self.state, self.waiting_since = None, None
+        return out + self._command(st)
+
+    def can_work(self) -> bool:
+        """A solve is possible now: the next plan's inputs are all here."""
+        if self.phase != "running" or self.ctrl is None:
+            return False
+        step = self.ctrl.next_step
+        if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
+            return False
+        if step == 0 and not (self.state is not None and self.consumers <= self.subscribers | self.lost):
+            return False
+        return not self.ctrl.waiting_for(step)
+
+    def work(self, now: float) -> list:
+        """One solve of Algorithm 1 (call only when can_work())."""
+        step = self.ctrl.next_step
+        plan, solve = self.ctrl.make_plan(step, self.state.x if step == 0 else None)
+        return self._publish_plan(plan, solve)
+
+    def next_deadline(self) -> float | None:
+        if self.phase in ("joining", "discovering", "ready"):
+            return self.deadline
+        if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
+            return self.waiting_since + LOCKSTEP_PLAN_TIMEOUT
+        return None
+
+    def advance(self, now: float) -> list:
+        """Time-outs."""
+        dl = self.next_deadline()
+        if dl is None or now < dl:
+            return []
+        if self.phase == "joining":
+            return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
+        if self.phase == "discovering":
+            missing = sorted(set(self.roster) - self.alive)
+            return self._fail(f"agents {missing} never appeared" if missing else
+                              f"no announcement from every roster agent within {self.join_timeout:.0f} s")
+        if self.phase == "ready":
+            return self._fail("the plant sent no state within the join timeout")
+        step = self.ctrl.next_step
+        if step == 0:
+            return self._fail(f"agents {sorted(self.consumers - self.subscribers)} never subscribed to its plans")
+        return self._fail(f"no step-{step} plan from agents {list(self.ctrl.waiting_for(step))} within "
+                          f"{LOCKSTEP_PLAN_TIMEOUT:.0f} s")

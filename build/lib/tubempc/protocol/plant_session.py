@@ -1,0 +1,275 @@
+"""The plant's side of the protocol as a sans-I/O state machine: it owns time and the world.
+
+Phases: joining (wait until every agent's token is up) -> starting (`start`,
+repeated until every agent is ready) -> running (one tick: states out, commands
+in) -> draining (plans still on their way, at most DRAIN s) -> done.
+
+lockstep: tick n+1 starts when every command of tick n has arrived, so the run
+equals `tubempc sim` bit for bit.  realtime: tick n's commands are due by the
+end of the tick (tick 0, which holds the first solves, excepted); a missing one
+is a missed deadline and the previous command is held.  Every solve is recorded
+however late its command arrives.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from tubempc.agents.tube import Design
+from tubempc.plant.recorder import Recorder
+from tubempc.plant.world import World
+from tubempc.problem.scenario import Scenario
+from tubempc.protocol import keys
+from tubempc.protocol.actions import Finish, Log, Observe, Publish, Subscribe, Token, Watch
+from tubempc.protocol.agent_session import JOIN_TIMEOUT, worth_logging
+from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.messages import Command, Control, Plan, Ready, State
+
+LOCKSTEP_TIMEOUT = 60.0  # s without a command for a lockstep tick: the agent has failed
+START_REPEAT = 0.5  # s between repeated `start` broadcasts (a put can race a fresh subscription)
+DRAIN = 1.0  # s to wait at the end for plans still on their way
+
+
+class PlantSession:
+    def __init__(self, scn: Scenario, design: Design, run: str, clock: str = "lockstep",
+                 join_timeout: float = JOIN_TIMEOUT):
+        self.scn, self.design, self.run, self.clock = scn, design, run, clock
+        self.join_timeout = join_timeout
+        self.world, self.rec = World(scn), Recorder(scn, design)
+        self.ids = set(scn.ids)
+        self.phase = "joining"
+        self.alive: set[int] = set()
+        self.ready: dict[int, tuple[int, ...]] = {}
+        self.plans: dict[int, Plan] = {}
+        self.unlogged: dict[int, object] = {}  # agent -> SolveInfo whose plan has not arrived yet
+        self.cmds: dict[int, Command] = {}
+        self.last: dict[int, Command] = {}
+        self.last_tick = {i: -1 for i in scn.ids}
+        self.agent_rejected = {i: 0 for i in scn.ids}
+        self.rejected = 0
+        self.deadline = 0.0
+        self.next_start = 0.0
+        self.tick_start = 0.0  # when the current tick's states went out
+        self.t0: float | None = None  # wall time of tick 0 in realtime (ticks follow t0 + n h)
+        self.first_solve_at: float | None = None
+        self.tick_times: list[float] = []
+        self.latency: list[float] = []  # state out -> command in, per agent and tick
+        self.loop_time = 0.0
+        self._loop_t0 = 0.0
+
+    # ------------------------------------------------------------ set-up
+    def start(self, now: float) -> list:
+        run = self.run
+        self.deadline = now + self.join_timeout
+        return ([Subscribe(keys.cmd_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
+                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))])
+
+    def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
+        return [Log(level, f"plant: {text}", observe, self.world.t)]
+
+    def _reject(self, key: str, exc: ProtocolError) -> list:
+        self.rejected += 1
+        return self._event(f"rejected message #{self.rejected} on {key}: {exc.reason}", "WARN") \
+            if worth_logging(self.rejected) else []
+
+    def _control(self, kind: str, reason: str = "") -> bytes:
+        return encode(Control(kind=kind, roster=tuple(self.scn.ids), reason=reason[:200], clock=self.clock))
+
+    def abort(self, reason: str) -> list:
+        """The run cannot go on: tell the agents."""
+        self.phase = "done"
+        return [Publish(keys.control(self.run), self._control("abort", reason))]
+
+    def _fail(self, reason: str) -> list:
+        return self.abort(reason) + [Finish("failed", reason)]
+
+    # ------------------------------------------------------------ events
+    def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
+        try:
+            i = keys.agent_id_of(key)
+        except ProtocolError as exc:
+            return self._reject(key, exc)
+        if alive:
+            out = [] if i in self.alive else self._event(
+                f"agent {i} joined" + ("" if i in self.ids else " (not in the scenario)"))
+            self.alive.add(i)
+            return out
+        self.alive.discard(i)
+        return self._event(f"agent {i} left", "WARN")
+
+    def receive_message(self, key: str, data: bytes, now: float) -> list:
+        if self.phase == "done":
+            return []
+        try:
+            i = keys.agent_id_of(key)
+            if i not in self.ids:
+                raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
+            kind = key.rsplit("/", 1)[-1]
+            if kind == "ready":
+                return self._ready(decode(data, expect=Ready, key_agent_id=i))
+            if kind == "plan":
+                prev = self.plans.get(i)
+                self.plans[i] = decode(data, expect=Plan, key_agent_id=i, after=prev.step if prev else -1)
+                return self._log_plan(i)
+            if kind == "cmd":
+                return self._command(decode(data, expect=Command, key_agent_id=i, after=self.last_tick[i]), now)
+            raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
+        except ProtocolError as exc:
+            return self._reject(key, exc)
+
+    def _ready(self, r: Ready) -> list:
+        out = []
+        want = self.design.agents[r.agent_id].neighbours
+        if r.agent_id not in self.ready and tuple(r.neighbours) != tuple(want):
+            out = self._event(f"agent {r.agent_id} discovered neighbours {list(r.neighbours)}, the scenario gives "
+                              f"{list(want)}", "WARN")
+        self.ready[r.agent_id] = r.neighbours
+        return out
+
+    def _command(self, c: Command, now: float) -> list:
+        spec = self.scn.agent(c.agent_id)
+        if c.u.shape != (spec.m,) or c.x_bar.shape != (spec.n,):
+            raise ProtocolError(f"command of shapes {c.u.shape}, {c.x_bar.shape} for an agent with m = {spec.m}, "
+                                f"n = {spec.n}", "shape")
+        if c.tick > self.world.tick:
+            raise ProtocolError(f"command for tick {c.tick} during tick {self.world.tick}", "range")
+        U = spec.input_box
+        if np.any(c.u < U[:, 0]) or np.any(c.u > U[:, 1]):
+            raise ProtocolError(f"command u = {np.round(c.u, 6).tolist()} outside the input box {U.tolist()}", "range")
+        self.last_tick[c.agent_id] = c.tick
+        out = self._solve(c.agent_id, c.solve, now) if c.solve is not None else []
+        if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
+            return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
+                                     f"{self.world.tick}", "WARN")
+        self.cmds[c.agent_id] = c
+        self.latency.append(now - self.tick_start)
+        return out
+
+    def _solve(self, i: int, solve, now: float) -> list:
+        self.rec.solve(i, solve)
+        self.agent_rejected[i] = solve.rejected
+        if self.first_solve_at is None:
+            self.first_solve_at = now
+        out = []
+        if solve.fallback:
+            out += self._event(f"agent {i}: fallback at step {solve.step} ({solve.status})", "WARN", observe=False)
+        if solve.late_plans:
+            out += self._event(f"agent {i}: {solve.late_plans} late neighbour plan(s) at step {solve.step}", "WARN",
+                               observe=False)
+        self.unlogged[i] = solve
+        return out + self._log_plan(i)
+
+    def _log_plan(self, i: int) -> list:
+        """Observe a plan with its solve info once both are here (two messages, in any order)."""
+        solve, plan = self.unlogged.get(i), self.plans.get(i)
+        if solve is not None and plan is not None and plan.step == solve.step:
+            del self.unlogged[i]
+            return [Observe("plan", (plan, solve))]
+        return []
+
+    # ------------------------------------------------------------ time
+    def next_deadline(self) -> float | None:
+        return None if self.phase == "done" else self.deadline
+
+    def advance(self, now: float) -> list:
+        """Everything that the events so far and the time allow: start, ticks, the end."""
+        out: list = []
+        while self.phase != "done":
+            step = getattr(self, f"_{self.phase}")(now, out)
+            if not step:
+                break
+        return out
+
+    def _joining(self, now: float, out: list) -> bool:
+        if self.ids <= self.alive:
+            self.phase, self.deadline = "starting", now + self.join_timeout
+            self.next_start = now
+            return True
+        if now >= self.deadline:
+            out += self._fail(f"agents {sorted(self.ids - self.alive)} did not join run '{self.run}' within "
+                              f"{self.join_timeout:.0f} s")
+        return False
+
+    def _starting(self, now: float, out: list) -> bool:
+        if self.ids <= set(self.ready):
+            self.phase, self._loop_t0 = "running", now
+            out += self._states(now)
+            return True
+        if now >= self.deadline:
+            out += self._fail(f"agents {sorted(self.ids - set(self.ready))} never became ready")
+        elif now >= self.next_start:
+            out.append(Publish(keys.control(self.run), self._control("start")))
+            self.next_start = now + START_REPEAT
+        return False
+
+    def _states(self, now: float) -> list:
+        w = self.world
+        self.cmds, self.tick_start = {}, now
+        if self.clock == "lockstep" or w.tick == 0:
+            self.deadline = now + LOCKSTEP_TIMEOUT
+        else:
+            self.deadline = self.t0 + (w.tick + 1) * w.h
+        return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i])))
+                for i in self.scn.ids]
+
+    def _running(self, now: float, out: list) -> bool:
+        w = self.world
+        complete = self.ids <= set(self.cmds)
+        if self.clock == "lockstep" or w.tick == 0:
+            if not self.ids <= self.alive:
+                out += self._fail(f"agents {sorted(self.ids - self.alive)} left the run at t = {w.t:.2f} s")
+                return False
+            if not complete:
+                if now >= self.deadline:
+                    out += self._fail(f"no command from agents {sorted(self.ids - set(self.cmds))} for tick "
+                                      f"{w.tick} within {LOCKSTEP_TIMEOUT:.0f} s")
+                return False
+        else:
+            if not complete and now < self.deadline:
+                return False
+            for i in sorted(self.ids - set(self.cmds)):
+                self.rec.counters["missed_commands"] += 1
+                out += self._event(f"agent {i} missed the deadline of tick {w.tick}; previous command held", "WARN")
+                if i in self.last:
+                    self.cmds[i] = self.last[i]
+            if not self.ids <= set(self.cmds):
+                out += self._fail(f"agents {sorted(self.ids - set(self.cmds))} sent no command before tick {w.tick}")
+                return False
+        out += self._record(now)
+        if w.done:
+            self.loop_time = now - self._loop_t0
+            self.phase, self.deadline = "draining", now + DRAIN
+            return True
+        w.step({i: c.u for i, c in self.cmds.items()})
+        if self.clock == "realtime":
+            if self.t0 is None:  # the wall clock starts after tick 0 (the first solves)
+                self.t0 = now - w.h
+            self.phase, self.deadline = "waiting", self.t0 + w.tick * w.h
+            return True
+        out += self._states(now)
+        return True
+
+    def _waiting(self, now: float, out: list) -> bool:
+        """realtime: the next tick starts on the wall clock."""
+        if now < self.deadline:
+            return False
+        self.phase = "running"
+        out += self._states(now)
+        return True
+
+    def _record(self, now: float) -> list:
+        w = self.world
+        self.last.update(self.cmds)
+        self.rec.record(w.tick, w.t, w.x, self.cmds, {i: w.disturbance(i) for i in self.scn.ids})
+        self.tick_times.append(now - self.tick_start)
+        return [Observe("tick", (w.tick, w.t, dict(w.x), dict(self.cmds)))]
+
+    def _draining(self, now: float, out: list) -> bool:
+        if self.unlogged and now < self.deadline:
+            return False
+        for i, solve in self.unlogged.items():
+            out += self._event(f"agent {i}: its step-{solve.step} plan never reached the plant", "WARN")
+        out.append(Publish(keys.control(self.run), self._control("stop")))
+        self.rec.counters["rejected_messages"] = self.rejected + sum(self.agent_rejected.values())
+        self.phase = "done"
+        out.append(Finish("completed"))
+        return False

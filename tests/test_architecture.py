@@ -1,0 +1,149 @@
+"""The house rules: imports point one way, and the wheel installs one package, `tubempc`."""
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from common import ROOT
+
+# package -> folder, as pyproject's package-dir maps them
+FOLDERS = {"tubempc": ROOT / "tubempc", "tubempc.agents": ROOT / "agents", "tubempc.plant": ROOT / "plant",
+           "tubempc.protocol": ROOT / "protocol"}
+
+# the layering of the README's architecture section, bottom first
+LAYERS = [
+    ("problem", ["tubempc.problem"]),
+    ("vocabulary", ["tubempc.protocol.messages", "tubempc.protocol.actions"]),
+    ("design", ["tubempc.agents.tube"]),
+    ("core", ["tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.recorder"]),
+    ("protocol", ["tubempc.protocol.codec", "tubempc.protocol.keys", "tubempc.protocol.agent_session",
+                  "tubempc.protocol.plant_session", "tubempc.protocol"]),
+    ("shells", ["tubempc.net", "tubempc.agents.process", "tubempc.plant.process", "tubempc.plant.rerun_log",
+                "tubempc.plant.report", "tubempc.sim", "tubempc.launcher", "tubempc.secure", "tubempc.cli",
+                "tubempc.agents", "tubempc.plant", "tubempc"]),
+]
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg, folder in FOLDERS.items():
+        for path in folder.rglob("*.py"):
+            rel = path.relative_to(folder).with_suffix("")
+            parts = [p for p in rel.parts if p != "__init__"]
+            name = ".".join([pkg, *parts])
+            if pkg == "tubempc" and parts and parts[0] in ("agents", "plant", "protocol"):
+                continue
+            out[name] = path
+    return out
+
+
+def layer_of(name: str) -> int:
+    """The layer of a module: the longest listed prefix wins."""
+    best, layer = -1, None
+    for k, (_, mods) in enumerate(LAYERS):
+        for m in mods:
+            if (name == m or name.startswith(m + ".")) and len(m) > best:
+                best, layer = len(m), k
+    assert layer is not None, f"{name} is in no layer: add it to LAYERS (and the README)"
+    return layer
+
+
+def imports(name: str, path: Path, known: set[str]) -> set[str]:
+    """The project modules `name` imports (anywhere in the file, lazy imports included)."""
+    out = set()
+    pkg = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                base = ".".join(up + ([base] if base else []))
+            targets = [base] + [f"{base}.{a.name}" for a in node.names]
+        else:
+            continue
+        for t in targets:
+            while t and t not in known:
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                out.add(t)
+    return out
+
+
+def test_every_import_points_down_and_none_runs_in_a_circle():
+    mods = modules()
+    known = set(mods)
+    graph = {m: imports(m, p, known) for m, p in mods.items()}
+    upward = [f"{m} ({LAYERS[layer_of(m)][0]}) imports {t} ({LAYERS[layer_of(t)][0]})"
+              for m, ts in graph.items() for t in ts
+              if layer_of(t) > layer_of(m) and not m.startswith(t + ".")]
+    assert not upward, "imports that run upward:\n" + "\n".join(sorted(upward))
+    # a package's __init__ importing its own submodules is not a circle
+    edges = {m: {t for t in ts if not t.startswith(m + ".")} for m, ts in graph.items()}
+    state: dict[str, int] = {}
+
+    def visit(m, path):
+        state[m] = 1
+        for t in edges[m]:
+            if state.get(t) == 1:
+                raise AssertionError("import circle: " + " -> ".join(path[path.index(t):] + [t]))
+            if t not in state:
+                visit(t, path + [t])
+        state[m] = 2
+    for m in sorted(edges):
+        if m not in state:
+            visit(m, [m])
+
+
+def test_the_layer_check_can_fail(tmp_path):
+    src = tmp_path / "mod.py"
+    src.write_text("from tubempc.cli import main\n")
+    assert "tubempc.cli" in imports("tubempc.problem.mod", src, {"tubempc.cli", "tubempc.problem.mod"})
+    assert layer_of("tubempc.cli") > layer_of("tubempc.problem.scenario")
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                        str(out), str(ROOT)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return next(out.glob("tubempc-*.whl"))
+
+
+def test_the_wheel_installs_one_top_level_package(wheel):
+    tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
+    assert {t for t in tops if not t.endswith(".dist-info")} == {"tubempc"}
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert {"tubempc/agents/controller.py", "tubempc/plant/world.py", "tubempc/protocol/codec.py",
+            "tubempc/problem/scenario.py"} <= names
+
+
+def test_every_module_imports_from_the_installed_wheel(wheel, tmp_path):
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    site = subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    with zipfile.ZipFile(wheel) as z:
+        z.extractall(site)  # what pip does with a pure wheel, without network or pip in the venv
+    names = sorted(m for m in modules())
+    code = ("import importlib, tubempc, sys\n"
+            f"names = {names!r}\n"
+            "for n in names: importlib.import_module(n)\n"
+            "assert tubempc.__file__.startswith(sys.argv[1]), tubempc.__file__\n"
+            "print(len(names))")
+    # the dependencies come from this interpreter's site-packages (a plain path entry: no editable hook)
+    env = {**os.environ, "PYTHONPATH": sysconfig.get_path("purelib")}
+    env.pop("PYTHONHOME", None)
+    r = subprocess.run([str(venv / "bin" / "python"), "-c", code, site], capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert int(r.stdout.strip()) == len(names)

@@ -1,0 +1,274 @@
+"""The protocol sessions driven directly, without Zenoh: an in-memory bus stands in for the network.
+
+The bus delivers what a session publishes to every session subscribed to the key, liveliness
+tokens to every watcher (with history), and answers queries from the served announcements.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tubempc import sim
+from tubempc.agents.controller import AgentController, in_process
+from tubempc.agents.tube import design
+from tubempc.plant.recorder import Recorder
+from tubempc.plant.world import World
+from tubempc.problem import scenario
+from tubempc.protocol import keys
+from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.agent_session import AgentSession
+from tubempc.protocol.codec import decode, encode
+from tubempc.protocol.messages import Command, Control, Plan, State
+from tubempc.protocol.plant_session import PlantSession
+
+from common import PAPER
+
+RUN = "t"
+
+
+def match(expr: str, key: str) -> bool:
+    a, b = expr.split("/"), key.split("/")
+    return len(a) == len(b) and all(x == "*" or x == y for x, y in zip(a, b))
+
+
+class Peer:
+    def __init__(self, name, session):
+        self.name, self.s = name, session
+        self.subs, self.watches = set(), set()
+        self.inbox: deque = deque()
+        self.finished: Finish | None = None
+        self.logs: list[str] = []
+        self.observed: list = []
+
+
+class Bus:
+    def __init__(self):
+        self.peers: list[Peer] = []
+        self.tokens: dict[str, Peer] = {}
+        self.served: dict[str, bytes] = {}
+        self.now = 0.0
+        self.drop = lambda peer, key: False  # a partition: drop this delivery
+
+    def add(self, name, session) -> Peer:
+        p = Peer(name, session)
+        self.peers.append(p)
+        self.perform(p, session.start(self.now))
+        return p
+
+    def remove(self, p: Peer) -> None:
+        self.peers.remove(p)
+        for k in [k for k, o in self.tokens.items() if o is p]:
+            del self.tokens[k]
+            for q in self.peers:
+                if any(match(w, k) for w in q.watches):
+                    q.inbox.append(("live", k, False))
+
+    def perform(self, p: Peer, actions) -> None:
+        for a in actions:
+            if isinstance(a, Subscribe):
+                p.subs.add(a.key)
+            elif isinstance(a, Watch):
+                p.watches.add(a.key)
+                p.inbox.extend(("live", k, True) for k in self.tokens if match(a.key, k))
+            elif isinstance(a, Token):
+                self.tokens[a.key] = p
+                for q in self.peers:
+                    if any(match(w, a.key) for w in q.watches):
+                        q.inbox.append(("live", a.key, True))
+            elif isinstance(a, Serve):
+                self.served[a.key] = a.data
+            elif isinstance(a, Query):
+                replies = [(k, d) for k, d in self.served.items() if match(a.selector, k)]
+                self.perform(p, p.s.receive_replies(replies, self.now))
+            elif isinstance(a, Publish):
+                for q in self.peers:
+                    if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
+                        q.inbox.append(("msg", a.key, a.data))
+            elif isinstance(a, Finish):
+                p.finished = p.finished or a
+            elif isinstance(a, Log):
+                p.logs.append(a.text)
+            elif isinstance(a, Observe):
+                p.observed.append(a)
+
+    def inject(self, key: str, data: bytes) -> None:
+        self.perform(Peer("intruder", None), [Publish(key, data)])
+
+    def step(self) -> bool:
+        """Deliver everything, then let every session act once; False if nothing happened."""
+        moved = False
+        for p in list(self.peers):
+            while p.inbox and p.finished is None:
+                kind, key, value = p.inbox.popleft()
+                moved = True
+                f = p.s.receive_message if kind == "msg" else p.s.receive_liveliness
+                self.perform(p, f(key, value, self.now))
+            if p.finished is not None:
+                continue
+            if isinstance(p.s, AgentSession):
+                acts = p.s.respond(self.now) + p.s.advance(self.now)
+                if p.s.can_work():
+                    acts += p.s.work(self.now) + p.s.respond(self.now)
+            else:
+                acts = p.s.advance(self.now)
+            moved = moved or bool(acts)
+            self.perform(p, acts)
+        return moved
+
+    def run(self, plant: Peer, dt: float = 0.001, limit: float = 300.0, each=None) -> None:
+        while plant.finished is None and self.now < limit:
+            if each:
+                each(self)
+            if not self.step():
+                self.now += dt
+        for _ in range(3):  # the agents hear the end
+            self.step()
+
+
+@pytest.fixture(scope="module")
+def scn():
+    return scenario.load(PAPER)
+
+
+@pytest.fixture(scope="module")
+def des(scn):
+    return design(scn)
+
+
+def short(scn, steps=5, **kw):
+    return replace(scn, duration=steps * scn.delta, **kw)
+
+
+def agent(scn, des, i, run=RUN):
+    d = des.agents[i]
+    ctrl = AgentController(scn, d, {j: des.agents[j].z_tilde for j in d.neighbours})
+    return AgentSession(scn, d, ctrl, run, lambda z, rank: AgentController(scn, d, z, None, rank))
+
+
+def sim_rows(scn, des):
+    rec = Recorder(scn, des)
+    sim.closed_loop(scn, des, in_process(scn, des), World(scn), rec)
+    return rec
+
+
+def test_lockstep_through_the_sessions_equals_sim_whatever_the_join_order(scn, des):
+    s5 = short(scn)
+    ref = sim_rows(s5, des)
+    for order in (["plant", 1, 2, 3], [3, 1, "plant", 2], [2, 3, 1, "plant"]):
+        bus = Bus()
+        peers = {}
+        for who in order:
+            peers[who] = bus.add(who, PlantSession(s5, des, RUN) if who == "plant" else agent(s5, des, who))
+        bus.run(peers["plant"])
+        assert peers["plant"].finished.status == "completed", peers["plant"].logs
+        rec = peers["plant"].s.rec
+        for i in s5.ids:
+            assert np.array_equal(rec.rows[i], ref.rows[i]), order
+        assert sorted(s[:5] for s in rec.solves) == sorted(s[:5] for s in ref.solves)  # but the solve times
+        assert all(peers[i].finished.status == "completed" for i in s5.ids)
+
+
+def test_a_start_that_is_repeated_or_duplicated_changes_nothing(scn, des):
+    s3 = short(scn, 3)
+    ref = sim_rows(s3, des)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s3, des, RUN))
+    agents = {i: bus.add(i, agent(s3, des, i)) for i in s3.ids}
+    start = encode(Control(kind="start", roster=s3.ids))
+
+    def dup(b):
+        if b.now < 0.01:
+            b.inject(keys.control(RUN), start)
+    bus.run(plant, each=dup)
+    assert plant.finished.status == "completed"
+    assert np.array_equal(plant.s.rec.rows[2], ref.rows[2])
+
+
+def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejected_and_harmless(scn, des):
+    s4 = short(scn, 4)
+    ref = sim_rows(s4, des)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s4, des, RUN))
+    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    N = s4.N
+    bad = [
+        (keys.state(RUN, 2), encode(State(agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
+        (keys.state(RUN, 2), encode(State(agent_id=2, tick=1, t=0.0, x=np.zeros(3)))),  # wrong size
+        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=50, t=0.0, delta=0.1, z_tilde=0.3,
+                                        x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2))))),
+        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=1, t=0.0, delta=0.1, z_tilde=0.3,
+                                        x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2))))),
+        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
+                                          u_bar=np.zeros(2), solve=None))),  # outside U
+        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
+                                          u_bar=np.zeros(3), solve=None))),
+        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
+                                          u_bar=np.zeros(2), solve=None))),
+        (keys.cmd(RUN, 9), b"\x93garbage"),
+    ]
+    sent = []
+
+    def attack(b):
+        if plant.s.phase == "running" and not sent:
+            for k, d in bad:
+                b.inject(k, d)
+            sent.append(1)
+    bus.run(plant, each=attack)
+    assert plant.finished.status == "completed"
+    for i in s4.ids:
+        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert agents[2].s.counters["rejected"] == 4  # two states, two plans of agent 1
+    assert plant.s.rejected == 6  # the same two plans (it hears every plan), four commands
+    assert agents[1].s.counters["rejected"] == agents[3].s.counters["rejected"] == 0
+
+
+def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
+    s6 = short(scn, 6)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s6, des, RUN, clock="realtime"))
+    agents = {i: bus.add(i, agent(s6, des, i)) for i in s6.ids}
+    gone = []
+
+    def kill(b):
+        if not gone and plant.s.world.tick >= 15:
+            b.remove(agents[3])
+            gone.append(b.now)
+    bus.run(plant, each=kill)
+    assert gone
+    assert any("neighbour 3 left" in t for t in agents[2].logs)
+    assert agents[2].s.ctrl.lost == {3}
+    assert plant.s.rec.counters["missed_commands"] > 0  # agent 3's, from its loss on
+
+
+def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
+    s3 = short(scn, 3)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s3, des, RUN))
+    agents = {i: bus.add(i, agent(s3, des, i)) for i in s3.ids}
+    while plant.s.world.tick < 5:
+        if not bus.step():
+            bus.now += 0.001
+    bus.remove(plant)
+    for _ in range(5):
+        bus.step()
+    assert agents[1].finished.status == "failed" and "the plant left the run" in agents[1].finished.reason
+
+
+def test_a_plan_not_ready_in_time_is_replaced_by_the_candidate_and_published(scn, des):
+    """realtime: agent 2 never gets agent 1's step-2 plan (dropped), so at its tick it publishes
+    the Appendix B candidate as its own step-2 plan; agent 3 uses that."""
+    s4 = short(scn, 4)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s4, des, RUN, clock="realtime"))
+    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    bus.drop = lambda peer, key: peer.name == 2 and key == keys.plan(RUN, 1) and agents[1].s.ctrl.plan.step == 2
+    bus.run(plant)
+    assert plant.finished.status == "completed"
+    assert agents[2].s.counters["candidates"] >= 1
+    c2 = agents[2].s.ctrl
+    assert any(s == 2 for s in agents[3].s.ctrl.inbox[2])
+    fallbacks = [s for s in plant.s.rec.solves if s[0] == 2 and s[6]]
+    assert fallbacks and fallbacks[0][1] == 2 and c2.fallbacks >= 1
