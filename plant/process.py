@@ -26,9 +26,13 @@ class PlantProcess:
         self.shell = Shell(session, log, observer)
         self.world, self.rec = self.session.world, self.session.rec
 
-    def run(self, progress=None) -> float:
-        """Run to the end; returns the loop's wall time (start of tick 0 to the last record)."""
+    def run(self, progress=None, out_dir=None) -> float:
+        """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
+        With out_dir, the CSV files are written as the run goes (flushed every sampling step)."""
         ps, shell = self.session, self.shell
+        if out_dir is not None:
+            self.rec.stream(out_dir)
+        flushed = 0
         shell.perform(ps.start(time.monotonic()))
         while shell.finished is None:
             dl = ps.next_deadline()
@@ -40,6 +44,9 @@ class PlantProcess:
                               else ps.receive_liveliness(key, value, now))
                 ev = shell.inbox.get(None)
             shell.perform(ps.advance(time.monotonic()))
+            if self.world.tick // ps.scn.feedback_rate > flushed:
+                flushed = self.world.tick // ps.scn.feedback_rate
+                self.rec.flush()
             if progress:
                 progress.update(self.world.tick)
             if STOP.is_set() and ps.phase == "running" and not ps.ids <= ps.alive:

@@ -1,4 +1,9 @@
-"""Run records: trajectory.csv, solves.csv and summary.json, shared by `sim` and the plant process."""
+"""Run records: trajectory.csv, solves.csv and summary.json, shared by `sim` and the plant process.
+
+The CSV files are written as the run goes (`stream`, then `flush` after every sampling
+step), so a run that ends by failure or signal still leaves what it recorded; `write`
+completes them and adds summary.json with the run's `status`.
+"""
 from __future__ import annotations
 
 import csv
@@ -9,6 +14,13 @@ import numpy as np
 
 from tubempc.agents.tube import Design
 from tubempc.problem.graph import coupling_limit, pairs
+
+
+SOLVE_COLUMNS = ["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback"]
+
+
+def _solve_row(s: tuple) -> list:
+    return [s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]]
 
 
 class Recorder:
@@ -23,7 +35,36 @@ class Recorder:
         self.t = np.full(ticks, np.nan)
         self.count = 0
         self.solves: list[tuple] = []
-        self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0}
+        self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0,
+                         "candidates": 0, "lost_agents": 0}
+        self.events: list[dict] = []  # {"t", "level", "text"}: faults and other notable events
+        self._files = None
+        self._written = 0  # ticks already in trajectory.csv
+        self._solves_written = 0
+
+    def stream(self, out: str | Path) -> None:
+        """Open trajectory.csv and solves.csv now; rows follow with every flush()."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        tf, sf = open(out / "trajectory.csv", "w", newline=""), open(out / "solves.csv", "w", newline="")
+        self._files = (tf, csv.writer(tf), sf, csv.writer(sf))
+        self._files[1].writerow(self.header())
+        self._files[3].writerow(SOLVE_COLUMNS)
+        self.flush()
+
+    def flush(self) -> None:
+        if self._files is None:
+            return
+        tf, tw, sf, sw = self._files
+        for k in range(self._written, self.count):
+            for i in self.ids:
+                tw.writerow([repr(float(self.t[k])), i] + [repr(float(v)) for v in self.rows[i][k]])
+        self._written = self.count
+        for s in self.solves[self._solves_written:]:
+            sw.writerow(_solve_row(s))
+        self._solves_written = len(self.solves)
+        tf.flush()
+        sf.flush()
 
     def record(self, tick: int, t: float, states: dict, outputs: dict, w: dict) -> None:
         """One feedback tick: the state at its start and the command applied over it."""
@@ -39,6 +80,7 @@ class Recorder:
         self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback)))
         self.counters["late_plans"] += info.late_plans
         self.counters["fallbacks"] += int(info.fallback)
+        self.counters["candidates"] += int(info.status.startswith("candidate"))
 
     def header(self) -> list[str]:
         n, m = self.n, self.m
@@ -56,9 +98,13 @@ class Recorder:
             dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours]
             st = np.array([s[5] for s in self.solves if s[0] == a.id]) if self.solves else np.zeros(0)
             U = a.input_box
+            dev = np.linalg.norm(x - xb, axis=1)
+            out_of_tube = np.flatnonzero(dev > d.z_tilde)
             agents[str(a.id)] = {
                 "final_error": float(np.linalg.norm(x[-1] - a.x_des)),
-                "max_tube_deviation": float(np.linalg.norm(x - xb, axis=1).max()),
+                "max_tube_deviation": float(np.nanmax(dev)) if np.isfinite(dev).any() else None,
+                "tube_violated": bool(out_of_tube.size),  # ||x - x_bar|| > z_tilde: Lemma 2 does not hold
+                "tube_violated_at": float(self.t[out_of_tube[0]]) if out_of_tube.size else None,
                 "tube_radius": d.z_tilde,
                 "min_neighbour_distance": float(min(v.min() for v in dists)) if dists else None,
                 "max_neighbour_distance": float(max(v.max() for v in dists)) if dists else None,
@@ -86,21 +132,21 @@ class Recorder:
             },
         }
 
-    def write(self, out: str | Path, run: dict) -> dict:
+    def write(self, out: str | Path, run: dict, status: str = "completed", reason: str = "") -> dict:
+        """Complete the files (solves sorted by step, agent) and write summary.json."""
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        c = self.count
-        with open(out / "trajectory.csv", "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(self.header())
-            for k in range(c):
-                for i in self.ids:
-                    w.writerow([repr(float(self.t[k])), i] + [repr(float(v)) for v in self.rows[i][k]])
+        if self._files is None:
+            self.stream(out)
+        self.flush()
+        for fh in self._files[::2]:
+            fh.close()
+        self._files = None
         with open(out / "solves.csv", "w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback"])
+            w.writerow(SOLVE_COLUMNS)
             for s in sorted(self.solves, key=lambda s: (s[1], s[0])):
-                w.writerow([s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]])
-        summary = self.summary(run)
+                w.writerow(_solve_row(s))
+        summary = self.summary({**run, "status": status, "reason": reason})
+        summary["events"] = self.events
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary

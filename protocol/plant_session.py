@@ -53,6 +53,8 @@ class PlantSession:
         self.first_solve_at: float | None = None
         self.tick_times: list[float] = []
         self.latency: list[float] = []  # state out -> command in, per agent and tick
+        self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
+        self.last_heard: dict[int, float] = {}
         self.loop_time = 0.0
         self._loop_t0 = 0.0
 
@@ -64,7 +66,25 @@ class PlantSession:
                  Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))])
 
     def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
+        if level != "INFO":
+            self.rec.events.append({"t": self.world.t, "level": level, "text": text})
         return [Log(level, f"plant: {text}", observe, self.world.t)]
+
+    def _lose(self, i: int, why: str) -> list:
+        """Agent i is lost: with on_agent_loss = "continue" its body gets the terminal controller of its own
+        design, u = u_ss - K (x - x_des) clipped to U (Section 4.3's u_loc: u = 0 lets the paper's
+        x1' = 0.25 x1^2 escape in finite time), and its neighbours drop it from their coupling constraints."""
+        if self.scn.on_agent_loss == "stop":
+            return self._fail(f"agent {i} {why} at t = {self.world.t:.2f} s (on_agent_loss = 'stop')")
+        self.lost.add(i)
+        self.rec.counters["lost_agents"] += 1
+        return self._event(f"agent {i} lost at t = {self.world.t:.2f} s ({why}); the terminal controller u_loc is "
+                           "applied to it and the others go on", "WARN")
+
+    def _safe_input(self, i: int) -> np.ndarray:
+        d, spec = self.design.agents[i], self.scn.agent(i)
+        u = d.u_ss - d.terminal.K @ (self.world.x[i] - spec.x_des)
+        return np.clip(u, spec.input_box[:, 0], spec.input_box[:, 1])
 
     def _reject(self, key: str, exc: ProtocolError) -> list:
         self.rejected += 1
@@ -94,6 +114,10 @@ class PlantSession:
             self.alive.add(i)
             return out
         self.alive.discard(i)
+        if i in self.ids and (self.phase == "starting" or (self.phase == "running" and self.world.tick == 0)):
+            return self._fail(f"agent {i} left before the run started")  # the others' t = 0 plans need it
+        if i in self.ids and i not in self.lost and self.phase in ("running", "waiting"):
+            return self._lose(i, "left the run")
         return self._event(f"agent {i} left", "WARN")
 
     def receive_message(self, key: str, data: bytes, now: float) -> list:
@@ -148,6 +172,7 @@ class PlantSession:
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
         self.cmds[c.agent_id] = c
+        self.last_heard[c.agent_id] = now
         self.latency.append(now - self.tick_start)
         return out
 
@@ -175,6 +200,13 @@ class PlantSession:
             del self.plans[old]
         return [Observe("plan", (plan, solve))]
 
+    def run_info(self) -> dict:
+        """Timing figures of the run for summary.json."""
+        lat, tt = np.array(self.latency), np.array(self.tick_times)
+        pct = (lambda a, q: float(np.percentile(a, q)) if a.size else None)
+        return {"latency_p50_s": pct(lat, 50), "latency_p99_s": pct(lat, 99), "tick_time_median_s": pct(tt, 50),
+                "tick_time_p95_s": pct(tt, 95), "lost": sorted(self.lost)}
+
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:
         return None if self.phase == "done" else self.deadline
@@ -201,6 +233,7 @@ class PlantSession:
     def _starting(self, now: float, out: list) -> bool:
         if self.ids <= set(self.ready):
             self.phase, self._loop_t0 = "running", now
+            self.last_heard = {i: now for i in self.ids}
             out += self._states(now)
             return True
         if now >= self.deadline:
@@ -214,23 +247,32 @@ class PlantSession:
         w = self.world
         self.cmds, self.tick_start = {}, now
         if self.clock == "lockstep" or w.tick == 0:
-            self.deadline = now + LOCKSTEP_TIMEOUT
+            self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
         else:
             self.deadline = self.t0 + (w.tick + 1) * w.h
+        bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
+        if bad:
+            return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
         return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i])))
                 for i in self.scn.ids]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
+        for i in sorted(self.ids - self.lost - set(self.cmds)):
+            if now - self.last_heard[i] > self.scn.agent_timeout and w.tick > 0:
+                out += self._lose(i, f"sent no command for {self.scn.agent_timeout:g} s")
+        if self.phase == "done":
+            return False
+        for i in self.lost:
+            spec = self.scn.agent(i)
+            self.cmds[i] = Command(agent_id=i, tick=w.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
+                                   u_bar=np.full(spec.m, np.nan), solve=None)
         complete = self.ids <= set(self.cmds)
         if self.clock == "lockstep" or w.tick == 0:
-            if not self.ids <= self.alive:
-                out += self._fail(f"agents {sorted(self.ids - self.alive)} left the run at t = {w.t:.2f} s")
-                return False
             if not complete:
                 if now >= self.deadline:
                     out += self._fail(f"no command from agents {sorted(self.ids - set(self.cmds))} for tick "
-                                      f"{w.tick} within {LOCKSTEP_TIMEOUT:.0f} s")
+                                      f"{w.tick} within {self.deadline - self.tick_start:.0f} s")
                 return False
         else:
             if not complete and now < self.deadline:

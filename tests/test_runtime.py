@@ -171,7 +171,7 @@ def test_realtime_meets_every_deadline(cluster, tmp_path):
         assert ag["max_tube_deviation"] <= ag["tube_radius"]
 
 
-def test_an_agent_that_dies_stops_the_run_and_is_named(tmp_path):
+def test_an_agent_that_dies_is_named_and_the_run_goes_on(tmp_path):
     import psutil
     out = tmp_path / "o"
     p = subprocess.Popen(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off"], cwd=ROOT, env=ENV,
@@ -184,11 +184,13 @@ def test_an_agent_that_dies_stops_the_run_and_is_named(tmp_path):
                 if "--id" in ch.cmdline() and ch.cmdline()[ch.cmdline().index("--id") + 1] == "2":
                     victim = ch
             time.sleep(0.1)
-        time.sleep(1.0)
+        from test_faults import wait_for_t
+        wait_for_t(out, 1.0)
         victim.kill()
         _, err = p.communicate(timeout=60)
-        assert p.returncode == 1
-        assert "agent 2 exited with code -9; the run was stopped" in err
+        assert p.returncode == 0, err
+        assert "agent 2 exited with code -9; the plant goes on without it" in err
+        assert json.loads((out / "summary.json").read_text())["run"]["lost"] == [2]
         assert "Traceback" not in err
         time.sleep(0.5)
         assert not any(c.is_running() and c.status() != psutil.STATUS_ZOMBIE
@@ -197,22 +199,6 @@ def test_an_agent_that_dies_stops_the_run_and_is_named(tmp_path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-
-
-def test_plant_names_the_agent_that_left(cluster, tmp_path):
-    long = tmp_path / "long.toml"  # long enough (~20 s of loop) not to finish before the kill
-    long.write_text(PAPER.read_text().replace("duration = 10.0", "duration = 100.0"))
-    c = cluster(scenario=long)
-    for who in ("plant", 1, 2, 3):
-        c.start(who)
-    time.sleep(5.0)
-    os.killpg(c.procs[3].pid, signal.SIGKILL)
-    c.procs[3].wait()
-    c.procs["plant"].wait(timeout=60)
-    err = c.procs["plant"].stderr.read()
-    assert c.procs["plant"].returncode == 1 and "agents [3] left the run" in err, err
-    for i in (1, 2):  # the others are told to stop (abort) and exit on their own
-        c.procs[i].wait(timeout=30)
 
 
 def test_agents_never_import_rerun_and_off_writes_no_recording(tmp_path, sim_out):

@@ -240,7 +240,8 @@ def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
     assert gone
     assert any("neighbour 3 left" in t for t in agents[2].logs)
     assert agents[2].s.ctrl.lost == {3}
-    assert plant.s.rec.counters["missed_commands"] > 0  # agent 3's, from its loss on
+    assert plant.finished.status == "completed" and plant.s.lost == {3}
+    assert plant.s.rec.counters["lost_agents"] == 1
 
 
 def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):

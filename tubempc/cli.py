@@ -234,27 +234,31 @@ def cmd_plant(args) -> int:
         raise UserError(str(exc)) from None
     obs = plant = None
     t_launch = time.monotonic()
+
+    def record(status: str, reason: str = "", loop=None) -> dict:
+        """summary.json, however the run ends: what was recorded survives."""
+        return plant.rec.write(args.out, {
+            "wall_time_s": loop if loop is not None else time.monotonic() - t_launch,
+            "mode": f"plant-{args.clock}", "run": run,
+            "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
+            "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
+            **plant.session.run_info()}, status, reason)
     try:
         obs = _observer(args, scn, d, args.out, recording_id=run)
         plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
         progress = Progress(plant.world.ticks, f"plant ({args.clock})")
-        loop = plant.run(progress)
+        loop = plant.run(progress, args.out)
         progress.close()
-        tt = sorted(plant.tick_times)
-        summary = plant.rec.write(args.out, {
-            "wall_time_s": loop, "mode": f"plant-{args.clock}", "run": run,
-            "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
-            "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
-            "tick_time_median_s": tt[len(tt) // 2] if tt else None,
-            "tick_time_p95_s": tt[int(0.95 * (len(tt) - 1))] if tt else None,
-        })
+        summary = record("completed", loop=loop)
     except PlantFailure as exc:
         if plant:
             plant.abort(str(exc))
+            record("failed", str(exc))
         raise RunFailure(str(exc)) from None
     except KeyboardInterrupt:  # also Stopped, from a signal
         if plant:
             plant.abort("the plant was interrupted")
+            record("aborted", "the plant was interrupted")
         raise
     finally:
         if obs:

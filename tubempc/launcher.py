@@ -73,13 +73,18 @@ def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str 
     try:
         for name, cmd in cmds.items():
             procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True)
+        reported: set[str] = set()
         while True:
             codes = {name: p.poll() for name, p in procs.items()}
-            failed = {n: c for n, c in codes.items() if c not in (None, 0)}
-            if failed:
-                name, code = sorted(failed.items())[0]
-                raise LaunchFailure(f"{name} exited with code {code}; the run was stopped")
-            if all(c == 0 for c in codes.values()):
+            if codes["plant"] not in (None, 0):  # the plant decides whether a lost agent ends the run
+                lost = sorted(n for n, c in codes.items() if c not in (None, 0) and n != "plant")
+                raise LaunchFailure(f"{(lost or ['plant'])[0]} exited with code {codes[(lost or ['plant'])[0]]}; "
+                                    "the run was stopped")
+            for name in sorted(n for n, c in codes.items() if c not in (None, 0) and n not in reported):
+                reported.add(name)
+                print(f"tubempc run: {name} exited with code {codes[name]}; the plant goes on without it",
+                      file=sys.stderr)
+            if codes["plant"] == 0 and all(c is not None for c in codes.values()):
                 break
             if timeout is not None and time.monotonic() - t0 > timeout:
                 raise LaunchFailure(f"the run did not finish within {timeout:.0f} s")

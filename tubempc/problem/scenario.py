@@ -73,6 +73,8 @@ class Scenario:
     solver: str
     plan_deadline: float
     priority: str = "id"
+    on_agent_loss: str = "continue"  # "continue": the others go on; "stop": the run fails
+    agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
 
     @property
@@ -181,7 +183,8 @@ def _choice(v, where: str, options) -> str:
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
-                "feedback_rate", "world_substeps", "solver", "plan_deadline", "priority"}
+                "feedback_rate", "world_substeps", "solver", "plan_deadline", "priority",
+                "on_agent_loss", "agent_timeout"}
 
 
 def _agent(raw: dict, k: int, n_ws: int) -> AgentSpec:
@@ -296,6 +299,8 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
         plan_deadline=_num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
         priority=_choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
+        on_agent_loss=_choice(prob.get("on_agent_loss", "continue"), "problem.on_agent_loss", ("continue", "stop")),
+        agent_timeout=_num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),
         agents=tuple(agents),
     )
 

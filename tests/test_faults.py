@@ -1,0 +1,106 @@
+"""Faults with real processes: a lost agent is not the end of the run, and what was recorded survives."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_runtime import Cluster
+
+from common import PAPER
+
+
+def rows(out: Path) -> np.ndarray:
+    """trajectory.csv as written so far (the last line may be incomplete)."""
+    try:
+        with open(out / "trajectory.csv") as fh:
+            lines = list(csv.reader(fh))[1:]
+    except FileNotFoundError:
+        return np.zeros((0, 2))
+    return np.array([r for r in lines if len(r) == len(lines[0])], dtype=float) if lines else np.zeros((0, 2))
+
+
+def wait_for_t(out: Path, t: float, timeout: float = 90) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = rows(out)
+        if r.size and r[:, 0].max() >= t:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"the run never reached t = {t}")
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    made = []
+
+    def make(**kw):
+        c = Cluster(tmp_path, **kw)
+        made.append(c)
+        return c
+    yield make
+    for c in made:
+        c.kill()
+
+
+def scenario(tmp_path: Path, duration: float, extra: str = "") -> Path:
+    p = tmp_path / "s.toml"
+    p.write_text(PAPER.read_text().replace("duration = 10.0", f"duration = {duration}")
+                 .replace("[problem]", "[problem]\n" + extra))
+    return p
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_path, clock):
+    c = cluster(scenario=scenario(tmp_path, 10.0 if clock == "realtime" else 30.0), clock=clock)
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 2.0)
+    os.killpg(c.procs[3].pid, signal.SIGKILL)
+    c.procs[3].wait()
+    del c.procs[3]
+    s = c.wait()
+    assert s["run"]["status"] == "completed" and s["run"]["lost"] == [3]
+    assert any("agent 3 lost" in e["text"] for e in s["events"])
+    T = rows(c.out)
+    for i in (1, 2):
+        a = s["agents"][str(i)]
+        assert a["final_error"] < 0.1, (i, a)
+        assert not a["tube_violated"] and a["workspace_violation"] == 0 and a["input_violation"] == 0
+    x1, x2 = T[T[:, 1] == 1][:, 2:4], T[T[:, 1] == 2][:, 2:4]
+    assert np.linalg.norm(x1 - x2, axis=1).max() < 5.0 - 0.01  # connectivity of the pair 1-2: d - eps
+
+
+def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tmp_path):
+    c = cluster(scenario=scenario(tmp_path, 100.0, 'on_agent_loss = "stop"'))
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 1.0)
+    os.killpg(c.procs[3].pid, signal.SIGKILL)
+    c.procs["plant"].wait(timeout=60)
+    err = c.procs["plant"].stderr.read()
+    assert c.procs["plant"].returncode == 1 and "agent 3 left the run" in err, err
+    s = json.loads((c.out / "summary.json").read_text())
+    assert s["run"]["status"] == "failed" and "agent 3" in s["run"]["reason"]
+    assert rows(c.out)[:, 0].max() >= 1.0
+    for i in (1, 2):  # the others are told to stop (abort) and exit on their own
+        c.procs[i].wait(timeout=30)
+
+
+def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster, tmp_path):
+    c = cluster(scenario=scenario(tmp_path, 20.0), clock="realtime")
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 3.0)
+    c.procs["plant"].send_signal(signal.SIGINT)
+    c.procs["plant"].wait(timeout=30)
+    s = json.loads((c.out / "summary.json").read_text())
+    assert s["run"]["status"] == "aborted"
+    t_end = rows(c.out)[:, 0].max()
+    assert 3.0 <= t_end < 6.0 and s["run"]["sim_time_s"] == pytest.approx(t_end)
