@@ -183,7 +183,7 @@ class AgentController:
         self._sol = sol
         self._x_bar, self._u_bar = sol.x_bar[0].copy(), sol.u_bar[0].copy()
         self._x_bar_ticks = np.asarray(self._interval(self._x_bar, self._u_bar)).reshape(self.rate, self.n)
-        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, delta=self.delta, z_tilde=self.z_tilde,
+        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
                          x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
         info = SolveInfo(step=step, status=sol.status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
                          fallback=fallback, late_plans=late, rejected=0)

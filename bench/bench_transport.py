@@ -30,7 +30,7 @@ from tubempc.net import Inbox, config, free_ports, open_session  # noqa: E402
 
 def plan_msg(step: int) -> Plan:
     H = 60  # 61 x 2 + 60 x 2 floats: about 2 KB on the wire
-    return Plan(agent_id=1, step=step, t=0.1 * step, delta=0.1, z_tilde=0.3, x_bar=np.random.rand(H + 1, 2),
+    return Plan(agent_id=1, step=step, t=0.1 * step, z_tilde=0.3, x_bar=np.random.rand(H + 1, 2),
                 u_bar=np.random.rand(H, 2))
 
 

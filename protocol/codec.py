@@ -1,56 +1,52 @@
-"""Strict msgpack codec for :mod:`protocol.messages`.
+"""Strict msgpack codec for :mod:`protocol.messages`, derived from the message declarations.
 
-Wire format: one msgpack map ``{"v": SCHEMA_VERSION, "k": tag, <fields>}``.
-Float scalars are msgpack float64. Float arrays are maps
-``{"shape": [d0, ...], "data": <bin, little-endian float64, C order>}``, so
-encoding is exact and bit-reproducible. ``Command.solve`` is a nested map of
-the SolveInfo fields, or nil.
+Wire format: one msgpack map ``{"v": SCHEMA_VERSION, "k": tag, <fields>}``, fields by name, every field
+present (defaults included). Float scalars are msgpack float64. Float arrays are maps
+``{"shape": [d0, ...], "data": <bin, little-endian float64, C order>}``, so encoding is exact and
+bit-reproducible. A nested message is a map of its fields; ``X | None`` is X or nil; a tuple is a list.
+The field types and constraints of each message are in its class docstring (rendered from the same
+declaration this codec is compiled from).
 
-:class:`ProtocolError` is the only exception :func:`decode` raises for bad
-input, whatever the input is. :func:`encode` runs the same validation, so
-anything encode emits, decode accepts, and vice versa.
+Besides the declared constraints: every number is finite; ints are real ints (bool is not an int) in
+``[0, 2**63-1]`` unless declared with another lower bound; an int given for a float field is accepted and
+converted; no map has a duplicate key; the payload is at most ``MAX_PAYLOAD`` bytes.
 
-Validation rules (both directions): every number finite; ints are real ints
-(bool is not an int) in ``[0, 2**63-1]``; agent ids ``>= 1``; int given for a
-float field is accepted and converted; arrays have the documented ndim and no
-empty dimension; ``Plan``: ``x_bar`` is (H+1, n), ``u_bar`` is (H, m), H >= 1;
-``Command``: ``u`` and ``u_bar`` have the same shape; ``Announce``: radius and
-sensing_range > 0; ``SolveInfo``: solve_time_s >= 0; ``Ready.neighbours``:
-distinct agent ids not including the sender; ``Control.roster``: distinct
-agent ids; ``Control.kind`` in CONTROL_KINDS.
+:class:`ProtocolError` is the only exception :func:`decode` raises for bad input, whatever the input
+is. :func:`encode` runs the same validation, so anything encode emits, decode accepts, and vice versa.
 """
 
 from __future__ import annotations
 
 import math
-import threading
-from dataclasses import fields
+import typing
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import msgpack
 import numpy as np
 
 from .messages import (
-    CLOCKS,
-    CONTROL_KINDS,
     MESSAGE_TYPES,
-    Announce,
-    Command,
-    Control,
-    FloatArray,
+    Distinct,
+    Excludes,
+    Ge,
+    Gt,
     Message,
-    Plan,
-    Ready,
-    SolveInfo,
-    State,
+    OneOf,
+    Seq,
+    Shape,
+    _Message,
+    optional_of,
+    split,
 )
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1
-_RESERVED = ("v", "k")
 _ARRAY_KEYS = frozenset({"shape", "data"})
+_F8 = np.dtype("<f8")
+_set = object.__setattr__
 
 
 class ProtocolError(ValueError):
@@ -84,231 +80,283 @@ def _tname(value: Any) -> str:
     return "nil" if value is None else type(value).__name__
 
 
-class _Fields:
-    """Typed accessors over one decoded map, with error context."""
+Decoder = Callable[[Any], Any]
+"""Wire value -> field value; raises ProtocolError."""
+ToWire = Callable[[Any], Any]
+"""Field value -> wire value, unvalidated (the decoder validates it)."""
 
-    __slots__ = ("d", "where")
 
-    def __init__(self, d: dict[str, Any], where: str) -> None:
-        self.d = d
-        self.where = where
+def _int(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+    lo = 0
+    for m in marks:
+        lo = m.bound if isinstance(m, Ge) else m.bound + 1 if isinstance(m, Gt) else lo
 
-    def _w(self, name: str) -> str:
-        return f"{self.where}.{name}"
-
-    def get_int(self, name: str, lo: int = 0) -> int:
-        v = self.d[name]
+    def dec(v: Any) -> int:
         if type(v) is not int:
-            raise ProtocolError(f"{self._w(name)}: expected int, got {_tname(v)}", "type")
+            raise ProtocolError(f"{w}: expected int, got {_tname(v)}", "type")
         if not lo <= v <= _INT_MAX:
-            raise ProtocolError(
-                f"{self._w(name)}: {v} out of range [{lo}, 2**63-1]", "range"
-            )
+            raise ProtocolError(f"{w}: {v} out of range [{lo}, 2**63-1]", "range")
         return v
 
-    def get_agent_id(self, name: str = "agent_id") -> int:
-        return self.get_int(name, lo=1)
+    return dec, lambda v: int(v) if isinstance(v, np.integer) else v
 
-    def get_float(self, name: str, positive: bool = False, nonneg: bool = False) -> float:
-        v = self.d[name]
+
+def _float(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+    bounds = [(m.bound, isinstance(m, Gt)) for m in marks if isinstance(m, (Ge, Gt))]
+
+    def dec(v: Any) -> float:
         if type(v) is int:
             v = float(v)
         elif type(v) is not float:
-            raise ProtocolError(f"{self._w(name)}: expected float, got {_tname(v)}", "type")
+            raise ProtocolError(f"{w}: expected float, got {_tname(v)}", "type")
         if not math.isfinite(v):
-            raise ProtocolError(f"{self._w(name)}: non-finite value {v}", "nonfinite")
-        if positive and not v > 0.0:
-            raise ProtocolError(f"{self._w(name)}: must be > 0, got {v}", "range")
-        if nonneg and not v >= 0.0:
-            raise ProtocolError(f"{self._w(name)}: must be >= 0, got {v}", "range")
+            raise ProtocolError(f"{w}: non-finite value {v}", "nonfinite")
+        for bound, strict in bounds:
+            if not (v > bound if strict else v >= bound):
+                raise ProtocolError(f"{w}: must be {'>' if strict else '>='} {bound}, got {v}", "range")
         return v
 
-    def get_str(self, name: str) -> str:
-        v = self.d[name]
+    def to_wire(v: Any) -> Any:
+        return float(v) if type(v) is int or isinstance(v, (np.floating, np.integer)) else v
+
+    return dec, to_wire
+
+
+def _str(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+    allowed = next((m.values for m in marks if isinstance(m, OneOf)), None)
+
+    def dec(v: Any) -> str:
         if type(v) is not str:
-            raise ProtocolError(f"{self._w(name)}: expected str, got {_tname(v)}", "type")
+            raise ProtocolError(f"{w}: expected str, got {_tname(v)}", "type")
+        if allowed is not None and v not in allowed:
+            raise ProtocolError(f"{w}: {_short(v)} not one of {sorted(allowed)}", "range")
         return v
 
-    def get_bool(self, name: str) -> bool:
-        v = self.d[name]
+    return dec, lambda v: v
+
+
+def _bool(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+    def dec(v: Any) -> bool:
         if type(v) is not bool:
-            raise ProtocolError(f"{self._w(name)}: expected bool, got {_tname(v)}", "type")
+            raise ProtocolError(f"{w}: expected bool, got {_tname(v)}", "type")
         return v
 
-    def get_ids(self, name: str) -> tuple[int, ...]:
-        v = self.d[name]
-        w = self._w(name)
-        if type(v) is not list:
-            raise ProtocolError(f"{w}: expected list of agent ids, got {_tname(v)}", "type")
-        for x in v:
-            if type(x) is not int:
-                raise ProtocolError(f"{w}: expected agent id int, got {_tname(x)}", "type")
-            if not 1 <= x <= _INT_MAX:
-                raise ProtocolError(f"{w}: agent id {x} out of range", "range")
-        if len(set(v)) != len(v):
-            raise ProtocolError(f"{w}: duplicate agent ids", "range")
-        return tuple(v)
+    return dec, lambda v: bool(v) if isinstance(v, np.bool_) else v
 
-    def get_array(self, name: str, ndim: int) -> FloatArray:
-        v = self.d[name]
-        w = self._w(name)
+
+def _array(w: str, ndim: int) -> tuple[Decoder, ToWire]:
+    def dec(v: Any) -> np.ndarray:
         if type(v) is not dict or v.keys() != _ARRAY_KEYS:
-            raise ProtocolError(
-                f"{w}: expected array map {{'shape', 'data'}}, got {_tname(v)}", "type"
-            )
+            raise ProtocolError(f"{w}: expected array map {{'shape', 'data'}}, got {_tname(v)}", "type")
         shape, data = v["shape"], v["data"]
         if type(shape) is not list or any(type(d) is not int for d in shape):
             raise ProtocolError(f"{w}: shape must be a list of ints", "type")
         if len(shape) != ndim:
-            raise ProtocolError(
-                f"{w}: expected {ndim}-D float64 array, got shape {tuple(shape)}", "shape"
-            )
+            raise ProtocolError(f"{w}: expected {ndim}-D float64 array, got shape {tuple(shape)}", "shape")
         if any(d < 1 for d in shape):
-            raise ProtocolError(
-                f"{w}: empty or negative dimension in shape {tuple(shape)}", "shape"
-            )
+            raise ProtocolError(f"{w}: empty or negative dimension in shape {tuple(shape)}", "shape")
         if type(data) is not bytes:
             raise ProtocolError(f"{w}: data must be bin, got {_tname(data)}", "type")
         need = 8 * math.prod(shape)
         if len(data) != need:
-            raise ProtocolError(
-                f"{w}: shape {tuple(shape)} needs {need} bytes, got {len(data)}", "shape"
-            )
-        arr = np.frombuffer(data, dtype="<f8").astype(np.float64).reshape(shape)
-        _check_finite(arr, w)
+            raise ProtocolError(f"{w}: shape {tuple(shape)} needs {need} bytes, got {len(data)}", "shape")
+        arr = np.frombuffer(data, _F8).reshape(shape)  # read-only: a view of immutable bytes
+        if arr.dtype != np.float64:
+            arr = arr.astype(np.float64)
+            arr.setflags(write=False)
+        finite = np.isfinite(arr)
+        if not finite.all():
+            idx = tuple(int(i) for i in np.argwhere(~finite)[0])
+            raise ProtocolError(f"{w}: non-finite value {arr[idx]} at index {idx}", "nonfinite")
         return arr
 
-    def get_solve(self, name: str) -> SolveInfo | None:
-        v = self.d[name]
-        if v is None:
-            return None
-        w = self._w(name)
-        if type(v) is not dict:
-            raise ProtocolError(f"{w}: expected SolveInfo map or nil, got {_tname(v)}", "type")
-        _check_fields(v, SolveInfo, w)
-        return _parse_solve(_Fields(v, w))
+    def to_wire(v: Any) -> Any:
+        if not isinstance(v, np.ndarray):
+            return v
+        return {"shape": list(v.shape), "data": v.astype(_F8, copy=False).tobytes()}
+
+    return dec, to_wire
 
 
-def _check_finite(arr: np.ndarray, where: str) -> None:
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ProtocolError(f"{where}: non-finite value {arr[idx]} at index {idx}", "nonfinite")
+def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+    (elem, dots) = typing.get_args(tp)
+    assert dots is Ellipsis, f"{w}: only tuple[T, ...] is supported"
+    elem_dec, elem_wire = _field(w + "[]", elem)
+    distinct = any(isinstance(m, Distinct) for m in marks)
+
+    def dec(v: Any) -> tuple[Any, ...]:
+        if type(v) is not list:
+            raise ProtocolError(f"{w}: expected list, got {_tname(v)}", "type")
+        for i, x in enumerate(v):
+            try:
+                elem_dec(x)
+            except ProtocolError as e:
+                raise ProtocolError(e.reason.replace(f"{w}[]", f"{w}[{i}]", 1), e.category) from None
+        if distinct and len(set(v)) != len(v):
+            raise ProtocolError(f"{w}: duplicate values", "range")
+        return tuple(v)
+
+    def to_wire(v: Any) -> Any:
+        return [elem_wire(x) for x in v] if isinstance(v, tuple) else v
+
+    return dec, to_wire
 
 
-def _check_fields(d: dict[Any, Any], cls: type, where: str, reserved: tuple[str, ...] = ()) -> None:
-    for k in d:
-        if type(k) is not str:
-            raise ProtocolError(f"{where}: non-string field name {_short(k)}", "field")
-    expected = {f.name for f in fields(cls)}
-    present = set(d) - set(reserved)
-    missing = sorted(expected - present)
-    if missing:
-        names = ", ".join(repr(n) for n in missing)
-        plural = "s" if len(missing) > 1 else ""
-        raise ProtocolError(f"{where}: missing field{plural} {names}", "field")
-    extra = sorted(present - expected)
-    if extra:
-        names = ", ".join(_short(n) for n in extra[:3])
+def _field(w: str, tp: Any) -> tuple[Decoder, ToWire]:
+    """Decoder and wire converter of one annotated type; ``w`` names the field in errors."""
+    inner = optional_of(tp)
+    if inner is not None:
+        dec, to_wire = _field(w, inner)
+        label = f"{inner.__name__} map" if _is_message(inner) else None
+
+        def opt_dec(v: Any) -> Any:
+            if v is None:
+                return None
+            if label is not None and type(v) is not dict:
+                raise ProtocolError(f"{w}: expected {label} or nil, got {_tname(v)}", "type")
+            return dec(v)
+
+        return opt_dec, lambda v: None if v is None else to_wire(v)
+    base, marks = split(tp)
+    shape = next((m for m in marks if isinstance(m, Shape)), None)
+    if shape is not None:
+        return _array(w, len(shape.dims))
+    if _is_message(base):
+        schema = _Schema.of(base, w)
+        return schema.decode_map, schema.to_wire
+    if typing.get_origin(base) is tuple:
+        return _tuple(w, base, marks)
+    makers = {int: _int, float: _float, str: _str, bool: _bool}
+    if base not in makers:
+        raise TypeError(f"{w}: no codec for field type {tp!r}")
+    return makers[base](w, marks)
+
+
+def _is_message(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, _Message)
+
+
+def _dim(text: str) -> tuple[str, int]:
+    name, _, k = text.partition("+")
+    return name.strip(), int(k) if k else 0
+
+
+def _tuple_text(items: Any) -> str:
+    items = list(items)
+    return "(" + ", ".join(str(x) for x in items) + ("," if len(items) == 1 else "") + ")"
+
+
+@dataclass
+class _Schema:
+    """One message type compiled from its declaration: field decoders, converters, cross-field checks."""
+
+    cls: type
+    where: str
+    names: tuple[str, ...]
+    keys: frozenset[str]
+    decoders: tuple[tuple[str, Decoder], ...]
+    converters: tuple[tuple[str, ToWire], ...]
+    checks: tuple[Callable[[Any], None], ...]
+
+    @property
+    def label(self) -> str:
+        return f"{self.cls.__name__} map"
+
+    @staticmethod
+    def of(cls: type, where: str) -> _Schema:
+        fields = cls.SCHEMA  # type: ignore[attr-defined]
+        pairs = [(name, _field(f"{where}.{name}", tp)) for name, tp in fields]
+        names = tuple(name for name, _ in fields)
+        schema = _Schema(cls, where, names, frozenset(names), tuple((n, d) for n, (d, _) in pairs),
+                         tuple((n, c) for n, (_, c) in pairs), ())
+        schema.checks = tuple(_shape_checks(schema, fields)) + tuple(_exclude_checks(schema, fields))
+        return schema
+
+    def key_error(self, d: dict[Any, Any], reserved: frozenset[str] = frozenset()) -> ProtocolError:
+        """The error for a map whose keys are not the declared fields (plus ``reserved``)."""
+        for k in d:
+            if type(k) is not str:
+                return ProtocolError(f"{self.where}: non-string field name {_short(k)}", "field")
+        present = set(d) - reserved
+        missing = sorted(self.keys - present)
+        if missing:
+            plural = "s" if len(missing) > 1 else ""
+            return ProtocolError(f"{self.where}: missing field{plural} {', '.join(map(repr, missing))}", "field")
+        extra = sorted(present - self.keys)
         plural = "s" if len(extra) > 1 else ""
-        raise ProtocolError(f"{where}: unexpected field{plural} {names}", "field")
+        return ProtocolError(f"{self.where}: unexpected field{plural} {', '.join(map(_short, extra[:3]))}", "field")
+
+    def decode_fields(self, d: dict[str, Any]) -> Any:
+        """The message of a map whose keys are checked."""
+        msg = object.__new__(self.cls)
+        for name, dec in self.decoders:
+            _set(msg, name, dec(d[name]))
+        for check in self.checks:
+            check(msg)
+        return msg
+
+    def decode_map(self, v: Any) -> Any:
+        if type(v) is not dict:
+            raise ProtocolError(f"{self.where}: expected {self.label}, got {_tname(v)}", "type")
+        if v.keys() != self.keys:
+            raise self.key_error(v)
+        return self.decode_fields(v)
+
+    def to_wire(self, msg: Any) -> Any:
+        if type(msg) is not self.cls:
+            return msg
+        return {name: conv(getattr(msg, name)) for name, conv in self.converters}
 
 
-def _parse_solve(f: _Fields) -> SolveInfo:
-    return SolveInfo(
-        step=f.get_int("step"),
-        status=f.get_str("status"),
-        iterations=f.get_int("iterations"),
-        solve_time_s=f.get_float("solve_time_s", nonneg=True),
-        fallback=f.get_bool("fallback"),
-        late_plans=f.get_int("late_plans"),
-        rejected=f.get_int("rejected"),
-    )
+def _shape_checks(schema: _Schema, fields: Any) -> list[Callable[[Any], None]]:
+    """One check per shape symbol that occurs more than once among the array fields."""
+    uses: dict[str, list[tuple[str, int, int]]] = {}
+    decl: dict[str, tuple[str, ...]] = {}
+    for name, tp in fields:
+        for m in split(tp)[1]:
+            if isinstance(m, Shape):
+                decl[name] = m.dims
+                for axis, text in enumerate(m.dims):
+                    sym, k = _dim(text)
+                    uses.setdefault(sym, []).append((name, axis, k))
+    checks = []
+    for group in (g for g in uses.values() if len(g) > 1):
+        names = tuple(dict.fromkeys(n for n, _, _ in group))
+        expected = " and ".join(_tuple_text(decl[n]) for n in names)
+
+        def check(msg: Any, group: list[tuple[str, int, int]] = group, names: tuple[str, ...] = names,
+                  expected: str = expected) -> None:
+            if len({getattr(msg, n).shape[axis] - k for n, axis, k in group}) > 1:
+                shapes = ", ".join(f"{n} has shape {getattr(msg, n).shape}" for n in names)
+                raise ProtocolError(f"{schema.where}: {shapes}: not {expected}", "shape")
+
+        checks.append(check)
+    return checks
 
 
-def _parse_announce(f: _Fields) -> Announce:
-    return Announce(
-        agent_id=f.get_agent_id(),
-        x0=f.get_array("x0", 1),
-        radius=f.get_float("radius", positive=True),
-        sensing_range=f.get_float("sensing_range", positive=True),
-        z_tilde=f.get_float("z_tilde"),
-    )
+def _exclude_checks(schema: _Schema, fields: Any) -> list[Callable[[Any], None]]:
+    checks = []
+    for name, tp in fields:
+        for m in split(tp)[1]:
+            if isinstance(m, Excludes):
+                assert m.other in schema.names, f"{schema.where}.{name}: Excludes names no field {m.other!r}"
+
+                def check(msg: Any, name: str = name, other: str = m.other) -> None:
+                    value = getattr(msg, other)
+                    if value in getattr(msg, name):
+                        raise ProtocolError(f"{schema.where}.{name}: contains {other} {value}", "range")
+
+                checks.append(check)
+    return checks
 
 
-def _parse_state(f: _Fields) -> State:
-    return State(
-        agent_id=f.get_agent_id(),
-        tick=f.get_int("tick"),
-        t=f.get_float("t"),
-        x=f.get_array("x", 1),
-    )
-
-
-def _parse_plan(f: _Fields) -> Plan:
-    msg = Plan(
-        agent_id=f.get_agent_id(),
-        step=f.get_int("step"),
-        t=f.get_float("t"),
-        delta=f.get_float("delta"),
-        z_tilde=f.get_float("z_tilde"),
-        x_bar=f.get_array("x_bar", 2),
-        u_bar=f.get_array("u_bar", 2),
-    )
-    if msg.x_bar.shape[0] != msg.u_bar.shape[0] + 1:
-        raise ProtocolError(
-            f"Plan: x_bar has {msg.x_bar.shape[0]} rows, expected u_bar rows + 1 = "
-            f"{msg.u_bar.shape[0] + 1}",
-            "shape",
-        )
-    return msg
-
-
-def _parse_command(f: _Fields) -> Command:
-    msg = Command(
-        agent_id=f.get_agent_id(),
-        tick=f.get_int("tick"),
-        u=f.get_array("u", 1),
-        x_bar=f.get_array("x_bar", 1),
-        u_bar=f.get_array("u_bar", 1),
-        solve=f.get_solve("solve"),
-    )
-    if msg.u.shape != msg.u_bar.shape:
-        raise ProtocolError(
-            f"Command: u has shape {msg.u.shape}, u_bar has shape {msg.u_bar.shape}", "shape"
-        )
-    return msg
-
-
-def _parse_ready(f: _Fields) -> Ready:
-    msg = Ready(agent_id=f.get_agent_id(), neighbours=f.get_ids("neighbours"))
-    if msg.agent_id in msg.neighbours:
-        raise ProtocolError(f"Ready.neighbours: contains own id {msg.agent_id}", "range")
-    return msg
-
-
-def _parse_control(f: _Fields) -> Control:
-    kind = f.get_str("kind")
-    if kind not in CONTROL_KINDS:
-        raise ProtocolError(
-            f"Control.kind: {_short(kind)} not one of {sorted(CONTROL_KINDS)}", "range"
-        )
-    clock = f.get_str("clock")
-    if clock not in CLOCKS:
-        raise ProtocolError(f"Control.clock: {_short(clock)} not one of {sorted(CLOCKS)}", "range")
-    return Control(kind=kind, roster=f.get_ids("roster"), reason=f.get_str("reason"), clock=clock)
-
-
-_PARSERS: dict[type, Callable[[_Fields], Any]] = {
-    Announce: _parse_announce,
-    State: _parse_state,
-    Plan: _parse_plan,
-    Command: _parse_command,
-    Ready: _parse_ready,
-    Control: _parse_control,
+_RESERVED = frozenset({"v", "k"})
+_SCHEMAS: dict[type, _Schema] = {cls: _Schema.of(cls, cls.__name__) for cls in MESSAGE_TYPES.values()}
+_TOP_KEYS: dict[type, frozenset[str]] = {cls: s.keys | _RESERVED for cls, s in _SCHEMAS.items()}
+assert all(not s.keys & _RESERVED for s in _SCHEMAS.values()), "a field is named v or k"
+_SEQ_FIELD: dict[type, str] = {
+    cls: name for cls in _SCHEMAS for name, tp in cls.SCHEMA if any(isinstance(m, Seq) for m in split(tp)[1])
 }
-
-_STEP_FIELD: dict[type, str] = {Plan: "step", State: "tick", Command: "tick"}
 
 
 def _parse_top(obj: Any) -> Message:
@@ -320,9 +368,7 @@ def _parse_top(obj: Any) -> Message:
     if type(v) is not int:
         raise ProtocolError(f"schema version must be int, got {_tname(v)}", "version")
     if v != SCHEMA_VERSION:
-        raise ProtocolError(
-            f"unsupported schema version {_short(v)} (expected {SCHEMA_VERSION})", "version"
-        )
+        raise ProtocolError(f"unsupported schema version {_short(v)} (expected {SCHEMA_VERSION})", "version")
     if "k" not in obj:
         raise ProtocolError("missing message tag 'k'", "tag")
     tag = obj["k"]
@@ -331,8 +377,10 @@ def _parse_top(obj: Any) -> Message:
     cls = MESSAGE_TYPES.get(tag)
     if cls is None:
         raise ProtocolError(f"unknown message tag {_short(tag)}", "tag")
-    _check_fields(obj, cls, cls.__name__, _RESERVED)
-    return _PARSERS[cls](_Fields(obj, cls.__name__))
+    schema = _SCHEMAS[cls]
+    if obj.keys() != _TOP_KEYS[cls]:
+        raise schema.key_error(obj, _RESERVED)
+    return schema.decode_fields(obj)  # type: ignore[no-any-return]
 
 
 def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
@@ -357,45 +405,26 @@ def _unpack(data: bytes) -> Any:
     )
 
 
-def _to_wire(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return {"shape": [int(d) for d in value.shape], "data": value.astype("<f8").tobytes()}
-    if isinstance(value, SolveInfo):
-        return {f.name: _to_wire(getattr(value, f.name)) for f in fields(value)}
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value)
-    if isinstance(value, tuple):
-        return [_to_wire(x) for x in value]
-    return value
-
-
 def encode(msg: Message) -> bytes:
     """Validate ``msg`` and return its msgpack encoding (deterministic)."""
     cls = type(msg)
-    if cls not in _PARSERS:
+    schema = _SCHEMAS.get(cls)
+    if schema is None:
         raise ProtocolError(f"cannot encode {cls.__name__}: not a top-level message", "type")
     try:
         wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG}
-        for f in fields(msg):
-            wire[f.name] = _to_wire(getattr(msg, f.name))
-        _parse_top(wire)
+        wire.update(schema.to_wire(msg))
+        schema.decode_fields(wire)
         data = msgpack.packb(wire, use_bin_type=True, use_single_float=False)
     except ProtocolError:
         raise
     except Exception as e:
-        raise ProtocolError(
-            f"{cls.__name__}: cannot encode ({type(e).__name__}: {_clip(str(e))})", "type"
-        ) from e
+        raise ProtocolError(f"{cls.__name__}: cannot encode ({type(e).__name__}: {_clip(str(e))})", "type") from e
     if len(data) > MAX_PAYLOAD:
         raise ProtocolError(
-            f"encoded {cls.__name__} is {len(data)} bytes, exceeds MAX_PAYLOAD {MAX_PAYLOAD}",
-            "size",
+            f"encoded {cls.__name__} is {len(data)} bytes, exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size"
         )
-    return data
+    return data  # type: ignore[no-any-return]
 
 
 def decode(
@@ -409,20 +438,19 @@ def decode(
 
     ``expect``: required message class. ``key_agent_id``: the agent id of the
     key the payload arrived on; the message's ``agent_id`` must match
-    (ignored for Control). ``after``: last accepted Plan.step / State.tick /
-    Command.tick; anything ``<= after`` is stale (ignored for other types).
+    (ignored for types without one). ``after``: the last accepted value of the
+    message's ``Seq`` field (Plan.step, State.tick, Command.tick); anything
+    ``<= after`` is stale (ignored for types without one).
     Pass Zenoh payloads as ``sample.payload.to_bytes()``.
     """
-    if expect is not None and expect not in _PARSERS:
-        raise TypeError(f"expect must be one of {[c.__name__ for c in _PARSERS]}, got {expect!r}")
+    if expect is not None and expect not in _SCHEMAS:
+        raise TypeError(f"expect must be one of {[c.__name__ for c in _SCHEMAS]}, got {expect!r}")
     if isinstance(data, memoryview):
         data = data.tobytes()
     if not isinstance(data, (bytes, bytearray)):
         raise ProtocolError(f"payload must be bytes, got {_tname(data)}", "type")
     if len(data) > MAX_PAYLOAD:
-        raise ProtocolError(
-            f"payload of {len(data)} bytes exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size"
-        )
+        raise ProtocolError(f"payload of {len(data)} bytes exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size")
     try:
         obj = _unpack(data)
     except ProtocolError:
@@ -441,11 +469,9 @@ def decode(
         raise ProtocolError(f"expected {expect.__name__}, got {cls.__name__}", "tag")
     if key_agent_id is not None and hasattr(msg, "agent_id"):
         if msg.agent_id != key_agent_id:
-            raise ProtocolError(
-                f"agent id {msg.agent_id} arrived on key of agent {key_agent_id}", "agent_id"
-            )
-    if after is not None and cls in _STEP_FIELD:
-        name = _STEP_FIELD[cls]
+            raise ProtocolError(f"agent id {msg.agent_id} arrived on key of agent {key_agent_id}", "agent_id")
+    if after is not None and cls in _SEQ_FIELD:
+        name = _SEQ_FIELD[cls]
         step = getattr(msg, name)
         if step <= after:
             raise ProtocolError(f"stale {name} {step} <= last accepted {after}", "stale")
@@ -453,43 +479,13 @@ def decode(
 
 
 class RejectCounter:
-    """Thread-safe tally of rejected messages.
+    """Number of rejected messages (``total``)."""
 
-    ``total``: all rejections; ``by_reason``: count per ProtocolError category
-    (exception class name for other errors), bounded in size; ``last_reason``
-    and ``last_key``: the most recent rejection.
-    """
-
-    __slots__ = ("total", "by_reason", "last_reason", "last_key", "_lock")
+    __slots__ = ("total",)
 
     def __init__(self) -> None:
         self.total = 0
-        self.by_reason: dict[str, int] = {}
-        self.last_reason: str | None = None
-        self.last_key: str | None = None
-        self._lock = threading.Lock()
 
     def reject(self, key: str, err: BaseException) -> None:
-        """Record that the message received on ``key`` was rejected with ``err``."""
-        if isinstance(err, ProtocolError):
-            category, reason = err.category, err.reason
-        else:
-            category, reason = type(err).__name__, str(err)
-        with self._lock:
-            self.total += 1
-            self.by_reason[category] = self.by_reason.get(category, 0) + 1
-            self.last_reason = reason
-            self.last_key = str(key)
-
-    def as_dict(self) -> dict[str, Any]:
-        """Snapshot suitable for logging or JSON."""
-        with self._lock:
-            return {
-                "total": self.total,
-                "by_reason": dict(self.by_reason),
-                "last_reason": self.last_reason,
-                "last_key": self.last_key,
-            }
-
-    def __repr__(self) -> str:
-        return f"RejectCounter(total={self.total}, by_reason={self.by_reason!r})"
+        """Count the message received on ``key`` that was rejected with ``err``."""
+        self.total += 1

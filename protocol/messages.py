@@ -1,22 +1,80 @@
-"""Message types that cross a process boundary.
+"""Message types that cross a process boundary, each declared once.
 
-All messages are frozen dataclasses. Array fields are stored as read-only,
-C-contiguous float64 copies of whatever was passed in. Equality compares
-arrays exactly (``np.array_equal``); messages are therefore unhashable.
-Semantic validation (shapes, finiteness, ranges) happens in
-:mod:`protocol.codec`, on both encode and decode.
+A message is a frozen dataclass made by :func:`message`. Its field annotations are the schema: a base
+type (``int``, ``float``, ``str``, ``bool``, :data:`FloatArray`, ``tuple[T, ...]``, a nested message,
+``X | None``) with constraint markers in ``Annotated``. :mod:`tubempc.protocol.codec` derives encoding,
+decoding and validation from them, and :func:`message` appends the same schema, rendered, to the class
+docstring. Adding a field is one annotated line (and a ``SCHEMA_VERSION`` bump if old peers must
+reject it).
+
+Array fields are stored as read-only, C-contiguous float64 copies of whatever was passed in. Equality
+compares arrays exactly (``np.array_equal``); messages are therefore unhashable.
 """
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, field, fields
-from types import MappingProxyType
-from typing import Any, ClassVar, Mapping
+from types import MappingProxyType, NoneType, UnionType
+from typing import Annotated, Any, Callable, ClassVar, Mapping, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Ge:
+    """Number >= bound. Every int is in [0, 2**63-1] unless declared with its own bound."""
+
+    bound: int | float
+
+
+@dataclass(frozen=True)
+class Gt:
+    """Number > bound."""
+
+    bound: int | float
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """String from a fixed set."""
+
+    values: frozenset[str]
+
+
+@dataclass(frozen=True)
+class Shape:
+    """Float64 array of len(dims) dimensions, each >= 1. A dimension is a symbol, optionally ``+k``
+    (``"H+1"``); one symbol stands for one value across the fields of a message."""
+
+    dims: tuple[str, ...]
+
+    def __init__(self, *dims: str) -> None:
+        object.__setattr__(self, "dims", dims)
+
+
+@dataclass(frozen=True)
+class Seq:
+    """Sequence number of the sender's messages of this type: ``decode(after=n)`` rejects values <= n."""
+
+
+@dataclass(frozen=True)
+class Distinct:
+    """Tuple without repeated elements."""
+
+
+@dataclass(frozen=True)
+class Excludes:
+    """Tuple that does not contain the value of another field of the message."""
+
+    other: str
+
+
+AgentId = Annotated[int, Ge(1)]
+AgentIds = Annotated[tuple[AgentId, ...], Distinct()]
 
 CONTROL_KINDS: frozenset[str] = frozenset({"start", "stop", "abort"})
 CLOCKS: frozenset[str] = frozenset({"lockstep", "realtime"})
@@ -29,12 +87,14 @@ def _as_f64(value: Any) -> FloatArray:
 
 
 class _Message:
-    """Base class: exact field-wise equality, array coercion."""
+    """Base class: exact field-wise equality, array and tuple coercion."""
 
     __slots__ = ()
-    TAG: ClassVar[str]
-    _ARRAYS: ClassVar[tuple[str, ...]] = ()
-    _TUPLES: ClassVar[tuple[str, ...]] = ()
+    TAG: ClassVar[str | None]
+    SCHEMA: ClassVar[tuple[tuple[str, Any], ...]]
+    """(field name, resolved annotation) in declaration order."""
+    _ARRAYS: ClassVar[tuple[str, ...]]
+    _TUPLES: ClassVar[tuple[str, ...]]
 
     def __post_init__(self) -> None:
         for name in self._ARRAYS:
@@ -61,105 +121,155 @@ class _Message:
     __hash__ = None  # type: ignore[assignment]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+def split(tp: Any) -> tuple[Any, tuple[Any, ...]]:
+    """(base type, constraint markers) of an annotation."""
+    if typing.get_origin(tp) is Annotated:
+        return tp.__origin__, tp.__metadata__
+    return tp, ()
+
+
+def optional_of(tp: Any) -> Any:
+    """X for ``X | None``, else None."""
+    if isinstance(tp, UnionType) or typing.get_origin(tp) is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not NoneType]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0]
+    return None
+
+
+def describe(tp: Any) -> str:
+    """One-line rendering of a field annotation, as in the class docstrings."""
+    inner = optional_of(tp)
+    if inner is not None:
+        return f"{describe(inner)} or nil"
+    base, marks = split(tp)
+    shape = next((m for m in marks if isinstance(m, Shape)), None)
+    if shape is not None:
+        text = f"float64[{', '.join(shape.dims)}]"
+    elif typing.get_origin(base) is tuple:
+        text = f"list of ({describe(typing.get_args(base)[0])})"
+    elif isinstance(base, type) and issubclass(base, _Message):
+        text = f"{base.__name__} map"
+    else:
+        text = base.__name__
+    if base is int and not any(isinstance(m, (Ge, Gt)) for m in marks):
+        text += " >= 0"
+    for m in marks:
+        if isinstance(m, Ge):
+            text += f" >= {m.bound}"
+        elif isinstance(m, Gt):
+            text += f" > {m.bound}"
+        elif isinstance(m, OneOf):
+            text += f" in {sorted(m.values)}"
+        elif isinstance(m, Distinct):
+            text += ", distinct"
+        elif isinstance(m, Excludes):
+            text += f", without {m.other}"
+        elif isinstance(m, Seq):
+            text += ", sequence number"
+    return text
+
+
+M = TypeVar("M", bound=type)
+
+
+def message(tag: str | None) -> Callable[[M], M]:
+    """Make a message dataclass; ``tag`` is its wire tag ``k`` (None: nested only, never sent alone)."""
+
+    def make(cls: M) -> M:
+        cls = dataclass(frozen=True, eq=False, slots=True)(cls)
+        hints = typing.get_type_hints(cls, include_extras=True)
+        schema = tuple((f.name, hints[f.name]) for f in fields(cls))
+        cls.TAG = tag
+        cls.SCHEMA = schema
+        cls._ARRAYS = tuple(n for n, tp in schema if any(isinstance(m, Shape) for m in split(tp)[1]))
+        cls._TUPLES = tuple(n for n, tp in schema if typing.get_origin(split(tp)[0]) is tuple)
+        wire = f'Wire: ``"k": "{tag}"``.' if tag else "Nested only."
+        lines = [f"    {name}: {describe(tp)}" for name, tp in schema]
+        cls.__doc__ = f"{(cls.__doc__ or '').strip()}\n\n{wire} Fields:\n\n" + "\n".join(lines) + "\n"
+        return cls
+
+    return make
+
+
+@message("announce")
 class Announce(_Message):
     """Static facts an agent serves on its announce queryable."""
 
-    TAG: ClassVar[str] = "announce"
-    _ARRAYS: ClassVar[tuple[str, ...]] = ("x0",)
-
-    agent_id: int
-    x0: FloatArray  # (n,)
-    radius: float
-    sensing_range: float
+    agent_id: AgentId
+    x0: Annotated[FloatArray, Shape("n")]
+    radius: Annotated[float, Gt(0)]
+    sensing_range: Annotated[float, Gt(0)]
     z_tilde: float
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message("state")
 class State(_Message):
     """Measured state of one agent, published by the plant every tick."""
 
-    TAG: ClassVar[str] = "state"
-    _ARRAYS: ClassVar[tuple[str, ...]] = ("x",)
-
-    agent_id: int
-    tick: int
+    agent_id: AgentId
+    tick: Annotated[int, Seq()]
     t: float
-    x: FloatArray  # (n,)
+    x: Annotated[FloatArray, Shape("n")]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message("plan")
 class Plan(_Message):
-    """Predicted nominal trajectory of one agent."""
+    """Predicted nominal trajectory of one agent over the horizon of H steps."""
 
-    TAG: ClassVar[str] = "plan"
-    _ARRAYS: ClassVar[tuple[str, ...]] = ("x_bar", "u_bar")
-
-    agent_id: int
-    step: int
+    agent_id: AgentId
+    step: Annotated[int, Seq()]
     t: float
-    delta: float
     z_tilde: float
-    x_bar: FloatArray  # (H+1, n)
-    u_bar: FloatArray  # (H, m)
+    x_bar: Annotated[FloatArray, Shape("H+1", "n")]
+    u_bar: Annotated[FloatArray, Shape("H", "m")]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message(None)
 class SolveInfo(_Message):
-    """Solver diagnostics attached to a Command (never sent on its own)."""
-
-    TAG: ClassVar[str] = "solve"
+    """Solver diagnostics attached to a Command."""
 
     step: int
     status: str
     iterations: int
-    solve_time_s: float
+    solve_time_s: Annotated[float, Ge(0)]
     fallback: bool
     late_plans: int
     rejected: int
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message("cmd")
 class Command(_Message):
     """Input applied by the plant for one agent, with its nominal pair."""
 
-    TAG: ClassVar[str] = "cmd"
-    _ARRAYS: ClassVar[tuple[str, ...]] = ("u", "x_bar", "u_bar")
-
-    agent_id: int
-    tick: int
-    u: FloatArray  # (m,)
-    x_bar: FloatArray  # (n,)
-    u_bar: FloatArray  # (m,)
+    agent_id: AgentId
+    tick: Annotated[int, Seq()]
+    u: Annotated[FloatArray, Shape("m")]
+    x_bar: Annotated[FloatArray, Shape("n")]
+    u_bar: Annotated[FloatArray, Shape("m")]
     solve: SolveInfo | None
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message("ready")
 class Ready(_Message):
     """An agent has its neighbour set and all subscriptions in place."""
 
-    TAG: ClassVar[str] = "ready"
-    _TUPLES: ClassVar[tuple[str, ...]] = ("neighbours",)
-
-    agent_id: int
-    neighbours: tuple[int, ...]
+    agent_id: AgentId
+    neighbours: Annotated[AgentIds, Excludes("agent_id")]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
+@message("control")
 class Control(_Message):
-    """Run control broadcast: kind is one of CONTROL_KINDS."""
+    """Run control broadcast; clock says how agents wait for plans."""
 
-    TAG: ClassVar[str] = "control"
-    _TUPLES: ClassVar[tuple[str, ...]] = ("roster",)
-
-    kind: str
-    roster: tuple[int, ...]
+    kind: Annotated[str, OneOf(CONTROL_KINDS)]
+    roster: AgentIds
     reason: str = field(default="")
-    clock: str = field(default="lockstep")  # "lockstep" | "realtime": how agents wait for plans
+    clock: Annotated[str, OneOf(CLOCKS)] = field(default="lockstep")
 
 
 MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(
-    {cls.TAG: cls for cls in (Announce, State, Plan, Command, Ready, Control)}
+    {cls.TAG: cls for cls in (Announce, State, Plan, Command, Ready, Control)}  # type: ignore[misc]
 )
 """Top-level type tag -> class. SolveInfo is nested only and not listed."""
 

@@ -151,7 +151,7 @@ def test_fallback_when_solver_fails(paper):
     c = in_process(scn, d)[3]
     c.on_tick(0, scn.agent(3).x0)
     prev = c.plan
-    far = Plan(agent_id=2, step=1, t=0.1, delta=0.1, z_tilde=0.3, x_bar=np.full((scn.N + 1, 2), 40.0),
+    far = Plan(agent_id=2, step=1, t=0.1, z_tilde=0.3, x_bar=np.full((scn.N + 1, 2), 40.0),
                u_bar=np.zeros((scn.N, 2)))
     c.receive_plan(far)  # agent 2 "plans" 40 m away: the coupling constraint cannot hold
     out = c.on_tick(scn.feedback_rate, scn.agent(3).x0)
@@ -178,9 +178,9 @@ def test_lower_priority_plan_of_this_step_is_not_used(paper):
     """Algorithm 1: agent 2 uses the shifted step-(k-1) plan of agent 3 even if step k already arrived."""
     scn, d = paper
     c = in_process(scn, d)[2]
-    p_old = Plan(agent_id=3, step=0, t=0.0, delta=0.1, z_tilde=0.3, x_bar=np.tile([1.0, -3.0], (scn.N + 1, 1)),
+    p_old = Plan(agent_id=3, step=0, t=0.0, z_tilde=0.3, x_bar=np.tile([1.0, -3.0], (scn.N + 1, 1)),
                  u_bar=np.zeros((scn.N, 2)))
-    p_new = Plan(agent_id=3, step=1, t=0.1, delta=0.1, z_tilde=0.3, x_bar=np.tile([9.0, 9.0], (scn.N + 1, 1)),
+    p_new = Plan(agent_id=3, step=1, t=0.1, z_tilde=0.3, x_bar=np.tile([9.0, 9.0], (scn.N + 1, 1)),
                  u_bar=np.zeros((scn.N, 2)))
     c.receive_plan(p_old)
     c.receive_plan(p_new)
