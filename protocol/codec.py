@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import math
 import typing
-from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import msgpack
 import numpy as np
@@ -46,6 +45,7 @@ MAX_PAYLOAD = 65536
 _INT_MAX = 2**63 - 1
 _ARRAY_KEYS = frozenset({"shape", "data"})
 _F8 = np.dtype("<f8")
+_F8_NATIVE = _F8 == np.float64
 _set = object.__setattr__
 
 
@@ -82,11 +82,9 @@ def _tname(value: Any) -> str:
 
 Decoder = Callable[[Any], Any]
 """Wire value -> field value; raises ProtocolError."""
-ToWire = Callable[[Any], Any]
-"""Field value -> wire value, unvalidated (the decoder validates it)."""
 
 
-def _int(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+def _int(w: str, marks: tuple[Any, ...]) -> Decoder:
     lo = 0
     for m in marks:
         lo = m.bound if isinstance(m, Ge) else m.bound + 1 if isinstance(m, Gt) else lo
@@ -98,10 +96,10 @@ def _int(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
             raise ProtocolError(f"{w}: {v} out of range [{lo}, 2**63-1]", "range")
         return v
 
-    return dec, lambda v: int(v) if isinstance(v, np.integer) else v
+    return dec
 
 
-def _float(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
+def _float(w: str, marks: tuple[Any, ...]) -> Decoder:
     bounds = [(m.bound, isinstance(m, Gt)) for m in marks if isinstance(m, (Ge, Gt))]
 
     def dec(v: Any) -> float:
@@ -116,52 +114,45 @@ def _float(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
                 raise ProtocolError(f"{w}: must be {'>' if strict else '>='} {bound}, got {v}", "range")
         return v
 
-    def to_wire(v: Any) -> Any:
-        return float(v) if type(v) is int or isinstance(v, (np.floating, np.integer)) else v
-
-    return dec, to_wire
+    return dec
 
 
-def _str(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
-    allowed = next((m.values for m in marks if isinstance(m, OneOf)), None)
+def _exact(base: type) -> Callable[[str, tuple[Any, ...]], Decoder]:
+    """Decoder maker for a type given exactly (str, bool), optionally restricted by OneOf."""
 
-    def dec(v: Any) -> str:
-        if type(v) is not str:
-            raise ProtocolError(f"{w}: expected str, got {_tname(v)}", "type")
-        if allowed is not None and v not in allowed:
-            raise ProtocolError(f"{w}: {_short(v)} not one of {sorted(allowed)}", "range")
-        return v
+    def make(w: str, marks: tuple[Any, ...]) -> Decoder:
+        allowed = next((m.values for m in marks if isinstance(m, OneOf)), None)
 
-    return dec, lambda v: v
+        def dec(v: Any) -> Any:
+            if type(v) is not base:
+                raise ProtocolError(f"{w}: expected {base.__name__}, got {_tname(v)}", "type")
+            if allowed is not None and v not in allowed:
+                raise ProtocolError(f"{w}: {_short(v)} not one of {sorted(allowed)}", "range")
+            return v
 
+        return dec
 
-def _bool(w: str, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
-    def dec(v: Any) -> bool:
-        if type(v) is not bool:
-            raise ProtocolError(f"{w}: expected bool, got {_tname(v)}", "type")
-        return v
-
-    return dec, lambda v: bool(v) if isinstance(v, np.bool_) else v
+    return make
 
 
-def _array(w: str, ndim: int) -> tuple[Decoder, ToWire]:
+def _array(w: str, ndim: int) -> Decoder:
     def dec(v: Any) -> np.ndarray:
         if type(v) is not dict or v.keys() != _ARRAY_KEYS:
             raise ProtocolError(f"{w}: expected array map {{'shape', 'data'}}, got {_tname(v)}", "type")
         shape, data = v["shape"], v["data"]
-        if type(shape) is not list or any(type(d) is not int for d in shape):
+        if type(shape) is not list or not all(type(d) is int for d in shape):
             raise ProtocolError(f"{w}: shape must be a list of ints", "type")
         if len(shape) != ndim:
             raise ProtocolError(f"{w}: expected {ndim}-D float64 array, got shape {tuple(shape)}", "shape")
-        if any(d < 1 for d in shape):
+        if min(shape, default=1) < 1:
             raise ProtocolError(f"{w}: empty or negative dimension in shape {tuple(shape)}", "shape")
         if type(data) is not bytes:
             raise ProtocolError(f"{w}: data must be bin, got {_tname(data)}", "type")
-        need = 8 * math.prod(shape)
-        if len(data) != need:
-            raise ProtocolError(f"{w}: shape {tuple(shape)} needs {need} bytes, got {len(data)}", "shape")
+        if len(data) != 8 * math.prod(shape):
+            raise ProtocolError(f"{w}: shape {tuple(shape)} needs {8 * math.prod(shape)} bytes, got {len(data)}",
+                                "shape")
         arr = np.frombuffer(data, _F8).reshape(shape)  # read-only: a view of immutable bytes
-        if arr.dtype != np.float64:
+        if not _F8_NATIVE:
             arr = arr.astype(np.float64)
             arr.setflags(write=False)
         finite = np.isfinite(arr)
@@ -170,18 +161,13 @@ def _array(w: str, ndim: int) -> tuple[Decoder, ToWire]:
             raise ProtocolError(f"{w}: non-finite value {arr[idx]} at index {idx}", "nonfinite")
         return arr
 
-    def to_wire(v: Any) -> Any:
-        if not isinstance(v, np.ndarray):
-            return v
-        return {"shape": list(v.shape), "data": v.astype(_F8, copy=False).tobytes()}
-
-    return dec, to_wire
+    return dec
 
 
-def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
-    (elem, dots) = typing.get_args(tp)
+def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> Decoder:
+    elem, dots = typing.get_args(tp)
     assert dots is Ellipsis, f"{w}: only tuple[T, ...] is supported"
-    elem_dec, elem_wire = _field(w + "[]", elem)
+    elem_dec = _field(f"{w}[]", elem)
     distinct = any(isinstance(m, Distinct) for m in marks)
 
     def dec(v: Any) -> tuple[Any, ...]:
@@ -196,37 +182,37 @@ def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> tuple[Decoder, ToWire]:
             raise ProtocolError(f"{w}: duplicate values", "range")
         return tuple(v)
 
-    def to_wire(v: Any) -> Any:
-        return [elem_wire(x) for x in v] if isinstance(v, tuple) else v
-
-    return dec, to_wire
+    return dec
 
 
-def _field(w: str, tp: Any) -> tuple[Decoder, ToWire]:
-    """Decoder and wire converter of one annotated type; ``w`` names the field in errors."""
+def _optional(w: str, inner: Any) -> Decoder:
+    dec = _field(w, inner)
+    label = f"{inner.__name__} map" if _is_message(inner) else None
+
+    def opt(v: Any) -> Any:
+        if v is None:
+            return None
+        if label is not None and type(v) is not dict:
+            raise ProtocolError(f"{w}: expected {label} or nil, got {_tname(v)}", "type")
+        return dec(v)
+
+    return opt
+
+
+def _field(w: str, tp: Any) -> Decoder:
+    """The decoder of one annotated type; ``w`` names the field in errors."""
     inner = optional_of(tp)
     if inner is not None:
-        dec, to_wire = _field(w, inner)
-        label = f"{inner.__name__} map" if _is_message(inner) else None
-
-        def opt_dec(v: Any) -> Any:
-            if v is None:
-                return None
-            if label is not None and type(v) is not dict:
-                raise ProtocolError(f"{w}: expected {label} or nil, got {_tname(v)}", "type")
-            return dec(v)
-
-        return opt_dec, lambda v: None if v is None else to_wire(v)
+        return _optional(w, inner)
     base, marks = split(tp)
     shape = next((m for m in marks if isinstance(m, Shape)), None)
     if shape is not None:
         return _array(w, len(shape.dims))
     if _is_message(base):
-        schema = _Schema.of(base, w)
-        return schema.decode_map, schema.to_wire
+        return _Schema(base, w).decode_map
     if typing.get_origin(base) is tuple:
         return _tuple(w, base, marks)
-    makers = {int: _int, float: _float, str: _str, bool: _bool}
+    makers = {int: _int, float: _float, str: _exact(str), bool: _exact(bool)}
     if base not in makers:
         raise TypeError(f"{w}: no codec for field type {tp!r}")
     return makers[base](w, marks)
@@ -236,41 +222,15 @@ def _is_message(tp: Any) -> bool:
     return isinstance(tp, type) and issubclass(tp, _Message)
 
 
-def _dim(text: str) -> tuple[str, int]:
-    name, _, k = text.partition("+")
-    return name.strip(), int(k) if k else 0
-
-
-def _tuple_text(items: Any) -> str:
-    items = list(items)
-    return "(" + ", ".join(str(x) for x in items) + ("," if len(items) == 1 else "") + ")"
-
-
-@dataclass
 class _Schema:
-    """One message type compiled from its declaration: field decoders, converters, cross-field checks."""
+    """One message type compiled from its declaration: field decoders and cross-field checks."""
 
-    cls: type
-    where: str
-    names: tuple[str, ...]
-    keys: frozenset[str]
-    decoders: tuple[tuple[str, Decoder], ...]
-    converters: tuple[tuple[str, ToWire], ...]
-    checks: tuple[Callable[[Any], None], ...]
-
-    @property
-    def label(self) -> str:
-        return f"{self.cls.__name__} map"
-
-    @staticmethod
-    def of(cls: type, where: str) -> _Schema:
-        fields = cls.SCHEMA  # type: ignore[attr-defined]
-        pairs = [(name, _field(f"{where}.{name}", tp)) for name, tp in fields]
-        names = tuple(name for name, _ in fields)
-        schema = _Schema(cls, where, names, frozenset(names), tuple((n, d) for n, (d, _) in pairs),
-                         tuple((n, c) for n, (_, c) in pairs), ())
-        schema.checks = tuple(_shape_checks(schema, fields)) + tuple(_exclude_checks(schema, fields))
-        return schema
+    def __init__(self, cls: type, where: str) -> None:
+        self.cls, self.where = cls, where
+        declared: tuple[tuple[str, Any], ...] = cls.SCHEMA  # type: ignore[attr-defined]
+        self.keys = frozenset(name for name, _ in declared)
+        self.decoders = tuple((name, _field(f"{where}.{name}", tp)) for name, tp in declared)
+        self.checks = tuple(_shape_checks(where, declared)) + tuple(_exclude_checks(where, declared))
 
     def key_error(self, d: dict[Any, Any], reserved: frozenset[str] = frozenset()) -> ProtocolError:
         """The error for a map whose keys are not the declared fields (plus ``reserved``)."""
@@ -297,61 +257,63 @@ class _Schema:
 
     def decode_map(self, v: Any) -> Any:
         if type(v) is not dict:
-            raise ProtocolError(f"{self.where}: expected {self.label}, got {_tname(v)}", "type")
+            raise ProtocolError(f"{self.where}: expected {self.cls.__name__} map, got {_tname(v)}", "type")
         if v.keys() != self.keys:
             raise self.key_error(v)
         return self.decode_fields(v)
 
-    def to_wire(self, msg: Any) -> Any:
-        if type(msg) is not self.cls:
-            return msg
-        return {name: conv(getattr(msg, name)) for name, conv in self.converters}
 
-
-def _shape_checks(schema: _Schema, fields: Any) -> list[Callable[[Any], None]]:
+def _shape_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
     """One check per shape symbol that occurs more than once among the array fields."""
+    dims = {name: m.dims for name, tp in declared for m in split(tp)[1] if isinstance(m, Shape)}
     uses: dict[str, list[tuple[str, int, int]]] = {}
-    decl: dict[str, tuple[str, ...]] = {}
-    for name, tp in fields:
-        for m in split(tp)[1]:
-            if isinstance(m, Shape):
-                decl[name] = m.dims
-                for axis, text in enumerate(m.dims):
-                    sym, k = _dim(text)
-                    uses.setdefault(sym, []).append((name, axis, k))
-    checks = []
+    for name, axes in dims.items():
+        for axis, text in enumerate(axes):
+            sym, _, k = text.partition("+")
+            uses.setdefault(sym.strip(), []).append((name, axis, int(k or 0)))
     for group in (g for g in uses.values() if len(g) > 1):
         names = tuple(dict.fromkeys(n for n, _, _ in group))
-        expected = " and ".join(_tuple_text(decl[n]) for n in names)
+        expected = " and ".join(str(tuple(dims[n])).replace("'", "") for n in names)
 
         def check(msg: Any, group: list[tuple[str, int, int]] = group, names: tuple[str, ...] = names,
                   expected: str = expected) -> None:
             if len({getattr(msg, n).shape[axis] - k for n, axis, k in group}) > 1:
                 shapes = ", ".join(f"{n} has shape {getattr(msg, n).shape}" for n in names)
-                raise ProtocolError(f"{schema.where}: {shapes}: not {expected}", "shape")
+                raise ProtocolError(f"{where}: {shapes}: not {expected}", "shape")
 
-        checks.append(check)
-    return checks
+        yield check
 
 
-def _exclude_checks(schema: _Schema, fields: Any) -> list[Callable[[Any], None]]:
-    checks = []
-    for name, tp in fields:
+def _exclude_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
+    names = {name for name, _ in declared}
+    for name, tp in declared:
         for m in split(tp)[1]:
             if isinstance(m, Excludes):
-                assert m.other in schema.names, f"{schema.where}.{name}: Excludes names no field {m.other!r}"
+                assert m.other in names, f"{where}.{name}: Excludes names no field {m.other!r}"
 
                 def check(msg: Any, name: str = name, other: str = m.other) -> None:
                     value = getattr(msg, other)
                     if value in getattr(msg, name):
-                        raise ProtocolError(f"{schema.where}.{name}: contains {other} {value}", "range")
+                        raise ProtocolError(f"{where}.{name}: contains {other} {value}", "range")
 
-                checks.append(check)
-    return checks
+                yield check
+
+
+def _to_wire(value: Any) -> Any:
+    """A field value as msgpack data, before validation."""
+    if isinstance(value, np.ndarray):
+        return {"shape": list(value.shape), "data": value.astype(_F8, copy=False).tobytes()}
+    if isinstance(value, _Message):
+        return {name: _to_wire(getattr(value, name)) for name, _ in value.SCHEMA}
+    if isinstance(value, tuple):
+        return [_to_wire(x) for x in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 _RESERVED = frozenset({"v", "k"})
-_SCHEMAS: dict[type, _Schema] = {cls: _Schema.of(cls, cls.__name__) for cls in MESSAGE_TYPES.values()}
+_SCHEMAS: dict[type, _Schema] = {cls: _Schema(cls, cls.__name__) for cls in MESSAGE_TYPES.values()}
 _TOP_KEYS: dict[type, frozenset[str]] = {cls: s.keys | _RESERVED for cls, s in _SCHEMAS.items()}
 assert all(not s.keys & _RESERVED for s in _SCHEMAS.values()), "a field is named v or k"
 _SEQ_FIELD: dict[type, str] = {
@@ -412,8 +374,7 @@ def encode(msg: Message) -> bytes:
     if schema is None:
         raise ProtocolError(f"cannot encode {cls.__name__}: not a top-level message", "type")
     try:
-        wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG}
-        wire.update(schema.to_wire(msg))
+        wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG, **_to_wire(msg)}
         schema.decode_fields(wire)
         data = msgpack.packb(wire, use_bin_type=True, use_single_float=False)
     except ProtocolError:

@@ -105,20 +105,15 @@ class _Message:
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        for f in fields(self):  # type: ignore[arg-type]
-            a, b = getattr(self, f.name), getattr(other, f.name)
-            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-                if not (
-                    isinstance(a, np.ndarray)
-                    and isinstance(b, np.ndarray)
-                    and np.array_equal(a, b)
-                ):
-                    return False
-            elif a != b:
-                return False
-        return True
+        return all(_same(getattr(self, name), getattr(other, name)) for name, _ in self.SCHEMA)
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    return bool(a == b)
 
 
 def split(tp: Any) -> tuple[Any, tuple[Any, ...]]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
-from typing import Any
+import struct
+from typing import Annotated, Any
 
 import msgpack
 import numpy as np
@@ -29,11 +30,13 @@ from tubempc.protocol import (
     SolveInfo,
     State,
     agent_id_of,
+    codec,
     decode,
     encode,
     keys,
     validate_run_name,
 )
+from tubempc.protocol.messages import Excludes, FloatArray, Gt, Shape, _Message, message
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FEW = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -112,7 +115,7 @@ def assert_bit_exact(a: Any, b: Any) -> None:
     for f in dataclasses.fields(a):
         x, y = getattr(a, f.name), getattr(b, f.name)
         if isinstance(x, np.ndarray):
-            assert y.dtype == np.float64 and x.shape == y.shape
+            assert y.dtype == np.float64 and x.shape == y.shape and not y.flags.writeable
             assert x.astype("<f8").tobytes() == y.astype("<f8").tobytes()
         elif isinstance(x, float):
             assert type(y) is float and math.copysign(1.0, x) == math.copysign(1.0, y)
@@ -156,6 +159,90 @@ def test_wire_layout() -> None:
     assert wire["v"] == SCHEMA_VERSION and wire["k"] == "plan"
     assert wire["x_bar"] == {"shape": [3, 2], "data": np.zeros((3, 2)).astype("<f8").tobytes()}
     assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "cmd", "ready", "control"}
+
+
+def _f8(*values: float) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+def test_plain_msgpack_sees_documented_structure() -> None:
+    cmd = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([-0.0]),
+                  SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
+    wire = msgpack.unpackb(encode(cmd), raw=False, strict_map_key=True)
+    assert wire == {
+        "v": SCHEMA_VERSION, "k": "cmd", "agent_id": 2, "tick": 4,
+        "u": {"shape": [1], "data": _f8(0.1)}, "x_bar": {"shape": [2], "data": _f8(1.0, 2.0)},
+        "u_bar": {"shape": [1], "data": _f8(-0.0)},
+        "solve": {"step": 4, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
+                  "late_plans": 0, "rejected": 1},
+    }
+    assert list(wire) == ["v", "k", *(f.name for f in dataclasses.fields(Command))]
+    plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]))
+    assert msgpack.unpackb(encode(plan), raw=False) == {
+        "v": 1, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
+        "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
+        "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)},
+    }
+    assert msgpack.unpackb(encode(Ready(1, (3, 2))), raw=False) == {"v": 1, "k": "ready", "agent_id": 1,
+                                                                     "neighbours": [3, 2]}
+    assert msgpack.unpackb(encode(Control("start", (1, 2))), raw=False) == {
+        "v": 1, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep"}
+
+
+def test_hand_built_payload_decodes() -> None:
+    payload = msgpack.packb({  # fields in another order than declared, as another implementation may send
+        "u_bar": {"data": _f8(5.0, 6.0), "shape": [2, 1]}, "x_bar": {"shape": [3, 1], "data": _f8(1.0, 2.0, 3.0)},
+        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": 1,
+    }, use_bin_type=True)
+    out = decode(payload, expect=Plan, key_agent_id=4, after=8)
+    assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]]))
+    state = msgpack.packb({"v": 1, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0,
+                           "x": {"shape": [2], "data": _f8(math.pi, -1e-310)}}, use_bin_type=True)
+    assert_bit_exact(decode(state), State(1, 0, 0.0, np.array([math.pi, -1e-310])))
+
+
+def test_docs_rendered_from_declaration() -> None:
+    for cls in [*MESSAGE_TYPES.values(), SolveInfo]:
+        lines = cls.__doc__.splitlines()
+        for f in dataclasses.fields(cls):
+            assert any(line.startswith(f"    {f.name}: ") for line in lines), (cls, f.name)
+    assert "    x_bar: float64[H+1, n]" in Plan.__doc__.splitlines()
+    assert "    agent_id: int >= 1" in Plan.__doc__.splitlines()
+    assert "    solve: SolveInfo map or nil" in Command.__doc__.splitlines()
+    assert "    neighbours: list of (int >= 1), distinct, without agent_id" in Ready.__doc__.splitlines()
+
+
+@message(None)
+class _Probe(_Message):
+    """A declaration exercising the markers no message uses yet."""
+
+    count: Annotated[int, Gt(2)]
+    maybe: int | None
+    a: Annotated[FloatArray, Shape("k+2")]
+    b: Annotated[FloatArray, Shape("k", "k")]
+    ids: Annotated[tuple[int, ...], Excludes("count")]
+
+
+def test_generic_codec_of_a_new_declaration() -> None:
+    schema = codec._Schema(_Probe, "Probe")
+    good = {"count": 3, "maybe": None, "a": _arr([4], [1, 2, 3, 4]), "b": _arr([2, 2], [1, 2, 3, 4]), "ids": [1, 1]}
+    out = schema.decode_map(good)
+    assert out == _Probe(3, None, [1, 2, 3, 4], [[1, 2], [3, 4]], (1, 1))
+    assert schema.decode_map({**good, "maybe": 5}).maybe == 5
+    cases = [
+        ({**good, "count": 2}, "Probe.count: 2 out of range [3, 2**63-1]", "range"),
+        ({**good, "maybe": "x"}, "Probe.maybe: expected int, got str", "type"),
+        ({**good, "b": _arr([2, 3], [0] * 6)}, "Probe: a has shape (4,), b has shape (2, 3): not (k+2,) and (k, k)",
+         "shape"),
+        ({**good, "a": _arr([3], [0] * 3)}, "Probe: a has shape (3,), b has shape (2, 2)", "shape"),
+        ({**good, "ids": [1, 3]}, "Probe.ids: contains count 3", "range"),
+        ({**good, "extra": 1}, "Probe: unexpected field 'extra'", "field"),
+        ([], "Probe: expected _Probe map, got list", "type"),
+    ]
+    for wire, fragment, category in cases:
+        with pytest.raises(ProtocolError) as info:
+            schema.decode_map(wire)
+        assert fragment in info.value.reason and info.value.category == category, info.value.reason
 
 
 def test_messages_copy_and_freeze() -> None:
