@@ -39,7 +39,8 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""Raised on every change of the wire layout (2: Plan lost its delta field)."""
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1

@@ -14,7 +14,7 @@ compares arrays exactly (``np.array_equal``); messages are therefore unhashable.
 from __future__ import annotations
 
 import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from types import MappingProxyType, NoneType, UnionType
 from typing import Annotated, Any, Callable, ClassVar, Mapping, TypeVar
 
@@ -166,6 +166,7 @@ def describe(tp: Any) -> str:
 
 
 M = TypeVar("M", bound=type)
+_TOP_LEVEL: dict[str, type[_Message]] = {}
 
 
 def message(tag: str | None) -> Callable[[M], M]:
@@ -179,8 +180,12 @@ def message(tag: str | None) -> Callable[[M], M]:
         cls.SCHEMA = schema
         cls._ARRAYS = tuple(n for n, tp in schema if any(isinstance(m, Shape) for m in split(tp)[1]))
         cls._TUPLES = tuple(n for n, tp in schema if typing.get_origin(split(tp)[0]) is tuple)
+        if tag is not None:
+            assert tag not in _TOP_LEVEL, f"tag {tag!r} declared twice"
+            _TOP_LEVEL[tag] = cls
         wire = f'Wire: ``"k": "{tag}"``.' if tag else "Nested only."
-        lines = [f"    {name}: {describe(tp)}" for name, tp in schema]
+        defaults = {f.name: f" (default {f.default!r})" for f in fields(cls) if f.default is not MISSING}
+        lines = [f"    {name}: {describe(tp)}{defaults.get(name, '')}" for name, tp in schema]
         cls.__doc__ = f"{(cls.__doc__ or '').strip()}\n\n{wire} Fields:\n\n" + "\n".join(lines) + "\n"
         return cls
 
@@ -263,9 +268,7 @@ class Control(_Message):
     clock: Annotated[str, OneOf(CLOCKS)] = field(default="lockstep")
 
 
-MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(
-    {cls.TAG: cls for cls in (Announce, State, Plan, Command, Ready, Control)}  # type: ignore[misc]
-)
-"""Top-level type tag -> class. SolveInfo is nested only and not listed."""
+MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(_TOP_LEVEL)
+"""Wire tag -> class of every top-level message. SolveInfo is nested only and not listed."""
 
 Message = Announce | State | Plan | Command | Ready | Control

@@ -179,24 +179,24 @@ def test_plain_msgpack_sees_documented_structure() -> None:
     assert list(wire) == ["v", "k", *(f.name for f in dataclasses.fields(Command))]
     plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]))
     assert msgpack.unpackb(encode(plan), raw=False) == {
-        "v": 1, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
+        "v": SCHEMA_VERSION, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
         "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
         "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)},
     }
-    assert msgpack.unpackb(encode(Ready(1, (3, 2))), raw=False) == {"v": 1, "k": "ready", "agent_id": 1,
+    assert msgpack.unpackb(encode(Ready(1, (3, 2))), raw=False) == {"v": SCHEMA_VERSION, "k": "ready", "agent_id": 1,
                                                                      "neighbours": [3, 2]}
     assert msgpack.unpackb(encode(Control("start", (1, 2))), raw=False) == {
-        "v": 1, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep"}
+        "v": SCHEMA_VERSION, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep"}
 
 
 def test_hand_built_payload_decodes() -> None:
     payload = msgpack.packb({  # fields in another order than declared, as another implementation may send
         "u_bar": {"data": _f8(5.0, 6.0), "shape": [2, 1]}, "x_bar": {"shape": [3, 1], "data": _f8(1.0, 2.0, 3.0)},
-        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": 1,
+        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": SCHEMA_VERSION,
     }, use_bin_type=True)
     out = decode(payload, expect=Plan, key_agent_id=4, after=8)
     assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]]))
-    state = msgpack.packb({"v": 1, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0,
+    state = msgpack.packb({"v": SCHEMA_VERSION, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0,
                            "x": {"shape": [2], "data": _f8(math.pi, -1e-310)}}, use_bin_type=True)
     assert_bit_exact(decode(state), State(1, 0, 0.0, np.array([math.pi, -1e-310])))
 
@@ -405,7 +405,9 @@ def _reject(
 
 
 def test_reject_wrong_version() -> None:
-    _reject({**_wire(PLAN), "v": 2}, "unsupported schema version 2 (expected 1)", "version")
+    v = SCHEMA_VERSION
+    _reject({**_wire(PLAN), "v": v + 1}, f"unsupported schema version {v + 1} (expected {v})", "version")
+    _reject({**_wire(PLAN), "v": v - 1}, f"unsupported schema version {v - 1} (expected {v})", "version")
     _reject({k: v for k, v in _wire(PLAN).items() if k != "v"}, "missing schema version", "version")
     _reject({**_wire(PLAN), "v": True}, "schema version must be int, got bool", "version")
 
