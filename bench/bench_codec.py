@@ -4,10 +4,11 @@
 
 Messages: a Plan with N = 20, n = m = 2; a State with n = 2; a Command with n = m = 2 and its SolveInfo.
 Decoding passes expect, key_agent_id and after, as the agent and plant processes do. Each call is timed
-on its own (perf_counter_ns, whose own cost of about 0.1 us is included); versions and messages are
-interleaved call by call so that machine noise falls on all of them alike. ``--baseline DIR`` loads the
-protocol package in DIR (e.g. an old commit's ``protocol/``, from ``git archive <commit> protocol | tar
--x -C /tmp/base``) under another module name and measures it in the same process.
+on its own with perf_counter_ns (included: timing an empty lambda this way gives a median of 0.16 us);
+versions and messages are interleaved call by call so that machine noise falls on all of them alike.
+``--baseline DIR`` loads the protocol package in DIR (e.g. an old commit's ``protocol/``, from
+``git archive <commit> protocol | tar -x -C /tmp/base``) under another module name and measures it in
+the same process.
 """
 from __future__ import annotations
 
