@@ -439,15 +439,3 @@ def decode(
             raise ProtocolError(f"stale {name} {step} <= last accepted {after}", "stale")
     return msg
 
-
-class RejectCounter:
-    """Number of rejected messages (``total``)."""
-
-    __slots__ = ("total",)
-
-    def __init__(self) -> None:
-        self.total = 0
-
-    def reject(self, key: str, err: BaseException) -> None:
-        """Count the message received on ``key`` that was rejected with ``err``."""
-        self.total += 1

@@ -26,7 +26,6 @@ from tubempc.protocol import (
     Plan,
     ProtocolError,
     Ready,
-    RejectCounter,
     SolveInfo,
     State,
     agent_id_of,
@@ -537,17 +536,10 @@ def test_reject_misc() -> None:
     assert decode(encode(dataclasses.replace(CMD, solve=None))).solve is None
 
 
-def test_error_pickles_and_counter() -> None:
+def test_error_pickles() -> None:
     err = ProtocolError("Plan.t: bad", "nonfinite")
     again = pickle.loads(pickle.dumps(err))
     assert (again.reason, again.category) == (err.reason, err.category)
-    counter = RejectCounter()
-    for data in [encode(PLAN), b"\xc1", b"\xc1"]:
-        try:
-            decode(data, after=10)
-        except ProtocolError as e:
-            counter.reject("tubempc/r/agent/2/plan", e)
-    assert counter.total == 3
 
 
 # ---------------------------------------------------------------------- keys
