@@ -234,7 +234,7 @@ class AgentController:
         self.fallbacks += int(fallback)
         self._sol = sol
         x_ticks = np.asarray(self._interval(sol.x_bar[0], sol.u_bar[0])).reshape(self.rate, self.n)
-        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, delta=self.delta, z_tilde=self.z_tilde,
+        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
                          x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
         self.plans[step] = (self.plan, x_ticks)
         for old in [s for s in self.plans if s < step - 1]:

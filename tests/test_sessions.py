@@ -197,9 +197,9 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
     bad = [
         (keys.state(RUN, 2), encode(State(agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
         (keys.state(RUN, 2), encode(State(agent_id=2, tick=1, t=0.0, x=np.zeros(3)))),  # wrong size
-        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=50, t=0.0, delta=0.1, z_tilde=0.3,
+        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=50, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2))))),
-        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=1, t=0.0, delta=0.1, z_tilde=0.3,
+        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=1, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2))))),
         (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
                                           u_bar=np.zeros(2), solve=None))),  # outside U
