@@ -278,7 +278,7 @@ def cmd_run(args) -> int:
     _out_dir(args.out)
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
-                         run=args.run, verbose=args.verbose)
+                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     print_summary(summary, args.out)
@@ -335,6 +335,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)
     return ap

@@ -23,9 +23,11 @@ class LaunchFailure(RuntimeError):
 
 
 def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
-             verbose: bool = False) -> dict[str, list[str]]:
-    """The command line of every process, keyed by a readable name."""
-    ports = free_ports(len(ids) + 1)
+             verbose: bool = False, per_process: int = 1) -> dict[str, list[str]]:
+    """The command line of every process, keyed by a readable name; `per_process` agents share one."""
+    ids = list(ids)
+    groups = [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
+    ports = free_ports(len(groups) + 1)
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]
     exe = [sys.executable, "-m", "tubempc.cli"]
 
@@ -37,8 +39,9 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
         return out_args + (["-v"] if verbose else [])
     cmds = {"plant": exe + ["plant", "--scenario", scenario_path, "--out", str(out), "--clock", clock,
                             "--rerun", rerun, "--quiet"] + net(0)}
-    for k, i in enumerate(ids, start=1):
-        cmds[f"agent {i}"] = exe + ["agent", "--scenario", scenario_path, "--id", str(i)] + net(k) + (
+    for k, g in enumerate(groups, start=1):
+        name = f"agent {g[0]}" if len(g) == 1 else f"agents {g[0]}-{g[-1]}"
+        cmds[name] = exe + ["agent", "--scenario", scenario_path, "--id", ",".join(map(str, g))] + net(k) + (
             ["--solver", solver] if solver else [])
     return cmds
 
@@ -59,11 +62,12 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
-           run: str | None = None, verbose: bool = False, timeout: float | None = None) -> dict:
+           run: str | None = None, verbose: bool = False, timeout: float | None = None,
+           per_process: int = 1) -> dict:
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
-    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose)
+    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
