@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import time
 
 import zenoh
@@ -22,7 +23,7 @@ class PlantFailure(RuntimeError):
 class PlantProcess:
     def __init__(self, scn: Scenario, design: Design, run: str, session: zenoh.Session, clock: str = "lockstep",
                  observer=None, join_timeout: float = JOIN_TIMEOUT):
-        self.session = PlantSession(scn, design, run, clock, join_timeout)
+        self.session = PlantSession(scn, design, run, clock, join_timeout, run_id=1 + secrets.randbits(62))
         self.shell = Shell(session, log, observer)
         self.world, self.rec = self.session.world, self.session.rec
 
@@ -30,10 +31,8 @@ class PlantProcess:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
         With out_dir, the CSV files are written as the run goes (flushed every sampling step)."""
         ps, shell = self.session, self.shell
-        if out_dir is not None:
-            self.rec.stream(out_dir)
         flushed = 0
-        shell.perform(ps.start(time.monotonic()))
+        shell.perform(ps.start(time.monotonic()), lambda replies: ps.receive_replies(replies, time.monotonic()))
         while shell.finished is None:
             dl = ps.next_deadline()
             ev = shell.inbox.get(max(dl - time.monotonic(), 0.0) if dl is not None else 0.5)
@@ -44,6 +43,8 @@ class PlantProcess:
                               else ps.receive_liveliness(key, value, now))
                 ev = shell.inbox.get(None)
             shell.perform(ps.advance(time.monotonic()))
+            if out_dir is not None and self.started and self.rec._files is None:
+                self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
             if self.world.tick // ps.scn.feedback_rate > flushed:
                 flushed = self.world.tick // ps.scn.feedback_rate
                 self.rec.flush()
@@ -54,6 +55,10 @@ class PlantProcess:
         if shell.finished.status != "completed":
             raise PlantFailure(shell.finished.reason)
         return ps.loop_time
+
+    @property
+    def started(self) -> bool:
+        return self.session.started
 
     @property
     def first_solve_at(self):

@@ -35,8 +35,10 @@ class Serve:
 
 @dataclass(frozen=True)
 class Query:
-    """Get `selector`; the replies go back through `receive_replies`."""
+    """Get `selector` (the liveliness tokens under it, with liveliness=True); the replies go back
+    through `receive_replies`."""
     selector: str
+    liveliness: bool = False
 
 
 @dataclass(frozen=True)

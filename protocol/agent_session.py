@@ -52,6 +52,7 @@ class AgentSession:
         self.phase = "joining"
         self.ctrl: AgentController | None = None
         self.clock = "lockstep"
+        self.run_id = 0  # the identity of the plant's run, bound at its first `start`
         self.roster: tuple[int, ...] = ()
         self.alive: set[int] = set()
         self.subscribers: set[int] = set()
@@ -102,11 +103,15 @@ class AgentSession:
             return self._reject(key, exc)
 
     def _control(self, ctl: Control, now: float) -> list:
+        if self.phase != "joining" and ctl.run_id != self.run_id:
+            raise ProtocolError(f"control '{ctl.kind}' of run id {ctl.run_id}, not of the plant this agent joined",
+                                "run_id")
         if ctl.kind == "start":
             if self.phase == "joining":
                 if self.id not in ctl.roster:
                     return self._fail(f"not in the plant's roster {list(ctl.roster)}")
                 self.roster, self.clock, self.phase = ctl.roster, ctl.clock, "discovering"
+                self.run_id = ctl.run_id
                 return self._maybe_query()
             if self.phase in ("ready", "running"):  # the plant repeats `start` until everyone is ready
                 return [Publish(keys.ready(self.run, self.id), self._ready())]
@@ -117,7 +122,7 @@ class AgentSession:
         return [Finish("completed")]
 
     def _ready(self) -> bytes:
-        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours))
+        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours, run_id=self.run_id))
 
     def _maybe_query(self) -> list:
         if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
@@ -128,6 +133,8 @@ class AgentSession:
     def _state(self, st: State, now: float) -> list:
         if self.ctrl is None:
             raise ProtocolError(f"state for tick {st.tick} before the start", "stale")
+        if st.run_id != self.run_id:
+            raise ProtocolError(f"state of run id {st.run_id}, not of the plant this agent joined", "run_id")
         if st.tick <= self.last_tick:
             raise ProtocolError(f"state for tick {st.tick}, not after {self.last_tick}", "stale")
         if st.tick > self.scn.steps * self.scn.feedback_rate:
@@ -144,6 +151,8 @@ class AgentSession:
     def _plan(self, p: Plan) -> list:
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
             raise ProtocolError(f"plan of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
+        if p.run_id != self.run_id:
+            raise ProtocolError(f"plan of run id {p.run_id}, not of this run", "run_id")
         newest = max(self.last_tick, 0) // self.scn.feedback_rate
         if p.step > newest + PLAN_WINDOW:
             raise ProtocolError(f"plan for step {p.step} while step {newest} is the newest", "range")
@@ -231,11 +240,12 @@ class AgentSession:
         if solve is not None:
             solve = replace(solve, rejected=self.counters["rejected"])
         return [Publish(keys.cmd(self.run, self.id), encode(Command(
-            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve)))]
+            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve,
+            run_id=self.run_id)))]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         self.unsent_solves.append(solve)
-        out = [Publish(keys.plan(self.run, self.id), encode(plan))]
+        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)))]
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "

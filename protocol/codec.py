@@ -55,7 +55,7 @@ class ProtocolError(ValueError):
 
     ``reason`` is a short human-readable description; ``category`` is one of a
     small fixed set (``size``, ``malformed``, ``version``, ``tag``, ``field``,
-    ``type``, ``shape``, ``nonfinite``, ``range``, ``agent_id``, ``stale``)
+    ``type``, ``shape``, ``nonfinite``, ``range``, ``agent_id``, ``stale``, ``run_id``)
     suitable as a counter key.
     """
 

@@ -211,6 +211,7 @@ class State(_Message):
     tick: Annotated[int, Seq()]
     t: float
     x: Annotated[FloatArray, Shape("n")]
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
 @message("plan")
@@ -223,6 +224,7 @@ class Plan(_Message):
     z_tilde: float
     x_bar: Annotated[FloatArray, Shape("H+1", "n")]
     u_bar: Annotated[FloatArray, Shape("H", "m")]
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
 @message(None)
@@ -248,6 +250,7 @@ class Command(_Message):
     x_bar: Annotated[FloatArray, Shape("n")]
     u_bar: Annotated[FloatArray, Shape("m")]
     solve: SolveInfo | None
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
 @message("ready")
@@ -256,6 +259,7 @@ class Ready(_Message):
 
     agent_id: AgentId
     neighbours: Annotated[AgentIds, Excludes("agent_id")]
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
 @message("control")
@@ -266,6 +270,7 @@ class Control(_Message):
     roster: AgentIds
     reason: str = field(default="")
     clock: Annotated[str, OneOf(CLOCKS)] = field(default="lockstep")
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
 MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(_TOP_LEVEL)

@@ -19,7 +19,7 @@ from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Finish, Log, Observe, Publish, Subscribe, Token, Watch
+from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.agent_session import JOIN_TIMEOUT, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, Ready, State
@@ -31,12 +31,15 @@ DRAIN = 1.0  # s to wait at the end for plans still on their way
 
 class PlantSession:
     def __init__(self, scn: Scenario, design: Design, run: str, clock: str = "lockstep",
-                 join_timeout: float = JOIN_TIMEOUT):
-        self.scn, self.design, self.run, self.clock = scn, design, run, clock
+                 join_timeout: float = JOIN_TIMEOUT, run_id: int = 1):
+        """run_id: this run's identity (the shell draws it at random): agents bind to it and
+        messages of any other run are rejected."""
+        self.scn, self.design, self.run, self.clock, self.run_id = scn, design, run, clock, run_id
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
         self.phase = "joining"
+        self.started = False  # the run is this plant's: every agent is ready and tick 0 went out
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
         self.plans: dict[tuple[int, int], Plan] = {}  # (agent, step) -> plan not yet observed
@@ -60,10 +63,17 @@ class PlantSession:
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
-        run = self.run
+        """First make sure that no other plant runs under this name."""
         self.deadline = now + self.join_timeout
-        return ([Subscribe(keys.cmd_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
-                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))])
+        return [Query(keys.plant_alive(self.run), liveliness=True)]
+
+    def receive_replies(self, replies: list, now: float) -> list:
+        if replies:  # refused before it said anything: nothing to abort
+            self.phase = "done"
+            return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
+        run = self.run
+        return [Subscribe(keys.cmd_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
+                Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))]
 
     def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
         if level != "INFO":
@@ -92,7 +102,8 @@ class PlantSession:
             if worth_logging(self.rejected) else []
 
     def _control(self, kind: str, reason: str = "") -> bytes:
-        return encode(Control(kind=kind, roster=tuple(self.scn.ids), reason=reason[:200], clock=self.clock))
+        return encode(Control(kind=kind, roster=tuple(self.scn.ids), reason=reason[:200], clock=self.clock,
+                              run_id=self.run_id))
 
     def abort(self, reason: str) -> list:
         """The run cannot go on: tell the agents."""
@@ -128,13 +139,19 @@ class PlantSession:
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
             kind = key.rsplit("/", 1)[-1]
+            typ = {"ready": Ready, "plan": Plan, "cmd": Command}.get(kind)
+            if typ is None:
+                raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
+            msg = decode(data, expect=typ, key_agent_id=i)
+            if msg.run_id != self.run_id:
+                raise ProtocolError(f"{kind} of run id {msg.run_id}, not this run's", "run_id")
             if kind == "ready":
-                return self._ready(decode(data, expect=Ready, key_agent_id=i))
+                return self._ready(msg)
             if kind == "plan":
-                return self._plan(decode(data, expect=Plan, key_agent_id=i))
-            if kind == "cmd":
-                return self._command(decode(data, expect=Command, key_agent_id=i, after=self.last_tick[i]), now)
-            raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
+                return self._plan(msg)
+            if msg.tick <= self.last_tick[i]:
+                raise ProtocolError(f"command for tick {msg.tick}, not after {self.last_tick[i]}", "stale")
+            return self._command(msg, now)
         except ProtocolError as exc:
             return self._reject(key, exc)
 
@@ -232,7 +249,7 @@ class PlantSession:
 
     def _starting(self, now: float, out: list) -> bool:
         if self.ids <= set(self.ready):
-            self.phase, self._loop_t0 = "running", now
+            self.phase, self._loop_t0, self.started = "running", now, True
             self.last_heard = {i: now for i in self.ids}
             out += self._states(now)
             return True
@@ -253,8 +270,8 @@ class PlantSession:
         bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
-        return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i])))
-                for i in self.scn.ids]
+        return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
+                                                              run_id=self.run_id))) for i in self.scn.ids]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world

@@ -41,7 +41,7 @@ def cluster(tmp_path):
     made = []
 
     def make(**kw):
-        c = Cluster(tmp_path, **kw)
+        c = Cluster(tmp_path / f"c{len(made)}", **kw)
         made.append(c)
         return c
     yield make

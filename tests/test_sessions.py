@@ -27,6 +27,7 @@ from tubempc.protocol.plant_session import PlantSession
 from common import PAPER
 
 RUN = "t"
+RID = 1  # PlantSession's default run id
 
 
 def match(expr: str, key: str) -> bool:
@@ -81,7 +82,8 @@ class Bus:
             elif isinstance(a, Serve):
                 self.served[a.key] = a.data
             elif isinstance(a, Query):
-                replies = [(k, d) for k, d in self.served.items() if match(a.selector, k)]
+                pool = {k: b"" for k in self.tokens} if a.liveliness else self.served
+                replies = [(k, d) for k, d in pool.items() if match(a.selector, k)]
                 self.perform(p, p.s.receive_replies(replies, self.now))
             elif isinstance(a, Publish):
                 for q in self.peers:
@@ -177,7 +179,7 @@ def test_a_start_that_is_repeated_or_duplicated_changes_nothing(scn, des):
     bus = Bus()
     plant = bus.add("plant", PlantSession(s3, des, RUN))
     agents = {i: bus.add(i, agent(s3, des, i)) for i in s3.ids}
-    start = encode(Control(kind="start", roster=s3.ids))
+    start = encode(Control(kind="start", roster=s3.ids, run_id=RID))
 
     def dup(b):
         if b.now < 0.01:
@@ -195,17 +197,17 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
     agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
     N = s4.N
     bad = [
-        (keys.state(RUN, 2), encode(State(agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
-        (keys.state(RUN, 2), encode(State(agent_id=2, tick=1, t=0.0, x=np.zeros(3)))),  # wrong size
-        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=50, t=0.0, z_tilde=0.3,
+        (keys.state(RUN, 2), encode(State(run_id=RID, agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
+        (keys.state(RUN, 2), encode(State(run_id=RID, agent_id=2, tick=1, t=0.0, x=np.zeros(3)))),  # wrong size
+        (keys.plan(RUN, 1), encode(Plan(run_id=RID, agent_id=1, step=50, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2))))),
-        (keys.plan(RUN, 1), encode(Plan(agent_id=1, step=1, t=0.0, z_tilde=0.3,
+        (keys.plan(RUN, 1), encode(Plan(run_id=RID, agent_id=1, step=1, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2))))),
-        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
+        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
                                           u_bar=np.zeros(2), solve=None))),  # outside U
-        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
+        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
                                           u_bar=np.zeros(3), solve=None))),
-        (keys.cmd(RUN, 2), encode(Command(agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
+        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
                                           u_bar=np.zeros(2), solve=None))),
         (keys.cmd(RUN, 9), b"\x93garbage"),
     ]
@@ -273,3 +275,29 @@ def test_a_plan_not_ready_in_time_is_replaced_by_the_candidate_and_published(scn
     assert any(s == 2 for s in agents[3].s.ctrl.inbox[2])
     fallbacks = [s for s in plant.s.rec.solves if s[0] == 2 and s[6]]
     assert fallbacks and fallbacks[0][1] == 2 and c2.fallbacks >= 1
+
+
+def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_rejected(scn, des):
+    s4 = short(scn, 4)
+    ref = sim_rows(s4, des)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s4, des, RUN))
+    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    second = []
+    N = s4.N
+
+    def intrude(b):
+        if plant.s.phase == "running" and not second:
+            second.append(b.add("plant2", PlantSession(s4, des, RUN, run_id=2)))
+            b.inject(keys.control(RUN), encode(Control(kind="stop", roster=s4.ids, run_id=2)))
+            b.inject(keys.state(RUN, 1), encode(State(run_id=2, agent_id=1, tick=plant.s.world.tick + 1, t=0.0,
+                                                      x=np.zeros(2))))
+            b.inject(keys.plan(RUN, 1), encode(Plan(run_id=2, agent_id=1, step=1, t=0.0, z_tilde=0.3,
+                                                    x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2)))))
+    bus.run(plant, each=intrude)
+    assert second[0].finished.status == "failed" and "another plant is already running" in second[0].finished.reason
+    assert plant.finished.status == "completed"
+    for i in s4.ids:
+        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert agents[1].s.counters["rejected"] == 2  # the stop and the state
+    assert agents[2].s.counters["rejected"] == 2  # the stop and agent 1's plan

@@ -253,12 +253,14 @@ def cmd_plant(args) -> int:
     except PlantFailure as exc:
         if plant:
             plant.abort(str(exc))
-            record("failed", str(exc))
+            if plant.started:
+                record("failed", str(exc))
         raise RunFailure(str(exc)) from None
     except KeyboardInterrupt:  # also Stopped, from a signal
         if plant:
             plant.abort("the plant was interrupted")
-            record("aborted", "the plant was interrupted")
+            if plant.started:
+                record("aborted", "the plant was interrupted")
         raise
     finally:
         if obs:

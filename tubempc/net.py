@@ -140,8 +140,9 @@ class Shell:
             elif kind == "Serve":
                 self.decls.append(self.s.declare_queryable(a.key, lambda q, k=a.key, d=a.data: q.reply(k, d)))
             elif kind == "Query":
+                get = self.s.liveliness().get if a.liveliness else self.s.get
                 replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
-                           for r in self.s.get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
+                           for r in get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
                 if on_replies is not None:
                     self.perform(on_replies(replies), on_replies)
             elif kind == "Log":
