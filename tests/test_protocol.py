@@ -174,28 +174,30 @@ def test_plain_msgpack_sees_documented_structure() -> None:
         "u_bar": {"shape": [1], "data": _f8(-0.0)},
         "solve": {"step": 4, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
                   "late_plans": 0, "rejected": 1},
+        "run_id": 0,
     }
     assert list(wire) == ["v", "k", *(f.name for f in dataclasses.fields(Command))]
     plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]))
     assert msgpack.unpackb(encode(plan), raw=False) == {
         "v": SCHEMA_VERSION, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
         "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
-        "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)},
+        "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)}, "run_id": 0,
     }
-    assert msgpack.unpackb(encode(Ready(1, (3, 2))), raw=False) == {"v": SCHEMA_VERSION, "k": "ready", "agent_id": 1,
-                                                                     "neighbours": [3, 2]}
+    assert msgpack.unpackb(encode(Ready(1, (3, 2), 9)), raw=False) == {"v": SCHEMA_VERSION, "k": "ready",
+                                                                        "agent_id": 1, "neighbours": [3, 2], "run_id": 9}
     assert msgpack.unpackb(encode(Control("start", (1, 2))), raw=False) == {
-        "v": SCHEMA_VERSION, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep"}
+        "v": SCHEMA_VERSION, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep",
+        "run_id": 0}
 
 
 def test_hand_built_payload_decodes() -> None:
     payload = msgpack.packb({  # fields in another order than declared, as another implementation may send
         "u_bar": {"data": _f8(5.0, 6.0), "shape": [2, 1]}, "x_bar": {"shape": [3, 1], "data": _f8(1.0, 2.0, 3.0)},
-        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": SCHEMA_VERSION,
+        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": SCHEMA_VERSION, "run_id": 5,
     }, use_bin_type=True)
     out = decode(payload, expect=Plan, key_agent_id=4, after=8)
-    assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]]))
-    state = msgpack.packb({"v": SCHEMA_VERSION, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0,
+    assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]], 5))
+    state = msgpack.packb({"v": SCHEMA_VERSION, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0, "run_id": 0,
                            "x": {"shape": [2], "data": _f8(math.pi, -1e-310)}}, use_bin_type=True)
     assert_bit_exact(decode(state), State(1, 0, 0.0, np.array([math.pi, -1e-310])))
 
