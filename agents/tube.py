@@ -91,12 +91,18 @@ class DesignError(ValueError):
 
 # ------------------------------------------------------------------ numerics
 
-def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int) -> tuple[float, np.ndarray]:
-    """sup (sense=+1) or inf (sense=-1) of fn over the box [lo, hi]: samples + pattern search."""
+def _samples(lo: np.ndarray, hi: np.ndarray, seed: int) -> np.ndarray:
+    """The corners and midpoints of the box [lo, hi], then N_SAMPLES uniform points."""
     rng = np.random.default_rng(seed)
     dim = lo.size
     corners = np.array(np.meshgrid(*[[0.0, 0.5, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
-    pts = lo + np.vstack([corners, rng.random((N_SAMPLES, dim))]) * (hi - lo)
+    return lo + np.vstack([corners, rng.random((N_SAMPLES, dim))]) * (hi - lo)
+
+
+def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int) -> tuple[float, np.ndarray]:
+    """sup (sense=+1) or inf (sense=-1) of fn over the box [lo, hi]: samples + pattern search."""
+    dim = lo.size
+    pts = _samples(lo, hi, seed)
     vals = sense * fn(pts)
     best_v, best_p = -np.inf, pts[0]
     moves = np.vstack([np.eye(dim), -np.eye(dim)])  # +-1 along each coordinate
@@ -122,8 +128,12 @@ def _jacobians(f: ca.Function, n: int, m: int):
     return ca.Function("jx", [x, u], [ca.jacobian(y, x)]), ca.Function("ju", [x, u], [ca.jacobian(y, u)])
 
 
-def _batched(jac: ca.Function, n: int, m: int, reduce):
-    """Evaluate reduce(J) for a batch of stacked (x, u) rows."""
+class NonFinite(ArithmeticError):
+    """A model's value or Jacobian is NaN or infinite at a point of D x U."""
+
+
+def _batched(jac: ca.Function, n: int, m: int, reduce, label: str):
+    """Evaluate reduce(J) for a batch of stacked (x, u) rows; a non-finite J raises NonFinite naming the point."""
     maps: dict[int, ca.Function] = {}
 
     def fn(pts: np.ndarray) -> np.ndarray:
@@ -131,12 +141,27 @@ def _batched(jac: ca.Function, n: int, m: int, reduce):
         J = np.asarray(mapped(pts[:, :n].T, pts[:, n:].T))  # (rows, cols * batch)
         cols = J.shape[1] // pts.shape[0]
         Js = J.reshape(J.shape[0], pts.shape[0], cols).transpose(1, 0, 2)
+        bad = ~np.isfinite(Js).all(axis=(1, 2))
+        if bad.any():
+            p = pts[int(np.argmax(bad))]
+            raise NonFinite(f"{label} is not finite at x = {_short(p[:n])}, u = {_short(p[n:])} in D x U")
         return reduce(Js)
     return fn
 
 
-def _care(A, B, Q, R) -> np.ndarray:
-    """Stabilising solution of A'P + PA - P B R^-1 B' P + Q = 0 (Hamiltonian eigenvectors)."""
+def _short(v) -> list:
+    return [float(f"{float(c):.4g}") for c in v]
+
+
+def care_residual(A, B, Q, R, P) -> float:
+    """Relative residual of the CARE A'P + PA - P B R^-1 B' P + Q = 0."""
+    G = B @ np.linalg.solve(R, B.T)
+    r = A.T @ P + P @ A - P @ G @ P + Q
+    return float(np.linalg.norm(r) / (2 * np.linalg.norm(A.T @ P) + np.linalg.norm(P @ G @ P) + np.linalg.norm(Q)))
+
+
+def _care_eig(A, B, Q, R) -> np.ndarray:
+    """Stabilising CARE solution from the stable eigenvectors of the Hamiltonian."""
     n = A.shape[0]
     Ri = np.linalg.inv(R)
     H = np.block([[A, -B @ Ri @ B.T], [-Q, -A.T]])
@@ -146,6 +171,23 @@ def _care(A, B, Q, R) -> np.ndarray:
         raise DesignError("the linearisation at (x_des, u_ss) is not stabilisable (Assumption 2 fails)")
     P = np.real(Vs[n:] @ np.linalg.inv(Vs[:n]))
     return 0.5 * (P + P.T)
+
+
+def _care(A, B, Q, R, refine: int = 3) -> np.ndarray:
+    """Stabilising CARE solution: Hamiltonian eigenvectors, then up to `refine` Newton-Kleinman steps,
+    each kept only if it lowers the residual and the closed loop stays stable (bench/care_residuals.py)."""
+    P = _care_eig(A, B, Q, R)
+    res = care_residual(A, B, Q, R, P)
+    for _ in range(refine):
+        K = np.linalg.solve(R, B.T @ P)
+        Pn = _lyap(A - B @ K, Q + K.T @ R @ K)
+        if not np.isfinite(Pn).all():
+            break
+        rn = care_residual(A, B, Q, R, Pn)
+        if not (rn < res and np.linalg.eigvals(A - B @ np.linalg.solve(R, B.T @ Pn)).real.max() < 0):
+            break
+        P, res = Pn, rn
+    return P
 
 
 def _lyap(Ac, W) -> np.ndarray:
@@ -195,6 +237,8 @@ def terminal_ingredients(f: ca.Function, a: AgentSpec, u_ss: np.ndarray, E_bar: 
     y = f(x, u)
     A = np.asarray(ca.Function("A", [x, u], [ca.jacobian(y, x)])(a.x_des, u_ss))
     B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(y, u)])(a.x_des, u_ss))
+    if not (np.isfinite(A).all() and np.isfinite(B).all()):
+        raise NonFinite(f"the linearisation at x_des = {_short(a.x_des)}, u_ss = {_short(u_ss)} is not finite")
     Pc = _care(A, B, a.Q, a.R)
     K = np.linalg.solve(a.R, B.T @ Pc)
     Ak = A - B @ K
@@ -266,39 +310,62 @@ def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[flo
 
 
 def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
+    """One agent's design; numerics that break (NaN, inf, a singular matrix) are a one-line DesignError."""
+    try:
+        with np.errstate(all="ignore"):
+            return _design_agent(scn, a, nb)
+    except NonFinite as exc:
+        raise DesignError(f"agent {a.id}: model '{a.model}' (agent[id={a.id}].model): {exc} "
+                          f"(check problem.workspace and agent[id={a.id}].input_box)") from None
+    except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
+        raise DesignError(f"agent {a.id}: the design's numerics failed ({type(exc).__name__}: {exc}); "
+                          f"check agent[id={a.id}].model, Q, R and problem.workspace") from None
+
+
+def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
     f = agent_dynamics(a)
     n, m = a.n, a.m
     D, U = scn.workspace, a.input_box
     warnings: list[str] = []
     jx, ju = _jacobians(f, n, m)
     lo, hi = np.concatenate([D[:, 0], U[:, 0]]), np.concatenate([D[:, 1], U[:, 1]])
-    L2, pL = _extremum(_batched(jx, n, m, lambda J: np.linalg.norm(J, 2, axis=(1, 2))), lo, hi, +1, a.id)  # eq. (14)
-    Los, pO = _extremum(_batched(jx, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, -1]),
-                        lo, hi, +1, a.id + 1)
+    _batched(f, n, m, lambda v: v, "f(x, u)")(_samples(lo, hi, a.id))  # raises NonFinite
+    L2, pL = _extremum(_batched(jx, n, m, lambda J: np.linalg.norm(J, 2, axis=(1, 2)), "df/dx"),
+                       lo, hi, +1, a.id)  # eq. (14)
+    Los, pO = _extremum(_batched(jx, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, -1],
+                                 "df/dx"), lo, hi, +1, a.id + 1)
     if m != n:
-        raise DesignError(f"agent {a.id}: Assumption 3 needs as many inputs as states (n = {n}, m = {m})")
-    Jl, pJ = _extremum(_batched(ju, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, 0]),
-                       lo, hi, -1, a.id + 2)
+        raise DesignError(f"agent {a.id}: Assumption 3 needs as many inputs as states (n = {n}, m = {m}): "
+                          f"agent[id={a.id}].input_box needs {n} rows")
+    Jl, pJ = _extremum(_batched(ju, n, m, lambda J: np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, 0],
+                                "df/du"), lo, hi, -1, a.id + 2)
     if Jl <= 0:
         raise DesignError(f"agent {a.id}: Assumption 3 fails: lambda_min(sym df/du) = {Jl:.4g} <= 0 at "
-                          f"x = {np.round(pJ[:n], 4).tolist()}, u = {np.round(pJ[n:], 4).tolist()}")
+                          f"x = {np.round(pJ[:n], 4).tolist()}, u = {np.round(pJ[n:], 4).tolist()} "
+                          f"(agent[id={a.id}].model)")
     w_c, t_w = a.disturbance.sup_norm()
     declared = {"w": a.w_bound, "L": a.L, "J": a.J_lower}
     if scn.constants == "declared":
         missing = [k for k, v in (("w_bound", a.w_bound), ("L", a.L), ("J_lower", a.J_lower)) if v is None]
         if missing:
-            raise DesignError(f"agent {a.id}: constants = 'declared' but {', '.join(missing)} not declared")
+            raise DesignError(f"agent {a.id}: constants = 'declared' but {', '.join(missing)} not declared "
+                              f"(agent[id={a.id}].{missing[0]}, or problem.constants = 'computed')")
         used = dict(declared)
     else:
         used = {"w": w_c, "L": Los if scn.constants == "one_sided" else L2, "J": Jl}
     k, z = _tube(used["L"], used["J"], used["w"], a.rho, a.k_under)
+    figures = {"L": L2, "the one-sided L": Los, "J_lower": Jl, "sup ||w(t)||": w_c, "k": k, "z_tilde": z}
+    for name, v in figures.items():
+        if not math.isfinite(v):
+            raise NonFinite(f"{name} = {v} is not finite over D x U")
     E = D - a.x_des[:, None]
     E_bar = E + np.array([z, -z])  # E_i (-) Z_i, box shrunk by z in every coordinate
     U_bar = U + np.array([k * z, -k * z])  # U_i (-) k_i Z_i
     u_ss = steady_input(f, a.x_des, U)
     if u_ss is None:
         raise DesignError(f"agent {a.id}: no steady-state input u_ss with f(x_des, u_ss) = 0 exists in U = "
-                          f"{U.tolist()}: x_des = {a.x_des.tolist()} cannot be held")
+                          f"{U.tolist()}: x_des = {a.x_des.tolist()} cannot be held "
+                          f"(agent[id={a.id}].x_des, input_box)")
 
     def inside(v, box):
         return bool(np.all(v >= box[:, 0]) and np.all(v <= box[:, 1]))
@@ -313,7 +380,10 @@ def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesig
                         "x_des cannot be held with the tightened inputs")
     if not inside(np.zeros(n), E_bar):
         warnings.append("x_des lies outside the workspace shrunk by the tube radius")
-    terminal, tw = terminal_ingredients(f, a, u_ss, E_bar, U_bar, scn.cost)
+    try:
+        terminal, tw = terminal_ingredients(f, a, u_ss, E_bar, U_bar, scn.cost)
+    except DesignError as exc:
+        raise DesignError(f"agent {a.id}: {exc} (agent[id={a.id}].model)") from None
     warnings += tw
     checks = []
     if scn.constants == "declared":
@@ -363,6 +433,11 @@ def design(scn: Scenario) -> Design:
     for a in scn.agents:
         for j in agents[a.id].neighbours:
             lim = coupling_limit(a.sensing_range, scn.epsilon, agents[a.id].z_tilde, agents[j].z_tilde)
+            if not lim > 0:  # eq. (19): no configuration keeps ||x_i - x_j|| below a non-positive limit
+                raise DesignError(f"agents {a.id}-{j}: the tightened coupling limit d_i - eps - z_i - z_j = "
+                                  f"{a.sensing_range:.4g} - {scn.epsilon:.4g} - {agents[a.id].z_tilde:.4g} - "
+                                  f"{agents[j].z_tilde:.4g} = {lim:.4g} is not positive (problem.epsilon, "
+                                  f"agent[id={a.id}].sensing_range and the tube radii)")
             coupling.append({"i": a.id, "j": j, "limit": lim})
             d_des = float(np.linalg.norm(a.x_des - scn.agent(j).x_des))
             d0 = float(np.linalg.norm(a.x0 - scn.agent(j).x0))

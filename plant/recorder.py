@@ -11,6 +11,13 @@ from tubempc.agents.tube import Design
 from tubempc.problem.graph import coupling_limit, pairs
 
 
+def _violation(v: np.ndarray, box: np.ndarray) -> float:
+    """How far the rows of v leave box (0 inside); inf if any entry is NaN or infinite, never a silent 0."""
+    if not np.isfinite(v).all():
+        return float("inf")
+    return float(max((box[:, 0] - v).max(initial=0.0), (v - box[:, 1]).max(initial=0.0)))
+
+
 class Recorder:
     def __init__(self, scn, design: Design):
         self.scn, self.design = scn, design
@@ -58,11 +65,11 @@ class Recorder:
                 "final_error": float(np.linalg.norm(x[-1] - a.x_des)),
                 "max_tube_deviation": float(np.linalg.norm(x - xb, axis=1).max()),
                 "tube_radius": d.z_tilde,
-                "min_neighbour_distance": float(min(v.min() for v in dists)) if dists else None,
-                "max_neighbour_distance": float(max(v.max() for v in dists)) if dists else None,
+                "min_neighbour_distance": float(np.min([v.min() for v in dists])) if dists else None,
+                "max_neighbour_distance": float(np.max([v.max() for v in dists])) if dists else None,
                 "distance_limit": coupling_limit(a.sensing_range, scn.epsilon),
-                "workspace_violation": float(max(0.0, (D[:, 0] - x).max(), (x - D[:, 1]).max())),
-                "input_violation": float(max(0.0, (U[:, 0] - u).max(), (u - U[:, 1]).max())),
+                "workspace_violation": _violation(x, D),
+                "input_violation": _violation(u, U),
                 "solve_time_median_s": float(np.median(st)) if st.size else None,
                 "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
                 "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),

@@ -634,8 +634,8 @@ def _checks(data: RunData, aid: int) -> list[str]:
         out.append("connected" if mx <= lim + 1e-9 else "**connectivity violated**")
     for key, txt in (("workspace_violation", "workspace"), ("input_violation", "input")):
         v = a.get(key)
-        if isinstance(v, bool) or _num(v) is not None:
-            bad = bool(v) if isinstance(v, bool) else _num(v) > 1e-9
+        if isinstance(v, (bool, int, float)):
+            bad = bool(v) if isinstance(v, bool) else not v <= 1e-9  # NaN or inf: violated
             out.append(f"**{txt} violated**" if bad else f"{txt} ok")
     return out
 

@@ -2,7 +2,8 @@
 
 `step(commands)` advances every agent over one feedback tick h = delta / feedback_rate
 with `world_substeps` RK4 substeps; the disturbance is evaluated inside the
-integrator at every stage time.  A missing command holds the previous one.
+integrator at every stage time.  A missing command holds the previous one.  A state that becomes
+NaN or infinite is a `WorldError`, never a value passed on.
 """
 from __future__ import annotations
 
@@ -11,6 +12,10 @@ import numpy as np
 
 from tubempc.problem.dynamics import agent_dynamics, rk4
 from tubempc.problem.scenario import Scenario
+
+
+class WorldError(RuntimeError):
+    """The true state became NaN or infinite: the run cannot go on."""
 
 
 class World:
@@ -74,6 +79,10 @@ class World:
         # lists, not arrays, into CasADi: the conversion is cheaper than from numpy
         xn = np.array(self._fn.call([self._stack(self.x).tolist(), self._stack(self.u_held).tolist(), self.t,
                                      self._params().tolist()])[0].nonzeros())
+        for i in self.x:
+            if not np.isfinite(xn[self._slices[i]]).all():
+                raise WorldError(f"agent {i}: state became non-finite at t = {self.t + self.h:.6g} s "
+                                 f"(x = {self.x[i].tolist()} at t = {self.t:.6g} s, u = {self.u_held[i].tolist()})")
         self.tick += 1
         self._w_now = np.array(self._wfn.call([self.t, self._params().tolist()])[0].nonzeros())
         for i in self.x:

@@ -127,6 +127,7 @@ def _out_dir(path):
 
 def cmd_sim(args) -> int:
     from tubempc.agents.controller import InfeasibleStart
+    from tubempc.plant.world import WorldError
     from tubempc import sim
     scn = _load(args.scenario)
     d = runnable_design(scn)
@@ -136,6 +137,8 @@ def cmd_sim(args) -> int:
         summary = sim.run(scn, d, args.out, observer=obs, solver=args.solver)
     except InfeasibleStart as exc:
         raise UserError(str(exc)) from None
+    except WorldError as exc:
+        raise RunFailure(str(exc)) from None
     finally:
         if obs:
             obs.close()
@@ -217,6 +220,7 @@ def cmd_agent(args) -> int:
 def cmd_plant(args) -> int:
     import time
     from tubempc.plant.process import PlantFailure, PlantProcess
+    from tubempc.plant.world import WorldError
     from tubempc.net import NetError, config, open_session
     from tubempc.sim import Progress
     _setup_process(args.verbose)
@@ -244,7 +248,7 @@ def cmd_plant(args) -> int:
             "tick_time_median_s": tt[len(tt) // 2] if tt else None,
             "tick_time_p95_s": tt[int(0.95 * (len(tt) - 1))] if tt else None,
         })
-    except PlantFailure as exc:
+    except (PlantFailure, WorldError) as exc:
         if plant:
             plant.abort(str(exc))
         raise RunFailure(str(exc)) from None

@@ -12,9 +12,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-
-class DisturbanceError(ValueError):
-    pass
+from tubempc.problem.checks import ScenarioError, check_keys, integer, num, vec
 
 
 @dataclass(frozen=True)
@@ -36,7 +34,7 @@ class Disturbance:
             return p
         if self.name == "zero":
             return ca.DM.zeros(self.n)
-        raise DisturbanceError(f"unknown disturbance '{self.name}'")
+        raise ValueError(f"unknown disturbance '{self.name}'")
 
     def tick_params(self, agent_id: int, tick: int) -> np.ndarray:
         """Per-tick parameter: a uniform sample in the ball of radius `bound` (seeded)."""
@@ -94,47 +92,42 @@ class Disturbance:
         return np.asarray(self.params[key], dtype=float)
 
 
+# name -> (required parameters, optional parameters); any other parameter is an error
 KNOWN = {
-    "paper_sinusoid": (),
-    "sinusoid": ("amplitude", "frequency"),
-    "constant": ("value",),
-    "uniform_ball": ("bound",),
-    "zero": (),
+    "paper_sinusoid": ((), ()),
+    "sinusoid": (("amplitude", "frequency"), ("phase",)),
+    "constant": (("value",), ()),
+    "uniform_ball": (("bound",), ("seed",)),
+    "zero": ((), ()),
 }
-VECTOR_PARAMS = {"amplitude", "frequency", "phase", "value"}
-
-
-def _finite(x) -> bool:
-    try:
-        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
-    except OverflowError:
-        return False
 
 
 def make(spec: dict, n: int, where: str) -> Disturbance:
     """Build and validate a disturbance from its scenario table."""
     if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
-        raise DisturbanceError(f"{where}: expected a table with a string 'name'")
+        raise ScenarioError(where, "expected a table with a string 'name'")
     name = spec["name"]
     if name not in KNOWN:
-        raise DisturbanceError(f"{where}.name: unknown disturbance '{name}' (known: {', '.join(sorted(KNOWN))})")
+        raise ScenarioError(f"{where}.name", f"unknown disturbance '{name}' (known: {', '.join(sorted(KNOWN))})")
     if name == "paper_sinusoid" and n != 2:
-        raise DisturbanceError(f"{where}: '{name}' is two-dimensional but the state has dimension {n}")
+        raise ScenarioError(where, f"'{name}' is two-dimensional but the state has dimension {n}")
+    required, optional = KNOWN[name]
     params = {k: v for k, v in spec.items() if k != "name"}
-    for key in KNOWN[name]:
+    for key in params:
+        if key in required or key in optional:
+            continue
+        if any(key in r + o for r, o in KNOWN.values()):
+            takes = ", ".join(required + optional) or "no parameters"
+            raise ScenarioError(f"{where}.{key}", f"'{name}' ignores this parameter ('{name}' takes {takes})")
+        check_keys({key: None}, {"name", *required, *optional}, where, "parameter")
+    for key in required:
         if key not in params:
-            raise DisturbanceError(f"{where}.{key}: missing (required by '{name}')")
+            raise ScenarioError(f"{where}.{key}", f"missing (required by '{name}')")
     for key, v in params.items():
-        if key in VECTOR_PARAMS:
-            arr = np.asarray(v, dtype=object)
-            if arr.shape != (n,) or not all(_finite(x) for x in arr):
-                raise DisturbanceError(f"{where}.{key}: expected a list of {n} finite numbers, got {v!r}")
-        elif key == "bound":
-            if not _finite(v) or not v > 0:
-                raise DisturbanceError(f"{where}.bound: expected a finite positive number, got {v!r}")
+        if key == "bound":
+            num(v, f"{where}.bound", positive=True)
         elif key == "seed":
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise DisturbanceError(f"{where}.seed: expected a non-negative integer, got {v!r}")
+            integer(v, f"{where}.seed", minimum=0)
         else:
-            raise DisturbanceError(f"{where}.{key}: unknown parameter for '{name}'")
+            vec(v, f"{where}.{key}", n)
     return Disturbance(name, n, params)

@@ -2,8 +2,10 @@
 
 A model is a plain function of CasADi (SX/MX) or numeric vectors, so the OCP,
 the tube design and the world all get exact Jacobians from one definition.
-Register a built-in with ``@model("name")`` or point a scenario at a user's
-function with ``model = { name = "package.module:function", ... }``.
+Register a built-in with ``@model("name", params={"gain": 1.0})`` (the parameters it accepts, with
+their defaults) or point a scenario at a user's function with
+``model = { name = "package.module:function", ... }``; a user's function may declare its parameters
+the same way, as an attribute ``function.params = {...}``, and otherwise accepts any.
 """
 from __future__ import annotations
 
@@ -20,11 +22,23 @@ class ModelError(ValueError):
     pass
 
 
-def model(name: str):
+def model(name: str, params: dict | None = None):
+    """Register a built-in model and the parameters it accepts (name -> default)."""
     def deco(fn: ModelFn) -> ModelFn:
+        fn.params = dict(params or {})
         _REGISTRY[name] = fn
         return fn
     return deco
+
+
+def declared_params(fn: ModelFn) -> dict | None:
+    """The parameters a model accepts with their defaults, or None when it does not say."""
+    declared = getattr(fn, "params", None)
+    if declared is None:
+        return None
+    if not isinstance(declared, dict):
+        raise ModelError(f"the model's 'params' attribute must be a dict of name -> default, got {declared!r}")
+    return declared
 
 
 @model("paper_nonaffine")
@@ -37,16 +51,16 @@ def paper_nonaffine(x, u, params):
     )
 
 
-@model("single_integrator")
+@model("single_integrator", params={"gain": 1.0})
 def single_integrator(x, u, params):
-    """x' = gain * u (gain defaults to 1)."""
-    return params.get("gain", 1.0) * u
+    """x' = gain * u."""
+    return params["gain"] * u
 
 
-@model("damped_integrator")
+@model("damped_integrator", params={"a": 0.5, "b": 1.0})
 def damped_integrator(x, u, params):
     """x' = -a x + b u: a heterogeneous, well-conditioned second example."""
-    return -params.get("a", 0.5) * x + params.get("b", 1.0) * u
+    return -params["a"] * x + params["b"] * u
 
 
 def names() -> list[str]:
@@ -71,11 +85,11 @@ def resolve(name: str) -> ModelFn:
 
 
 def casadi_function(fn: ModelFn, params: dict, n: int, m: int, name: str = "f") -> ca.Function:
-    """Wrap f as a CasADi Function f(x, u) -> xdot, checking its output shape."""
+    """Wrap f as a CasADi Function f(x, u) -> xdot (declared defaults filled in), checking its output shape."""
     x = ca.SX.sym("x", n)
     u = ca.SX.sym("u", m)
     try:
-        xdot = ca.vertcat(fn(x, u, params))
+        xdot = ca.vertcat(fn(x, u, {**(declared_params(fn) or {}), **params}))
     except Exception as exc:  # noqa: BLE001
         raise ModelError(f"model raised {type(exc).__name__}: {exc}") from None
     if xdot.shape != (n, 1):

@@ -5,7 +5,6 @@ CLI can print one line and exit with code 2.
 """
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -15,17 +14,16 @@ import numpy as np
 
 from tubempc.problem import models
 from tubempc.problem import disturbances
+from tubempc.problem.checks import (MAX_AGENTS, MAX_FEEDBACK_RATE, MAX_N, MAX_RECORD, MAX_SUBSTEPS, MAX_TICKS,
+                                    MAX_WORLD_WORK, ScenarioError, box, capped, check_keys, choice, integer, mat,
+                                    near, num, positive_definite, vec)
 from tubempc.problem.graph import neighbours, pair_limit
+
+__all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "parse"]
 
 CONSTANTS = ("declared", "computed", "one_sided")
 SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
-
-
-class ScenarioError(ValueError):
-    def __init__(self, where: str, what: str):
-        super().__init__(f"{where}: {what}")
-        self.where, self.what = where, what
 
 
 @dataclass(frozen=True)
@@ -104,154 +102,128 @@ class Scenario:
         raise KeyError(i)
 
 
-# ---------------------------------------------------------------- parsing helpers
+# ---------------------------------------------------------------- parsing
 
-def _num(v, where: str, *, positive=False, nonneg=False) -> float:
-    try:
-        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v))
-    except OverflowError:
-        ok = False
-    if not ok:
-        shown = repr(v) if len(repr(v)) < 40 else repr(v)[:37] + "..."
-        raise ScenarioError(where, f"expected a finite number, got {shown}")
-    if positive and not v > 0:
-        raise ScenarioError(where, f"must be positive, got {v!r}")
-    if nonneg and v < 0:
-        raise ScenarioError(where, f"must be non-negative, got {v!r}")
-    return float(v)
-
-
-def _int(v, where: str, *, minimum: int = 1) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-        raise ScenarioError(where, f"expected an integer >= {minimum}, got {v!r}")
-    return v
-
-
-def _vec(v, where: str, n: int | None = None) -> np.ndarray:
-    if not isinstance(v, list) or not v:
-        raise ScenarioError(where, f"expected a list of numbers, got {v!r}")
-    out = np.array([_num(x, f"{where}[{k}]") for k, x in enumerate(v)])
-    if n is not None and out.size != n:
-        raise ScenarioError(where, f"expected {n} numbers, got {out.size}")
-    return out
-
-
-def _mat(v, where: str, n: int) -> np.ndarray:
-    if isinstance(v, (int, float)) and not isinstance(v, bool):
-        return _num(v, where) * np.eye(n)  # a scalar means s * I
-    if not isinstance(v, list) or len(v) != n:
-        raise ScenarioError(where, f"expected a {n}x{n} matrix (list of {n} rows) or a scalar, got {v!r}")
-    return np.array([_vec(row, f"{where}[{k}]", n) for k, row in enumerate(v)])
-
-
-def _pd(M: np.ndarray, where: str) -> np.ndarray:
-    if not np.allclose(M, M.T, atol=1e-12):
-        raise ScenarioError(where, "must be symmetric")
-    lam = float(np.linalg.eigvalsh(M).min())
-    if lam <= 0:
-        raise ScenarioError(where, f"must be positive definite (smallest eigenvalue {lam:.4g})")
-    return M
-
-
-def _box(v, where: str, n: int | None = None) -> np.ndarray:
-    if not isinstance(v, list) or not v or (n is not None and len(v) != n):
-        want = f"{n} " if n else ""
-        raise ScenarioError(where, f"expected a list of {want}[lo, hi] pairs, got {v!r}")
-    rows = []
-    for k, pair in enumerate(v):
-        p = _vec(pair, f"{where}[{k}]", 2)
-        if not p[0] < p[1]:
-            raise ScenarioError(f"{where}[{k}]", f"lower bound {p[0]} must be below upper bound {p[1]}")
-        rows.append(p)
-    return np.array(rows)
-
-
-def _choice(v, where: str, options) -> str:
-    if v not in options:
-        raise ScenarioError(where, f"expected one of {', '.join(map(repr, options))}, got {v!r}")
-    return v
-
-
+TOP_KEYS = {"name", "problem", "defaults", "agent"}
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
                 "feedback_rate", "world_substeps", "solver", "plan_deadline"}
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _model(spec, w: str, n: int, m: int) -> tuple[str, dict]:
+    """The model's name and parameters; a model that declares its parameters accepts no others."""
+    if isinstance(spec, str):
+        spec = {"name": spec}
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        raise ScenarioError(f"{w}.model", "expected a model name or a table with a string 'name'")
+    params = {k: v for k, v in spec.items() if k != "name"}
+    try:
+        fn = models.resolve(spec["name"])
+        declared = models.declared_params(fn)
+    except models.ModelError as exc:
+        raise ScenarioError(f"{w}.model", str(exc)) from None
+    if declared is not None:
+        check_keys(params, declared, f"{w}.model", f"parameter of model '{spec['name']}'")
+    for k, v in params.items():  # numbers are bounded like every other; a declared number must be one
+        if _is_number(v) or _is_number((declared or {}).get(k)):
+            num(v, f"{w}.model.{k}")
+    try:
+        models.casadi_function(fn, params, n, m)
+    except models.ModelError as exc:
+        raise ScenarioError(f"{w}.model", str(exc)) from None
+    return spec["name"], params
+
+
 def _agent(raw: dict, k: int, n_ws: int) -> AgentSpec:
     w = f"agent[{k}]"
-    unknown = set(raw) - AGENT_KEYS
-    if unknown:
-        raise ScenarioError(f"{w}.{sorted(unknown)[0]}", f"unknown key (known: {', '.join(sorted(AGENT_KEYS))})")
     for key in ("id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance", "Q", "R"):
         if key not in raw:
             raise ScenarioError(f"{w}.{key}", "missing")
-    i = _int(raw["id"], f"{w}.id")
+    i = integer(raw["id"], f"{w}.id")
     w = f"agent[id={i}]"
-    x0 = _vec(raw["x0"], f"{w}.x0", n_ws)
-    x_des = _vec(raw["x_des"], f"{w}.x_des", n_ws)
+    x0 = vec(raw["x0"], f"{w}.x0", n_ws)
+    x_des = vec(raw["x_des"], f"{w}.x_des", n_ws)
     n = x0.size
-    U = _box(raw["input_box"], f"{w}.input_box")
+    U = box(raw["input_box"], f"{w}.input_box")
     m = U.shape[0]
-    mspec = raw["model"]
-    if isinstance(mspec, str):
-        mspec = {"name": mspec}
-    if not isinstance(mspec, dict) or not isinstance(mspec.get("name"), str):
-        raise ScenarioError(f"{w}.model", "expected a model name or a table with a string 'name'")
-    mparams = {kk: vv for kk, vv in mspec.items() if kk != "name"}
-    try:
-        models.casadi_function(models.resolve(mspec["name"]), mparams, n, m)
-    except models.ModelError as exc:
-        raise ScenarioError(f"{w}.model", str(exc)) from None
-    try:
-        dist = disturbances.make(raw["disturbance"], n, f"{w}.disturbance")
-    except disturbances.DisturbanceError as exc:
-        where, _, what = str(exc).partition(": ")
-        raise ScenarioError(where, what) from None
-    Q = _pd(_mat(raw["Q"], f"{w}.Q", n), f"{w}.Q")
-    R = _pd(_mat(raw["R"], f"{w}.R", m), f"{w}.R")
+    name, mparams = _model(raw["model"], w, n, m)
+    dist = disturbances.make(raw["disturbance"], n, f"{w}.disturbance")
+    Q = positive_definite(mat(raw["Q"], f"{w}.Q", n), f"{w}.Q")
+    R = positive_definite(mat(raw["R"], f"{w}.R", m), f"{w}.R")
     P = raw.get("P", "auto")
-    P = None if P == "auto" else _pd(_mat(P, f"{w}.P", n), f"{w}.P")
-    opt = {key: (_num(raw[key], f"{w}.{key}", positive=True) if key in raw else None)
+    P = None if P == "auto" else positive_definite(mat(P, f"{w}.P", n), f"{w}.P")
+    opt = {key: (num(raw[key], f"{w}.{key}", positive=True) if key in raw else None)
            for key in ("L", "J_lower", "w_bound")}
     return AgentSpec(
         id=i, x0=x0, x_des=x_des,
-        radius=_num(raw["radius"], f"{w}.radius", positive=True),
-        sensing_range=_num(raw["sensing_range"], f"{w}.sensing_range", positive=True),
-        model=mspec["name"], model_params=mparams, input_box=U, disturbance=dist, Q=Q, R=R, P=P,
-        rho=_num(raw.get("rho", 1.0), f"{w}.rho", positive=True),
-        k_under=_num(raw.get("k_under", 1.0), f"{w}.k_under", positive=True),
+        radius=num(raw["radius"], f"{w}.radius", positive=True),
+        sensing_range=num(raw["sensing_range"], f"{w}.sensing_range", positive=True),
+        model=name, model_params=mparams, input_box=U, disturbance=dist, Q=Q, R=R, P=P,
+        rho=num(raw.get("rho", 1.0), f"{w}.rho", positive=True),
+        k_under=num(raw.get("k_under", 1.0), f"{w}.k_under", positive=True),
         **opt,
     )
 
 
-def parse(doc: dict, path: str = "<scenario>") -> Scenario:
+def _top(doc: dict) -> dict:
+    """The [problem] table, after the top-level keys are checked."""
     prob = doc.get("problem")
     if not isinstance(prob, dict):
-        raise ScenarioError("problem", "missing [problem] table")
-    unknown = set(prob) - PROBLEM_KEYS
-    if unknown:
-        raise ScenarioError(f"problem.{sorted(unknown)[0]}", f"unknown key (known: {', '.join(sorted(PROBLEM_KEYS))})")
+        guess = near("problem", set(doc) - TOP_KEYS)
+        hint = f" (found [{guess}]: did you mean [problem]?)" if guess else ""
+        raise ScenarioError("problem", f"missing [problem] table{hint}")
+    check_keys(doc, TOP_KEYS, "")
+    if "name" in doc and not isinstance(doc["name"], str):
+        raise ScenarioError("name", f"expected a string, got {doc['name']!r}")
+    check_keys(prob, PROBLEM_KEYS, "problem")
     for key in ("workspace", "delta", "horizon", "duration", "epsilon"):
         if key not in prob:
             raise ScenarioError(f"problem.{key}", "missing")
-    D = _box(prob["workspace"], "problem.workspace")
-    delta = _num(prob["delta"], "problem.delta", positive=True)
-    horizon = _num(prob["horizon"], "problem.horizon", positive=True)
-    if horizon <= delta or abs(horizon / delta - round(horizon / delta)) > 1e-9:
+    return prob
+
+
+def parse(doc: dict, path: str = "<scenario>") -> Scenario:
+    prob = _top(doc)
+    D = box(prob["workspace"], "problem.workspace")
+    delta = num(prob["delta"], "problem.delta", positive=True)
+    horizon = num(prob["horizon"], "problem.horizon", positive=True)
+    N = capped(horizon / delta, MAX_N, "problem.horizon", f"N = horizon / delta = {horizon} / {delta}")
+    if horizon <= delta or abs(N - round(N)) > 1e-9:
         raise ScenarioError("problem.horizon", f"must be an integer multiple (> 1) of delta = {delta}, got {horizon}")
-    duration = _num(prob["duration"], "problem.duration", positive=True)
-    if abs(duration / delta - round(duration / delta)) > 1e-9:
+    duration = num(prob["duration"], "problem.duration", positive=True)
+    feedback_rate = integer(prob.get("feedback_rate", 10), "problem.feedback_rate", maximum=MAX_FEEDBACK_RATE)
+    world_substeps = integer(prob.get("world_substeps", 4), "problem.world_substeps", maximum=MAX_SUBSTEPS)
+    steps = capped(duration / delta, MAX_TICKS, "problem.duration", f"steps = duration / delta = {duration} / {delta}")
+    if abs(steps - round(steps)) > 1e-9:
         raise ScenarioError("problem.duration", f"must be an integer multiple of delta = {delta}, got {duration}")
+    ticks = capped(round(steps) * feedback_rate, MAX_TICKS, "problem.duration",
+                   f"ticks = steps x feedback_rate = {round(steps)} x {feedback_rate}")
+    epsilon = num(prob["epsilon"], "problem.epsilon", positive=True)
     defaults = doc.get("defaults", {})
     if not isinstance(defaults, dict):
         raise ScenarioError("defaults", "expected a table")
+    if "id" in defaults:
+        raise ScenarioError("defaults.id", "not a default: every [[agent]] needs its own id")
+    check_keys(defaults, AGENT_KEYS - {"id"}, "defaults")
     raw_agents = doc.get("agent")
     if not isinstance(raw_agents, list) or not raw_agents or not all(isinstance(a, dict) for a in raw_agents):
         raise ScenarioError("agent", "expected at least one [[agent]] table")
     if len(raw_agents) < 2:
         raise ScenarioError("agent", "a multi-agent scenario needs at least two agents")
+    capped(len(raw_agents), MAX_AGENTS, "agent", "the number of [[agent]] tables")
+    for k, a in enumerate(raw_agents):  # before the defaults fill them in, so a typo names its table
+        check_keys(a, AGENT_KEYS, f"agent[{k}]")
     agents = [_agent({**defaults, **a}, k, D.shape[0]) for k, a in enumerate(raw_agents)]
+    n, m = D.shape[0], max(a.m for a in agents)
+    capped(ticks * world_substeps * len(agents), MAX_WORLD_WORK, "problem.world_substeps",
+           f"world work = ticks x world_substeps x agents = {ticks:.0f} x {world_substeps} x {len(agents)}")
+    capped((ticks + 1) * len(agents) * (3 * n + 2 * m), MAX_RECORD, "problem.duration",
+           f"recorded numbers = (ticks + 1) x agents x (3n + 2m) = {ticks + 1:.0f} x {len(agents)} x {3 * n + 2 * m}")
     seen: set[int] = set()
     for a in agents:
         if a.id in seen:
@@ -273,6 +245,9 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         w = f"agent[id={a.id}]"
         if not a.sensing_range > rmax:  # eq. (6)
             raise ScenarioError(f"{w}.sensing_range", f"d_i = {a.sensing_range} must exceed max(r_i + r_j) = {rmax} (eq. 6)")
+        if not epsilon < a.sensing_range:  # the limit d_i - eps of eq. (7) must stay positive
+            raise ScenarioError("problem.epsilon", f"epsilon = {epsilon} must be below every sensing range, but "
+                                f"agent {a.id} has d_i = {a.sensing_range} (eq. 7 needs d_i - eps > 0)")
         nb = neighbours(a.id, positions, a.sensing_range)
         if not nb:
             raise ScenarioError(f"{w}.x0", f"no agent lies within sensing range d_i = {a.sensing_range} at t=0: every agent needs a neighbour (Section 3.2)")
@@ -281,14 +256,13 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
             if not dist < a.sensing_range:
                 raise ScenarioError(f"{w}.x_des", f"infeasible desired configuration: ||x_des - x_des of agent {j}|| = {dist:.4g} is not below d_i = {a.sensing_range} (Definition 6)")
     return Scenario(
-        name=str(doc.get("name", Path(path).stem)), path=path, workspace=D, delta=delta, horizon=horizon,
-        duration=duration, epsilon=_num(prob["epsilon"], "problem.epsilon", positive=True),
-        constants=_choice(prob.get("constants", "computed"), "problem.constants", CONSTANTS),
-        cost=_choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
-        feedback_rate=_int(prob.get("feedback_rate", 10), "problem.feedback_rate"),
-        world_substeps=_int(prob.get("world_substeps", 4), "problem.world_substeps"),
-        solver=_choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
-        plan_deadline=_num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
+        name=doc.get("name", Path(path).stem), path=path, workspace=D, delta=delta, horizon=horizon,
+        duration=duration, epsilon=epsilon,
+        constants=choice(prob.get("constants", "computed"), "problem.constants", CONSTANTS),
+        cost=choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
+        feedback_rate=feedback_rate, world_substeps=world_substeps,
+        solver=choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
+        plan_deadline=num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
         agents=tuple(agents),
     )
 
