@@ -19,6 +19,20 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 120) -> subpro
                           env={**ENV, **(env or {})})
 
 
+def run_main(*args: str) -> tuple[int, str, str]:
+    """`tubempc ARGS` in this process (cli.main): (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+    from tubempc.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse
+            code = exc.code
+    return code, out.getvalue(), err.getvalue()
+
+
 def wait_all(procs: list[subprocess.Popen], timeout: float = 120) -> None:
     """Wait for every process; each must exit 0 (its stderr is the failure message)."""
     import time

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -15,10 +17,11 @@ from tubempc.problem.graph import coupling_limit
 from tubempc.agents.controller import AgentController, InfeasibleStart, in_process
 from tubempc.problem.dynamics import rk4_fixed_u
 from tubempc.agents.tube import design
+from tubempc.plant.world import World, WorldError
 from tubempc.protocol.messages import Plan
 from tubempc.problem import scenario
 
-from common import CERTIFIED, PAPER, run_cli
+from common import CERTIFIED, PAPER, run_cli, run_main
 
 
 def sim(path, out: Path) -> dict:
@@ -211,3 +214,47 @@ def test_late_higher_priority_plan_is_replaced_by_its_shifted_previous_plan(pape
     assert np.array_equal(Y[0][:-1], out1.plan.x_bar[1:]) and np.array_equal(Y[0][-1], out1.plan.x_bar[-1])
     out = c2.on_tick(scn.feedback_rate, c2.plan.x_bar[1])
     assert out.solve.late_plans == 1 and c2.late_plans == 1
+
+
+# ------------------------------------------------------------------ non-finite states are failures
+
+def test_non_finite_state_is_a_world_error(paper):
+    """A NaN command makes the next state NaN: the world raises, keeps the last finite state and its tick."""
+    scn, _ = paper
+    w = World(scn)
+    x0 = {i: x.copy() for i, x in w.x.items()}
+    with pytest.raises(WorldError, match=r"^agent 2: state became non-finite at t = 0.01 s"):
+        w.step({1: np.zeros(2), 2: np.array([np.nan, 0.0]), 3: np.zeros(2)})
+    assert w.tick == 0 and all(np.array_equal(w.x[i], x0[i]) for i in x0)
+
+
+def test_diverging_sim_fails_in_one_line(tmp_path):
+    """A disturbance of 1e5 (within the bounds) drives the state to inf in the first tick: exit 1, one line."""
+    p = tmp_path / "diverges.toml"
+    p.write_text(PAPER.read_text().replace('disturbance = { name = "paper_sinusoid" }',
+                                           'disturbance = { name = "uniform_ball", bound = 1e5 }'))
+    code, out, err = run_main("sim", p, "--rerun", "off", "--out", tmp_path / "out")
+    assert code == 1 and out == ""
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith("tubempc sim: failed: agent 1: state became non-finite at t = 0.01 s"), err
+
+
+def test_summary_reports_a_nan_state_as_a_violation(paper):
+    """Python's max(0.0, nan) is 0.0: the summary must not turn a NaN state into 'no violation'."""
+    from tubempc.plant.recorder import Recorder
+    from tubempc.plant.report import _checks
+    scn, d = paper
+    rec = Recorder(scn, d)
+    for tick, bad in ((0, False), (1, True)):
+        states = {a.id: (np.full(2, np.nan) if bad and a.id == 2 else a.x0) for a in scn.agents}
+        outs = {a.id: SimpleNamespace(x_bar=a.x0, u_bar=np.zeros(2), u=np.zeros(2)) for a in scn.agents}
+        rec.record(tick, tick * 0.01, states, outs, {a.id: np.zeros(2) for a in scn.agents})
+    s = rec.summary({"mode": "test"})
+    assert s["agents"]["2"]["workspace_violation"] == math.inf
+    assert s["agents"]["1"]["workspace_violation"] == 0.0 and s["agents"]["1"]["input_violation"] == 0.0
+    assert math.isnan(s["agents"]["2"]["final_error"]) and math.isnan(s["agents"]["1"]["min_neighbour_distance"])
+
+    class Data:
+        def summary_agent(self, aid):
+            return s["agents"][str(aid)]
+    assert "**workspace violated**" in _checks(Data(), 2) and "workspace ok" in _checks(Data(), 1)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tubempc.problem import models
-from tubempc.agents.tube import DesignError, design
+from tubempc.agents.tube import DesignError, _care, _care_eig, care_residual, design
 from tubempc.problem.scenario import load, parse
 
 from common import CERTIFIED, PAPER, run_cli
@@ -211,6 +211,29 @@ def test_declared_constants_missing_is_design_error():
     scn = _variant(PAPER, ("L = 2.5\n", ""))
     with pytest.raises(DesignError, match="L not declared"):
         design(scn)
+
+
+# ------------------------------------------------------------------ CARE
+
+def test_care_refinement_recovers_a_badly_scaled_system():
+    """States scaled by 1e-3 .. 1e3 and weights over six decades: the Hamiltonian eigenvectors alone leave a
+    relative residual of 6e-7 (measured), the Newton-Kleinman refinement brings it to round-off (8e-17)."""
+    T = np.diag([1e-3, 1e-1, 1e3])
+    A = T @ np.array([[1.4, -0.1, 0.7], [0.0, 1.6, 0.7], [0.0, 1.6, 1.3]]) @ np.linalg.inv(T)
+    B = T @ np.array([[0.8, 1.4, 0.5], [0.1, 0.1, -2.4], [0.1, -0.4, -0.8]])
+    Q, R = np.diag([1e-3, 1e-2, 1e3]), np.diag([1.0, 1e3, 10.0])
+    raw = care_residual(A, B, Q, R, _care_eig(A, B, Q, R))
+    P = _care(A, B, Q, R)
+    assert raw > 1e-9
+    assert care_residual(A, B, Q, R, P) < 1e-13
+    np.testing.assert_allclose(P, P.T)
+    assert np.linalg.eigvals(A - B @ np.linalg.solve(R, B.T @ P)).real.max() < 0  # the stabilising solution
+
+
+def test_care_exact_for_a_single_integrator_with_extreme_weights():
+    """A = 0, B = I, Q = q I, R = r I: P = sqrt(q r) I, here exactly I (scipy's balanced Schur solver: 4e-5 off)."""
+    P = _care(np.zeros((2, 2)), np.eye(2), 1e-8 * np.eye(2), 1e8 * np.eye(2))
+    np.testing.assert_allclose(P, np.eye(2), atol=1e-12)
 
 
 # ------------------------------------------------------------------ CLI

@@ -28,8 +28,11 @@ class ScenarioError(ValueError):
 
 
 def near(key, known) -> str | None:
-    """The closest of `known` to `key`, if it is a near miss (difflib)."""
-    close = difflib.get_close_matches(str(key), sorted(map(str, known)), n=1, cutoff=0.6)
+    """The closest of `known` to `key` if it is a near miss: the same but for case, else difflib's ratio >= 0.65
+    (which takes 'gian' for 'gain' and 'bb' for 'b', not 'plant' for 'agent')."""
+    known = sorted(map(str, known))
+    same = [k for k in known if k.lower() == str(key).lower()]
+    close = same or difflib.get_close_matches(str(key), known, n=1, cutoff=0.65)
     return close[0] if close else None
 
 
