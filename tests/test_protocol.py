@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
-from typing import Any
+import struct
+from typing import Annotated, Any
 
 import msgpack
 import numpy as np
@@ -25,15 +26,16 @@ from tubempc.protocol import (
     Plan,
     ProtocolError,
     Ready,
-    RejectCounter,
     SolveInfo,
     State,
     agent_id_of,
+    codec,
     decode,
     encode,
     keys,
     validate_run_name,
 )
+from tubempc.protocol.messages import Excludes, FloatArray, Gt, Shape, _Message, message
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FEW = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -73,7 +75,7 @@ def states(draw: st.DrawFn) -> State:
 def plans(draw: st.DrawFn) -> Plan:
     h = draw(st.integers(min_value=1, max_value=25))
     n, m = draw(dims), draw(dims)
-    return Plan(draw(ids), draw(counts), draw(finite), draw(finite), draw(finite),
+    return Plan(draw(ids), draw(counts), draw(finite), draw(finite),
                 draw(arrays((h + 1, n))), draw(arrays((h, m))))
 
 
@@ -112,7 +114,7 @@ def assert_bit_exact(a: Any, b: Any) -> None:
     for f in dataclasses.fields(a):
         x, y = getattr(a, f.name), getattr(b, f.name)
         if isinstance(x, np.ndarray):
-            assert y.dtype == np.float64 and x.shape == y.shape
+            assert y.dtype == np.float64 and x.shape == y.shape and not y.flags.writeable
             assert x.astype("<f8").tobytes() == y.astype("<f8").tobytes()
         elif isinstance(x, float):
             assert type(y) is float and math.copysign(1.0, x) == math.copysign(1.0, y)
@@ -150,12 +152,96 @@ def test_key_and_after_accept_valid(msg: Any) -> None:
 
 
 def test_wire_layout() -> None:
-    p = Plan(3, 7, 1.5, 0.25, 0.1, np.zeros((3, 2)), np.ones((2, 1)))
+    p = Plan(3, 7, 1.5, 0.1, np.zeros((3, 2)), np.ones((2, 1)))
     wire = msgpack.unpackb(encode(p), raw=False)
     assert list(wire)[:2] == ["v", "k"]
     assert wire["v"] == SCHEMA_VERSION and wire["k"] == "plan"
     assert wire["x_bar"] == {"shape": [3, 2], "data": np.zeros((3, 2)).astype("<f8").tobytes()}
     assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "cmd", "ready", "control"}
+
+
+def _f8(*values: float) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+def test_plain_msgpack_sees_documented_structure() -> None:
+    cmd = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([-0.0]),
+                  SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
+    wire = msgpack.unpackb(encode(cmd), raw=False, strict_map_key=True)
+    assert wire == {
+        "v": SCHEMA_VERSION, "k": "cmd", "agent_id": 2, "tick": 4,
+        "u": {"shape": [1], "data": _f8(0.1)}, "x_bar": {"shape": [2], "data": _f8(1.0, 2.0)},
+        "u_bar": {"shape": [1], "data": _f8(-0.0)},
+        "solve": {"step": 4, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
+                  "late_plans": 0, "rejected": 1},
+    }
+    assert list(wire) == ["v", "k", *(f.name for f in dataclasses.fields(Command))]
+    plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]))
+    assert msgpack.unpackb(encode(plan), raw=False) == {
+        "v": SCHEMA_VERSION, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
+        "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
+        "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)},
+    }
+    assert msgpack.unpackb(encode(Ready(1, (3, 2))), raw=False) == {"v": SCHEMA_VERSION, "k": "ready", "agent_id": 1,
+                                                                     "neighbours": [3, 2]}
+    assert msgpack.unpackb(encode(Control("start", (1, 2))), raw=False) == {
+        "v": SCHEMA_VERSION, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep"}
+
+
+def test_hand_built_payload_decodes() -> None:
+    payload = msgpack.packb({  # fields in another order than declared, as another implementation may send
+        "u_bar": {"data": _f8(5.0, 6.0), "shape": [2, 1]}, "x_bar": {"shape": [3, 1], "data": _f8(1.0, 2.0, 3.0)},
+        "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": SCHEMA_VERSION,
+    }, use_bin_type=True)
+    out = decode(payload, expect=Plan, key_agent_id=4, after=8)
+    assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]]))
+    state = msgpack.packb({"v": SCHEMA_VERSION, "k": "state", "agent_id": 1, "tick": 0, "t": 0.0,
+                           "x": {"shape": [2], "data": _f8(math.pi, -1e-310)}}, use_bin_type=True)
+    assert_bit_exact(decode(state), State(1, 0, 0.0, np.array([math.pi, -1e-310])))
+
+
+def test_docs_rendered_from_declaration() -> None:
+    for cls in [*MESSAGE_TYPES.values(), SolveInfo]:
+        lines = cls.__doc__.splitlines()
+        for f in dataclasses.fields(cls):
+            assert any(line.startswith(f"    {f.name}: ") for line in lines), (cls, f.name)
+    assert "    x_bar: float64[H+1, n]" in Plan.__doc__.splitlines()
+    assert "    agent_id: int >= 1" in Plan.__doc__.splitlines()
+    assert "    solve: SolveInfo map or nil" in Command.__doc__.splitlines()
+    assert "    neighbours: list of (int >= 1), distinct, without agent_id" in Ready.__doc__.splitlines()
+
+
+@message(None)
+class _Probe(_Message):
+    """A declaration exercising the markers no message uses yet."""
+
+    count: Annotated[int, Gt(2)]
+    maybe: int | None
+    a: Annotated[FloatArray, Shape("k+2")]
+    b: Annotated[FloatArray, Shape("k", "k")]
+    ids: Annotated[tuple[int, ...], Excludes("count")]
+
+
+def test_generic_codec_of_a_new_declaration() -> None:
+    schema = codec._Schema(_Probe, "Probe")
+    good = {"count": 3, "maybe": None, "a": _arr([4], [1, 2, 3, 4]), "b": _arr([2, 2], [1, 2, 3, 4]), "ids": [1, 1]}
+    out = schema.decode_map(good)
+    assert out == _Probe(3, None, [1, 2, 3, 4], [[1, 2], [3, 4]], (1, 1))
+    assert schema.decode_map({**good, "maybe": 5}).maybe == 5
+    cases = [
+        ({**good, "count": 2}, "Probe.count: 2 out of range [3, 2**63-1]", "range"),
+        ({**good, "maybe": "x"}, "Probe.maybe: expected int, got str", "type"),
+        ({**good, "b": _arr([2, 3], [0] * 6)}, "Probe: a has shape (4,), b has shape (2, 3): not (k+2,) and (k, k)",
+         "shape"),
+        ({**good, "a": _arr([3], [0] * 3)}, "Probe: a has shape (3,), b has shape (2, 2)", "shape"),
+        ({**good, "ids": [1, 3]}, "Probe.ids: contains count 3", "range"),
+        ({**good, "extra": 1}, "Probe: unexpected field 'extra'", "field"),
+        ([], "Probe: expected _Probe map, got list", "type"),
+    ]
+    for wire, fragment, category in cases:
+        with pytest.raises(ProtocolError) as info:
+            schema.decode_map(wire)
+        assert fragment in info.value.reason and info.value.category == category, info.value.reason
 
 
 def test_messages_copy_and_freeze() -> None:
@@ -298,7 +384,7 @@ def _arr(shape: list[int], values: list[float]) -> dict[str, Any]:
     return {"shape": shape, "data": np.array(values, dtype="<f8").tobytes()}
 
 
-PLAN = Plan(2, 4, 0.4, 0.1, 0.05, np.arange(6.0).reshape(3, 2), np.ones((2, 1)))
+PLAN = Plan(2, 4, 0.4, 0.05, np.arange(6.0).reshape(3, 2), np.ones((2, 1)))
 STATE = State(2, 4, 0.4, np.array([1.0, 2.0]))
 CMD = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([0.0]),
               SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
@@ -318,7 +404,9 @@ def _reject(
 
 
 def test_reject_wrong_version() -> None:
-    _reject({**_wire(PLAN), "v": 2}, "unsupported schema version 2 (expected 1)", "version")
+    v = SCHEMA_VERSION
+    _reject({**_wire(PLAN), "v": v + 1}, f"unsupported schema version {v + 1} (expected {v})", "version")
+    _reject({**_wire(PLAN), "v": v - 1}, f"unsupported schema version {v - 1} (expected {v})", "version")
     _reject({k: v for k, v in _wire(PLAN).items() if k != "v"}, "missing schema version", "version")
     _reject({**_wire(PLAN), "v": True}, "schema version must be int, got bool", "version")
 
@@ -355,7 +443,7 @@ def test_reject_wrong_shape() -> None:
     _reject({**_wire(PLAN), "x_bar": _arr([3, 2], [1, 2, 3])},
             "Plan.x_bar: shape (3, 2) needs 48 bytes, got 24", "shape")
     _reject({**_wire(PLAN), "x_bar": _arr([2, 2], [1, 2, 3, 4])},
-            "Plan: x_bar has 2 rows, expected u_bar rows + 1 = 3", "shape")
+            "Plan: x_bar has shape (2, 2), u_bar has shape (2, 1): not (H+1, n) and (H, m)", "shape")
     _reject({**_wire(PLAN), "x_bar": _arr([0, 2], [])}, "empty or negative dimension", "shape")
     _reject({**_wire(PLAN), "x_bar": [1.0, 2.0]}, "Plan.x_bar: expected array map", "type")
     _reject({**_wire(PLAN), "x_bar": {"shape": [1, True], "data": b"\0" * 8}},
@@ -395,7 +483,7 @@ def test_reject_negative_step() -> None:
 
 def test_reject_oversize() -> None:
     _reject(b"\x00" * (MAX_PAYLOAD + 1), "payload of 65537 bytes exceeds MAX_PAYLOAD 65536", "size")
-    big = Plan(1, 0, 0.0, 0.0, 0.0, np.zeros((1001, 10)), np.zeros((1000, 1)))
+    big = Plan(1, 0, 0.0, 0.0, np.zeros((1001, 10)), np.zeros((1000, 1)))
     with pytest.raises(ProtocolError, match="exceeds MAX_PAYLOAD") as info:
         encode(big)
     assert info.value.category == "size"
@@ -434,9 +522,11 @@ def test_reject_misc() -> None:
     _reject(b"\x82\xa1v\x01\xa1v\x01", "duplicate key in map", "malformed")
     _reject({**_wire(Control("start", (1,))), "kind": "pause"}, "Control.kind: 'pause' not one of")
     _reject({**_wire(Control("start", (1,))), "roster": [1, 1]},
-            "Control.roster: duplicate agent ids")
-    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, 1]}, "Ready.neighbours: contains own id 1")
-    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, "3"]}, "expected agent id int, got str")
+            "Control.roster: duplicate values", "range")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, 1]}, "Ready.neighbours: contains agent_id 1", "range")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, "3"]}, "Ready.neighbours[1]: expected int, got str", "type")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": [2, 0]}, "Ready.neighbours[1]: 0 out of range", "range")
+    _reject({**_wire(Ready(1, (2,))), "neighbours": 2}, "Ready.neighbours: expected list, got int", "type")
     ann = Announce(1, np.zeros(2), 0.5, 2.0, 0.1)
     _reject({**_wire(ann), "radius": 0.0}, "Announce.radius: must be > 0", "range")
     _reject({**_wire(ann), "sensing_range": -1.0}, "Announce.sensing_range: must be > 0", "range")
@@ -446,21 +536,10 @@ def test_reject_misc() -> None:
     assert decode(encode(dataclasses.replace(CMD, solve=None))).solve is None
 
 
-def test_error_pickles_and_counter() -> None:
+def test_error_pickles() -> None:
     err = ProtocolError("Plan.t: bad", "nonfinite")
     again = pickle.loads(pickle.dumps(err))
     assert (again.reason, again.category) == (err.reason, err.category)
-    counter = RejectCounter()
-    for data in [encode(PLAN), b"\xc1", b"\xc1"]:
-        try:
-            decode(data, after=10)
-        except ProtocolError as e:
-            counter.reject("tubempc/r/agent/2/plan", e)
-    counter.reject("k", RuntimeError("boom"))
-    assert counter.total == 4
-    assert counter.by_reason == {"stale": 1, "malformed": 2, "RuntimeError": 1}
-    assert counter.last_reason == "boom" and counter.last_key == "k"
-    assert counter.as_dict()["total"] == 4
 
 
 # ---------------------------------------------------------------------- keys

@@ -213,7 +213,7 @@ MALFORMED = [
     ("record_over_cap",
      more_agents(3, edited(("duration = 10.0", "duration = 100000.0"), ("feedback_rate = 10 ", "feedback_rate = 1 "))),
      "problem.duration: recorded numbers"),
-    ("agents_101", more_agents(98), "agent: the number of [[agent]] tables = 101 exceeds the bound 100"),
+    ("agents_1001", more_agents(998), "agent: the number of [[agent]] tables = 1001 exceeds the bound 1000"),
     ("state_dimension_7", edited((WS, "workspace = " + str([[-5.0, 5.0]] * 7))),
      "problem.workspace: 7 dimensions exceed the bound 6"),
     ("input_dimension_7", edited((BOX, "input_box = " + str([[-2.125, 2.125]] * 7))), "agent[id=1].input_box: 7 dimensions"),

@@ -203,12 +203,16 @@ def _run_name(args) -> str:
 
 
 def cmd_agent(args) -> int:
-    from tubempc.agents.process import AgentFailure, main as agent_main
+    from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.net import NetError
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     try:
-        agent_main(scn, args.id, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
+        ids = parse_ids(args.id)
+    except ValueError as exc:
+        raise UserError(f"--id: {exc}") from None
+    try:
+        agent_main(scn, ids, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
                    args.solver, args.join_timeout)
     except NetError as exc:
         raise UserError(str(exc)) from None
@@ -234,27 +238,31 @@ def cmd_plant(args) -> int:
         raise UserError(str(exc)) from None
     obs = plant = None
     t_launch = time.monotonic()
+
+    def record(status: str, reason: str = "", loop=None) -> dict:
+        """summary.json, however the run ends: what was recorded survives."""
+        return plant.rec.write(args.out, {
+            "wall_time_s": loop if loop is not None else time.monotonic() - t_launch,
+            "mode": f"plant-{args.clock}", "run": run,
+            "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
+            "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
+            **plant.session.run_info()}, status, reason)
     try:
         obs = _observer(args, scn, d, args.out, recording_id=run)
         plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
         progress = Progress(plant.world.ticks, f"plant ({args.clock})")
-        loop = plant.run(progress)
+        loop = plant.run(progress, args.out)
         progress.close()
-        tt = sorted(plant.tick_times)
-        summary = plant.rec.write(args.out, {
-            "wall_time_s": loop, "mode": f"plant-{args.clock}", "run": run,
-            "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
-            "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
-            "tick_time_median_s": tt[len(tt) // 2] if tt else None,
-            "tick_time_p95_s": tt[int(0.95 * (len(tt) - 1))] if tt else None,
-        })
+        summary = record("completed", loop=loop)
     except (PlantFailure, WorldError) as exc:
         if plant:
             plant.abort(str(exc))
+            record("failed", str(exc))
         raise RunFailure(str(exc)) from None
     except KeyboardInterrupt:  # also Stopped, from a signal
         if plant:
             plant.abort("the plant was interrupted")
+            record("aborted", "the plant was interrupted")
         raise
     finally:
         if obs:
@@ -274,7 +282,7 @@ def cmd_run(args) -> int:
     _out_dir(args.out)
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
-                         run=args.run, verbose=args.verbose)
+                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     print_summary(summary, args.out)
@@ -292,7 +300,8 @@ def _net_args(p) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    from tubempc.agents.ocp import SOLVERS
+    from tubempc.problem.scenario import SOLVERS
+    from tubempc.protocol.agent_session import JOIN_TIMEOUT
     ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")
@@ -310,9 +319,9 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_report)
     p = sub.add_parser("agent", help="one agent as a standalone Zenoh process")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--id", required=True, type=int)
+    p.add_argument("--id", required=True, help="agent id(s) hosted by this process: 3, 1-25 or 1,4,7-9")
     p.add_argument("--solver", default=None, choices=SOLVERS)
-    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the plant and peers")
+    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
     p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
@@ -320,7 +329,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/run")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
-    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for every agent")
+    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for every agent")
     _net_args(p)
     p.set_defaults(fn=cmd_plant)
     p = sub.add_parser("run", help="the plant and one process per agent on this machine (localhost peers)")
@@ -330,6 +339,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)
     return ap

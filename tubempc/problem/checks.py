@@ -17,7 +17,7 @@ MAX_FEEDBACK_RATE = 1000  # ticks per sampling period
 MAX_SUBSTEPS = 100  # RK4 substeps per tick in the world
 MAX_WORLD_WORK = 100_000_000  # RK4 substeps the world integrates: ticks x world_substeps x agents
 MAX_RECORD = 50_000_000  # numbers the run records: (ticks + 1) x agents x (3n + 2m), 400 MB of float64
-MAX_AGENTS = 100
+MAX_AGENTS = 1000  # the neighbour graph is built over all pairs; the design takes ~0.2 s per agent
 MAX_DIM = 6  # state and input dimension: the design samples a 3^(n+m) grid
 
 

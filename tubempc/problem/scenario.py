@@ -17,7 +17,7 @@ from tubempc.problem import disturbances
 from tubempc.problem.checks import (MAX_AGENTS, MAX_FEEDBACK_RATE, MAX_N, MAX_RECORD, MAX_SUBSTEPS, MAX_TICKS,
                                     MAX_WORLD_WORK, ScenarioError, box, capped, check_keys, choice, integer, mat,
                                     near, num, positive_definite, vec)
-from tubempc.problem.graph import neighbours, pair_limit
+from tubempc.problem.graph import PRIORITIES, neighbours, pair_limit, priority_rank
 
 __all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "parse"]
 
@@ -70,6 +70,9 @@ class Scenario:
     world_substeps: int
     solver: str
     plan_deadline: float
+    priority: str = "id"
+    on_agent_loss: str = "continue"  # "continue": the others go on; "stop": the run fails
+    agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
 
     @property
@@ -91,6 +94,11 @@ class Scenario:
         positions = {a.id: a.x0 for a in self.agents}
         return {a.id: neighbours(a.id, positions, a.sensing_range) for a in self.agents}
 
+    @cached_property
+    def rank(self) -> dict[int, int]:
+        """Algorithm 1's priority order (0 solves first)."""
+        return priority_rank(self.graph, self.priority)
+
     def pair_limit(self, i: int, j: int) -> float:
         """The real distance limit of the pair (i, j): d - eps of whoever enforces it."""
         return pair_limit({a.id: a.sensing_range for a in self.agents}, self.graph, self.epsilon, i, j)
@@ -108,7 +116,8 @@ TOP_KEYS = {"name", "problem", "defaults", "agent"}
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
-                "feedback_rate", "world_substeps", "solver", "plan_deadline"}
+                "feedback_rate", "world_substeps", "solver", "plan_deadline", "priority",
+                "on_agent_loss", "agent_timeout"}
 
 
 def _is_number(v) -> bool:
@@ -263,6 +272,9 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         feedback_rate=feedback_rate, world_substeps=world_substeps,
         solver=choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
         plan_deadline=num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
+        priority=choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
+        on_agent_loss=choice(prob.get("on_agent_loss", "continue"), "problem.on_agent_loss", ("continue", "stop")),
+        agent_timeout=num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),
         agents=tuple(agents),
     )
 
