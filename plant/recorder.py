@@ -23,6 +23,13 @@ def _solve_row(s: tuple) -> list:
     return [s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]]
 
 
+def _violation(v: np.ndarray, box: np.ndarray) -> float:
+    """How far the rows of v leave box (0 inside); inf if any entry is NaN or infinite, never a silent 0."""
+    if not np.isfinite(v).all():
+        return float("inf")
+    return float(max((box[:, 0] - v).max(initial=0.0), (v - box[:, 1]).max(initial=0.0)))
+
+
 class Recorder:
     def __init__(self, scn, design: Design):
         self.scn, self.design = scn, design
@@ -106,11 +113,11 @@ class Recorder:
                 "tube_violated": bool(out_of_tube.size),  # ||x - x_bar|| > z_tilde: Lemma 2 does not hold
                 "tube_violated_at": float(self.t[out_of_tube[0]]) if out_of_tube.size else None,
                 "tube_radius": d.z_tilde,
-                "min_neighbour_distance": float(min(v.min() for v in dists)) if dists else None,
-                "max_neighbour_distance": float(max(v.max() for v in dists)) if dists else None,
+                "min_neighbour_distance": float(np.min([v.min() for v in dists])) if dists else None,
+                "max_neighbour_distance": float(np.max([v.max() for v in dists])) if dists else None,
                 "distance_limit": coupling_limit(a.sensing_range, scn.epsilon),
-                "workspace_violation": float(max(0.0, (D[:, 0] - x).max(), (x - D[:, 1]).max())),
-                "input_violation": float(max(0.0, (U[:, 0] - u).max(), (u - U[:, 1]).max())),
+                "workspace_violation": _violation(x, D),
+                "input_violation": _violation(u, U),
                 "solve_time_median_s": float(np.median(st)) if st.size else None,
                 "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
                 "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),

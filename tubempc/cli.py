@@ -127,6 +127,7 @@ def _out_dir(path):
 
 def cmd_sim(args) -> int:
     from tubempc.agents.controller import InfeasibleStart
+    from tubempc.plant.world import WorldError
     from tubempc import sim
     scn = _load(args.scenario)
     d = runnable_design(scn)
@@ -136,6 +137,8 @@ def cmd_sim(args) -> int:
         summary = sim.run(scn, d, args.out, observer=obs, solver=args.solver)
     except InfeasibleStart as exc:
         raise UserError(str(exc)) from None
+    except WorldError as exc:
+        raise RunFailure(str(exc)) from None
     finally:
         if obs:
             obs.close()
@@ -221,6 +224,7 @@ def cmd_agent(args) -> int:
 def cmd_plant(args) -> int:
     import time
     from tubempc.plant.process import PlantFailure, PlantProcess
+    from tubempc.plant.world import WorldError
     from tubempc.net import NetError, config, open_session
     from tubempc.sim import Progress
     _setup_process(args.verbose)
@@ -250,7 +254,7 @@ def cmd_plant(args) -> int:
         loop = plant.run(progress, args.out)
         progress.close()
         summary = record("completed", loop=loop)
-    except PlantFailure as exc:
+    except (PlantFailure, WorldError) as exc:
         if plant:
             plant.abort(str(exc))
             if plant.started:
