@@ -8,6 +8,7 @@ lower bounds of the true sup (upper bounds of the inf), not interval proofs.
 """
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass, field
 
@@ -15,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from tubempc.problem.dynamics import agent_dynamics
-from tubempc.problem.graph import coupling_limit
+from tubempc.problem.graph import chain_length, colouring, coupling_limit, priority_rank
 from tubempc.problem.scenario import AgentSpec, Scenario
 
 N_SAMPLES = 4096
@@ -78,6 +79,12 @@ class Design:
     @property
     def certified(self) -> bool:
         return all(a.certified for a in self.agents.values()) and not self.warnings
+
+    def text(self) -> str:
+        """The readable table of `tubempc design`, with its plain-words verdict."""
+        out = io.StringIO()
+        _write_design(self, out)
+        return out.getvalue()
 
     def to_json(self) -> dict:
         return {"scenario": self.scenario.name, "constants": self.scenario.constants,
@@ -448,3 +455,51 @@ def design(scn: Scenario) -> Design:
                 warnings.append(f"agents {a.id}-{j}: initial positions are {d0:.4g} apart, beyond the tightened "
                                 f"coupling limit {lim:.4g}: t=0 is infeasible")
     return Design(scn, agents, coupling, warnings)
+
+
+# ------------------------------------------------------------------ text
+
+def _fmt_box(box) -> str:
+    return " x ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in box)
+
+
+def _fmt(v, digits=4) -> str:
+    return "-" if v is None else f"{v:.{digits}g}"
+
+
+def _write_design(d, out) -> None:
+    scn = d.scenario
+    w = out.write
+    w(f"Tube design for '{scn.name}' ({scn.path}); constants = {scn.constants}, cost = {scn.cost}\n\n")
+    w(f"{'agent':>5} {'w decl':>7} {'w comp':>7} {'L decl':>7} {'L comp':>7} {'L 1-sd':>7} {'J decl':>7} "
+      f"{'J comp':>7} {'k':>7} {'z_tilde':>8} {'eta':>9}  certified\n")
+    for a in d.agents.values():
+        w(f"{a.id:>5} {_fmt(a.w_bound['declared']):>7} {_fmt(a.w_bound['computed']):>7} "
+          f"{_fmt(a.lipschitz['declared']):>7} {_fmt(a.lipschitz['computed']):>7} {_fmt(a.lipschitz['one_sided']):>7} "
+          f"{_fmt(a.j_lower['declared']):>7} {_fmt(a.j_lower['computed']):>7} {a.k:>7.4g} {a.z_tilde:>8.4g} "
+          f"{a.terminal.eta:>9.4g}  {'yes' if a.certified else 'NO'}\n")
+    w("\n")
+    for a in d.agents.values():
+        w(f"agent {a.id}: neighbours {list(a.neighbours)}; u_ss = {[round(float(v), 4) for v in a.u_ss]}\n")
+        w(f"  E_bar = {_fmt_box(a.error_box_tightened)}   U_bar = {_fmt_box(a.input_box_tightened)}\n")
+        at = a.attained
+        w(f"  L attained at x = {[round(v, 4) for v in at['lipschitz']['x']]}; J_lower at x = "
+          f"{[round(v, 4) for v in at['j_lower']['x']]}, u = {[round(v, 4) for v in at['j_lower']['u']]}; "
+          f"eta limited by {a.terminal.limited_by}\n")
+        for msg in a.warnings:
+            w(f"  ! {msg}\n")
+    w("\ncoupling limits d_i - eps - z_i - z_j: "
+      + ", ".join(f"{c['i']}-{c['j']}: {c['limit']:.4g}" for c in d.coupling) + "\n")
+    for msg in d.warnings:
+        w(f"! {msg}\n")
+    g = scn.graph
+    w("Algorithm 1 rounds per sampling step (the chain of sequential solves): "
+      f"priority 'id' {chain_length(g, priority_rank(g, 'id'))}, 'colour' {chain_length(g, priority_rank(g, 'colour'))}"
+      f" ({len(set(colouring(g).values()))} colours); this scenario uses '{scn.priority}'\n")
+    if d.certified:
+        w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
+          "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
+          "Lemma 2 and Theorem 1 apply.\n")
+    else:
+        w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
+          "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")

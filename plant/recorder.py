@@ -157,3 +157,27 @@ class Recorder:
         summary["events"] = self.events
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+
+def _fmt_num(v, digits=4) -> str:
+    return "-" if v is None else f"{v:.{digits}g}"
+
+
+def summary_text(s: dict, out_dir) -> str:
+    """The per-agent table that `sim`, `plant` and `run` print."""
+    lines = []
+    print = lines.append  # noqa: A001
+    r = s["run"]
+    print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
+          f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
+          f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
+    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
+          f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
+    for i, a in s["agents"].items():
+        print(f"{i:>5} {a['final_error']:>10.4f} {a['max_tube_deviation']:>13.4f} {a['tube_radius']:>8.4f} "
+              f"{_fmt_num(a['min_neighbour_distance']):>9} {_fmt_num(a['max_neighbour_distance']):>9} "
+              f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
+              f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")
+    files = [f for f in ("trajectory.csv", "solves.csv", "summary.json", "run.rrd") if (Path(out_dir) / f).exists()]
+    print(f"written to {out_dir}/ ({', '.join(files)})")
+    return "\n".join(lines) + "\n"

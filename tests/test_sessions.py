@@ -301,3 +301,17 @@ def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
     assert agents[1].s.counters["rejected"] == 2  # the stop and the state
     assert agents[2].s.counters["rejected"] == 2  # the stop and agent 1's plan
+
+
+def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):
+    s4 = short(scn, 4, priority="colour")
+    assert s4.rank != scn.rank  # agent 2 (the middle of the path) now solves before 1 and 3
+    ref = sim_rows(s4, des)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s4, des, RUN))
+    for i in s4.ids:
+        bus.add(i, agent(s4, des, i))
+    bus.run(plant)
+    assert plant.finished.status == "completed"
+    for i in s4.ids:
+        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])

@@ -15,46 +15,9 @@ class UserError(Exception):
     """A problem the user can fix; printed as one line."""
 
 
-def _fmt_box(box) -> str:
-    return " x ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in box)
-
-
-def _fmt(v, digits=4) -> str:
-    return "-" if v is None else f"{v:.{digits}g}"
-
-
-def print_design(d, out=sys.stdout) -> None:
-    scn = d.scenario
-    w = out.write
-    w(f"Tube design for '{scn.name}' ({scn.path}); constants = {scn.constants}, cost = {scn.cost}\n\n")
-    w(f"{'agent':>5} {'w decl':>7} {'w comp':>7} {'L decl':>7} {'L comp':>7} {'L 1-sd':>7} {'J decl':>7} "
-      f"{'J comp':>7} {'k':>7} {'z_tilde':>8} {'eta':>9}  certified\n")
-    for a in d.agents.values():
-        w(f"{a.id:>5} {_fmt(a.w_bound['declared']):>7} {_fmt(a.w_bound['computed']):>7} "
-          f"{_fmt(a.lipschitz['declared']):>7} {_fmt(a.lipschitz['computed']):>7} {_fmt(a.lipschitz['one_sided']):>7} "
-          f"{_fmt(a.j_lower['declared']):>7} {_fmt(a.j_lower['computed']):>7} {a.k:>7.4g} {a.z_tilde:>8.4g} "
-          f"{a.terminal.eta:>9.4g}  {'yes' if a.certified else 'NO'}\n")
-    w("\n")
-    for a in d.agents.values():
-        w(f"agent {a.id}: neighbours {list(a.neighbours)}; u_ss = {[round(float(v), 4) for v in a.u_ss]}\n")
-        w(f"  E_bar = {_fmt_box(a.error_box_tightened)}   U_bar = {_fmt_box(a.input_box_tightened)}\n")
-        at = a.attained
-        w(f"  L attained at x = {[round(v, 4) for v in at['lipschitz']['x']]}; J_lower at x = "
-          f"{[round(v, 4) for v in at['j_lower']['x']]}, u = {[round(v, 4) for v in at['j_lower']['u']]}; "
-          f"eta limited by {a.terminal.limited_by}\n")
-        for msg in a.warnings:
-            w(f"  ! {msg}\n")
-    w("\ncoupling limits d_i - eps - z_i - z_j: "
-      + ", ".join(f"{c['i']}-{c['j']}: {c['limit']:.4g}" for c in d.coupling) + "\n")
-    for msg in d.warnings:
-        w(f"! {msg}\n")
-    if d.certified:
-        w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
-          "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
-          "Lemma 2 and Theorem 1 apply.\n")
-    else:
-        w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
-          "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")
+def summary_text(summary, out_dir) -> str:
+    from tubempc.plant.recorder import summary_text as text
+    return text(summary, out_dir)
 
 
 def _load(path):
@@ -93,7 +56,7 @@ def cmd_design(args) -> int:
         json.dump(d.to_json(), sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        print_design(d)
+        sys.stdout.write(d.text())
         sys.stdout.write(f"\n(design took {time.perf_counter() - t0:.2f} s)\n")
     return 0
 
@@ -142,25 +105,8 @@ def cmd_sim(args) -> int:
     finally:
         if obs:
             obs.close()
-    print_summary(summary, args.out)
+    sys.stdout.write(summary_text(summary, args.out))
     return 0
-
-
-def print_summary(s: dict, out_dir) -> None:
-    r = s["run"]
-    print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
-          f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
-          f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
-    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
-          f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
-    for i, a in s["agents"].items():
-        print(f"{i:>5} {a['final_error']:>10.4f} {a['max_tube_deviation']:>13.4f} {a['tube_radius']:>8.4f} "
-              f"{_fmt(a['min_neighbour_distance']):>9} {_fmt(a['max_neighbour_distance']):>9} "
-              f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
-              f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")
-    from pathlib import Path
-    files = [f for f in ("trajectory.csv", "solves.csv", "summary.json", "run.rrd") if (Path(out_dir) / f).exists()]
-    print(f"written to {out_dir}/ ({', '.join(files)})")
 
 
 def cmd_report(args) -> int:
@@ -273,7 +219,7 @@ def cmd_plant(args) -> int:
             plant.close()
         session.close()
     if not args.quiet:
-        print_summary(summary, args.out)
+        sys.stdout.write(summary_text(summary, args.out))
     return 0
 
 
@@ -287,7 +233,7 @@ def cmd_run(args) -> int:
                          run=args.run, verbose=args.verbose, per_process=args.agents_per_process)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
-    print_summary(summary, args.out)
+    sys.stdout.write(summary_text(summary, args.out))
     return 0
 
 
