@@ -165,7 +165,7 @@ MALFORMED = [
     ("constants_unknown", edited(('constants = "declared"', 'constants = "guessed"')), "problem.constants"),
     ("cost_unknown", edited(('cost = "tracking"', 'cost = "quadratic"')), "problem.cost"),
     ("solver_unknown", edited(("[defaults]\n", 'solver = "osqp"\n\n[defaults]\n')), "problem.solver"),
-    ("plan_deadline_negative", edited(("[defaults]\n", "plan_deadline = -1.0\n\n[defaults]\n")), "problem.plan_deadline"),
+    ("agent_timeout_negative", edited(("[defaults]\n", "agent_timeout = -1.0\n\n[defaults]\n")), "problem.agent_timeout"),
     ("horizon_negative", edited(("horizon = 2.0", "horizon = -2.0")), "problem.horizon"),
     ("horizon_not_multiple", edited(("horizon = 2.0", "horizon = 2.05")), "problem.horizon"),
     ("duration_not_multiple", edited(("duration = 10.0", "duration = 10.05")), "problem.duration"),
@@ -240,7 +240,7 @@ MALFORMED = [
     ("L_1e7", edited(("L = 2.5\n", "L = 1e7\n")), "agent[id=1].L"),
     ("w_bound_1e300", edited(("w_bound = 0.3\n", "w_bound = 1e300\n")), "agent[id=1].w_bound"),
     ("epsilon_1e300", edited(("epsilon = 0.01", "epsilon = 1e300")), "problem.epsilon"),
-    ("plan_deadline_1e7", edited(("[defaults]\n", "plan_deadline = 1e7\n\n[defaults]\n")), "problem.plan_deadline"),
+    ("agent_timeout_1e7", edited(("[defaults]\n", "agent_timeout = 1e7\n\n[defaults]\n")), "problem.agent_timeout"),
     ("model_gain_1e300", model('{ name = "single_integrator", gain = 1e300 }'), "agent[id=1].model.gain"),
     # the design's numerics: a model that is NaN or infinite somewhere in D x U
     ("model_nan_workspace", edited((WS, "workspace = [[-1000.0, 1000.0], [-1000.0, 1000.0]]")),

@@ -69,7 +69,6 @@ class Scenario:
     feedback_rate: int
     world_substeps: int
     solver: str
-    plan_deadline: float
     priority: str = "id"
     on_agent_loss: str = "continue"  # "continue": the others go on; "stop": the run fails
     agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
@@ -116,7 +115,7 @@ TOP_KEYS = {"name", "problem", "defaults", "agent"}
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
-                "feedback_rate", "world_substeps", "solver", "plan_deadline", "priority",
+                "feedback_rate", "world_substeps", "solver", "priority",
                 "on_agent_loss", "agent_timeout"}
 
 
@@ -271,7 +270,6 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         cost=choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
         feedback_rate=feedback_rate, world_substeps=world_substeps,
         solver=choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
-        plan_deadline=num(prob.get("plan_deadline", 0.05), "problem.plan_deadline", positive=True),
         priority=choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
         on_agent_loss=choice(prob.get("on_agent_loss", "continue"), "problem.on_agent_loss", ("continue", "stop")),
         agent_timeout=num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),
