@@ -80,6 +80,7 @@ class AgentController:
         self.plans: dict[int, tuple[Plan, np.ndarray]] = {}  # step -> (plan, x_bar at its feedback ticks)
         self._sol: Solution | None = None
         self.lost: set[int] = set()  # neighbours that left the run: no longer coupled
+        self.first_step = 0
         self.fallbacks = 0
         self.late_plans = 0
         self.set_neighbour_z(neighbour_z)
@@ -126,6 +127,8 @@ class AgentController:
     def drop(self, j: int) -> None:
         """Neighbour j left the run: its coupling constraint is dropped, nobody waits for its plans."""
         self.lost.add(j)
+        for s in [s for s in self.inbox[j]]:
+            del self.inbox[j][s]
 
     # ------------------------------------------------------------ the loop
     def on_tick(self, tick: int, x: np.ndarray) -> Output:
@@ -142,7 +145,14 @@ class AgentController:
     @property
     def next_step(self) -> int:
         """The next instant to plan for."""
-        return 0 if self.plan is None else self.plan.step + 1
+        return self.first_step if self.plan is None else self.plan.step + 1
+
+    def restart_at(self, step: int) -> None:
+        """Join a running run: the first plan is of instant `step`, from the measurement then
+        (Algorithm 2's step 0 for this agent alone)."""
+        if self.plan is not None:
+            raise ValueError(f"agent {self.id}: already running")
+        self.first_step = step
 
     def has_plan(self, step: int) -> bool:
         return step in self.plans

@@ -102,13 +102,13 @@ class Recorder:
             r = self.rows[a.id][:c]
             x, xb, u = r[:, :n], r[:, n:2 * n], r[:, 2 * n + m:2 * n + 2 * m]
             d = self.design.agents[a.id]
-            dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours]
+            dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours] if c else []
             st = np.array([s[5] for s in self.solves if s[0] == a.id]) if self.solves else np.zeros(0)
             U = a.input_box
             dev = np.linalg.norm(x - xb, axis=1)
             out_of_tube = np.flatnonzero(dev > d.z_tilde)
             agents[str(a.id)] = {
-                "final_error": float(np.linalg.norm(x[-1] - a.x_des)),
+                "final_error": float(np.linalg.norm(x[-1] - a.x_des)) if c else None,  # None: nothing recorded
                 "max_tube_deviation": float(np.nanmax(dev)) if np.isfinite(dev).any() else None,
                 "tube_violated": bool(out_of_tube.size),  # ||x - x_bar|| > z_tilde: Lemma 2 does not hold
                 "tube_violated_at": float(self.t[out_of_tube[0]]) if out_of_tube.size else None,
@@ -122,6 +122,9 @@ class Recorder:
                 "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
                 "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),
             }
+            if not c:  # the run ended before its first tick was recorded: no figure to give
+                agents[str(a.id)].update({k: None for k in ("min_neighbour_distance", "max_neighbour_distance",
+                                                            "workspace_violation", "input_violation")})
         return {
             "agents": agents,
             "run": {**run, "sim_time_s": float(self.t[c - 1]) if c else 0.0, "steps": scn.steps,
@@ -174,7 +177,7 @@ def summary_text(s: dict, out_dir) -> str:
     print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
           f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
     for i, a in s["agents"].items():
-        print(f"{i:>5} {a['final_error']:>10.4f} {a['max_tube_deviation']:>13.4f} {a['tube_radius']:>8.4f} "
+        print(f"{i:>5} {_fmt_num(a['final_error']):>10} {_fmt_num(a['max_tube_deviation']):>13} {a['tube_radius']:>8.4f} "
               f"{_fmt_num(a['min_neighbour_distance']):>9} {_fmt_num(a['max_neighbour_distance']):>9} "
               f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
               f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")

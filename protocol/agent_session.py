@@ -122,7 +122,8 @@ class AgentSession:
         return [Finish("completed")]
 
     def _ready(self) -> bytes:
-        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours, run_id=self.run_id))
+        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours, run_id=self.run_id,
+                            from_step=self.ctrl.first_step))
 
     def _maybe_query(self) -> list:
         if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
@@ -139,14 +140,21 @@ class AgentSession:
             raise ProtocolError(f"state for tick {st.tick}, not after {self.last_tick}", "stale")
         if st.tick > self.scn.steps * self.scn.feedback_rate:
             raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
-        if self.clock == "lockstep" and st.tick != self.last_tick + 1:
+        out = []
+        if self.last_tick < 0 and st.tick > 0:  # joining a running run (a restart): tell the plant from when
+            # three instants on, so that every neighbour plan it needs is made after it subscribed
+            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            out = [Publish(keys.ready(self.run, self.id), self._ready()),
+                   Log("WARN", f"agent {self.id}: joined a running run at tick {st.tick}; first plan at step "
+                               f"{self.ctrl.first_step}")]
+        elif self.clock == "lockstep" and st.tick != self.last_tick + 1:
             raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
         if st.x.shape != (self.spec.n,):
             raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
         if self.state is not None:  # newest state wins: the older one is never answered
             self.counters["dropped_states"] += 1
         self.last_tick, self.state, self.phase = st.tick, st, "running"
-        return []
+        return out
 
     def _plan(self, p: Plan) -> list:
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
@@ -161,8 +169,12 @@ class AgentSession:
         if (p.x_bar.shape, p.u_bar.shape) != want:
             raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
                                 "shape")
+        out = []
+        if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
+            self.ctrl.lost.discard(p.agent_id)
+            out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
         self.ctrl.receive_plan(p)
-        return []
+        return out
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase == "done":
@@ -262,8 +274,11 @@ class AgentSession:
             return []
         step = st.tick // self.ctrl.rate
         out = []
+        if self.ctrl.plan is None and st.tick < self.ctrl.first_step * self.ctrl.rate:
+            self.state = None  # joined mid-run: the plant drives this body until the first plan
+            return []
         if not self.ctrl.has_plan(step):
-            if self.clock != "realtime" or step == 0:
+            if self.clock != "realtime" or self.ctrl.plan is None:
                 if self.waiting_since is None:
                     self.waiting_since = now
                 return []
@@ -280,14 +295,15 @@ class AgentSession:
         step = self.ctrl.next_step
         if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
             return False
-        if step == 0 and not (self.state is not None and self.consumers <= self.subscribers | self.lost):
-            return False
+        if self.ctrl.plan is None and not (self.state is not None and self.state.tick == step * self.ctrl.rate
+                                           and self.consumers <= self.subscribers | self.lost):
+            return False  # the first plan (step 0, or a rejoin) starts from the measured state
         return not self.ctrl.waiting_for(step)
 
     def work(self, now: float) -> list:
         """One solve of Algorithm 1 (call only when can_work())."""
         step = self.ctrl.next_step
-        plan, solve = self.ctrl.make_plan(step, self.state.x if step == 0 else None)
+        plan, solve = self.ctrl.make_plan(step, self.state.x if self.ctrl.plan is None else None)
         return self._publish_plan(plan, solve)
 
     def next_deadline(self) -> float | None:
@@ -311,7 +327,7 @@ class AgentSession:
         if self.phase == "ready":
             return self._fail("the plant sent no state within the join timeout")
         step = self.ctrl.next_step
-        if step == 0:
+        if self.ctrl.plan is None and not self.consumers <= self.subscribers | self.lost:
             return self._fail(f"agents {sorted(self.consumers - self.subscribers)} never subscribed to its plans")
         return self._fail(f"no step-{step} plan from agents {list(self.ctrl.waiting_for(step))} within "
                           f"{LOCKSTEP_PLAN_TIMEOUT:.0f} s")

@@ -260,6 +260,7 @@ class Ready(_Message):
     agent_id: AgentId
     neighbours: Annotated[AgentIds, Excludes("agent_id")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+    from_step: int = field(default=0)  # its first plan's step: 0, or later when it joins a running run
 
 
 @message("control")

@@ -16,7 +16,7 @@ import numpy as np
 
 from tubempc.agents.tube import Design
 from tubempc.plant.recorder import Recorder
-from tubempc.plant.world import World
+from tubempc.plant.world import World, WorldError
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
@@ -57,6 +57,7 @@ class PlantSession:
         self.tick_times: list[float] = []
         self.latency: list[float] = []  # state out -> command in, per agent and tick
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
+        self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
         self.last_heard: dict[int, float] = {}
         self.loop_time = 0.0
         self._loop_t0 = 0.0
@@ -123,6 +124,8 @@ class PlantSession:
             out = [] if i in self.alive else self._event(
                 f"agent {i} joined" + ("" if i in self.ids else " (not in the scenario)"))
             self.alive.add(i)
+            if i in self.lost and self.phase in ("running", "waiting"):  # a restart: let it join the run
+                out.append(Publish(keys.control(self.run), self._control("start")))
             return out
         self.alive.discard(i)
         if i in self.ids and (self.phase == "starting" or (self.phase == "running" and self.world.tick == 0)):
@@ -162,6 +165,10 @@ class PlantSession:
             out = self._event(f"agent {r.agent_id} discovered neighbours {list(r.neighbours)}, the scenario gives "
                               f"{list(want)}", "WARN")
         self.ready[r.agent_id] = r.neighbours
+        step = self.world.tick // self.scn.feedback_rate
+        if r.agent_id in self.lost and r.from_step > step and r.agent_id not in self.rejoining:
+            self.rejoining[r.agent_id] = r.from_step
+            out += self._event(f"agent {r.agent_id} is back; it rejoins at step {r.from_step}", "WARN")
         return out
 
     def _plan(self, p: Plan) -> list:
@@ -263,6 +270,12 @@ class PlantSession:
     def _states(self, now: float) -> list:
         w = self.world
         self.cmds, self.tick_start = {}, now
+        out = []
+        for i in sorted(i for i, s in self.rejoining.items() if s * self.scn.feedback_rate <= w.tick):
+            del self.rejoining[i]
+            self.lost.discard(i)
+            self.last_heard[i] = now
+            out += self._event(f"agent {i} rejoined the run at t = {w.t:.2f} s", "WARN")
         if self.clock == "lockstep" or w.tick == 0:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
         else:
@@ -270,8 +283,8 @@ class PlantSession:
         bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
-        return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
-                                                              run_id=self.run_id))) for i in self.scn.ids]
+        return out + [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
+                                                                    run_id=self.run_id))) for i in self.scn.ids]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
@@ -307,7 +320,11 @@ class PlantSession:
             self.loop_time = now - self._loop_t0
             self.phase, self.deadline = "draining", now + DRAIN
             return True
-        w.step({i: c.u for i, c in self.cmds.items()})
+        try:
+            w.step({i: c.u for i, c in self.cmds.items()})
+        except WorldError as exc:
+            out += self._fail(str(exc))
+            return False
         if self.clock == "realtime":
             if self.t0 is None:  # the wall clock starts after tick 0 (the first solves)
                 self.t0 = now - w.h

@@ -104,3 +104,25 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
     assert s["run"]["status"] == "aborted"
     t_end = rows(c.out)[:, 0].max()
     assert 3.0 <= t_end < 6.0 and s["run"]["sim_time_s"] == pytest.approx(t_end)
+
+
+def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
+    c = cluster(scenario=scenario(tmp_path, 100.0))  # long enough for a restart on a loaded machine
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 2.0)
+    os.killpg(c.procs[2].pid, signal.SIGKILL)
+    c.procs[2].wait()
+    wait_for_t(c.out, 3.0)  # the others went on without it
+    c.start(2)  # the same command again: a new process with the same id
+    s = c.wait()
+    texts = [e["text"] for e in s["events"]]
+    assert any("agent 2 lost" in t for t in texts) and any("agent 2 rejoined the run" in t for t in texts), texts
+    assert s["run"]["status"] == "completed" and s["run"]["lost"] == [], texts
+    T = rows(c.out)
+    x2 = T[T[:, 1] == 2]
+    back = [float(t.split("t = ")[1].split(" s")[0]) for t in texts if "agent 2 rejoined" in t][0]
+    assert np.all(np.isfinite(x2[x2[:, 0] >= back, 4:6]))  # its nominal state again, from the rejoin on
+    for i in (1, 2, 3):
+        a = s["agents"][str(i)]
+        assert a["final_error"] < 0.1 and a["workspace_violation"] == 0 and a["input_violation"] == 0, (i, a)

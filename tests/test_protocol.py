@@ -184,7 +184,8 @@ def test_plain_msgpack_sees_documented_structure() -> None:
         "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)}, "run_id": 0,
     }
     assert msgpack.unpackb(encode(Ready(1, (3, 2), 9)), raw=False) == {"v": SCHEMA_VERSION, "k": "ready",
-                                                                        "agent_id": 1, "neighbours": [3, 2], "run_id": 9}
+                                                                        "agent_id": 1, "neighbours": [3, 2], "run_id": 9,
+                                                                        "from_step": 0}
     assert msgpack.unpackb(encode(Control("start", (1, 2))), raw=False) == {
         "v": SCHEMA_VERSION, "k": "control", "kind": "start", "roster": [1, 2], "reason": "", "clock": "lockstep",
         "run_id": 0}

@@ -315,3 +315,10 @@ def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):
     assert plant.finished.status == "completed"
     for i in s4.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+
+
+def test_a_run_that_ends_before_its_first_tick_still_writes_a_summary(scn, des, tmp_path):
+    s = Recorder(scn, des).write(tmp_path, {"mode": "plant-lockstep", "wall_time_s": 0.0}, "failed", "no agent came")
+    assert s["run"]["status"] == "failed" and s["run"]["reason"] == "no agent came"
+    assert s["agents"]["1"]["final_error"] is None and s["agents"]["1"]["workspace_violation"] is None
+    assert (tmp_path / "trajectory.csv").read_text().count("\n") == 1  # the header
