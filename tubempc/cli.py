@@ -1,4 +1,4 @@
-"""The `tubempc` command line: design, sim, run, agent, plant, report.
+"""The `tubempc` command line: design, sim, run, agent, plant, report, secure, router.
 
 Every user error is one line on stderr and exit code 2, never a traceback.
 """
@@ -148,17 +148,35 @@ def _run_name(args) -> str:
         raise UserError(f"--run: {exc}") from None
 
 
+def _zenoh_config(args, name: str) -> str | None:
+    """The Zenoh config file of this process: DIR/<name>.json5 with --secure (checked, tls/ endpoints only),
+    else --zenoh-config (or $ZENOH_CONFIG, read by tubempc.net.config)."""
+    if not getattr(args, "secure", None):
+        return args.zenoh_config
+    from tubempc.secure import SecureError, check_endpoints, config_path
+    if args.zenoh_config:
+        raise UserError("--secure and --zenoh-config exclude each other")
+    try:
+        check_endpoints(args.listen, "--listen")
+        check_endpoints(args.connect, "--connect")
+        return str(config_path(args.secure, name))
+    except SecureError as exc:
+        raise UserError(str(exc)) from None
+
+
 def cmd_agent(args) -> int:
     from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.net import NetError
+    from tubempc.secure import process_name
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     try:
         ids = parse_ids(args.id)
     except ValueError as exc:
         raise UserError(f"--id: {exc}") from None
+    zenoh_config = _zenoh_config(args, process_name(ids))
     try:
-        agent_main(scn, ids, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
+        agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
                    args.solver, args.join_timeout)
     except NetError as exc:
         raise UserError(str(exc)) from None
@@ -176,10 +194,11 @@ def cmd_plant(args) -> int:
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     run = _run_name(args)
+    zenoh_config = _zenoh_config(args, "plant")
     d = runnable_design(scn)
     _out_dir(args.out)
     try:
-        session = open_session(config(args.listen, args.connect, args.zenoh_config, args.mode))
+        session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
     except NetError as exc:
         raise UserError(str(exc)) from None
     obs = plant = None
@@ -227,23 +246,81 @@ def cmd_run(args) -> int:
     from tubempc.launcher import LaunchFailure, launch
     scn = _load(args.scenario)
     runnable_design(scn)  # fail here, once, rather than in every child
+    if args.secure:
+        from tubempc.launcher import groups
+        from tubempc.secure import SecureError, config_path, process_name
+        try:
+            for name in ["plant", *(process_name(g) for g in groups(scn.ids, args.agents_per_process))]:
+                config_path(args.secure, name)
+        except SecureError as exc:
+            raise UserError(str(exc)) from None
     _out_dir(args.out)
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
-                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process)
+                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process,
+                         secure=args.secure)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     sys.stdout.write(summary_text(summary, args.out))
     return 0
 
 
-def _net_args(p) -> None:
-    p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--run", default="default", help="run name: the root of every key (default: %(default)s)")
+def cmd_secure(args) -> int:
+    from tubempc.secure import SecureError, write
+    scn = _load(args.scenario)
+    groups = []
+    if args.agents_per_process is not None:
+        from tubempc.launcher import groups as chunks
+        if args.agents_per_process < 1:
+            raise UserError("--agents-per-process: must be at least 1")
+        groups += chunks(scn.ids, args.agents_per_process)
+    if args.group:
+        from tubempc.agents.process import parse_ids
+        try:
+            groups += [parse_ids(g) for g in args.group]
+        except ValueError as exc:
+            raise UserError(f"--group: {exc}") from None
+    try:
+        paths = write(scn, args.out, hosts=args.host, run=args.run, days=args.days, groups=groups)
+    except (SecureError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"wrote a CA (ca.pem, ca.key), a certificate per process and {len(paths)} Zenoh configs to {args.out}/: "
+          + ", ".join(p.name for p in paths))
+    print(f"every process runs with --secure {args.out} on tls/ endpoints; keep ca.key off the hosts, and give "
+          "each host only its own <name>.json5 (it embeds that process's private key)")
+    return 0
+
+
+def cmd_router(args) -> int:
+    """A Zenoh router in this process (a stand-in for zenohd), until SIGINT/SIGTERM."""
+    from tubempc.net import STOP, NetError, config, open_session
+    _setup_process(args.verbose)
+    zenoh_config = _zenoh_config(args, "router")
+    try:
+        session = open_session(config(args.listen, args.connect, zenoh_config, "router"))
+    except NetError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        print(f"router {session.info.zid()} listening on {', '.join(args.listen) or 'the configured endpoints'}"
+              + (f" (secured by {args.secure})" if args.secure else ""), flush=True)
+        while not STOP.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+def _net_args(p, run: bool = True) -> None:
+    if run:
+        p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+        p.add_argument("--run", default="default", help="run name: the root of every key (default: %(default)s)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="repeatable")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config (else $ZENOH_CONFIG)")
-    p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
+    p.add_argument("--secure", metavar="DIR", help="the TLS + mTLS + ACL config of this process in DIR, written "
+                   "by `tubempc secure` (tls/ endpoints only)")
+    if run:
+        p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -288,8 +365,24 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
+    p.add_argument("--secure", metavar="DIR", help="TLS + mTLS + ACL from `tubempc secure` (tls/ on loopback)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("secure", help="a CA, a certificate and a TLS + mTLS + ACL Zenoh config per process")
+    p.add_argument("scenario")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a host name or address the processes are reached at (besides localhost); repeatable")
+    p.add_argument("--run", default=None, help="allow only this run name in the ACL (default: any)")
+    p.add_argument("--days", type=int, default=365, help="certificate validity (default: %(default)s)")
+    p.add_argument("--group", action="append", default=[], metavar="IDS",
+                   help="agents hosted by one process (`agent --id IDS`, e.g. 1-25 or 1,4,7-9); repeatable")
+    p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
+                   help="the groups of `tubempc run --agents-per-process K`")
+    p.set_defaults(fn=cmd_secure)
+    p = sub.add_parser("router", help="a Zenoh router (a stand-in for zenohd) until interrupted")
+    _net_args(p, run=False)
+    p.set_defaults(fn=cmd_router)
     return ap
 
 

@@ -2,6 +2,7 @@
 
 Every process listens on its own free port and connects to the ones started before it
 (explicit endpoints, multicast scouting off, one link per pair): no router and no configuration.
+With `--secure DIR` the same mesh runs on tls/ endpoints, each process with its own config from DIR.
 A child that fails stops the run, and the failing process is named.
 """
 from __future__ import annotations
@@ -22,13 +23,18 @@ class LaunchFailure(RuntimeError):
     pass
 
 
-def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
-             verbose: bool = False, per_process: int = 1) -> dict[str, list[str]]:
-    """The command line of every process, keyed by a readable name; `per_process` agents share one."""
+def groups(ids, per_process: int) -> list[list[int]]:
+    """The agents of each agent process: consecutive runs of `per_process` ids."""
     ids = list(ids)
-    groups = [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
-    ports = free_ports(len(groups) + 1)
-    eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+    return [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
+
+
+def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
+             verbose: bool = False, per_process: int = 1, secure: str | None = None) -> dict[str, list[str]]:
+    """The command line of every process, keyed by a readable name; `per_process` agents share one."""
+    gs = groups(ids, per_process)
+    ports = free_ports(len(gs) + 1)
+    eps = [f"{'tls' if secure else 'tcp'}/127.0.0.1:{p}" for p in ports]
     exe = [sys.executable, "-m", "tubempc.cli"]
 
     def net(k: int) -> list[str]:
@@ -36,10 +42,10 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
         out_args = ["--run", run, "--listen", eps[k]]
         for ep in eps[:k]:
             out_args += ["--connect", ep]
-        return out_args + (["-v"] if verbose else [])
+        return out_args + (["--secure", str(secure)] if secure else []) + (["-v"] if verbose else [])
     cmds = {"plant": exe + ["plant", "--scenario", scenario_path, "--out", str(out), "--clock", clock,
                             "--rerun", rerun, "--quiet"] + net(0)}
-    for k, g in enumerate(groups, start=1):
+    for k, g in enumerate(gs, start=1):
         name = f"agent {g[0]}" if len(g) == 1 else f"agents {g[0]}-{g[-1]}"
         cmds[name] = exe + ["agent", "--scenario", scenario_path, "--id", ",".join(map(str, g))] + net(k) + (
             ["--solver", solver] if solver else [])
@@ -63,11 +69,11 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
-           per_process: int = 1) -> dict:
+           per_process: int = 1, secure: str | None = None) -> dict:
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
-    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process)
+    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process, secure)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
