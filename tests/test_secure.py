@@ -1,0 +1,346 @@
+"""Secured runs (issue 11): `tubempc secure`, then the plant and the agents with `--secure DIR` on tls/ endpoints,
+held against intruders by TLS, mTLS and the access-control list that every peer (or the router) enforces.
+
+Real processes and real Zenoh sessions on loopback, ports of their own. The intruders are Zenoh sessions of this
+test process: (a) a plain-tcp outsider, (b) a TLS peer with a certificate from another CA, (c) an insider holding
+agent 3's own certificate and config, and (c') the same insider with the ACL of its config switched off (it edited
+its own file), which only the honest processes' ACL can stop. Every 20 ms each publishes `stop` and `abort`, forged
+plans of agent 2 and forged states of every agent, copied from the newest genuine message it overhears (so they carry
+the run's own steps and ticks and whatever else a genuine message carries). A witness (an honest peer with agent 1's
+config, to which every intruder also connects) counts the forgeries that reach an honest peer. The same intruder
+against an unsecured run stops it, so the checks here can fail.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from tubempc.net import free_ports
+from tubempc.problem.scenario import load
+from tubempc.protocol import keys
+from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.messages import Control, Plan, State
+
+from common import ENV, EXE, PAPER, ROOT, reap, run_cli
+from test_runtime import Cluster, sim_out  # noqa: F401 - sim_out is a fixture
+
+SCN = load(PAPER)
+PERIOD = 0.02  # s between two volleys of an intruder
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    """DIR from `tubempc secure`, and OTHER: the same written again, so with another CA."""
+    base = tmp_path_factory.mktemp("secure")
+    for name in ("dir", "other"):
+        r = run_cli("secure", PAPER, "--out", base / name)
+        assert r.returncode == 0, r.stderr
+    return base / "dir", base / "other"
+
+
+def zconf(path: Path | None = None, *, connect=(), listen=(), acl: bool = True) -> zenoh.Config:
+    """A peer config: `path` (a secure config) or plain tcp; it retries every refused link for the whole test."""
+    conf = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    if not acl:
+        conf.insert_json5("access_control/enabled", "false")
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("connect/timeout_ms", "1")  # open at once, keep retrying in the background
+    conf.insert_json5("connect/exit_on_failure", "false")
+    conf.insert_json5("connect/retry", "{period_init_ms: 50, period_max_ms: 200, period_increase_factor: 2}")
+    return conf
+
+
+def links(s: zenoh.Session) -> int:
+    """How many Zenoh sessions this one is linked to (peers and routers)."""
+    return len(list(s.info.peers_zid())) + len(list(s.info.routers_zid()))
+
+
+class Intruder:
+    def __init__(self, name: str, conf: zenoh.Config, run: str):
+        self.name, self.run = name, run
+        self.s = zenoh.open(conf)
+        self.heard: dict[str, object] = {}  # key -> newest genuine message overheard
+        self.heard_state = threading.Event()
+        self.forged: set[bytes] = set()
+        self.sent = self.max_links = 0
+        self.done = threading.Event()
+        self.thread: threading.Thread | None = None
+        for key in (keys.control(run), keys.plan(run, 2), keys.state_all(run)):
+            self.s.declare_subscriber(key, self._hear)
+
+    def _hear(self, sample) -> None:
+        data = sample.payload.to_bytes()
+        if data in self.forged:  # a session receives its own puts
+            return
+        try:
+            msg = decode(data)
+        except ProtocolError:
+            return
+        self.heard[str(sample.key_expr)] = msg
+        if isinstance(msg, State):
+            self.heard_state.set()
+
+    def forgeries(self):
+        run, h = self.run, self.heard
+        ctl = h.get(keys.control(run)) or Control(kind="start", roster=SCN.ids)
+        why = f"intruder {self.name}"  # so that no forgery is byte-equal to a genuine message
+        out = [(keys.control(run), replace(ctl, kind="stop", reason=why)),
+               (keys.control(run), replace(ctl, kind="abort", reason=why))]
+        p = h.get(keys.plan(run, 2)) or Plan(agent_id=2, step=0, t=0.0, delta=SCN.delta, z_tilde=0.3,
+                                             x_bar=np.zeros((SCN.N + 1, 2)), u_bar=np.zeros((SCN.N, 2)))
+        out += [(keys.plan(run, 2), replace(p, x_bar=p.x_bar + 1.0)),
+                (keys.plan(run, 2), replace(p, step=p.step + 1, t=p.t + p.delta, x_bar=p.x_bar + 1.0))]
+        for i in SCN.ids:
+            st = h.get(keys.state(run, i)) or State(agent_id=i, tick=0, t=0.0, x=np.zeros(2))
+            out += [(keys.state(run, i), replace(st, x=st.x + 0.5)),
+                    (keys.state(run, i), replace(st, tick=st.tick + 1, x=st.x + 0.5))]
+        return out
+
+    def start(self, armed: threading.Event | None = None) -> None:
+        """Publish a volley every PERIOD (once `armed` is set, if given) until stop()."""
+        def loop():
+            while not self.done.wait(PERIOD):
+                self.max_links = max(self.max_links, links(self.s))
+                if armed is not None and not armed.is_set():
+                    continue
+                for key, msg in self.forgeries():
+                    data = encode(msg)
+                    self.forged.add(data)
+                    self.s.put(key, data)
+                    self.sent += 1
+        self.thread = threading.Thread(target=loop, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.done.set()
+        if self.thread:
+            self.thread.join()
+        self.s.close()
+
+
+class Witness:
+    """An honest peer (agent 1's config and ACL) that records every payload reaching it."""
+
+    def __init__(self, conf: zenoh.Config, run: str):
+        self.s = zenoh.open(conf)
+        self.got: list[bytes] = []
+        for key in (keys.control(run), keys.plan(run, 2), keys.state(run, 1)):
+            self.s.declare_subscriber(key, lambda sample: self.got.append(sample.payload.to_bytes()))
+
+    def forged_received(self, intruders) -> int:
+        forged = set().union(*(i.forged for i in intruders))
+        return sum(1 for d in self.got if d in forged)
+
+
+class SecureCluster(Cluster):
+    """The plant and the agents by hand with --secure DIR: a tls/ mesh, or clients of a router at `router`."""
+
+    def __init__(self, tmp: Path, secure: Path, router: str | None = None, **kw):
+        super().__init__(tmp, **kw)
+        self.secure, self.router = secure, router
+        self.eps = {n: ep.replace("tcp/", "tls/", 1) for n, ep in self.eps.items()}
+
+    def net(self, me) -> list[str]:
+        args = ["--run", self.run, "--mode", "client", "--connect", self.router] if self.router else super().net(me)
+        return args + ["--secure", str(self.secure)]
+
+
+@pytest.fixture
+def cleanup():
+    """Everything a test opened, closed whatever happens: intruders, witnesses, clusters, processes."""
+    things: list = []
+    yield things
+    for t in reversed(things):
+        if isinstance(t, Cluster):
+            t.kill()
+        elif isinstance(t, subprocess.Popen):
+            if t.poll() is None:
+                os.killpg(t.pid, signal.SIGTERM)
+                try:
+                    t.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    pass
+            reap([t])
+        elif isinstance(t, Intruder):
+            if not t.done.is_set():
+                t.stop()
+        else:
+            t.s.close()
+
+
+def intruders(dirs, run: str, targets: list[str], witness_ep: str | None, cleanup) -> list[Intruder]:
+    """(a) to (c'), each linked (or trying to link) to every target and to the witness."""
+    d, other = dirs
+    tls = targets + ([witness_ep] if witness_ep else [])
+    made = [Intruder("a: plain tcp", zconf(connect=[ep.replace("tls/", "tcp/", 1) for ep in tls]), run),
+            Intruder("b: another CA", zconf(other / "agent-3.json5", connect=tls, acl=False), run),
+            Intruder("c: agent 3's cert and config", zconf(d / "agent-3.json5", connect=tls), run),
+            Intruder("c': agent 3's cert, ACL off", zconf(d / "agent-3.json5", connect=tls, acl=False), run)]
+    cleanup.extend(made)
+    return made
+
+
+def wait_links(intruder: Intruder, n: int, timeout: float = 30) -> None:
+    deadline = time.monotonic() + timeout
+    while links(intruder.s) < n:
+        assert time.monotonic() < deadline, f"{intruder.name}: fewer than {n} links"
+        time.sleep(0.02)
+
+
+def report(name: str, ins: list[Intruder], witness: Witness, summary: dict) -> None:
+    """The figures of RELIABILITY.md (shown with pytest -s)."""
+    print(f"\n{name}: rejected messages {summary['run']['rejected_messages']}; witness got "
+          f"{witness.forged_received(ins)} forged of {sum(i.sent for i in ins)} sent "
+          f"({len(witness.got)} genuine payloads)")
+    for i in ins:
+        print(f"  {i.name}: sent {i.sent}, links {i.max_links}")
+
+
+def assert_held(c: Cluster, sim_out: Path, ins: list[Intruder], witness: Witness, summary: dict) -> None:  # noqa: F811
+    assert (c.out / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+    assert summary["run"]["rejected_messages"] == 0  # no forgery even reached a process's decoder
+    assert witness.forged_received(ins) == 0 and witness.got  # the witness heard the run, and no forgery
+    assert all(i.sent > 0 for i in ins)
+    outsiders, insiders = ins[:2], ins[2:]
+    assert all(i.max_links == 0 for i in outsiders)  # refused at the TLS handshake
+    assert all(i.max_links >= 1 for i in insiders)  # linked, so their forgeries were refused by the ACL
+
+
+def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
+    c = SecureCluster(tmp_path / "c", dirs[0])
+    cleanup.append(c)
+    wep = f"tls/127.0.0.1:{free_ports(1)[0]}"
+    witness = Witness(zconf(dirs[0] / "agent-1.json5", listen=[wep], connect=list(c.eps.values())), c.run)
+    cleanup.append(witness)
+    ins = intruders(dirs, c.run, list(c.eps.values()), wep, cleanup)
+    for i in ins:
+        i.start()
+    for who in (1, 2, 3):
+        c.start(who)
+    for i in ins[2:]:  # the insiders are linked to the witness and every agent before the run can start
+        wait_links(i, 4)
+    c.start("plant")
+    summary = c.wait()
+    for i in ins:
+        i.stop()
+    report("secured peer mesh", ins, witness, summary)
+    assert_held(c, sim_out, ins, witness, summary)
+    assert all(i.max_links >= 5 for i in ins[2:])  # the plant, three agents, the witness
+
+
+def test_the_same_intruder_stops_an_unsecured_run(tmp_path, cleanup):
+    c = Cluster(tmp_path / "c")
+    cleanup.append(c)
+    intruder = Intruder("plain tcp", zconf(connect=list(c.eps.values())), c.run)
+    cleanup.append(intruder)
+    intruder.start(armed=intruder.heard_state)  # once the run ticks
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    codes = {}
+    for who, p in c.procs.items():
+        p.wait(timeout=60)
+        codes[who] = p.returncode
+    intruder.stop()
+    print(f"\nunsecured: exit codes {codes}; intruder sent {intruder.sent}; plant: "
+          f"{c.procs['plant'].stderr.read().strip()[-200:]}")
+    assert intruder.sent > 0
+    assert codes["plant"] != 0 and not (c.out / "trajectory.csv").exists()
+
+
+def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
+    """The docker-compose topology: a router (here `tubempc router`, standing in for zenohd) with
+    router.json5, the plant and the agents its clients; the router's ACL is the only one between them."""
+    rep, wep = (f"tls/127.0.0.1:{p}" for p in free_ports(2))
+    router = subprocess.Popen(EXE + ["router", "--secure", str(dirs[0]), "--listen", rep], cwd=ROOT, env=ENV,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    cleanup.append(router)
+    assert "listening on" in router.stdout.readline()
+    c = SecureCluster(tmp_path / "c", dirs[0], router=rep)
+    cleanup.append(c)
+    witness = Witness(zconf(dirs[0] / "agent-1.json5", connect=[rep]), c.run)
+    cleanup.append(witness)
+    ins = intruders(dirs, c.run, [rep], None, cleanup)
+    for i in ins:
+        i.start()
+    for i in ins[2:]:
+        wait_links(i, 1)
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    summary = c.wait()
+    for i in ins:
+        i.stop()
+    report("secured router", ins, witness, summary)
+    assert_held(c, sim_out, ins, witness, summary)
+    os.killpg(router.pid, signal.SIGTERM)
+    assert router.wait(timeout=10) == 0
+
+
+def test_run_secure_equals_sim(tmp_path, dirs, sim_out):  # noqa: F811
+    r = run_cli("run", PAPER, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+
+
+def _swap(path: Path, donor: Path, field: str, out: Path) -> Path:
+    """`path` with the base64 `field` of `donor` instead of its own."""
+    def value(p):
+        return json.loads(zenoh.Config.from_file(str(p)).get_json(f"transport/link/tls/{field}"))
+    out.write_text(path.read_text().replace(value(path), value(donor)))
+    return out
+
+
+def test_bad_secure_input_is_one_line_exit_2(tmp_path, dirs):
+    d, other = dirs
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    _swap(d / "agent-1.json5", other / "agent-1.json5", "connect_certificate_base64", bad / "agent-1.json5")
+    _swap(d / "agent-2.json5", d / "agent-3.json5", "connect_certificate_base64", bad / "agent-2.json5")
+    (bad / "agent-3.json5").write_text("{ not json5")
+    agent = ["agent", "--scenario", PAPER, "--listen", "tls/127.0.0.1:1"]
+    cases = [
+        (["plant", "--scenario", PAPER, "--secure", tmp_path / "none"], "no directory"),
+        (agent + ["--id", "4", "--secure", d], "agent-4.json5"),
+        (agent + ["--id", "1", "--secure", bad], "not issued by its CA"),
+        (agent + ["--id", "2", "--secure", bad], "is for ['agent-3'], not 'agent-2'"),
+        (agent + ["--id", "3", "--secure", bad], "cannot load"),
+        (["agent", "--scenario", PAPER, "--id", "1", "--secure", d, "--listen", "tcp/127.0.0.1:1"], "tls/ endpoints"),
+        (["agent", "--scenario", PAPER, "--id", "1", "--secure", d, "--zenoh-config", "x"], "exclude each other"),
+        (["run", PAPER, "--secure", bad], "plant.json5"),
+        (["router", "--secure", tmp_path], "router.json5"),
+        (["secure", PAPER, "--out", tmp_path / "s", "--days", "0"], "--days"),
+        (["secure", PAPER, "--out", tmp_path / "s", "--run", "a/b"], "invalid run name"),
+    ]
+    for args, expected in cases:
+        r = run_cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert expected in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+
+
+def test_secure_writes_a_config_per_process_with_the_acl_of_its_role(dirs):
+    d, other = dirs
+    for name in ("plant", "agent-1", "agent-2", "agent-3", "router"):
+        conf = zenoh.Config.from_file(str(d / f"{name}.json5"))
+        acl = json.loads(conf.get_json("access_control"))
+        assert acl["enabled"] and acl["default_permission"] == "deny"
+        out = [p for p in acl["policies"] if p["id"] == f"{name}-out"][0]
+        rules = {r["id"]: r for r in acl["rules"]}
+        puts = {k for rid in out["rules"] for k in rules[rid]["key_exprs"] if rules[rid]["messages"] == ["put"]}
+        expected = {"plant": {"tubempc/*/control", *(f"tubempc/*/agent/{i}/state" for i in (1, 2, 3))},
+                    "agent-2": {f"tubempc/*/agent/2/{k}" for k in ("plan", "cmd", "ready")}}
+        if name in expected:
+            assert puts == expected[name]
+        assert (d / f"{name}.json5").stat().st_mode & 0o077 == 0  # holds a private key
+    assert (d / "ca.pem").read_bytes() != (other / "ca.pem").read_bytes()
