@@ -1,31 +1,38 @@
-# The paper scenario with the plant and each agent in its own container (one host per process).
+# The paper scenario as the deployment used beyond one host: a Zenoh router (zenohd, the eclipse/zenoh image) and
+# the plant and every agent in their own container, each a Zenoh *client* of the router.
 #   docker compose up --build     -> results in ./out/compose (trajectory.csv, summary.json, run.rrd)
-# The agents find the plant through its service name; Zenoh gossip then links the agents
-# to each other directly, so plans go agent to agent. To watch live, run a Rerun viewer on
-# the host (`rerun`) and change the plant's --rerun to connect=rerun+http://host.docker.internal:9876/proxy.
-x-agent: &agent
+# Secured (TLS + mTLS, the router's access-control list decides who may publish what):
+#   .venv/bin/tubempc secure scenarios/paper.toml --out secure --host router
+#   docker compose -f docker-compose.yml -f docker-compose.secure.yml up --build
+# To watch live, run a Rerun viewer on the host (`rerun`) and change the plant's --rerun to
+# connect=rerun+http://host.docker.internal:9876/proxy. ZENOH_VERSION picks the router image (default: the version
+# the tubempc image installs, 1.10.2 today).
+x-tubempc: &tubempc
   build: .
   image: tubempc
-  depends_on: [plant]
+  depends_on: [router]
   restart: "no"
 
 services:
+  router:
+    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
+    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
+    restart: "no"
   plant:
-    build: .
-    image: tubempc
-    command: ["plant", "--scenario", "scenarios/paper.toml", "--run", "compose", "--out", "/out",
-              "--listen", "tcp/0.0.0.0:7447", "--rerun", "save"]
+    <<: *tubempc
+    command: ["plant", "--scenario", "scenarios/paper.toml", "--run", "compose", "--out", "/out", "--rerun", "save",
+              "--mode", "client", "--connect", "tcp/router:7447"]
     volumes: ["./out/compose:/out"]
     extra_hosts: ["host.docker.internal:host-gateway"]
   agent1:
-    <<: *agent
+    <<: *tubempc
     command: ["agent", "--scenario", "scenarios/paper.toml", "--id", "1", "--run", "compose",
-              "--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/plant:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
   agent2:
-    <<: *agent
+    <<: *tubempc
     command: ["agent", "--scenario", "scenarios/paper.toml", "--id", "2", "--run", "compose",
-              "--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/plant:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
   agent3:
-    <<: *agent
+    <<: *tubempc
     command: ["agent", "--scenario", "scenarios/paper.toml", "--id", "3", "--run", "compose",
-              "--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/plant:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]

@@ -1,8 +1,9 @@
 """Agents on separate hosts: four Linux network namespaces on a bridge, one process each.
 
-Every process listens on 0.0.0.0 as in docker-compose.yml; every agent knows only the plant's
-address (as on separate machines); Zenoh gossip links the agents to each other. Needs root and iproute2,
-as on CI; elsewhere the test says why it cannot run.
+Every process listens on 0.0.0.0 as in the README's commands for separate hosts; every agent knows only the
+plant's address (as on separate machines); Zenoh gossip links the agents to each other. Plain tcp, and secured
+(`tubempc secure --host ADDR` for every host, then tls/ endpoints and --secure). Needs root and iproute2, as on CI;
+elsewhere the test says why it cannot run.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from common import ENV, EXE, PAPER, ROOT, reap, wait_all
+from common import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
 
 
 def ip(*args: str, ns: str | None = None) -> None:
@@ -63,19 +64,26 @@ def hosts():
         subprocess.run(["ip", "link", "del", link], capture_output=True)
 
 
-def test_plant_and_agents_on_four_hosts(hosts, tmp_path):
+@pytest.mark.parametrize("secured", [False, True], ids=["tcp", "secure"])
+def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured):
     (ns0, plant_addr), *agents = hosts
     run, out = f"hosts{os.getpid()}", tmp_path / "out"
-    plant_ep = f"tcp/{plant_addr}:7447"
+    proto, sec = "tcp", []
+    if secured:
+        hosts_args = [a for _, addr in hosts for a in ("--host", addr)]
+        r = run_cli("secure", PAPER, "--out", tmp_path / "secure", *hosts_args)
+        assert r.returncode == 0, r.stderr
+        proto, sec = "tls", ["--secure", str(tmp_path / "secure")]
+    plant_ep = f"{proto}/{plant_addr}:7447"
     procs = []
     try:
         procs.append(subprocess.Popen(["ip", "netns", "exec", ns0] + EXE + [
             "plant", "--scenario", str(PAPER), "--out", str(out), "--run", run, "--rerun", "off",
-            "--listen", "tcp/0.0.0.0:7447", "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
+            "--listen", f"{proto}/0.0.0.0:7447", "--join-timeout", "60", *sec], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
         for i, (ns, addr) in enumerate(agents, start=1):
             procs.append(subprocess.Popen(["ip", "netns", "exec", ns] + EXE + [
-                "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", "tcp/0.0.0.0:7448",
-                "--connect", plant_ep, "--join-timeout", "60"], cwd=ROOT, env=ENV, stderr=subprocess.PIPE,
+                "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", f"{proto}/0.0.0.0:7448",
+                "--connect", plant_ep, "--join-timeout", "60", *sec], cwd=ROOT, env=ENV, stderr=subprocess.PIPE,
                 text=True))
         wait_all(procs)
     finally:

@@ -260,14 +260,42 @@ def test_the_same_intruder_stops_an_unsecured_run(tmp_path, cleanup):
     assert codes["plant"] != 0 and not (c.out / "trajectory.csv").exists()
 
 
-def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
-    """The docker-compose topology: a router (here `tubempc router`, standing in for zenohd) with
-    router.json5, the plant and the agents its clients; the router's ACL is the only one between them."""
-    rep, wep = (f"tls/127.0.0.1:{p}" for p in free_ports(2))
-    router = subprocess.Popen(EXE + ["router", "--secure", str(dirs[0]), "--listen", rep], cwd=ROOT, env=ENV,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+def start_router(args: list[str], cleanup) -> subprocess.Popen:
+    """`tubempc router ARGS` (standing in for zenohd), once it listens."""
+    router = subprocess.Popen(EXE + ["router", *args], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, start_new_session=True)
     cleanup.append(router)
-    assert "listening on" in router.stdout.readline()
+    assert "listening on" in router.stdout.readline(), router.stderr.read()
+    return router
+
+
+def stop_router(router: subprocess.Popen) -> None:
+    os.killpg(router.pid, signal.SIGTERM)
+    assert router.wait(timeout=10) == 0
+
+
+def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):  # noqa: F811
+    """docker-compose.yml: a router and the plant and the agents as its clients, over tcp."""
+    rep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    router = start_router(["--listen", rep], cleanup)
+
+    class Clients(Cluster):
+        def net(self, me):
+            return ["--run", self.run, "--mode", "client", "--connect", rep]
+    c = Clients(tmp_path / "c")
+    cleanup.append(c)
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    c.wait()
+    assert (c.out / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+    stop_router(router)
+
+
+def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
+    """docker-compose.secure.yml: a router with router.json5, the plant and the agents its clients with
+    --secure; the router's ACL is the only one between them."""
+    rep = f"tls/127.0.0.1:{free_ports(1)[0]}"
+    router = start_router(["--secure", str(dirs[0]), "--listen", rep], cleanup)
     c = SecureCluster(tmp_path / "c", dirs[0], router=rep)
     cleanup.append(c)
     witness = Witness(zconf(dirs[0] / "agent-1.json5", connect=[rep]), c.run)
@@ -284,8 +312,7 @@ def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path,
         i.stop()
     report("secured router", ins, witness, summary)
     assert_held(c, sim_out, ins, witness, summary)
-    os.killpg(router.pid, signal.SIGTERM)
-    assert router.wait(timeout=10) == 0
+    stop_router(router)
 
 
 def test_run_secure_equals_sim(tmp_path, dirs, sim_out):  # noqa: F811
