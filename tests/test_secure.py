@@ -29,7 +29,7 @@ from tubempc.net import free_ports
 from tubempc.problem.scenario import load
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Control, Plan, State
+from tubempc.protocol.messages import Announce, Control, Plan, State
 
 from common import ENV, EXE, PAPER, ROOT, reap, run_cli
 from test_runtime import Cluster, sim_out  # noqa: F401 - sim_out is a fixture
@@ -69,9 +69,18 @@ def links(s: zenoh.Session) -> int:
 
 
 class Intruder:
-    def __init__(self, name: str, conf: zenoh.Config, run: str):
+    def __init__(self, name: str, conf: zenoh.Config, run: str, impostor: bool = False):
+        """`impostor`: also pose as the plant and agent 2 for the whole run: their liveliness tokens, and an
+        announcement of agent 2 far from where it is."""
         self.name, self.run = name, run
         self.s = zenoh.open(conf)
+        if impostor:
+            a2 = SCN.agent(2)
+            far = encode(Announce(agent_id=2, x0=-a2.x0, radius=a2.radius, sensing_range=a2.sensing_range,
+                                  z_tilde=0.3))
+            self.s.declare_queryable(keys.announce(run, 2), lambda q: q.reply(keys.announce(run, 2), far))
+            self.s.liveliness().declare_token(keys.plant_alive(run))
+            self.s.liveliness().declare_token(keys.agent_alive(run, 2))
         self.heard: dict[str, object] = {}  # key -> newest genuine message overheard
         self.heard_state = threading.Event()
         self.forged: set[bytes] = set()
@@ -98,7 +107,8 @@ class Intruder:
         ctl = h.get(keys.control(run)) or Control(kind="start", roster=SCN.ids)
         why = f"intruder {self.name}"  # so that no forgery is byte-equal to a genuine message
         out = [(keys.control(run), replace(ctl, kind="stop", reason=why)),
-               (keys.control(run), replace(ctl, kind="abort", reason=why))]
+               (keys.control(run), replace(ctl, kind="abort", reason=why)),
+               (keys.control(run), replace(ctl, kind="start", roster=ctl.roster[:-1], reason=why))]
         p = h.get(keys.plan(run, 2)) or Plan(agent_id=2, step=0, t=0.0, delta=SCN.delta, z_tilde=0.3,
                                              x_bar=np.zeros((SCN.N + 1, 2)), u_bar=np.zeros((SCN.N, 2)))
         out += [(keys.plan(run, 2), replace(p, x_bar=p.x_bar + 1.0)),
@@ -185,10 +195,10 @@ def intruders(dirs, run: str, targets: list[str], witness_ep: str | None, cleanu
     """(a) to (c'), each linked (or trying to link) to every target and to the witness."""
     d, other = dirs
     tls = targets + ([witness_ep] if witness_ep else [])
-    made = [Intruder("a: plain tcp", zconf(connect=[ep.replace("tls/", "tcp/", 1) for ep in tls]), run),
-            Intruder("b: another CA", zconf(other / "agent-3.json5", connect=tls, acl=False), run),
-            Intruder("c: agent 3's cert and config", zconf(d / "agent-3.json5", connect=tls), run),
-            Intruder("c': agent 3's cert, ACL off", zconf(d / "agent-3.json5", connect=tls, acl=False), run)]
+    made = [Intruder("a: plain tcp", zconf(connect=[ep.replace("tls/", "tcp/", 1) for ep in tls]), run, True),
+            Intruder("b: another CA", zconf(other / "agent-3.json5", connect=tls, acl=False), run, True),
+            Intruder("c: agent 3's cert and config", zconf(d / "agent-3.json5", connect=tls), run, True),
+            Intruder("c': agent 3's cert, ACL off", zconf(d / "agent-3.json5", connect=tls, acl=False), run, True)]
     cleanup.extend(made)
     return made
 
