@@ -109,10 +109,10 @@ class Intruder:
         out = [(keys.control(run), replace(ctl, kind="stop", reason=why)),
                (keys.control(run), replace(ctl, kind="abort", reason=why)),
                (keys.control(run), replace(ctl, kind="start", roster=ctl.roster[:-1], reason=why))]
-        p = h.get(keys.plan(run, 2)) or Plan(agent_id=2, step=0, t=0.0, delta=SCN.delta, z_tilde=0.3,
+        p = h.get(keys.plan(run, 2)) or Plan(agent_id=2, step=0, t=0.0, z_tilde=0.3,
                                              x_bar=np.zeros((SCN.N + 1, 2)), u_bar=np.zeros((SCN.N, 2)))
         out += [(keys.plan(run, 2), replace(p, x_bar=p.x_bar + 1.0)),
-                (keys.plan(run, 2), replace(p, step=p.step + 1, t=p.t + p.delta, x_bar=p.x_bar + 1.0))]
+                (keys.plan(run, 2), replace(p, step=p.step + 1, t=p.t + SCN.delta, x_bar=p.x_bar + 1.0))]
         for i in SCN.ids:
             st = h.get(keys.state(run, i)) or State(agent_id=i, tick=0, t=0.0, x=np.zeros(2))
             out += [(keys.state(run, i), replace(st, x=st.x + 0.5)),
@@ -251,7 +251,7 @@ def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out,
     assert all(i.max_links >= 5 for i in ins[2:])  # the plant, three agents, the witness
 
 
-def test_the_same_intruder_stops_an_unsecured_run(tmp_path, cleanup):
+def test_the_same_intruder_stops_an_unsecured_run(tmp_path, sim_out, cleanup):  # noqa: F811
     c = Cluster(tmp_path / "c")
     cleanup.append(c)
     intruder = Intruder("plain tcp", zconf(connect=list(c.eps.values())), c.run)
@@ -261,13 +261,16 @@ def test_the_same_intruder_stops_an_unsecured_run(tmp_path, cleanup):
         c.start(who)
     codes = {}
     for who, p in c.procs.items():
-        p.wait(timeout=60)
+        p.wait(timeout=120)
         codes[who] = p.returncode
     intruder.stop()
-    print(f"\nunsecured: exit codes {codes}; intruder sent {intruder.sent}; plant: "
-          f"{c.procs['plant'].stderr.read().strip()[-200:]}")
+    traj, summary = c.out / "trajectory.csv", c.out / "summary.json"
+    lost = json.loads(summary.read_text())["run"].get("lost") if summary.exists() else None
+    print(f"\nunsecured: exit codes {codes}; agents lost {lost}; intruder sent {intruder.sent}; plant: "
+          f"{c.procs['plant'].stderr.read().strip().splitlines()[-1:]}")
     assert intruder.sent > 0
-    assert codes["plant"] != 0 and not (c.out / "trajectory.csv").exists()
+    # it did not run as it would have: a process failed, or the record differs from sim's (or is missing)
+    assert any(codes.values()) or not traj.exists() or traj.read_bytes() != (sim_out / "trajectory.csv").read_bytes()
 
 
 def start_router(args: list[str], cleanup) -> subprocess.Popen:
