@@ -30,6 +30,7 @@ from tubempc.problem.scenario import load
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Control, Plan, State
+from tubempc.secure import process_name
 
 from common import ENV, EXE, PAPER, ROOT, reap, run_cli
 from test_runtime import Cluster, sim_out  # noqa: F401 - sim_out is a fixture
@@ -40,10 +41,10 @@ PERIOD = 0.02  # s between two volleys of an intruder
 
 @pytest.fixture(scope="module")
 def dirs(tmp_path_factory):
-    """DIR from `tubempc secure`, and OTHER: the same written again, so with another CA."""
+    """DIR from `tubempc secure` (also for processes of two agents), and OTHER: written again, so another CA."""
     base = tmp_path_factory.mktemp("secure")
     for name in ("dir", "other"):
-        r = run_cli("secure", PAPER, "--out", base / name)
+        r = run_cli("secure", PAPER, "--out", base / name, "--agents-per-process", "2")
         assert r.returncode == 0, r.stderr
     return base / "dir", base / "other"
 
@@ -329,7 +330,9 @@ def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path,
 
 
 def test_run_secure_equals_sim(tmp_path, dirs, sim_out):  # noqa: F811
-    r = run_cli("run", PAPER, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off")
+    """`tubempc run --secure`, agents 1 and 2 in one process (certificate agents-1-2), agent 3 in another."""
+    r = run_cli("run", PAPER, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off",
+                "--agents-per-process", "2")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
 
@@ -353,6 +356,8 @@ def test_bad_secure_input_is_one_line_exit_2(tmp_path, dirs):
     cases = [
         (["plant", "--scenario", PAPER, "--secure", tmp_path / "none"], "no directory"),
         (agent + ["--id", "4", "--secure", d], "agent-4.json5"),
+        (agent + ["--id", "1-3", "--secure", d], "agents-1-3.json5"),
+        (["secure", PAPER, "--out", tmp_path / "s", "--group", "2-4"], "agents [4] are not in"),
         (agent + ["--id", "1", "--secure", bad], "not issued by its CA"),
         (agent + ["--id", "2", "--secure", bad], "is for ['agent-3'], not 'agent-2'"),
         (agent + ["--id", "3", "--secure", bad], "cannot load"),
@@ -369,9 +374,13 @@ def test_bad_secure_input_is_one_line_exit_2(tmp_path, dirs):
         assert expected in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
 
 
+def test_process_names():
+    assert [process_name(g) for g in ([3], [1, 2, 3], [1, 4, 7, 8, 9])] == ["agent-3", "agents-1-3", "agents-1_4_7-9"]
+
+
 def test_secure_writes_a_config_per_process_with_the_acl_of_its_role(dirs):
     d, other = dirs
-    for name in ("plant", "agent-1", "agent-2", "agent-3", "router"):
+    for name in ("plant", "agent-1", "agent-2", "agent-3", "agents-1-2", "router"):
         conf = zenoh.Config.from_file(str(d / f"{name}.json5"))
         acl = json.loads(conf.get_json("access_control"))
         assert acl["enabled"] and acl["default_permission"] == "deny"
@@ -379,7 +388,8 @@ def test_secure_writes_a_config_per_process_with_the_acl_of_its_role(dirs):
         rules = {r["id"]: r for r in acl["rules"]}
         puts = {k for rid in out["rules"] for k in rules[rid]["key_exprs"] if rules[rid]["messages"] == ["put"]}
         expected = {"plant": {"tubempc/*/control", *(f"tubempc/*/agent/{i}/state" for i in (1, 2, 3))},
-                    "agent-2": {f"tubempc/*/agent/2/{k}" for k in ("plan", "cmd", "ready")}}
+                    "agent-2": {f"tubempc/*/agent/2/{k}" for k in ("plan", "cmd", "ready")},
+                    "agents-1-2": {f"tubempc/*/agent/{i}/{k}" for i in (1, 2) for k in ("plan", "cmd", "ready")}}
         if name in expected:
             assert puts == expected[name]
         assert (d / f"{name}.json5").stat().st_mode & 0o077 == 0  # holds a private key
