@@ -30,10 +30,14 @@ from tubempc.problem.scenario import load
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Control, Plan, State
-from tubempc.secure import process_name
+from tubempc.protocol.actions import Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.plant_session import PlantSession
+from tubempc.secure import agent_name, process_name, roles
 
 from common import ENV, EXE, PAPER, ROOT, reap, run_cli
 from test_runtime import Cluster, sim_out  # noqa: F401 - sim_out is a fixture
+from test_sessions import RUN, Bus, short
+from test_sessions import agent as session
 
 SCN = load(PAPER)
 PERIOD = 0.02  # s between two volleys of an intruder
@@ -372,6 +376,46 @@ def test_bad_secure_input_is_one_line_exit_2(tmp_path, dirs):
         r = run_cli(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert expected in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+
+
+class Recording(Bus):
+    """The in-memory bus of test_sessions, noting every action of every session: (name, ACL message, key)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: set[tuple[str, str, str]] = set()
+
+    def perform(self, p, actions) -> None:
+        actions = list(actions)
+        kinds = {Subscribe: ("declare_subscriber",), Watch: ("declare_liveliness_subscriber",),
+                 Token: ("liveliness_token",), Serve: ("declare_queryable", "reply"), Publish: ("put",)}
+        for a in actions:
+            if isinstance(a, Query):
+                self.seen.add((p.name, "liveliness_query" if a.liveliness else "query", a.selector))
+            for kind in kinds.get(type(a), ()):
+                self.seen.add((p.name, kind, a.key))
+        super().perform(p, actions)
+
+
+def test_the_acl_allows_everything_the_protocol_sessions_do():
+    """Every subscription, liveliness watch and query, token, queryable and publication of a whole run through the
+    protocol sessions is allowed to its process by the ACL that `secure` writes (and nothing is left out)."""
+    from tubempc.agents.tube import design
+    des = design(SCN)
+    s3 = short(SCN, 3)
+    bus = Recording()
+    plant = bus.add("plant", PlantSession(s3, des, RUN))
+    for i in s3.ids:
+        bus.add(agent_name(i), session(s3, des, i))
+    bus.run(plant)
+    assert plant.finished.status == "completed", plant.logs
+    allowed = {(role, kind, k) for role, em in roles(SCN.ids).items()
+               for messages, ks in em.rules().values() for kind in messages for k in ks}
+    for name, kind, key in sorted(bus.seen):
+        k = zenoh.KeyExpr(key.replace(f"tubempc/{RUN}/", "tubempc/RUN/", 1))
+        assert any(r == name and m == kind and zenoh.KeyExpr(a).includes(k) for r, m, a in allowed), \
+            f"{name} may not {kind} {key}"
+    assert {(n, m) for n, m, _ in bus.seen} >= {(r, m) for r, m, _ in allowed if m != "liveliness_query"}
 
 
 def test_process_names():

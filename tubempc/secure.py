@@ -112,7 +112,8 @@ def plant_emissions(ids) -> Emissions:
         put=(keys.control(_RUN), *(keys.state(_RUN, i) for i in ids)),
         liveliness_token=(keys.plant_alive(_RUN),),
         declare_subscriber=(keys.cmd_all(_RUN), keys.plan_all(_RUN), keys.ready_all(_RUN)),
-        liveliness=(keys.agent_alive_all(_RUN),),
+        # the plant also asks whether another plant already holds the run's plant token
+        liveliness=(keys.agent_alive_all(_RUN), keys.plant_alive(_RUN)),
     )
 
 
