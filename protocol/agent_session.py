@@ -60,6 +60,7 @@ class AgentSession:
         self.lost: set[int] = set()
         self.plant_alive = False
         self.querying = False
+        self.pending_query = ""  # "plant": the last Query asked for the plant's token
         self.deadline: float | None = None
         self.state: State | None = None  # the newest unanswered state
         self.last_tick = -1
@@ -183,7 +184,10 @@ class AgentSession:
             if alive:
                 self.plant_alive = True
             elif self.plant_alive and self.phase != "joining":
-                return self._fail("the plant left the run")
+                # a token under this key went; ask whether the plant's own is still there (an impostor's
+                # token, or one the ACL never let through, can go without the plant going)
+                self.pending_query = "plant"
+                return [Query(keys.plant_alive(self.run), liveliness=True)]
             return []
         try:
             j = keys.agent_id_of(key)
@@ -204,7 +208,10 @@ class AgentSession:
         return []
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
-        """Announcements of the roster (the replies of a Query)."""
+        """The replies of the last Query: announcements of the roster, or the plant's liveliness token."""
+        if self.pending_query == "plant":
+            self.pending_query = ""
+            return [] if replies or self.phase == "done" else self._fail("the plant left the run")
         self.querying = False
         out, found = [], {}
         for key, data in replies:

@@ -69,7 +69,10 @@ class Cluster:
                 p.wait(timeout=max(deadline - time.monotonic(), 1))
             except subprocess.TimeoutExpired:
                 pytest.fail(f"{who} did not finish: {p.stderr.read() if p.stderr else ''}")
-            assert p.returncode == 0, f"{who} exited {p.returncode}: {p.stderr.read()}"
+            if p.returncode != 0:
+                rest = {w: q.stderr.read() if q.poll() is not None else "(running)" for w, q in self.procs.items()
+                        if w != who}
+                pytest.fail(f"{who} exited {p.returncode}: {p.stderr.read()}; the others: {rest}")
         return json.loads((self.out / "summary.json").read_text())
 
     def kill(self) -> None:
