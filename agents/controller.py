@@ -150,8 +150,7 @@ class AgentController:
     def restart_at(self, step: int) -> None:
         """Join a running run: the first plan is of instant `step`, from the measurement then
         (Algorithm 2's step 0 for this agent alone)."""
-        if self.plan is not None:
-            raise ValueError(f"agent {self.id}: already running")
+        self.plan, self._sol, self.plans = None, None, {}  # after an outage: start over from the measurement
         self.first_step = step
 
     def has_plan(self, step: int) -> bool:

@@ -43,7 +43,7 @@ class Recorder:
         self.count = 0
         self.solves: list[tuple] = []
         self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0,
-                         "candidates": 0, "lost_agents": 0}
+                         "candidates": 0, "lost_agents": 0, "unreachable": 0}
         self.events: list[dict] = []  # {"t", "level", "text"}: faults and other notable events
         self._files = None
         self._written = 0  # ticks already in trajectory.csv

@@ -43,8 +43,11 @@ class Query:
 
 @dataclass(frozen=True)
 class Publish:
+    """droppable: in realtime a late message is worth nothing, and waiting for a full queue (a
+    partitioned peer) would stall everyone; lockstep loses nothing."""
     key: str
     data: bytes
+    droppable: bool = False
 
 
 @dataclass(frozen=True)

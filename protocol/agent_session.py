@@ -35,6 +35,7 @@ from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, S
 JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
+PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
 
 
 def worth_logging(count: int) -> bool:
@@ -61,6 +62,7 @@ class AgentSession:
         self.plant_alive = False
         self.querying = False
         self.pending_query = ""  # "plant": the last Query asked for the plant's token
+        self.plant_gone_at: float | None = None
         self.deadline: float | None = None
         self.state: State | None = None  # the newest unanswered state
         self.last_tick = -1
@@ -142,12 +144,16 @@ class AgentSession:
         if st.tick > self.scn.steps * self.scn.feedback_rate:
             raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
         out = []
-        if self.last_tick < 0 and st.tick > 0:  # joining a running run (a restart): tell the plant from when
-            # three instants on, so that every neighbour plan it needs is made after it subscribed
+        gap = self.last_tick >= 0 and self.clock == "realtime" and st.tick - self.last_tick > self.ctrl.rate
+        if (self.last_tick < 0 and st.tick > 0) or gap:
+            # joining a running run (a restart), or back after a whole sampling period without states (a
+            # partition: its nominal state is stale and the plant has driven its body): start over from the
+            # measurement three instants on, so that every neighbour plan it needs is made after now
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            why = f"no state for {st.tick - self.last_tick} ticks" if gap else "joined a running run"
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
-                   Log("WARN", f"agent {self.id}: joined a running run at tick {st.tick}; first plan at step "
-                               f"{self.ctrl.first_step}")]
+                   Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
+                               f"measurement at step {self.ctrl.first_step}")]
         elif self.clock == "lockstep" and st.tick != self.last_tick + 1:
             raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
         if st.x.shape != (self.spec.n,):
@@ -211,7 +217,9 @@ class AgentSession:
         """The replies of the last Query: announcements of the roster, or the plant's liveliness token."""
         if self.pending_query == "plant":
             self.pending_query = ""
-            return [] if replies or self.phase == "done" else self._fail("the plant left the run")
+            if not replies:  # gone; its `stop` may still be on its way (another path than the token's)
+                self.plant_gone_at = now
+            return []
         self.querying = False
         out, found = [], {}
         for key, data in replies:
@@ -258,13 +266,14 @@ class AgentSession:
         solve = self.unsent_solves.pop(0) if self.unsent_solves else None
         if solve is not None:
             solve = replace(solve, rejected=self.counters["rejected"])
-        return [Publish(keys.cmd(self.run, self.id), encode(Command(
+        return [Publish(keys.cmd(self.run, self.id), droppable=self.clock == "realtime", data=encode(Command(
             agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve,
             run_id=self.run_id)))]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         self.unsent_solves.append(solve)
-        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)))]
+        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)),
+                       droppable=self.clock == "realtime")]
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "
@@ -314,6 +323,8 @@ class AgentSession:
         return self._publish_plan(plan, solve)
 
     def next_deadline(self) -> float | None:
+        if self.plant_gone_at is not None and self.phase != "done":
+            return self.plant_gone_at + PLANT_GRACE
         if self.phase in ("joining", "discovering", "ready"):
             return self.deadline
         if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
@@ -325,6 +336,8 @@ class AgentSession:
         dl = self.next_deadline()
         if dl is None or now < dl:
             return []
+        if self.plant_gone_at is not None:
+            return self._fail("the plant left the run")
         if self.phase == "joining":
             return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
         if self.phase == "discovering":

@@ -59,6 +59,7 @@ class PlantSession:
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
         self.last_heard: dict[int, float] = {}
+        self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
         self.loop_time = 0.0
         self._loop_t0 = 0.0
 
@@ -91,6 +92,11 @@ class PlantSession:
         self.rec.counters["lost_agents"] += 1
         return self._event(f"agent {i} lost at t = {self.world.t:.2f} s ({why}); the terminal controller u_loc is "
                            "applied to it and the others go on", "WARN")
+
+    def _safe_command(self, i: int) -> Command:
+        spec = self.scn.agent(i)
+        return Command(agent_id=i, tick=self.world.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
+                       u_bar=np.full(spec.m, np.nan), solve=None)
 
     def _safe_input(self, i: int) -> np.ndarray:
         d, spec = self.design.agents[i], self.scn.agent(i)
@@ -195,7 +201,10 @@ class PlantSession:
         if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
+        if c.agent_id in self.lost:  # its body is driven by the safe input until it rejoins
+            return out
         self.cmds[c.agent_id] = c
+        self.silent[c.agent_id] = 0
         self.last_heard[c.agent_id] = now
         self.latency.append(now - self.tick_start)
         return out
@@ -284,7 +293,8 @@ class PlantSession:
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
         return out + [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
-                                                                    run_id=self.run_id))) for i in self.scn.ids]
+                                                                    run_id=self.run_id)),
+                              droppable=self.clock == "realtime") for i in self.scn.ids]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
@@ -294,9 +304,7 @@ class PlantSession:
         if self.phase == "done":
             return False
         for i in self.lost:
-            spec = self.scn.agent(i)
-            self.cmds[i] = Command(agent_id=i, tick=w.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
-                                   u_bar=np.full(spec.m, np.nan), solve=None)
+            self.cmds[i] = self._safe_command(i)
         complete = self.ids <= set(self.cmds)
         if self.clock == "lockstep" or w.tick == 0:
             if not complete:
@@ -309,6 +317,14 @@ class PlantSession:
                 return False
             for i in sorted(self.ids - set(self.cmds)):
                 self.rec.counters["missed_commands"] += 1
+                self.silent[i] = self.silent.get(i, 0) + 1
+                if self.silent[i] >= self.scn.feedback_rate:  # a held command is outside Lemma 2's tube
+                    out += self._event(f"agent {i} sent no command for a whole sampling period (t = {w.t:.2f} s): "
+                                       "its body gets the safe input until it is back", "WARN")
+                    self.lost.add(i)
+                    self.rec.counters["unreachable"] += 1
+                    self.cmds[i] = self._safe_command(i)
+                    continue
                 out += self._event(f"agent {i} missed the deadline of tick {w.tick}; previous command held", "WARN")
                 if i in self.last:
                     self.cmds[i] = self.last[i]

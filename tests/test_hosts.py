@@ -96,3 +96,55 @@ def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured):
         with open(d / "trajectory.csv") as fh:
             return np.array(list(csv.reader(fh))[1:], dtype=float)
     assert np.abs(read(out) - read(sim_out)).max() <= 1e-9
+
+
+def test_a_two_second_partition_of_one_host_recovers(hosts, tmp_path):
+    """realtime: agent 3's host is cut off for 2 s from t = 3 s (its link to the bridge down). The others go on,
+    agent 2 replaces agent 3's missing plans by its candidates, agent 3's missed commands are counted and after
+    a sampling period its body gets the safe input; after the partition agent 3 restarts its nominal state from
+    the measurement and rejoins, and every agent reaches its target."""
+    import json
+    import threading
+    import time
+    from test_faults import wait_for_t
+    (ns0, plant_addr), *agents = hosts
+    run, out = f"part{os.getpid()}", tmp_path / "out"
+    scn = tmp_path / "s.toml"  # 15 s: time to settle after the restart
+    scn.write_text(PAPER.read_text().replace("duration = 10.0", "duration = 15.0"))
+    procs = []
+    veth3 = f"tm{os.getpid() % 10000}v3"
+    try:
+        procs.append(subprocess.Popen(["ip", "netns", "exec", ns0] + EXE + [
+            "plant", "--scenario", str(scn), "--out", str(out), "--run", run, "--rerun", "off", "--clock",
+            "realtime", "--listen", "tcp/0.0.0.0:7447", "--join-timeout", "60", "-v"], cwd=ROOT, env=ENV,
+            stderr=subprocess.PIPE, text=True))
+        for i, (ns, addr) in enumerate(agents, start=1):
+            procs.append(subprocess.Popen(["ip", "netns", "exec", ns] + EXE + [
+                "agent", "--scenario", str(scn), "--id", str(i), "--run", run, "--listen", "tcp/0.0.0.0:7448",
+                "--connect", f"tcp/{plant_addr}:7447", "--join-timeout", "60", "-v"], cwd=ROOT, env=ENV,
+                stderr=subprocess.PIPE, text=True))
+        wait_for_t(out, 3.0)
+        ip("link", "set", veth3, "down")
+        time.sleep(2.0)
+        ip("link", "set", veth3, "up")
+        try:
+            wait_all(procs, timeout=60)
+        except Exception:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+            raise AssertionError("\n".join(p.stderr.read()[-3000:] for p in procs))
+    finally:
+        subprocess.run(["ip", "link", "set", veth3, "up"], capture_output=True)
+        reap(procs)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["status"] == "completed", s["run"]
+    texts = [e["text"] for e in s["events"]]
+    assert s["run"]["missed_commands"] > 0 and s["run"]["unreachable"] >= 1, texts  # the partition was felt:
+    assert any("agent 3 rejoined" in t for t in texts), texts  # agent 3 was driven by the safe input, then back
+    # (how soon after the partition the misses stop is timing, measured in RELIABILITY.md, not asserted)
+    for i in (1, 2, 3):
+        assert s["agents"][str(i)]["final_error"] < 0.1, s["agents"][str(i)]
+    print(f"\npartition: missed {s['run']['missed_commands']}, candidates {s['run']['candidates']}, "
+          f"tube violated {[i for i, a in s['agents'].items() if a['tube_violated']]}; " + "; ".join(
+              t for t in texts if "missed the deadline" not in t))

@@ -255,8 +255,9 @@ def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
         if not bus.step():
             bus.now += 0.001
     bus.remove(plant)
-    for _ in range(5):
+    for _ in range(15):  # past the grace for a `stop` that may still be on its way
         bus.step()
+        bus.now += 0.1
     assert agents[1].finished.status == "failed" and "the plant left the run" in agents[1].finished.reason
 
 

@@ -67,10 +67,12 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise NetError(f"cannot open a Zenoh session: {_why(exc)}") from None
 
 
-def publisher(session: zenoh.Session, key: str):
-    """A publisher that never drops: BLOCK congestion control (the default DROP loses messages when a
-    router's queue fills, which stalls a lockstep run) and express (no batching delay)."""
-    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+def publisher(session: zenoh.Session, key: str, droppable: bool = False):
+    """An express publisher (no batching delay). Not droppable: BLOCK congestion control (DROP loses
+    messages when a queue fills, which stalls a lockstep run). Droppable (realtime data): DROP, so that a
+    peer cut off by a partition cannot block the publisher, and through it everyone else."""
+    cc = zenoh.CongestionControl.DROP if droppable else zenoh.CongestionControl.BLOCK
+    return session.declare_publisher(key, express=True, congestion_control=cc)
 
 
 class Inbox:
@@ -113,7 +115,7 @@ class Shell:
         self.s, self.log, self.observer = session, log, observer
         self.inbox = Inbox()
         self.decls: list = []
-        self.pubs: dict[str, object] = {}
+        self.pubs: dict[tuple[str, bool], object] = {}
         self.subscribed: set[str] = set()
         self.finished = None  # the first Finish action
 
@@ -123,9 +125,9 @@ class Shell:
         for a in actions:
             kind = type(a).__name__
             if kind == "Publish":
-                pub = self.pubs.get(a.key)
+                pub = self.pubs.get((a.key, a.droppable))
                 if pub is None:
-                    pub = self.pubs[a.key] = publisher(self.s, a.key)
+                    pub = self.pubs[(a.key, a.droppable)] = publisher(self.s, a.key, a.droppable)
                     self.decls.append(pub)
                 pub.put(a.data)
             elif kind == "Subscribe":
