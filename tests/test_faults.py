@@ -75,6 +75,9 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
         assert not a["tube_violated"] and a["workspace_violation"] == 0 and a["input_violation"] == 0
     x1, x2 = T[T[:, 1] == 1][:, 2:4], T[T[:, 1] == 2][:, 2:4]
     assert np.linalg.norm(x1 - x2, axis=1).max() < 5.0 - 0.01  # connectivity of the pair 1-2: d - eps
+    print(f"\nkill -9 ({clock}): {[e['text'] for e in s['events'] if 'lost' in e['text']]}; final errors "
+          f"{[round(s['agents'][str(i)]['final_error'], 4) for i in (1, 2)]}; max |x1 - x2| "
+          f"{np.linalg.norm(x1 - x2, axis=1).max():.3f}; missed {s['run']['missed_commands']}")
 
 
 def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tmp_path):
@@ -104,6 +107,7 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
     assert s["run"]["status"] == "aborted"
     t_end = rows(c.out)[:, 0].max()
     assert 3.0 <= t_end < 6.0 and s["run"]["sim_time_s"] == pytest.approx(t_end)
+    print(f"\nCtrl-C: status {s['run']['status']}, trajectory up to t = {t_end:.2f} s")
 
 
 def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
@@ -126,3 +130,5 @@ def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     for i in (1, 2, 3):
         a = s["agents"][str(i)]
         assert a["final_error"] < 0.1 and a["workspace_violation"] == 0 and a["input_violation"] == 0, (i, a)
+    print(f"\nrestart: {[t for t in texts if 'agent 2' in t]}; final errors "
+          f"{[round(s['agents'][str(i)]['final_error'], 4) for i in (1, 2, 3)]}")
