@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 OUT ?= out/paper
 SCENARIO ?= scenarios/paper.toml
 
-.PHONY: run sim design test bench clean
+.PHONY: run sim design test clean
 
 $(BIN)/tubempc: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,9 +24,6 @@ design: $(BIN)/tubempc
 
 test: $(BIN)/tubempc
 	$(BIN)/python -m pytest tests
-
-bench: $(BIN)/tubempc
-	$(BIN)/python bench/run_all.py
 
 clean:
 	rm -rf out

@@ -45,11 +45,11 @@ def messages(p: ModuleType) -> dict[str, tuple[object, dict[str, object]]]:
     """name -> (message, decode keyword arguments)."""
     rng = np.random.default_rng(0)
     N, n, m = 20, 2, 2
-    plan = build(p.Plan, agent_id=2, step=40, t=4.0, delta=0.1, z_tilde=0.3,
-                 x_bar=rng.standard_normal((N + 1, n)), u_bar=rng.standard_normal((N, m)))
-    state = build(p.State, agent_id=2, tick=400, t=4.0, x=rng.standard_normal(n))
     solve = build(p.SolveInfo, step=40, status="Solve_Succeeded", iterations=1, solve_time_s=0.0004,
                   fallback=False, late_plans=0, rejected=0)
+    plan = build(p.Plan, agent_id=2, step=40, t=4.0, delta=0.1, z_tilde=0.3,
+                 x_bar=rng.standard_normal((N + 1, n)), u_bar=rng.standard_normal((N, m)), solve=solve)
+    state = build(p.State, agent_id=2, tick=400, t=4.0, x=rng.standard_normal(n))
     cmd = build(p.Command, agent_id=2, tick=400, u=rng.standard_normal(m), x_bar=rng.standard_normal(n),
                 u_bar=rng.standard_normal(m), solve=solve)
     return {

@@ -23,7 +23,11 @@ def main() -> None:
     args = ap.parse_args()
     print(f"{args.scenario}, realtime, {args.runs} runs, {args.agents_per_process} agent(s) per process, "
           f"load average before: {os.getloadavg()[0]:.2f}")
-    print("run  missed  ticks  candidates  solves  expected  latency p50  p99      max |x-xbar|/z~  violated")
+    from tubempc.problem.scenario import load
+    scn = load(args.scenario)
+    commands = len(scn.ids) * (scn.steps * scn.feedback_rate + 1)
+    print(f"commands per run {commands}, solves per run {len(scn.ids) * (scn.steps + 1)}")
+    print("run  missed  candidates  solves  latency p50  p99      max |x-xbar|/z~  tube violated")
     for k in range(args.runs):
         with tempfile.TemporaryDirectory() as out:
             r = subprocess.run([sys.executable, "-m", "tubempc.cli", "run", args.scenario, "--out", out, "--rerun",
@@ -34,13 +38,10 @@ def main() -> None:
                 continue
             s = json.loads((Path(out) / "summary.json").read_text())
             run, ags = s["run"], s["agents"]
-            n_agents = len(ags)
             solves = sum(1 for _ in open(Path(out) / "solves.csv")) - 1
-            ticks = n_agents * (run["steps"] * round(len(open(Path(out) / "trajectory.csv").readlines()) - 1)
-                                // max(n_agents * run["steps"], 1))
             ratio = max(a["max_tube_deviation"] / a["tube_radius"] for a in ags.values())
-            print(f"{k:>3}  {run['missed_commands']:>6}  {ticks:>5}  {run['candidates']:>10}  {solves:>6}  "
-                  f"{n_agents * (run['steps'] + 1):>8}  {1e3 * run['latency_p50_s']:>8.2f} ms {1e3 * run['latency_p99_s']:>6.2f} ms"
+            print(f"{k:>3}  {run['missed_commands']:>6}  {run['candidates']:>10}  {solves:>6}  "
+                  f"{1e3 * run['latency_p50_s']:>8.2f} ms {1e3 * run['latency_p99_s']:>6.2f} ms"
                   f"  {ratio:>14.3f}  {sum(a['tube_violated'] for a in ags.values())}")
 
 

@@ -52,7 +52,7 @@ def echo(listen: str, mode: str, me: int = 0) -> None:
                 data = encode(decode(data, expect=Plan))
             elif mode == "fanout":
                 st = decode(data, expect=State)
-                data = encode(Command(agent_id=st.agent_id, tick=st.tick, u=st.x, x_bar=st.x, u_bar=st.x, solve=None))
+                data = encode(Command(agent_id=st.agent_id, tick=st.tick, u=st.x, x_bar=st.x, u_bar=st.x))
             pub.put(data)
     finally:
         token.undeclare()

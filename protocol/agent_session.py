@@ -63,11 +63,11 @@ class AgentSession:
         self.querying = False
         self.pending_query = ""  # "plant": the last Query asked for the plant's token
         self.plant_gone_at: float | None = None
+        self.sent_plans: dict[int, bytes] = {}  # the two newest plans published, for a neighbour joining late
         self.deadline: float | None = None
         self.state: State | None = None  # the newest unanswered state
         self.last_tick = -1
         self.waiting_since: float | None = None
-        self.unsent_solves: list = []
         self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0}
 
     # ------------------------------------------------------------ set-up
@@ -200,7 +200,11 @@ class AgentSession:
         except ProtocolError as exc:
             return self._reject(key, exc)
         if "/alive/sub/" in key:  # "agent j has subscribed to my plans"
+            new = alive and j not in self.subscribers
             (self.subscribers.add if alive else self.subscribers.discard)(j)
+            if new and self.phase == "running" and self.sent_plans:
+                # a neighbour that (re)joined mid-run: its subscription may have come after my newest plans
+                return [Publish(keys.plan(self.run, self.id), data) for _, data in sorted(self.sent_plans.items())]
             return []
         if alive:
             self.alive.add(j)
@@ -263,17 +267,14 @@ class AgentSession:
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
         out = self.ctrl.feedback(st.tick, st.x)
-        solve = self.unsent_solves.pop(0) if self.unsent_solves else None
-        if solve is not None:
-            solve = replace(solve, rejected=self.counters["rejected"])
         return [Publish(keys.cmd(self.run, self.id), droppable=self.clock == "realtime", data=encode(Command(
-            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve,
-            run_id=self.run_id)))]
+            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, run_id=self.run_id)))]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
-        self.unsent_solves.append(solve)
-        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)),
-                       droppable=self.clock == "realtime")]
+        solve = replace(solve, rejected=self.counters["rejected"])
+        data = encode(replace(plan, run_id=self.run_id, solve=solve))
+        self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1} | {plan.step: data}
+        out = [Publish(keys.plan(self.run, self.id), data, droppable=self.clock == "realtime")]
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "

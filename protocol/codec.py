@@ -39,7 +39,7 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Raised on every change of the wire layout (2: Plan lost its delta field)."""
 MAX_PAYLOAD = 65536
 

@@ -214,6 +214,19 @@ class State(_Message):
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
+@message(None)
+class SolveInfo(_Message):
+    """Solver diagnostics of the solve that made a Plan."""
+
+    step: int
+    status: str
+    iterations: int
+    solve_time_s: Annotated[float, Ge(0)]
+    fallback: bool
+    late_plans: int
+    rejected: int
+
+
 @message("plan")
 class Plan(_Message):
     """Predicted nominal trajectory of one agent over the horizon of H steps."""
@@ -225,19 +238,7 @@ class Plan(_Message):
     x_bar: Annotated[FloatArray, Shape("H+1", "n")]
     u_bar: Annotated[FloatArray, Shape("H", "m")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
-
-
-@message(None)
-class SolveInfo(_Message):
-    """Solver diagnostics attached to a Command."""
-
-    step: int
-    status: str
-    iterations: int
-    solve_time_s: Annotated[float, Ge(0)]
-    fallback: bool
-    late_plans: int
-    rejected: int
+    solve: SolveInfo | None = field(default=None)  # how it was made: recorded by the plant however late
 
 
 @message("cmd")
@@ -249,7 +250,6 @@ class Command(_Message):
     u: Annotated[FloatArray, Shape("m")]
     x_bar: Annotated[FloatArray, Shape("n")]
     u_bar: Annotated[FloatArray, Shape("m")]
-    solve: SolveInfo | None
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 

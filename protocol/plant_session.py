@@ -42,8 +42,7 @@ class PlantSession:
         self.started = False  # the run is this plant's: every agent is ready and tick 0 went out
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
-        self.plans: dict[tuple[int, int], Plan] = {}  # (agent, step) -> plan not yet observed
-        self.unlogged: dict[tuple[int, int], object] = {}  # (agent, step) -> SolveInfo whose plan is not here
+        self.recorded: set[tuple[int, int]] = set()  # (agent, step) of every plan recorded
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self.last_tick = {i: -1 for i in scn.ids}
@@ -96,7 +95,7 @@ class PlantSession:
     def _safe_command(self, i: int) -> Command:
         spec = self.scn.agent(i)
         return Command(agent_id=i, tick=self.world.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
-                       u_bar=np.full(spec.m, np.nan), solve=None)
+                       u_bar=np.full(spec.m, np.nan))
 
     def _safe_input(self, i: int) -> np.ndarray:
         d, spec = self.design.agents[i], self.scn.agent(i)
@@ -157,7 +156,7 @@ class PlantSession:
             if kind == "ready":
                 return self._ready(msg)
             if kind == "plan":
-                return self._plan(msg)
+                return self._plan(msg, now)
             if msg.tick <= self.last_tick[i]:
                 raise ProtocolError(f"command for tick {msg.tick}, not after {self.last_tick[i]}", "stale")
             return self._command(msg, now)
@@ -177,14 +176,19 @@ class PlantSession:
             out += self._event(f"agent {r.agent_id} is back; it rejoins at step {r.from_step}", "WARN")
         return out
 
-    def _plan(self, p: Plan) -> list:
+    def _plan(self, p: Plan, now: float) -> list:
+        """A plan, with the record of its solve: recorded once, however late it arrives."""
         spec, newest = self.scn.agent(p.agent_id), self.world.tick // self.scn.feedback_rate
-        if not newest - 2 <= p.step <= newest + 2:  # plans are made one sampling period ahead
+        if p.step > newest + 2 or p.step > self.scn.steps:  # plans are made one sampling period ahead
             raise ProtocolError(f"plan for step {p.step} during step {newest}", "range")
         if (p.x_bar.shape, p.u_bar.shape) != ((self.scn.N + 1, spec.n), (self.scn.N, spec.m)):
             raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape} for agent {p.agent_id}", "shape")
-        self.plans[(p.agent_id, p.step)] = p
-        return self._log_plan(p.agent_id, p.step)
+        if p.solve is None or p.solve.step != p.step:
+            raise ProtocolError(f"plan for step {p.step} without the record of its solve", "field")
+        if (p.agent_id, p.step) in self.recorded:  # re-sent for a neighbour that rejoined: the first counts
+            return []
+        self.recorded.add((p.agent_id, p.step))
+        return self._solve(p.agent_id, p.solve, now) + [Observe("plan", (p, p.solve))]
 
     def _command(self, c: Command, now: float) -> list:
         spec = self.scn.agent(c.agent_id)
@@ -197,7 +201,7 @@ class PlantSession:
         if np.any(c.u < U[:, 0]) or np.any(c.u > U[:, 1]):
             raise ProtocolError(f"command u = {np.round(c.u, 6).tolist()} outside the input box {U.tolist()}", "range")
         self.last_tick[c.agent_id] = c.tick
-        out = self._solve(c.agent_id, c.solve, now) if c.solve is not None else []
+        out = []
         if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
@@ -220,18 +224,7 @@ class PlantSession:
         if solve.late_plans:
             out += self._event(f"agent {i}: {solve.late_plans} late neighbour plan(s) at step {solve.step}", "WARN",
                                observe=False)
-        self.unlogged[(i, solve.step)] = solve
-        return out + self._log_plan(i, solve.step)
-
-    def _log_plan(self, i: int, step: int) -> list:
-        """Observe a plan with its solve info once both are here (two messages, in any order)."""
-        solve, plan = self.unlogged.get((i, step)), self.plans.get((i, step))
-        if solve is None or plan is None:
-            return []
-        del self.unlogged[(i, step)], self.plans[(i, step)]
-        for old in [k for k in self.plans if k[0] == i and k[1] < step]:
-            del self.plans[old]
-        return [Observe("plan", (plan, solve))]
+        return out
 
     def run_info(self) -> dict:
         """Timing figures of the run for summary.json."""
@@ -365,10 +358,13 @@ class PlantSession:
         return [Observe("tick", (w.tick, w.t, dict(w.x), dict(self.cmds)))]
 
     def _draining(self, now: float, out: list) -> bool:
-        if self.unlogged and now < self.deadline:
+        """Wait (at most DRAIN s) for the plans of the last instant, which travel apart from the commands."""
+        last = self.scn.steps
+        missing = [i for i in sorted(self.ids - self.lost) if (i, last) not in self.recorded]
+        if missing and now < self.deadline:
             return False
-        for (i, step) in self.unlogged:
-            out += self._event(f"agent {i}: its step-{step} plan never reached the plant", "WARN")
+        for i in missing:
+            out += self._event(f"agent {i}: its step-{last} plan never reached the plant", "WARN")
         out.append(Publish(keys.control(self.run), self._control("stop")))
         self.rec.counters["rejected_messages"] = self.rejected + sum(self.agent_rejected.values())
         self.phase = "done"

@@ -111,7 +111,9 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
 
 
 def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
-    c = cluster(scenario=scenario(tmp_path, 100.0))  # long enough for a restart on a loaded machine
+    # realtime: the rejoin step, three sampling periods on, is 0.3 s of wall time (in lockstep, a few tens of
+    # ms: a subscription may not have propagated by then, see RELIABILITY.md)
+    c = cluster(scenario=scenario(tmp_path, 20.0), clock="realtime")
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)

@@ -63,9 +63,9 @@ def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_
                 ("agent/1/plan", Plan(run_id=rid, agent_id=1, step=tick // 10 + 1, t=0.0, z_tilde=0.3,
                                       x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2)))),
                 ("agent/2/cmd", Command(run_id=rid, agent_id=2, tick=tick, u=np.array([40.0, 0.0]),
-                                        x_bar=np.zeros(2), u_bar=np.zeros(2), solve=None)),  # outside U
+                                        x_bar=np.zeros(2), u_bar=np.zeros(2))),  # outside U
                 ("agent/2/cmd", Command(run_id=rid, agent_id=2, tick=tick + 30, u=np.zeros(2), x_bar=np.zeros(2),
-                                        u_bar=np.zeros(2), solve=None)),  # future
+                                        u_bar=np.zeros(2))),  # future
                 ("control", Control(kind="stop", roster=(1, 2, 3), run_id=rid + 1)),  # another run
                 ("agent/2/state", State(run_id=rid + 1, agent_id=2, tick=tick + 1, t=0.0, x=np.zeros(2))),
             ]:

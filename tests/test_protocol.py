@@ -71,24 +71,23 @@ def states(draw: st.DrawFn) -> State:
     return State(draw(ids), draw(counts), draw(finite), draw(arrays(draw(dims))))
 
 
-@st.composite
-def plans(draw: st.DrawFn) -> Plan:
-    h = draw(st.integers(min_value=1, max_value=25))
-    n, m = draw(dims), draw(dims)
-    return Plan(draw(ids), draw(counts), draw(finite), draw(finite),
-                draw(arrays((h + 1, n))), draw(arrays((h, m))))
-
-
 solve_infos = st.builds(
     SolveInfo, counts, st.text(max_size=20), counts, nonneg, st.booleans(), counts, counts
 )
 
 
 @st.composite
+def plans(draw: st.DrawFn) -> Plan:
+    h = draw(st.integers(min_value=1, max_value=25))
+    n, m = draw(dims), draw(dims)
+    return Plan(draw(ids), draw(counts), draw(finite), draw(finite),
+                draw(arrays((h + 1, n))), draw(arrays((h, m))), draw(counts), draw(st.none() | solve_infos))
+
+
+@st.composite
 def commands(draw: st.DrawFn) -> Command:
     n, m = draw(dims), draw(dims)
-    return Command(draw(ids), draw(counts), draw(arrays(m)), draw(arrays(n)), draw(arrays(m)),
-                   draw(st.none() | solve_infos))
+    return Command(draw(ids), draw(counts), draw(arrays(m)), draw(arrays(n)), draw(arrays(m)), draw(counts))
 
 
 @st.composite
@@ -165,23 +164,22 @@ def _f8(*values: float) -> bytes:
 
 
 def test_plain_msgpack_sees_documented_structure() -> None:
-    cmd = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([-0.0]),
-                  SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
+    cmd = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([-0.0]))
     wire = msgpack.unpackb(encode(cmd), raw=False, strict_map_key=True)
     assert wire == {
         "v": SCHEMA_VERSION, "k": "cmd", "agent_id": 2, "tick": 4,
         "u": {"shape": [1], "data": _f8(0.1)}, "x_bar": {"shape": [2], "data": _f8(1.0, 2.0)},
-        "u_bar": {"shape": [1], "data": _f8(-0.0)},
-        "solve": {"step": 4, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
-                  "late_plans": 0, "rejected": 1},
-        "run_id": 0,
+        "u_bar": {"shape": [1], "data": _f8(-0.0)}, "run_id": 0,
     }
     assert list(wire) == ["v", "k", *(f.name for f in dataclasses.fields(Command))]
-    plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]))
+    plan = Plan(3, 7, 1.5, 0.1, np.arange(6.0).reshape(3, 2), np.array([[1.0], [2.0]]),
+                solve=SolveInfo(7, "solved", 12, 0.003, False, 0, 1))
     assert msgpack.unpackb(encode(plan), raw=False) == {
         "v": SCHEMA_VERSION, "k": "plan", "agent_id": 3, "step": 7, "t": 1.5, "z_tilde": 0.1,
         "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
         "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)}, "run_id": 0,
+        "solve": {"step": 7, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
+                  "late_plans": 0, "rejected": 1},
     }
     assert msgpack.unpackb(encode(Ready(1, (3, 2), 9)), raw=False) == {"v": SCHEMA_VERSION, "k": "ready",
                                                                         "agent_id": 1, "neighbours": [3, 2], "run_id": 9,
@@ -195,6 +193,7 @@ def test_hand_built_payload_decodes() -> None:
     payload = msgpack.packb({  # fields in another order than declared, as another implementation may send
         "u_bar": {"data": _f8(5.0, 6.0), "shape": [2, 1]}, "x_bar": {"shape": [3, 1], "data": _f8(1.0, 2.0, 3.0)},
         "z_tilde": 0.25, "t": 2, "step": 9, "agent_id": 4, "k": "plan", "v": SCHEMA_VERSION, "run_id": 5,
+        "solve": None,
     }, use_bin_type=True)
     out = decode(payload, expect=Plan, key_agent_id=4, after=8)
     assert_bit_exact(out, Plan(4, 9, 2.0, 0.25, [[1.0], [2.0], [3.0]], [[5.0], [6.0]], 5))
@@ -210,7 +209,7 @@ def test_docs_rendered_from_declaration() -> None:
             assert any(line.startswith(f"    {f.name}: ") for line in lines), (cls, f.name)
     assert "    x_bar: float64[H+1, n]" in Plan.__doc__.splitlines()
     assert "    agent_id: int >= 1" in Plan.__doc__.splitlines()
-    assert "    solve: SolveInfo map or nil" in Command.__doc__.splitlines()
+    assert "    solve: SolveInfo map or nil (default None)" in Plan.__doc__.splitlines()
     assert "    neighbours: list of (int >= 1), distinct, without agent_id" in Ready.__doc__.splitlines()
 
 
@@ -387,10 +386,10 @@ def _arr(shape: list[int], values: list[float]) -> dict[str, Any]:
     return {"shape": shape, "data": np.array(values, dtype="<f8").tobytes()}
 
 
-PLAN = Plan(2, 4, 0.4, 0.05, np.arange(6.0).reshape(3, 2), np.ones((2, 1)))
+PLAN = Plan(2, 4, 0.4, 0.05, np.arange(6.0).reshape(3, 2), np.ones((2, 1)),
+            solve=SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
 STATE = State(2, 4, 0.4, np.array([1.0, 2.0]))
-CMD = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([0.0]),
-              SolveInfo(4, "solved", 12, 0.003, False, 0, 1))
+CMD = Command(2, 4, np.array([0.1]), np.array([1.0, 2.0]), np.array([0.0]))
 
 
 def _reject(
@@ -431,9 +430,9 @@ def test_reject_non_finite(bad: float) -> None:
     w["x_bar"] = _arr([3, 2], [0, 1, 2, bad, 4, 5])
     _reject(w, f"Plan.x_bar: non-finite value {bad} at index (1, 1)", "nonfinite")
     _reject({**_wire(PLAN), "t": bad}, f"Plan.t: non-finite value {bad}", "nonfinite")
-    w = _wire(CMD)
+    w = _wire(PLAN)
     w["solve"]["solve_time_s"] = bad
-    _reject(w, "Command.solve.solve_time_s: non-finite", "nonfinite")
+    _reject(w, "Plan.solve.solve_time_s: non-finite", "nonfinite")
     with pytest.raises(ProtocolError, match="non-finite"):
         encode(dataclasses.replace(STATE, x=np.array([1.0, bad])))
     with pytest.raises(ProtocolError, match="non-finite"):
@@ -498,25 +497,25 @@ def test_reject_bool_as_int() -> None:
     _reject({**_wire(STATE), "t": True}, "State.t: expected float, got bool", "type")
     with pytest.raises(ProtocolError, match="expected int, got bool"):
         encode(dataclasses.replace(STATE, agent_id=True))
-    w = _wire(CMD)
+    w = _wire(PLAN)
     w["solve"]["fallback"] = 0
-    _reject(w, "Command.solve.fallback: expected bool, got int", "type")
+    _reject(w, "Plan.solve.fallback: expected bool, got int", "type")
 
 
 def test_reject_missing_field() -> None:
     w = _wire(PLAN)
     del w["u_bar"]
     _reject(w, "Plan: missing field 'u_bar'", "field")
-    w = _wire(CMD)
+    w = _wire(PLAN)
     del w["solve"]["status"]
-    _reject(w, "Command.solve: missing field 'status'", "field")
+    _reject(w, "Plan.solve: missing field 'status'", "field")
 
 
 def test_reject_extra_field() -> None:
     _reject({**_wire(PLAN), "extra": 1}, "Plan: unexpected field 'extra'", "field")
-    w = _wire(CMD)
+    w = _wire(PLAN)
     w["solve"]["oops"] = 1
-    _reject(w, "Command.solve: unexpected field 'oops'", "field")
+    _reject(w, "Plan.solve: unexpected field 'oops'", "field")
 
 
 def test_reject_misc() -> None:
@@ -533,10 +532,10 @@ def test_reject_misc() -> None:
     ann = Announce(1, np.zeros(2), 0.5, 2.0, 0.1)
     _reject({**_wire(ann), "radius": 0.0}, "Announce.radius: must be > 0", "range")
     _reject({**_wire(ann), "sensing_range": -1.0}, "Announce.sensing_range: must be > 0", "range")
-    _reject({**_wire(CMD), "solve": [1]}, "Command.solve: expected SolveInfo map or nil", "type")
+    _reject({**_wire(PLAN), "solve": [1]}, "Plan.solve: expected SolveInfo map or nil", "type")
     with pytest.raises(ProtocolError, match="not a top-level message"):
         encode(SolveInfo(0, "ok", 0, 0.0, False, 0, 0))  # type: ignore[arg-type]
-    assert decode(encode(dataclasses.replace(CMD, solve=None))).solve is None
+    assert decode(encode(dataclasses.replace(PLAN, solve=None))).solve is None
 
 
 def test_error_pickles() -> None:

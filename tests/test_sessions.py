@@ -204,11 +204,11 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
         (keys.plan(RUN, 1), encode(Plan(run_id=RID, agent_id=1, step=1, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2))))),
         (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(2), solve=None))),  # outside U
+                                          u_bar=np.zeros(2)))),  # outside U
         (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(3), solve=None))),
+                                          u_bar=np.zeros(3)))),
         (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(2), solve=None))),
+                                          u_bar=np.zeros(2)))),
         (keys.cmd(RUN, 9), b"\x93garbage"),
     ]
     sent = []
