@@ -22,6 +22,9 @@ from tubempc.protocol.messages import Plan, SolveInfo
 from tubempc.problem.scenario import Scenario
 
 
+COLD_START = "rollout"  # the t=0 initial guess, see NominalOCP.cold_start (measured: BENCHMARKS.md)
+
+
 class InfeasibleStart(RuntimeError):
     """The t=0 problem has no feasible point: Theorem 1 needs it feasible."""
 
@@ -58,7 +61,8 @@ class AgentController:
         x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
-                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver)
+                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver,
+                              K=d.terminal.K)
         x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
         h = self.delta / self.rate
         sub, xk = [], x
@@ -155,8 +159,7 @@ class AgentController:
     def _sample(self, step: int, tick: int, x: np.ndarray) -> Output:
         if self._sol is None:
             x_init = x.copy()  # Algorithm 2, step 0: e(0) = e_bar(0)
-            xs = np.tile(x_init, (self.N + 1, 1))
-            w0 = NominalOCP.pack(xs, np.tile(self.u_ss, (self.N, 1)))
+            w0 = self.ocp.cold_start(x_init, COLD_START)
             lam = (None, None)
         else:
             xc, uc = self._candidate()
@@ -169,15 +172,22 @@ class AgentController:
         fallback = False
         if not sol.accepted:
             if self._sol is None:
-                worst = self.ocp.violations(sol.w, Y, active, x_init)
+                # named at the rollout, which meets (19b) and U_bar by construction, rather than at a
+                # failed solver's last iterate (whose worst row is often an arbitrary dynamics defect)
+                at_guess = COLD_START == "rollout"
+                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init)
                 what = worst[0][1] if worst else f"solver status {sol.status}"
+                if worst and at_guess:
+                    what += " (along the terminal controller's rollout from x0)"
                 for c, j in enumerate(self.neighbours):
                     what = what.replace(f"neighbour #{c}", f"agent {j}")
-                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({sol.status}); "
+                tried = "; ".join(f"{a.solver}: {a.status}" for a in sol.attempts)
+                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({tried}); "
                                       f"most violated: {what}")
             xc, uc = self._candidate()
             sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
-                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False)
+                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False, "candidate",
+                           sol.attempts)
             fallback = True
             self.fallbacks += 1
         self._sol = sol
@@ -186,5 +196,6 @@ class AgentController:
         self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, delta=self.delta, z_tilde=self.z_tilde,
                          x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
         info = SolveInfo(step=step, status=sol.status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
-                         fallback=fallback, late_plans=late, rejected=0)
+                         fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
+                         attempt_times_s=tuple(a.time_s for a in sol.attempts))
         return Output(tick, self._feedback(x), self._x_bar.copy(), self._u_bar.copy(), self.plan, info)

@@ -41,6 +41,21 @@ SOLVERS = {
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
+RESCUE = "ipopt-rescue"  # the ladder's second rung: IPOPT from the primal guess alone, restoration phase on
+RESCUE_OPTS = ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 500},
+                         "print_time": False, "error_on_fail": False})
+COLD_STARTS = ("hold", "rollout", "line")
+
+
+@dataclass(frozen=True)
+class Attempt:
+    solver: str
+    status: str
+    iterations: int
+    time_s: float
+    accepted: bool
+
+
 @dataclass
 class Solution:
     w: np.ndarray
@@ -50,16 +65,19 @@ class Solution:
     u_bar: np.ndarray  # (N, m)
     status: str
     iterations: int
-    solve_time_s: float
+    solve_time_s: float  # all attempts
     violation: float
     accepted: bool
+    solver: str = ""  # the rung whose solution this is
+    attempts: tuple[Attempt, ...] = ()
 
 
 class NominalOCP:
     """One agent's tightened nominal OCP with `n_nb` neighbour trajectories as parameters."""
 
     def __init__(self, f: ca.Function, *, n: int, m: int, N: int, delta: float, x_des, u_ss, Q, R, P, eta: float,
-                 x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod"):
+                 x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod", K=None,
+                 ladder: bool = True):
         self.n, self.m, self.N, self.n_nb = n, m, N, len(limits)
         self.limits = np.asarray(limits, dtype=float)
         xs = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
@@ -108,10 +126,58 @@ class NominalOCP:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
-        nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, nlp, opts)
-        self._g = ca.Function("g", [nlp["x"], Y], [nlp["g"]])
+        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
+        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, self._nlp, opts)
+        self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
         self.solver_name = solver
+        self.ladder = ladder
+        self._rescue: ca.Function | None = None  # built on first need, once
+        self._cold = self._cold_starts(f, n, m, N, delta, x_des, u_ss, K, u_box)
+
+    def _cold_starts(self, f, n, m, N, delta, x_des, u_ss, K, u_box) -> dict[str, ca.Function]:
+        """w0 for the t=0 problem as compiled functions of x0 (each an SX function, built once):
+        hold: x0 repeated with u_ss; rollout: the terminal controller u = u_ss - K (x - x_des) clipped
+        to U_bar, integrated by the OCP's own RK4 (so the guess satisfies (19b) exactly); line: the
+        straight line to x_des with inverse-dynamics inputs (3 Newton steps on f(x_k, u) = dx/delta)
+        projected into U_bar."""
+        x0 = ca.SX.sym("x0", n)
+        xd, us = ca.DM(x_des), ca.DM(u_ss)
+        lo, hi = ca.DM(u_box[:, 0]), ca.DM(u_box[:, 1])
+        out = {"hold": ca.Function("cold_hold", [x0], [ca.vertcat(*([x0, us] * N), x0)])}
+        if K is not None:
+            Kd, x, w = ca.DM(K), x0, []
+            for _ in range(N):
+                u = ca.fmin(ca.fmax(us - Kd @ (x - xd), lo), hi)
+                w += [x, u]
+                x = rk4_fixed_u(f, x, u, delta)
+            out["rollout"] = ca.Function("cold_rollout", [x0], [ca.vertcat(*w, x)])
+        if m == n:
+            xs, uu = ca.SX.sym("xs", n), ca.SX.sym("uu", m)
+            fx = f(xs, uu)
+            newton = ca.Function("newton", [xs, uu], [ca.jacobian(fx, uu), fx])
+            w = []
+            for k in range(N):
+                xk, xn = x0 + (k / N) * (xd - x0), x0 + ((k + 1) / N) * (xd - x0)
+                u, v = us, (xn - xk) / delta
+                for _ in range(3):
+                    Ju, fv = newton(0.5 * (xk + xn), u)
+                    u = u - ca.solve(Ju, fv - v)
+                w += [xk, ca.fmin(ca.fmax(u, lo), hi)]
+            out["line"] = ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
+        return out
+
+    def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
+        """The t=0 initial guess w0 (see _cold_starts)."""
+        fn = self._cold.get(kind)
+        if fn is None:
+            raise ValueError(f"cold start '{kind}' unavailable (have: {', '.join(self._cold)})")
+        return np.asarray(fn(x0)).ravel()
+
+    def rescue(self) -> ca.Function:
+        if self._rescue is None:
+            plugin, opts = RESCUE_OPTS
+            self._rescue = ca.nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts)
+        return self._rescue
 
     def set_limits(self, limits) -> None:
         """New coupling limits (they enter only the constraint bounds, so nothing is rebuilt)."""
@@ -139,7 +205,12 @@ class NominalOCP:
 
     def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> Solution:
-        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve."""
+        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve.
+
+        The ladder: the configured solver; if its result is not accepted (not finite, or a
+        constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
+        primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
+        one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
         ubg = self._ubg.copy()
@@ -148,12 +219,25 @@ class NominalOCP:
         p = Y.reshape(-1) if self.n_nb else self._no_p
         zeros_x, zeros_g = self._zeros
         # positional call with lists: numpy -> DM conversion costs more than the solve itself
+        args = [w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
+                zeros_x if lam_x0 is None else lam_x0.tolist(), zeros_g if lam_g0 is None else lam_g0.tolist()]
+        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg)
+        if sol.accepted or not self.ladder:
+            return sol
+        first = sol
+        args[6:8] = zeros_x, zeros_g  # IPOPT starts from the primal guess; its multipliers start at zero
+        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg)
+        if not sol.accepted:
+            sol, first = first, sol  # every rung failed: the first rung's point, as without the ladder
+        sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
+        sol.solve_time_s += first.solve_time_s
+        return sol
+
+    def _attempt(self, solver: ca.Function, name: str, args: list, lbw, ubw, ubg) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        r = self.solver.call([w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
-                              zeros_x if lam_x0 is None else lam_x0.tolist(),
-                              zeros_g if lam_g0 is None else lam_g0.tolist()])
+        r = solver.call(args)
         elapsed = time.perf_counter() - t0
-        st = self.solver.stats()
+        st = solver.stats()
         w = np.array(r[0].nonzeros())
         g = np.array(r[2].nonzeros())
         viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
@@ -161,9 +245,9 @@ class NominalOCP:
         x, u = self.unpack(w)
         finite = bool(np.all(np.isfinite(w)))
         accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
-        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u,
-                        str(st.get("return_status", "")), int(st.get("iter_count", -1)),
-                        elapsed, viol, accepted)
+        status, iters = str(st.get("return_status", "")), int(st.get("iter_count", -1))
+        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u, status, iters,
+                        elapsed, viol, accepted, name, (Attempt(name, status, iters, elapsed, accepted),))
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray) -> list[tuple[float, str]]:
         """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""

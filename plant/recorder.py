@@ -34,7 +34,8 @@ class Recorder:
         self.count = max(self.count, tick + 1)
 
     def solve(self, agent: int, info, t: float) -> None:
-        self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback)))
+        self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback),
+                            info.solver, info.attempts, info.attempt_times_s))
         self.counters["late_plans"] += info.late_plans
         self.counters["fallbacks"] += int(info.fallback)
 
@@ -96,9 +97,12 @@ class Recorder:
                     w.writerow([repr(float(self.t[k])), i] + [repr(float(v)) for v in self.rows[i][k]])
         with open(out / "solves.csv", "w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback"])
+            # solver: whose solution was used ("candidate" = Appendix B); attempt_times_s: each solver tried, in order
+            w.writerow(["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback", "solver", "attempts",
+                        "attempt_times_s"])
             for s in sorted(self.solves, key=lambda s: (s[1], s[0])):
-                w.writerow([s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]])
+                w.writerow([s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6], s[7], s[8],
+                            ";".join(repr(float(v)) for v in s[9])])
         summary = self.summary(run)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary

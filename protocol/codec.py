@@ -135,6 +135,12 @@ class _Fields:
             raise ProtocolError(f"{self._w(name)}: expected bool, got {_tname(v)}", "type")
         return v
 
+    def get_floats(self, name: str, nonneg: bool = False) -> tuple[float, ...]:
+        v = self.d[name]
+        if type(v) is not list:
+            raise ProtocolError(f"{self._w(name)}: expected list of floats, got {_tname(v)}", "type")
+        return tuple(_Fields({name: x}, self.where).get_float(name, nonneg=nonneg) for x in v)
+
     def get_ids(self, name: str) -> tuple[int, ...]:
         v = self.d[name]
         w = self._w(name)
@@ -223,6 +229,8 @@ def _parse_solve(f: _Fields) -> SolveInfo:
         fallback=f.get_bool("fallback"),
         late_plans=f.get_int("late_plans"),
         rejected=f.get_int("rejected"),
+        solver=f.get_str("solver"),
+        attempt_times_s=f.get_floats("attempt_times_s", nonneg=True),
     )
 
 

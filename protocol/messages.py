@@ -109,14 +109,21 @@ class SolveInfo(_Message):
     """Solver diagnostics attached to a Command (never sent on its own)."""
 
     TAG: ClassVar[str] = "solve"
+    _TUPLES: ClassVar[tuple[str, ...]] = ("attempt_times_s",)
 
     step: int
     status: str
     iterations: int
-    solve_time_s: float
+    solve_time_s: float  # all attempts together
     fallback: bool
     late_plans: int
     rejected: int
+    solver: str = field(default="")  # whose solution was used: a solver name, or "candidate" (Appendix B)
+    attempt_times_s: tuple[float, ...] = field(default=())  # one per solver tried, in ladder order
+
+    @property
+    def attempts(self) -> int:
+        return len(self.attempt_times_s)
 
 
 @dataclass(frozen=True, eq=False, slots=True)

@@ -37,6 +37,22 @@ def paper_nonaffine(x, u, params):
     )
 
 
+PAPER_FAMILY = {"a": 1.0, "b": 2.0, "c": 0.25, "g": 0.1}
+
+
+@model("paper_family")
+def paper_family(x, u, params):
+    """The paper's model with per-agent coefficients (defaults: the paper's values, i.e. paper_nonaffine):
+    f1 = a (0.1 - 0.1 e^-x2) / (1 + e^-x2) + c x1^2 + b u1,  f2 = c x1^2 + u2 + g u2^3.
+    Assumption 3 holds with J_lower = min(b, 1) for b > 0, g >= 0."""
+    a, b, c, g = (float(params.get(k, v)) for k, v in PAPER_FAMILY.items())
+    s = ca.exp(-x[1])
+    return ca.vertcat(
+        a * (0.1 - 0.1 * s) / (1 + s) + c * x[0] ** 2 + b * u[0],
+        c * x[0] ** 2 + u[1] + g * u[1] ** 3,
+    )
+
+
 @model("single_integrator")
 def single_integrator(x, u, params):
     """x' = gain * u (gain defaults to 1)."""
