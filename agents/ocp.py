@@ -112,6 +112,7 @@ class NominalOCP:
         self._coupling_rows = np.array([[k * (n + self.n_nb) + n + j for j in range(self.n_nb)] for k in range(N)],
                                        dtype=int).reshape(N, self.n_nb)
         x_box, u_box = np.asarray(x_box, float), np.asarray(u_box, float)
+        self.f, self.x_box = f, x_box
         lbw, ubw = [], []
         for _ in range(N):
             lbw += list(x_box[:, 0]) + list(u_box[:, 0])
