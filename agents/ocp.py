@@ -9,8 +9,12 @@ with the neighbour's predicted trajectory y_j as a parameter (Algorithm 1).
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import subprocess
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -38,7 +42,45 @@ SOLVERS = {
                                   "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
                         "print_time": False, "error_on_fail": False}),
 }
+SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see compiled_nlpsol)
+COMPILED = {"sqpmethod-c"}
+CC_FLAGS = ["-O3", "-shared", "-fPIC"]
 assert tuple(SOLVERS) == scenario.SOLVERS
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("TUBEMPC_CACHE") or Path.home() / ".cache" / "tubempc")
+
+
+def compiled_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
+    """`plugin` on the NLP's functions (f, g, their derivatives, the Hessian of the Lagrangian) as
+    C code compiled once by the system compiler and cached on disk by the hash of the NLP (its
+    serialized expression graph), the options, the flags and the casadi version; a later build of
+    the same problem only loads the library."""
+    d = cache_dir()
+    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    key = hashlib.sha256(fn.serialize().encode() + repr((plugin, opts, CC_FLAGS, ca.__version__)).encode())
+    lib = d / f"nlp-{key.hexdigest()[:24]}.so"
+    if not lib.exists():
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = ca.nlpsol(name, plugin, nlp, opts)  # only to generate the code of the functions it needs
+        src = d / f"tubempc_nlp_{os.getpid()}.c"
+        cwd = os.getcwd()
+        os.chdir(d)  # casadi writes into the working directory
+        try:
+            tmp.generate_dependencies(src.name, {"with_header": False})
+        finally:
+            os.chdir(cwd)
+        cc = os.environ.get("CC", "gcc")
+        part = d / f"{lib.stem}.{os.getpid()}.so"
+        try:
+            subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], check=True, capture_output=True)
+        except (OSError, subprocess.CalledProcessError) as exc:
+            raise RuntimeError(f"cannot compile the NLP with '{cc}': {exc}") from None
+        finally:
+            src.unlink(missing_ok=True)
+        part.replace(lib)  # atomic: concurrent builds of the same problem agree
+    return ca.nlpsol(name, plugin, str(lib), opts)
 
 
 RESCUE = "ipopt-rescue"  # the ladder's second rung: IPOPT from the primal guess alone, restoration phase on
@@ -122,13 +164,15 @@ class NominalOCP:
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
         self._lbg_list = self._lbg.tolist()
+        self._ubg_lists: dict[bytes, tuple[np.ndarray, list]] = {}
         self._no_p = np.zeros(0)
         self._zeros = ([0.0] * self.nw, [0.0] * self.ng)
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, self._nlp, opts)
+        build = compiled_nlpsol if solver in COMPILED else ca.nlpsol
+        self.solver = build(f"ocp_{solver.replace('-', '_')}", plugin, self._nlp, opts)
         self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
@@ -185,6 +229,7 @@ class NominalOCP:
         self.limits = np.asarray(limits, dtype=float)
         if self.n_nb:
             self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
+        self._ubg_lists = {}  # active pattern -> (ubg, ubg as a list)
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, m, N = self.n, self.m, self.N
@@ -214,13 +259,18 @@ class NominalOCP:
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
-        ubg = self._ubg.copy()
-        if self.n_nb:
-            ubg[self._coupling_rows[:, ~active]] = np.inf
+        key = active.tobytes()
+        ubg_list = self._ubg_lists.get(key)
+        if ubg_list is None:
+            ubg = self._ubg.copy()
+            if self.n_nb:
+                ubg[self._coupling_rows[:, ~active]] = np.inf
+            ubg_list = self._ubg_lists[key] = (ubg, ubg.tolist())
+        ubg, ubg_list = ubg_list
         p = Y.reshape(-1) if self.n_nb else self._no_p
         zeros_x, zeros_g = self._zeros
         # positional call with lists: numpy -> DM conversion costs more than the solve itself
-        args = [w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
+        args = [w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg_list,
                 zeros_x if lam_x0 is None else lam_x0.tolist(), zeros_g if lam_g0 is None else lam_g0.tolist()]
         sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg)
         if sol.accepted or not self.ladder:

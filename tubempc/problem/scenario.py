@@ -18,7 +18,7 @@ from tubempc.problem import disturbances
 from tubempc.problem.graph import neighbours, pair_limit
 
 CONSTANTS = ("declared", "computed", "one_sided")
-SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt")  # built by agents/ocp.py
+SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt", "sqpmethod-c")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
 
 
