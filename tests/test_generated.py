@@ -117,3 +117,22 @@ def test_default_configuration_never_fails_where_ipopt_succeeds():
     for seed in range(N_SCENARIOS):
         wrong += _failures_must_be_ipopt_failures(seed)
     assert not wrong, "\n".join(wrong)
+
+
+def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
+    """Seed 9: sqpmethod from the rollout does not converge for agent 1 at t=0, IPOPT does; the
+    multi-process lockstep run takes the same rungs and the same trajectory, bit for bit."""
+    doc, _, _ = generate(9, 4, "paper_family", "cycle", duration=0.5)
+    p = tmp_path / "s9.toml"
+    p.write_text(to_toml(doc))
+    for mode in ("sim", "run"):
+        r = run_cli(mode, p, "--out", tmp_path / mode, "--rerun", "off")
+        assert r.returncode == 0, r.stderr
+    assert (tmp_path / "sim" / "trajectory.csv").read_bytes() == (tmp_path / "run" / "trajectory.csv").read_bytes()
+    import csv
+    rows = {m: list(csv.DictReader(open(tmp_path / m / "solves.csv"))) for m in ("sim", "run")}
+    first = [r for r in rows["sim"] if r["agent"] == "1" and r["step"] == "0"][0]
+    assert first["solver"] == "ipopt-rescue" and first["attempts"] == "2" and first["fallback"] == "0"
+    assert len(first["attempt_times_s"].split(";")) == 2
+    strip = [{k: v for k, v in r.items() if "time" not in k} for r in rows["sim"]]
+    assert strip == [{k: v for k, v in r.items() if "time" not in k} for r in rows["run"]]

@@ -545,3 +545,14 @@ def test_keys_valid_for_zenoh(run: str, i: int) -> None:
     assert agent_id_of(zenoh.KeyExpr(keys.plan(run, i))) == i
     zenoh.KeyExpr(keys.control(run))
     zenoh.KeyExpr(keys.plant_alive(run))
+
+
+def test_solve_info_carries_the_ladder_attempts():
+    info = SolveInfo(3, "Solve_Succeeded", 12, 0.02, False, 0, 0, solver="ipopt-rescue",
+                     attempt_times_s=(0.008, 0.012))
+    cmd = Command(2, 30, np.array([0.1]), np.array([1.0, 2.0]), np.array([0.0]), info)
+    back = decode(encode(cmd))
+    assert back == cmd and back.solve.attempts == 2 and back.solve.solver == "ipopt-rescue"
+    wire = msgpack.unpackb(encode(cmd), raw=False)
+    wire["solve"]["attempt_times_s"] = [0.1, -1.0]
+    _reject(wire, "attempt_times_s", "range")
