@@ -9,16 +9,18 @@ with the neighbour's predicted trajectory y_j as a parameter (Algorithm 1).
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
+import tempfile
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from tubempc import cache
 from tubempc.problem import scenario
 from tubempc.problem.dynamics import rk4_fixed_u
 
@@ -48,8 +50,24 @@ CC_FLAGS = ["-O3", "-shared", "-fPIC"]
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("TUBEMPC_CACHE") or Path.home() / ".cache" / "tubempc")
+def _nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
+    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+
+
+def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
+    """ca.nlpsol, or the same solver deserialized from the disk cache (built once per problem:
+    its derivatives and sparsity patterns are not computed again)."""
+    entry = f"solver-{_nlp_key(nlp, plugin, opts)}.casadi"
+    blob = cache.load(entry)
+    if blob is not None:
+        try:
+            return ca.Function.deserialize(zlib.decompress(blob).decode())
+        except Exception:  # noqa: BLE001 - a damaged entry is rebuilt
+            pass
+    solver = ca.nlpsol(name, plugin, nlp, opts)
+    cache.store(entry, zlib.compress(solver.serialize().encode(), 1))  # 2.6 MB -> 0.35 MB for the paper's OCP
+    return solver
 
 
 def compiled_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
@@ -57,10 +75,8 @@ def compiled_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Functio
     C code compiled once by the system compiler and cached on disk by the hash of the NLP (its
     serialized expression graph), the options, the flags and the casadi version; a later build of
     the same problem only loads the library."""
-    d = cache_dir()
-    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-    key = hashlib.sha256(fn.serialize().encode() + repr((plugin, opts, CC_FLAGS, ca.__version__)).encode())
-    lib = d / f"nlp-{key.hexdigest()[:24]}.so"
+    d = cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
+    lib = d / f"nlp-{_nlp_key(nlp, plugin, opts)}.so"
     if not lib.exists():
         d.mkdir(parents=True, exist_ok=True)
         tmp = ca.nlpsol(name, plugin, nlp, opts)  # only to generate the code of the functions it needs
@@ -171,15 +187,17 @@ class NominalOCP:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        build = compiled_nlpsol if solver in COMPILED else ca.nlpsol
+        build = compiled_nlpsol if solver in COMPILED else cached_nlpsol
         self.solver = build(f"ocp_{solver.replace('-', '_')}", plugin, self._nlp, opts)
         self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
-        self._cold = self._cold_starts(f, n, m, N, delta, x_des, u_ss, K, u_box)
+        self._cold: dict[str, ca.Function] = {}  # built on first use, once
+        self._cold_args = (f, n, m, N, delta, x_des, u_ss, K, u_box)
 
-    def _cold_starts(self, f, n, m, N, delta, x_des, u_ss, K, u_box) -> dict[str, ca.Function]:
+    @staticmethod
+    def _cold_start_fn(kind: str, f, n, m, N, delta, x_des, u_ss, K, u_box) -> ca.Function | None:
         """w0 for the t=0 problem as compiled functions of x0 (each an SX function, built once):
         hold: x0 repeated with u_ss; rollout: the terminal controller u = u_ss - K (x - x_des) clipped
         to U_bar, integrated by the OCP's own RK4 (so the guess satisfies (19b) exactly); line: the
@@ -188,15 +206,16 @@ class NominalOCP:
         x0 = ca.SX.sym("x0", n)
         xd, us = ca.DM(x_des), ca.DM(u_ss)
         lo, hi = ca.DM(u_box[:, 0]), ca.DM(u_box[:, 1])
-        out = {"hold": ca.Function("cold_hold", [x0], [ca.vertcat(*([x0, us] * N), x0)])}
-        if K is not None:
+        if kind == "hold":
+            return ca.Function("cold_hold", [x0], [ca.vertcat(*([x0, us] * N), x0)])
+        if kind == "rollout" and K is not None:
             Kd, x, w = ca.DM(K), x0, []
             for _ in range(N):
                 u = ca.fmin(ca.fmax(us - Kd @ (x - xd), lo), hi)
                 w += [x, u]
                 x = rk4_fixed_u(f, x, u, delta)
-            out["rollout"] = ca.Function("cold_rollout", [x0], [ca.vertcat(*w, x)])
-        if m == n:
+            return ca.Function("cold_rollout", [x0], [ca.vertcat(*w, x)])
+        if kind == "line" and m == n:
             xs, uu = ca.SX.sym("xs", n), ca.SX.sym("uu", m)
             fx = f(xs, uu)
             newton = ca.Function("newton", [xs, uu], [ca.jacobian(fx, uu), fx])
@@ -208,20 +227,23 @@ class NominalOCP:
                     Ju, fv = newton(0.5 * (xk + xn), u)
                     u = u - ca.solve(Ju, fv - v)
                 w += [xk, ca.fmin(ca.fmax(u, lo), hi)]
-            out["line"] = ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
-        return out
+            return ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
+        return None
 
     def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
-        """The t=0 initial guess w0 (see _cold_starts)."""
+        """The t=0 initial guess w0 (see _cold_start_fn)."""
         fn = self._cold.get(kind)
         if fn is None:
-            raise ValueError(f"cold start '{kind}' unavailable (have: {', '.join(self._cold)})")
+            fn = self._cold[kind] = self._cold_start_fn(kind, *self._cold_args)
+        if fn is None:
+            raise ValueError(f"cold start '{kind}' unavailable (known: {', '.join(COLD_STARTS)}; rollout needs K, "
+                             "line needs m = n)")
         return np.asarray(fn(x0)).ravel()
 
     def rescue(self) -> ca.Function:
         if self._rescue is None:
             plugin, opts = RESCUE_OPTS
-            self._rescue = ca.nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts)
+            self._rescue = cached_nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts)
         return self._rescue
 
     def set_limits(self, limits) -> None:

@@ -358,6 +358,29 @@ def _exceed_fraction(a: AgentSpec, w: float) -> float | None:
 
 
 def design(scn: Scenario) -> Design:
+    """The design of a scenario; a pure function of the scenario, the models' expressions and this
+    module's code, so it is kept in the disk cache under the hash of those."""
+    import dataclasses
+    import pickle
+    from pathlib import Path
+    from tubempc import cache
+    bare = dataclasses.replace(scn, name="", path="")
+    entry = "design-" + cache.key(pickle.dumps(bare), Path(__file__).read_bytes(), np.__version__, ca.__version__,
+                                  *(agent_dynamics(a).serialize() for a in scn.agents)) + ".pickle"
+    blob = cache.load(entry)
+    if blob is not None:
+        try:
+            d = pickle.loads(blob)
+            d.scenario = scn
+            return d
+        except Exception:  # noqa: BLE001 - a damaged entry is recomputed
+            pass
+    d = _design(scn)
+    cache.store(entry, pickle.dumps(d))
+    return d
+
+
+def _design(scn: Scenario) -> Design:
     agents = {a.id: design_agent(scn, a, scn.graph[a.id]) for a in scn.agents}
     coupling, warnings = [], []
     for a in scn.agents:
