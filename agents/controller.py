@@ -69,10 +69,10 @@ class AgentController:
         for _ in range(self.rate - 1):  # x_bar at the feedback ticks between two instants
             xk = rk4_fixed_u(f, xk, u, h)
             sub.append(xk.T)
-        self._interval = ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)])
+        self._interval = self.ocp.fast(ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)]))
         K = ca.DM(d.terminal.K)
-        self._loc_step = ca.Function("loc_step", [x], [rk4_fixed_u(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
-                                                            self.delta)])
+        self._loc_step = self.ocp.fast(ca.Function("loc_step", [x], [rk4_fixed_u(
+            f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)), self.delta)]))
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None
         self._sol: Solution | None = None

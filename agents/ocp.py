@@ -46,7 +46,7 @@ SOLVERS = {
 }
 SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see compiled_nlpsol)
 COMPILED = {"sqpmethod-c"}
-CC_FLAGS = ["-O3", "-shared", "-fPIC"]
+CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
@@ -70,33 +70,191 @@ def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
     return solver
 
 
-def compiled_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
-    """`plugin` on the NLP's functions (f, g, their derivatives, the Hessian of the Lagrangian) as
-    C code compiled once by the system compiler and cached on disk by the hash of the NLP (its
-    serialized expression graph), the options, the flags and the casadi version; a later build of
-    the same problem only loads the library."""
-    d = cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
-    lib = d / f"nlp-{_nlp_key(nlp, plugin, opts)}.so"
-    if not lib.exists():
-        d.mkdir(parents=True, exist_ok=True)
-        tmp = ca.nlpsol(name, plugin, nlp, opts)  # only to generate the code of the functions it needs
-        src = d / f"tubempc_nlp_{os.getpid()}.c"
-        cwd = os.getcwd()
-        os.chdir(d)  # casadi writes into the working directory
-        try:
-            tmp.generate_dependencies(src.name, {"with_header": False})
-        finally:
-            os.chdir(cwd)
-        cc = os.environ.get("CC", "gcc")
-        part = d / f"{lib.stem}.{os.getpid()}.so"
-        try:
-            subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], check=True, capture_output=True)
-        except (OSError, subprocess.CalledProcessError) as exc:
-            raise RuntimeError(f"cannot compile the NLP with '{cc}': {exc}") from None
-        finally:
-            src.unlink(missing_ok=True)
-        part.replace(lib)  # atomic: concurrent builds of the same problem agree
-    return ca.nlpsol(name, plugin, str(lib), opts)
+def _lib_dir() -> Path:
+    return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
+
+
+def _compile(code: str, lib: Path):
+    """Start the system compiler on `code` in the background; returns the function that waits for
+    it and moves the library into place (atomically: concurrent builds of the same problem agree).
+    The compilers of several OCPs built one after the other thus run in parallel."""
+    if lib in _COMPILING:  # the same function of another OCP of this process: one compiler run
+        return _COMPILING[lib]
+    cc = os.environ.get("CC", "gcc")
+    tag = f"{os.getpid()}-{len(_COMPILING)}"
+    src = lib.with_name(f"{lib.stem}.{tag}.c")
+    part = lib.with_name(f"{lib.stem}.{tag}.so")
+    src.write_text(code)
+    try:
+        proc = subprocess.Popen([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+    except OSError as exc:
+        src.unlink(missing_ok=True)
+        raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
+
+    def finish() -> None:
+        if proc.returncode is not None and lib.exists():
+            return
+        _, err = proc.communicate()
+        src.unlink(missing_ok=True)
+        if proc.returncode:
+            raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
+        part.replace(lib)
+    _COMPILING[lib] = finish
+    return finish
+
+
+_COMPILING: dict[Path, object] = {}  # library -> its compiler's finish(), this process
+
+# The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
+# them into two exported globals (the only change to casadi's code).  Each pattern must match.
+_SQP_PATCHES = (
+    (r"(casadi_int iter_count=0, ls_iter=0;)", r"\1 tubempc_iter_count = 0; tubempc_status = 0;"),
+    (r"(iter_count\+\+;)", r"\1 tubempc_iter_count = iter_count;"),
+    (r"if \((iter_count >= 0 && pr_inf < [^)]*)\) break;", r"if (\1) { tubempc_status = 1; break; }"),
+    (r"if \((iter_count >= \d+)\) break;", r"if (\1) { tubempc_status = 2; break; }"),
+    (r"if \((iter_count >= 1 && [^)]*dx_norminf <= [^)]*)\) break;", r"if (\1) { tubempc_status = 3; break; }"),
+)
+_SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceeded",
+               3: "Search_Direction_Becomes_Too_Small"}
+
+
+class _Compiled:
+    """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
+
+    _pending = None
+
+    def _prepare(self, lib_path: Path, name: str, outs: list[np.ndarray], finish=None) -> None:
+        """Bind the library now, or, while its compiler still runs, at the first call."""
+        if finish is None:
+            self._bind(lib_path, name, outs)
+        else:
+            self._pending = (lib_path, name, outs, finish)
+
+    def _after_bind(self, lib) -> None:
+        pass
+
+    def _bind(self, lib_path: Path, name: str, outs: list[np.ndarray]) -> None:
+        import ctypes
+        lib = ctypes.CDLL(str(lib_path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(lib, f"{name}_work")(*[ctypes.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        getattr(lib, f"{name}_incref")()
+        self._mem = getattr(lib, f"{name}_checkout")()
+        if self._mem < 0:
+            raise RuntimeError(f"{lib_path}: no free memory for '{name}' (more than 256 copies in one process)")
+        self._lib, self._fn, self._out = lib, getattr(lib, name), outs
+        self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
+        self._argv = (ctypes.c_void_p * max(n_arg, 8))()
+        self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
+        for i, o in enumerate(outs):
+            self._resv[i] = o.ctypes.data
+        self._iw_p, self._w_p = self._iw.ctypes.data_as(ctypes.c_void_p), self._w.ctypes.data_as(ctypes.c_void_p)
+        self._after_bind(lib)
+
+    def _run(self, args: list[np.ndarray]) -> int:
+        if self._pending is not None:
+            lib_path, name, outs, finish = self._pending
+            finish()
+            self._pending = None
+            self._bind(lib_path, name, outs)
+        argv = self._argv
+        for i, a in enumerate(args):
+            argv[i] = a.ctypes.data if a.size else None
+        return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
+
+
+class CompiledSolver(_Compiled):
+    """The whole SQP method (sqpmethod + qrqp: the loop, the QP solver, every function) as C code
+    generated by casadi, compiled once by the system compiler and cached on disk under the hash of
+    the NLP (its serialized expression graph), the options, the flags and the casadi version; called
+    through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
+    interface as _CasadiSolver."""
+
+    def __init__(self, name: str, plugin: str, nlp: dict, opts: dict):
+        import re
+        d = _lib_dir()
+        lib_path = d / f"sqp-{_nlp_key(nlp, plugin, opts)}.so"
+        finish = None
+        if not lib_path.exists():
+            d.mkdir(parents=True, exist_ok=True)
+            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            cg.add(ca.nlpsol(name, plugin, nlp, opts))
+            code = cg.dump()
+            for pat, rep in _SQP_PATCHES:
+                code, k = re.subn(pat, rep, code)
+                if not k:
+                    raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
+                                       f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
+            code = "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
+            finish = _compile(code, lib_path)
+        nx, ng, npar = nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel()
+        self._ret = 0
+        self._prepare(lib_path, name, [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng),
+                                       np.zeros(max(npar, 1))], finish)
+
+    def _after_bind(self, lib) -> None:
+        import ctypes
+        self._iter = ctypes.c_longlong.in_dll(lib, "tubempc_iter_count")
+        self._status = ctypes.c_int.in_dll(lib, "tubempc_status")
+
+    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
+        self._ret = self._run(args)
+        o = self._out
+        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
+
+    def status(self) -> tuple[str, int]:
+        if self._ret:
+            return "Function_Evaluation_Failed", int(self._iter.value)
+        return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
+
+
+class CompiledFunction(_Compiled):
+    """A small casadi Function (dense inputs and outputs) compiled like CompiledSolver and called
+    through ctypes: a few microseconds instead of casadi's Python call overhead (~17 us on the
+    benchmark machine).  Called with numpy arrays, returns numpy arrays shaped like np.asarray(DM)."""
+
+    def __init__(self, fn: ca.Function):
+        name = fn.name()
+        d = _lib_dir()
+        lib_path = d / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
+        finish = None
+        if not lib_path.exists():
+            d.mkdir(parents=True, exist_ok=True)
+            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            cg.add(fn)
+            finish = _compile(cg.dump(), lib_path)
+        self._prepare(lib_path, name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())], finish)
+        self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+
+    @staticmethod
+    def dense(fn: ca.Function) -> bool:
+        return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
+            all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+
+    def __call__(self, *args):
+        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
+            raise RuntimeError("compiled function failed")
+        out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
+        return out[0] if len(out) == 1 else out
+
+
+class _CasadiSolver:
+    """A casadi nlpsol, called with lists (numpy -> DM conversion costs more than the solve itself)."""
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+
+    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+        r = self.fn.call([a.tolist() for a in args])
+        return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
+                np.array(r[4].nonzeros())]
+
+    def status(self) -> tuple[str, int]:
+        st = self.fn.stats()
+        return str(st.get("return_status", "")), int(st.get("iter_count", -1))
 
 
 RESCUE = "ipopt-rescue"  # the ladder's second rung: IPOPT from the primal guess alone, restoration phase on
@@ -179,16 +337,18 @@ class NominalOCP:
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
-        self._lbg_list = self._lbg.tolist()
-        self._ubg_lists: dict[bytes, tuple[np.ndarray, list]] = {}
+        self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
         self._no_p = np.zeros(0)
-        self._zeros = ([0.0] * self.nw, [0.0] * self.ng)
+        self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        build = compiled_nlpsol if solver in COMPILED else cached_nlpsol
-        self.solver = build(f"ocp_{solver.replace('-', '_')}", plugin, self._nlp, opts)
+        name = f"ocp_{solver.replace('-', '_')}"
+        if solver in COMPILED:
+            self.solver = CompiledSolver(name, plugin, self._nlp, opts)
+        else:
+            self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
         self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
@@ -230,6 +390,11 @@ class NominalOCP:
             return ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
         return None
 
+    def fast(self, fn: ca.Function):
+        """fn itself, or fn compiled (CompiledFunction) when this OCP's solver is a compiled one:
+        for the controller's small per-step functions, so that the whole step stays out of Python."""
+        return CompiledFunction(fn) if self.solver_name in COMPILED and CompiledFunction.dense(fn) else fn
+
     def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
         """The t=0 initial guess w0 (see _cold_start_fn)."""
         fn = self._cold.get(kind)
@@ -240,10 +405,10 @@ class NominalOCP:
                              "line needs m = n)")
         return np.asarray(fn(x0)).ravel()
 
-    def rescue(self) -> ca.Function:
+    def rescue(self) -> "_CasadiSolver":
         if self._rescue is None:
             plugin, opts = RESCUE_OPTS
-            self._rescue = cached_nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts)
+            self._rescue = _CasadiSolver(cached_nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts))
         return self._rescue
 
     def set_limits(self, limits) -> None:
@@ -251,7 +416,7 @@ class NominalOCP:
         self.limits = np.asarray(limits, dtype=float)
         if self.n_nb:
             self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
-        self._ubg_lists = {}  # active pattern -> (ubg, ubg as a list)
+        self._ubg_active = {}
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, m, N = self.n, self.m, self.N
@@ -282,18 +447,17 @@ class NominalOCP:
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
         key = active.tobytes()
-        ubg_list = self._ubg_lists.get(key)
-        if ubg_list is None:
+        ubg = self._ubg_active.get(key)
+        if ubg is None:
             ubg = self._ubg.copy()
             if self.n_nb:
                 ubg[self._coupling_rows[:, ~active]] = np.inf
-            ubg_list = self._ubg_lists[key] = (ubg, ubg.tolist())
-        ubg, ubg_list = ubg_list
-        p = Y.reshape(-1) if self.n_nb else self._no_p
+            self._ubg_active[key] = ubg
+        p = np.ascontiguousarray(Y.reshape(-1), dtype=float) if self.n_nb else self._no_p
         zeros_x, zeros_g = self._zeros
-        # positional call with lists: numpy -> DM conversion costs more than the solve itself
-        args = [w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg_list,
-                zeros_x if lam_x0 is None else lam_x0.tolist(), zeros_g if lam_g0 is None else lam_g0.tolist()]
+        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, self._lbg, ubg,
+                zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
+                zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
         sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg)
         if sol.accepted or not self.ladder:
             return sol
@@ -306,21 +470,18 @@ class NominalOCP:
         sol.solve_time_s += first.solve_time_s
         return sol
 
-    def _attempt(self, solver: ca.Function, name: str, args: list, lbw, ubw, ubg) -> Solution:
+    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        r = solver.call(args)
+        w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
-        st = solver.stats()
-        w = np.array(r[0].nonzeros())
-        g = np.array(r[2].nonzeros())
+        status, iters = solver.status()
         viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
                          np.max(self._lbg - g, initial=0), np.max(g - ubg, initial=0)))
         x, u = self.unpack(w)
         finite = bool(np.all(np.isfinite(w)))
         accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
-        status, iters = str(st.get("return_status", "")), int(st.get("iter_count", -1))
-        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u, status, iters,
-                        elapsed, viol, accepted, name, (Attempt(name, status, iters, elapsed, accepted),))
+        return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
+                        (Attempt(name, status, iters, elapsed, accepted),))
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray) -> list[tuple[float, str]]:
         """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""

@@ -77,8 +77,8 @@ def _bounds(c, x_init, active):
 def _args(c, x_init, Y, active, w0):
     o = c.ocp
     lbw, ubw, ubg = _bounds(c, x_init, active)
-    p = Y.reshape(-1) if o.n_nb else o._no_p
-    return [w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), o._lbg_list, ubg.tolist(), *o._zeros]
+    p = np.ascontiguousarray(Y.reshape(-1)) if o.n_nb else o._no_p
+    return [w0, p, lbw, ubw, o._lbg, ubg, *o._zeros]
 
 
 def main() -> None:

@@ -211,3 +211,23 @@ def test_late_higher_priority_plan_is_replaced_by_its_shifted_previous_plan(pape
     assert np.array_equal(Y[0][:-1], out1.plan.x_bar[1:]) and np.array_equal(Y[0][-1], out1.plan.x_bar[-1])
     out = c2.on_tick(scn.feedback_rate, c2.plan.x_bar[1])
     assert out.solve.late_plans == 1 and c2.late_plans == 1
+
+
+def test_compiled_solver_is_bit_identical_and_run_equals_sim(tmp_path):
+    """sqpmethod-c (the whole SQP method compiled, called through ctypes) takes the same iterates
+    as casadi's sqpmethod: same trajectory bit for bit, same statuses and iteration counts; and
+    the multi-process lockstep run with it equals sim."""
+    text = PAPER.read_text().replace("duration = 10.0", "duration = 2.0")
+    p = tmp_path / "short.toml"
+    p.write_text(text)
+    for name, args in (("vm", ()), ("c", ("--solver", "sqpmethod-c"))):
+        r = run_cli("sim", p, "--out", tmp_path / name, "--rerun", "off", *args)
+        assert r.returncode == 0, r.stderr
+    r = run_cli("run", p, "--out", tmp_path / "run", "--rerun", "off", "--solver", "sqpmethod-c")
+    assert r.returncode == 0, r.stderr
+    traj = {k: (tmp_path / k / "trajectory.csv").read_bytes() for k in ("vm", "c", "run")}
+    assert traj["vm"] == traj["c"] == traj["run"]
+    solves = {k: list(csv.DictReader(open(tmp_path / k / "solves.csv"))) for k in ("vm", "c")}
+    assert [(s["status"], s["iterations"]) for s in solves["vm"]] == [(s["status"], s["iterations"])
+                                                                      for s in solves["c"]]
+    assert {s["solver"] for s in solves["c"]} == {"sqpmethod-c"}
