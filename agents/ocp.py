@@ -119,6 +119,28 @@ _SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceed
                3: "Search_Direction_Becomes_Too_Small"}
 
 
+def _instrument(code: str) -> str:
+    import re
+    for pat, rep in _SQP_PATCHES:
+        code, k = re.subn(pat, rep, code)
+        if not k:
+            raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
+                               f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
+    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
+
+
+def _generate(lib_path: Path, make, edit=None):
+    """None if the library is cached, else start compiling casadi's code of make() (see _compile)."""
+    if lib_path.exists():
+        return None
+    lib_path.parent.mkdir(parents=True, exist_ok=True)
+    fn = make()
+    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    cg.add(fn)
+    code = cg.dump()
+    return _compile(edit(code) if edit else code, lib_path)
+
+
 class _Compiled:
     """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
 
@@ -173,22 +195,8 @@ class CompiledSolver(_Compiled):
     interface as _CasadiSolver."""
 
     def __init__(self, name: str, plugin: str, nlp: dict, opts: dict):
-        import re
-        d = _lib_dir()
-        lib_path = d / f"sqp-{_nlp_key(nlp, plugin, opts)}.so"
-        finish = None
-        if not lib_path.exists():
-            d.mkdir(parents=True, exist_ok=True)
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(ca.nlpsol(name, plugin, nlp, opts))
-            code = cg.dump()
-            for pat, rep in _SQP_PATCHES:
-                code, k = re.subn(pat, rep, code)
-                if not k:
-                    raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
-                                       f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
-            code = "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
-            finish = _compile(code, lib_path)
+        lib_path = _lib_dir() / f"sqp-{_nlp_key(nlp, plugin, opts)}.so"
+        finish = _generate(lib_path, lambda: ca.nlpsol(name, plugin, nlp, opts), _instrument)
         nx, ng, npar = nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel()
         self._ret = 0
         self._prepare(lib_path, name, [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng),
@@ -218,14 +226,8 @@ class CompiledFunction(_Compiled):
 
     def __init__(self, fn: ca.Function):
         name = fn.name()
-        d = _lib_dir()
-        lib_path = d / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
-        finish = None
-        if not lib_path.exists():
-            d.mkdir(parents=True, exist_ok=True)
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(fn)
-            finish = _compile(cg.dump(), lib_path)
+        lib_path = _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
+        finish = _generate(lib_path, lambda: fn)
         self._prepare(lib_path, name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())], finish)
         self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
 
