@@ -84,6 +84,8 @@ def run(scn, d, i: int, solvers: list[str], steps: int, repeat: int) -> dict:
     times = {k: [] for k in ["do-mpc", *solvers]}
     iters = {k: [] for k in solvers}
     finals, fails, build = {}, {k: 0 for k in times}, {k: [] for k in times}
+    for s in solvers:  # warm-up, untimed: a compiled solver's first build waits for its compiler
+        AgentController(scn, d.agents[i], {}, s).on_tick(0, a.x0)
     for _ in range(repeat):
         ctrl = {}
         for s in solvers:

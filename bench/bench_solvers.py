@@ -1,10 +1,11 @@
 """Solver choice by measurement: the in-process closed loop of a scenario with each NLP solver.
 
-    .venv/bin/python bench/bench_solvers.py [scenarios/paper.toml] [--repeat 3]
+    .venv/bin/python bench/bench_solvers.py [SCENARIO ...] [--generated K] [--repeat 3] [--solvers a,b]
 
-For every solver: per-solve wall time (median, p95 over all solves of all repeats),
-iterations, fallbacks, the loop time of the whole run (median over repeats, solver
-build excluded) and whether the run met the objectives.
+For every solver, over all scenarios and repeats (the solvers run in turn on each scenario):
+per-solve wall time (median, p95, max; all rungs of the ladder included), iterations, how
+often IPOPT rescued the fast solver, fallbacks, infeasible starts, the loop time (median,
+solver build excluded) and the final errors.
 """
 from __future__ import annotations
 
@@ -29,43 +30,68 @@ from tubempc.problem import scenario  # noqa: E402
 from tubempc.sim import closed_loop  # noqa: E402
 
 
-def bench(scn, d, solver: str, repeat: int) -> dict:
-    times, iters, loops, fallbacks, errs = [], [], [], 0, []
-    for _ in range(repeat):
-        try:
-            t0 = time.perf_counter()
-            ctrls = in_process(scn, d, solver)
-            build = time.perf_counter() - t0
-        except Exception as exc:  # noqa: BLE001 - a plugin missing from this casadi build
-            return {"solver": solver, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
-        world, rec = World(scn), Recorder(scn, d)
+def one_run(scn, d, solver: str) -> dict:
+    """One closed loop of `scn` with `solver`: its solves, final errors and loop time."""
+    try:
         t0 = time.perf_counter()
-        try:
-            closed_loop(scn, d, ctrls, world, rec)
-        except InfeasibleStart as exc:
-            return {"solver": solver, "error": str(exc)}
-        loops.append(time.perf_counter() - t0)
-        times += [s[5] for s in rec.solves]
-        iters += [s[4] for s in rec.solves]
-        fallbacks += sum(s[6] for s in rec.solves)
-        errs.append(max(np.linalg.norm(world.x[a.id] - a.x_des) for a in scn.agents))
-    times.sort()
-    return {"solver": solver, "solves": len(times), "solve_median_ms": 1e3 * statistics.median(times),
-            "solve_p95_ms": 1e3 * times[int(0.95 * (len(times) - 1))], "solve_max_ms": 1e3 * times[-1],
-            "iterations_median": statistics.median(iters), "fallbacks": fallbacks,
-            "loop_median_s": statistics.median(loops), "build_s": build, "worst_final_error": max(errs)}
+        ctrls = in_process(scn, d, solver)
+        build = time.perf_counter() - t0
+    except Exception as exc:  # noqa: BLE001 - a plugin missing from this casadi build
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
+    world, rec = World(scn), Recorder(scn, d)
+    t0 = time.perf_counter()
+    try:
+        closed_loop(scn, d, ctrls, world, rec)
+    except InfeasibleStart as exc:
+        return {"infeasible": str(exc), "build": build}
+    return {"loop": time.perf_counter() - t0, "build": build, "solves": rec.solves,
+            "err": max(np.linalg.norm(world.x[a.id] - a.x_des) for a in scn.agents)}
+
+
+def summary(solver: str, runs: list[dict]) -> dict:
+    errors = [r["error"] for r in runs if "error" in r]
+    if errors:
+        return {"solver": solver, "error": errors[0]}
+    ok = [r for r in runs if "solves" in r]
+    solves = [s for r in ok for s in r["solves"]]
+    times = sorted(s[5] for s in solves)
+    return {"solver": solver, "runs": len(runs), "solves": len(times),
+            "solve_median_ms": 1e3 * statistics.median(times), "solve_p95_ms": 1e3 * times[int(0.95 * (len(times) - 1))],
+            "solve_max_ms": 1e3 * times[-1], "iterations_median": statistics.median(s[4] for s in solves),
+            "rescued_by_ipopt": sum(1 for s in solves if s[7] == "ipopt-rescue"),
+            "fallbacks": sum(s[6] for s in solves),
+            "infeasible_starts": sum(1 for r in runs if "infeasible" in r),
+            "loop_median_s": statistics.median(r["loop"] for r in ok), "build_median_s": statistics.median(
+                r["build"] for r in runs), "worst_final_error": max(r["err"] for r in ok),
+            "median_final_error": statistics.median(r["err"] for r in ok)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper.toml"))
+    ap.add_argument("scenarios", nargs="*", default=[str(ROOT / "scenarios" / "paper.toml")])
+    ap.add_argument("--generated", type=int, default=0, help="also K generated scenarios (seeds 0..K-1)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--solvers", default=",".join(SOLVERS))
     args = ap.parse_args()
-    scn = scenario.load(args.scenario)
-    d = design(scn)
-    for s in args.solvers.split(","):
-        print(json.dumps(bench(scn, d, s, args.repeat)), flush=True)
+    cases = []
+    for path in args.scenarios:
+        scn = scenario.load(path)
+        cases.append((scn, design(scn)))
+    from tubempc.problem.generate import GenerateError, generate
+    for seed in range(args.generated):
+        try:
+            _, scn, d = generate(seed, 2 + seed % 3, None, "cycle" if seed % 2 else "random")
+        except GenerateError:
+            continue
+        cases.append((scn, d))
+    solvers = args.solvers.split(",")
+    runs = {s: [] for s in solvers}
+    for _ in range(args.repeat):
+        for scn, d in cases:
+            for s in solvers:  # side by side: every solver on the same scenario in turn
+                runs[s].append(one_run(scn, d, s))
+    for s in solvers:
+        print(json.dumps(summary(s, runs[s])), flush=True)
 
 
 if __name__ == "__main__":
