@@ -20,7 +20,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from tubempc import cache
+from tubempc.problem import cache
 from tubempc.problem import scenario
 from tubempc.problem.dynamics import rk4_fixed_u
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_coldstart.py [--seeds 200] [--agents 2-5] [--family F] [--graph G]
 
-For every seed: one certified scenario from tubempc.problem.generate, its controllers built
+For every seed: one certified scenario from tubempc.generate, its controllers built
 once; then for each cold start (hold: x0 repeated with u_ss, the old one; rollout: the terminal
 controller; line: straight line with inverse dynamics) the t=0 problems of all agents in
 priority order, each agent receiving the plans of the ones before it (Algorithm 1).  Counts
@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from tubempc.agents import controller as C  # noqa: E402
 from tubempc.agents.ocp import COLD_STARTS, RESCUE  # noqa: E402
-from tubempc.problem.generate import GenerateError, generate  # noqa: E402
+from tubempc.generate import GenerateError, generate  # noqa: E402
 
 
 def t0_chain(ctrls: dict, scn, kind: str) -> list[dict]:

@@ -77,7 +77,7 @@ def main() -> None:
     for path in args.scenarios:
         scn = scenario.load(path)
         cases.append((scn, design(scn)))
-    from tubempc.problem.generate import GenerateError, generate
+    from tubempc.generate import GenerateError, generate
     for seed in range(args.generated):
         try:
             _, scn, d = generate(seed, 2 + seed % 3, None, "cycle" if seed % 2 else "random")

@@ -1,7 +1,7 @@
 """Everything that crosses a process boundary: keys, message types, codec."""
 
 from . import keys
-from .codec import MAX_PAYLOAD, SCHEMA_VERSION, ProtocolError, RejectCounter, decode, encode
+from .codec import MAX_PAYLOAD, SCHEMA_VERSION, ProtocolError, decode, encode
 from .keys import (
     agent_alive,
     agent_alive_all,
@@ -49,7 +49,6 @@ __all__ = [
     "Plan",
     "ProtocolError",
     "Ready",
-    "RejectCounter",
     "SolveInfo",
     "State",
     "agent_alive",

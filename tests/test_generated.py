@@ -19,7 +19,7 @@ from tubempc.agents.ocp import NominalOCP
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem import models
-from tubempc.problem.generate import FAMILIES, GenerateError, generate, to_toml
+from tubempc.generate import FAMILIES, GenerateError, generate, to_toml
 from tubempc.problem.scenario import parse
 from tubempc.sim import closed_loop
 
