@@ -86,10 +86,12 @@ def main() -> None:
         cases.append((scn, d))
     solvers = args.solvers.split(",")
     runs = {s: [] for s in solvers}
-    for _ in range(args.repeat):
-        for scn, d in cases:
+    for rep in range(args.repeat + 1):  # the first round, untimed, fills the caches (a compiled solver's first
+        for scn, d in cases:            # build waits for its compiler)
             for s in solvers:  # side by side: every solver on the same scenario in turn
-                runs[s].append(one_run(scn, d, s))
+                r = one_run(scn, d, s)
+                if rep:
+                    runs[s].append(r)
     for s in solvers:
         print(json.dumps(summary(s, runs[s])), flush=True)
 
