@@ -477,10 +477,11 @@ class NominalOCP:
         w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
         status, iters = solver.status()
-        viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
-                         np.max(self._lbg - g, initial=0), np.max(g - ubg, initial=0)))
+        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
+        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((self._lbg - g).max()),
+                   float((g - ubg).max()), 0.0)
         x, u = self.unpack(w)
-        finite = bool(np.all(np.isfinite(w)))
+        finite = bool(np.isfinite(w).all() and np.isfinite(g).all())  # (Python's max skips a later NaN)
         accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),))
