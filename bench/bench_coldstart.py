@@ -36,6 +36,7 @@ def t0_chain(ctrls: dict, scn, kind: str) -> list[dict]:
     out = []
     for c in ctrls.values():
         c._sol, c.plan = None, None
+        c.plans.clear()
         for box in c.inbox.values():
             box.clear()
     for i in sorted(ctrls):
@@ -58,7 +59,7 @@ def t0_chain(ctrls: dict, scn, kind: str) -> list[dict]:
         if sol.accepted:
             c._sol = sol
             from tubempc.protocol.messages import Plan
-            plan = Plan(agent_id=i, step=0, t=0.0, delta=c.delta, z_tilde=c.z_tilde, x_bar=sol.x_bar, u_bar=sol.u_bar)
+            plan = Plan(agent_id=i, step=0, t=0.0, z_tilde=c.z_tilde, x_bar=sol.x_bar, u_bar=sol.u_bar)
             for j in ctrls:
                 ctrls[j].receive_plan(plan)
     return out
