@@ -334,3 +334,23 @@ def test_parse_mode_rejects(text, match):
 def test_parse_mode_rejects_non_strings():
     with pytest.raises(ValueError):
         parse_mode(None)  # type: ignore[arg-type]
+
+
+def test_cli_save_records_in_a_child_the_same_data(saved, tmp_path):
+    """`tubempc sim --rerun save` hands the loop's calls to a child process that imported Rerun
+    meanwhile: its run.rrd holds the same entities and the same per-step values as the in-process
+    observer's."""
+    from common import run_cli
+    _, _, out, _, _, _ = saved
+    r = run_cli("sim", PAPER, "--out", tmp_path, "--rerun", "save")
+    assert r.returncode == 0, r.stderr
+    assert "run.rrd" in r.stdout and (tmp_path / "run.rrd").stat().st_size > 0
+    here, there = read_chunks(out / "run.rrd"), read_chunks(tmp_path / "run.rrd")
+    assert set(there) == set(here) - {"/events"} | ({"/events"} & set(there))
+    for entity in ("/metrics/agent/2/error_norm", "/metrics/agent/1/solve_time"):
+        component = [n for rb, s in here[entity] if not s for n in rb.schema.names if "Scalar" in n][0]
+        idx_a, vals_a = temporal(here, entity, component)
+        idx_b, vals_b = temporal(there, entity, component)
+        assert idx_a["step"] == idx_b["step"]
+        if "error_norm" in entity:
+            assert vals_a == vals_b

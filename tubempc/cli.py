@@ -132,7 +132,9 @@ def cmd_sim(args) -> int:
     scn = _load(args.scenario)
     d = runnable_design(scn)
     _out_dir(args.out)
-    obs = _observer(args, scn, d, args.out)
+    from tubempc.rerun_child import DeferredSave, wants_deferred_save
+    # save mode: a child process imports Rerun and writes run.rrd while this one runs the loop
+    obs = DeferredSave(scn, d, args.out) if wants_deferred_save(args.rerun) else _observer(args, scn, d, args.out)
     try:
         summary = sim.run(scn, d, args.out, observer=obs, solver=args.solver)
     except InfeasibleStart as exc:

@@ -1,0 +1,75 @@
+"""`--rerun save` for `tubempc sim` without waiting for Rerun's import.
+
+Importing rerun and pyarrow takes about half a second, as long as the whole closed loop.  In save
+mode nothing is shown during the run (the observer buffers everything until it closes anyway), so
+the recording is made by a child process: it starts at once and imports Rerun while this process
+designs, builds and runs the loop on the other core; the loop's calls are kept here (plain data)
+and handed over at `close`, which returns once the child has written `run.rrd`.  The child replays
+the same calls, in the same order, into the same `RerunObserver`, so the recording is the one the
+in-process observer would have written.
+
+This module must not import rerun (nor tubempc.plant.rerun_log) in the parent.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+
+
+def wants_deferred_save(mode_text: str) -> bool:
+    """True for --rerun save, and for auto without a display (auto then means save)."""
+    mode = mode_text.strip().lower()
+    display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return mode == "save" or (mode == "auto" and not display)
+
+
+class DeferredSave:
+    """The observer interface of tubempc.sim (plan, tick, event, close), recorded for a child."""
+
+    def __init__(self, scn, design, out_dir, recording_id: str | None = None):
+        self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.rerun_child"], stdin=subprocess.PIPE)
+        self._head = (scn, design, str(out_dir), recording_id)
+        self._calls: list[tuple[str, tuple]] = []
+        self.closed = False
+
+    def plan(self, plan, solve=None) -> None:
+        self._calls.append(("plan", (plan, solve)))
+
+    def tick(self, tick: int, t: float, states: dict, outputs: dict) -> None:
+        self._calls.append(("tick", (tick, t, {i: np.array(x) for i, x in states.items()}, dict(outputs))))
+
+    def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
+        self._calls.append(("event", (text, level, t)))
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            pickle.dump((self._head, self._calls), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self._proc.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
+        if self._proc.wait() != 0:  # the run itself is fine: say so, once, and go on
+            sys.stderr.write(f"tubempc: warning: the Rerun recorder exited with code {self._proc.returncode}; "
+                             "run.rrd is missing or incomplete\n")
+
+
+def main() -> int:
+    from tubempc.plant.rerun_log import RerunObserver  # the slow import, in parallel with the run
+    (scn, design, out_dir, recording_id), calls = pickle.load(sys.stdin.buffer)
+    obs = RerunObserver(scn, design, "save", out_dir, recording_id=recording_id)
+    try:
+        for name, args in calls:
+            getattr(obs, name)(*args)
+    finally:
+        obs.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
