@@ -36,11 +36,12 @@ def main() -> None:
     ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--before", help="another installation's tubempc executable")
     ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--modes", default="off,save", help="--rerun modes to measure")
     args = ap.parse_args()
     here = str(Path(sys.executable).with_name("tubempc"))
     times: dict[str, list[float]] = {}
     for _ in range(args.rounds):
-        for mode in ("off", "save"):
+        for mode in args.modes.split(","):
             if args.before:
                 times.setdefault(f"before rerun={mode}", []).append(once(args.before, args.scenario, mode))
             times.setdefault(f"after rerun={mode}", []).append(once(here, args.scenario, mode))

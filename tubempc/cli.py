@@ -126,15 +126,21 @@ def _out_dir(path):
 
 
 def cmd_sim(args) -> int:
-    from tubempc.agents.controller import InfeasibleStart
-    from tubempc.plant.world import WorldError
-    from tubempc import sim
-    scn = _load(args.scenario)
-    d = runnable_design(scn)
-    _out_dir(args.out)
     from tubempc.rerun_child import DeferredSave, wants_deferred_save
-    # save mode: a child process imports Rerun and writes run.rrd while this one runs the loop
-    obs = DeferredSave(scn, d, args.out) if wants_deferred_save(args.rerun) else _observer(args, scn, d, args.out)
+    # save mode: a child process, started first, imports Rerun and writes run.rrd while this one runs
+    child = DeferredSave() if wants_deferred_save(args.rerun) else None
+    try:
+        from tubempc.agents.controller import InfeasibleStart
+        from tubempc.plant.world import WorldError
+        from tubempc import sim
+        scn = _load(args.scenario)
+        d = runnable_design(scn)
+        _out_dir(args.out)
+        obs = child.begin(scn, d, args.out) if child else _observer(args, scn, d, args.out)
+    except BaseException:
+        if child:
+            child.abandon()
+        raise
     try:
         summary = sim.run(scn, d, args.out, observer=obs, solver=args.solver)
     except InfeasibleStart as exc:

@@ -2,9 +2,10 @@
 
 Importing rerun and pyarrow takes about half a second, as long as the whole closed loop.  In save
 mode nothing is shown during the run (the observer buffers everything until it closes anyway), so
-the recording is made by a child process: it starts at once and imports Rerun while this process
-designs, builds and runs the loop on the other core; the loop's calls are kept here (plain data)
-and handed over at `close`, which returns once the child has written `run.rrd`.  The child replays
+the recording is made by a child process: it starts at once, imports Rerun and sets its observer up
+(another ~0.3 s) while this process builds and runs the loop on the other core; the loop's calls are
+kept here (plain data) and handed over at `close`, which returns once the child has written
+`run.rrd`.  The child replays
 the same calls, in the same order, into the same `RerunObserver`, so the recording is the one the
 in-process observer would have written.
 
@@ -30,11 +31,28 @@ def wants_deferred_save(mode_text: str) -> bool:
 class DeferredSave:
     """The observer interface of tubempc.sim (plan, tick, event, close), recorded for a child."""
 
-    def __init__(self, scn, design, out_dir, recording_id: str | None = None):
+    def __init__(self):
+        """Start the child now: it imports Rerun until `begin` tells it what to record."""
         self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.rerun_child"], stdin=subprocess.PIPE)
-        self._head = (scn, design, str(out_dir), recording_id)
         self._calls: list[tuple[str, tuple]] = []
         self.closed = False
+
+    def begin(self, scn, design, out_dir, recording_id: str | None = None) -> "DeferredSave":
+        self._send((scn, design, str(out_dir), recording_id))  # the child sets its observer up meanwhile
+        return self
+
+    def abandon(self) -> None:
+        """No run after all (e.g. a bad scenario): the child stops without writing anything."""
+        self.closed = True
+        self._proc.kill()
+        self._proc.wait()
+
+    def _send(self, obj) -> None:
+        try:
+            pickle.dump(obj, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
 
     def plan(self, plan, solve=None) -> None:
         self._calls.append(("plan", (plan, solve)))
@@ -49,8 +67,8 @@ class DeferredSave:
         if self.closed:
             return
         self.closed = True
+        self._send(self._calls)
         try:
-            pickle.dump((self._head, self._calls), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             self._proc.stdin.close()
         except (BrokenPipeError, OSError):
             pass
@@ -61,10 +79,10 @@ class DeferredSave:
 
 def main() -> int:
     from tubempc.plant.rerun_log import RerunObserver  # the slow import, in parallel with the run
-    (scn, design, out_dir, recording_id), calls = pickle.load(sys.stdin.buffer)
-    obs = RerunObserver(scn, design, "save", out_dir, recording_id=recording_id)
+    scn, design, out_dir, recording_id = pickle.load(sys.stdin.buffer)
+    obs = RerunObserver(scn, design, "save", out_dir, recording_id=recording_id)  # also slow: before the calls
     try:
-        for name, args in calls:
+        for name, args in pickle.load(sys.stdin.buffer):
             getattr(obs, name)(*args)
     finally:
         obs.close()
