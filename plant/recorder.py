@@ -47,7 +47,7 @@ class Recorder:
         self.count = 0
         self.solves: list[tuple] = []
         self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0,
-                         "candidates": 0, "lost_agents": 0}
+                         "candidates": 0, "lost_agents": 0, "unreachable": 0}
         self.events: list[dict] = []  # {"t", "level", "text"}: faults and other notable events
         self._files = None
         self._written = 0  # ticks already in trajectory.csv
@@ -107,13 +107,13 @@ class Recorder:
             r = self.rows[a.id][:c]
             x, xb, u = r[:, :n], r[:, n:2 * n], r[:, 2 * n + m:2 * n + 2 * m]
             d = self.design.agents[a.id]
-            dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours]
+            dists = [np.linalg.norm(x - self.rows[j][:c, :n], axis=1) for j in d.neighbours] if c else []
             st = np.array([s[5] for s in self.solves if s[0] == a.id]) if self.solves else np.zeros(0)
             U = a.input_box
             dev = np.linalg.norm(x - xb, axis=1)
             out_of_tube = np.flatnonzero(dev > d.z_tilde)
             agents[str(a.id)] = {
-                "final_error": float(np.linalg.norm(x[-1] - a.x_des)),
+                "final_error": float(np.linalg.norm(x[-1] - a.x_des)) if c else None,  # None: nothing recorded
                 "max_tube_deviation": float(np.nanmax(dev)) if np.isfinite(dev).any() else None,
                 "tube_violated": bool(out_of_tube.size),  # ||x - x_bar|| > z_tilde: Lemma 2 does not hold
                 "tube_violated_at": float(self.t[out_of_tube[0]]) if out_of_tube.size else None,
@@ -127,6 +127,9 @@ class Recorder:
                 "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
                 "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),
             }
+            if not c:  # the run ended before its first tick was recorded: no figure to give
+                agents[str(a.id)].update({k: None for k in ("min_neighbour_distance", "max_neighbour_distance",
+                                                            "workspace_violation", "input_violation")})
         return {
             "agents": agents,
             "run": {**run, "sim_time_s": float(self.t[c - 1]) if c else 0.0, "steps": scn.steps,
@@ -162,3 +165,27 @@ class Recorder:
         summary["events"] = self.events
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+
+def _fmt_num(v, digits=4) -> str:
+    return "-" if v is None else f"{v:.{digits}g}"
+
+
+def summary_text(s: dict, out_dir) -> str:
+    """The per-agent table that `sim`, `plant` and `run` print."""
+    lines = []
+    print = lines.append  # noqa: A001
+    r = s["run"]
+    print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
+          f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
+          f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
+    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
+          f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
+    for i, a in s["agents"].items():
+        print(f"{i:>5} {_fmt_num(a['final_error']):>10} {_fmt_num(a['max_tube_deviation']):>13} {a['tube_radius']:>8.4f} "
+              f"{_fmt_num(a['min_neighbour_distance']):>9} {_fmt_num(a['max_neighbour_distance']):>9} "
+              f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
+              f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")
+    files = [f for f in ("trajectory.csv", "solves.csv", "summary.json", "run.rrd") if (Path(out_dir) / f).exists()]
+    print(f"written to {out_dir}/ ({', '.join(files)})")
+    return "\n".join(lines) + "\n"

@@ -35,6 +35,7 @@ from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, S
 JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
+PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
 
 
 def worth_logging(count: int) -> bool:
@@ -60,6 +61,8 @@ class AgentSession:
         self.lost: set[int] = set()
         self.plant_alive = False
         self.querying = False
+        self.pending_query = ""  # "plant": the last Query asked for the plant's token
+        self.plant_gone_at: float | None = None
         self.deadline: float | None = None
         self.state: State | None = None  # the newest unanswered state
         self.last_tick = -1
@@ -122,7 +125,8 @@ class AgentSession:
         return [Finish("completed")]
 
     def _ready(self) -> bytes:
-        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours, run_id=self.run_id))
+        return encode(Ready(agent_id=self.id, neighbours=self.ctrl.neighbours, run_id=self.run_id,
+                            from_step=self.ctrl.first_step))
 
     def _maybe_query(self) -> list:
         if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
@@ -139,14 +143,25 @@ class AgentSession:
             raise ProtocolError(f"state for tick {st.tick}, not after {self.last_tick}", "stale")
         if st.tick > self.scn.steps * self.scn.feedback_rate:
             raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
-        if self.clock == "lockstep" and st.tick != self.last_tick + 1:
+        out = []
+        gap = self.last_tick >= 0 and self.clock == "realtime" and st.tick - self.last_tick > self.ctrl.rate
+        if (self.last_tick < 0 and st.tick > 0) or gap:
+            # joining a running run (a restart), or back after a whole sampling period without states (a
+            # partition: its nominal state is stale and the plant has driven its body): start over from the
+            # measurement three instants on, so that every neighbour plan it needs is made after now
+            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            why = f"no state for {st.tick - self.last_tick} ticks" if gap else "joined a running run"
+            out = [Publish(keys.ready(self.run, self.id), self._ready()),
+                   Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
+                               f"measurement at step {self.ctrl.first_step}")]
+        elif self.clock == "lockstep" and st.tick != self.last_tick + 1:
             raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
         if st.x.shape != (self.spec.n,):
             raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
         if self.state is not None:  # newest state wins: the older one is never answered
             self.counters["dropped_states"] += 1
         self.last_tick, self.state, self.phase = st.tick, st, "running"
-        return []
+        return out
 
     def _plan(self, p: Plan) -> list:
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
@@ -161,8 +176,12 @@ class AgentSession:
         if (p.x_bar.shape, p.u_bar.shape) != want:
             raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
                                 "shape")
+        out = []
+        if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
+            self.ctrl.lost.discard(p.agent_id)
+            out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
         self.ctrl.receive_plan(p)
-        return []
+        return out
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase == "done":
@@ -171,7 +190,10 @@ class AgentSession:
             if alive:
                 self.plant_alive = True
             elif self.plant_alive and self.phase != "joining":
-                return self._fail("the plant left the run")
+                # a token under this key went; ask whether the plant's own is still there (an impostor's
+                # token, or one the ACL never let through, can go without the plant going)
+                self.pending_query = "plant"
+                return [Query(keys.plant_alive(self.run), liveliness=True)]
             return []
         try:
             j = keys.agent_id_of(key)
@@ -192,7 +214,12 @@ class AgentSession:
         return []
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
-        """Announcements of the roster (the replies of a Query)."""
+        """The replies of the last Query: announcements of the roster, or the plant's liveliness token."""
+        if self.pending_query == "plant":
+            self.pending_query = ""
+            if not replies:  # gone; its `stop` may still be on its way (another path than the token's)
+                self.plant_gone_at = now
+            return []
         self.querying = False
         out, found = [], {}
         for key, data in replies:
@@ -239,13 +266,14 @@ class AgentSession:
         solve = self.unsent_solves.pop(0) if self.unsent_solves else None
         if solve is not None:
             solve = replace(solve, rejected=self.counters["rejected"])
-        return [Publish(keys.cmd(self.run, self.id), encode(Command(
+        return [Publish(keys.cmd(self.run, self.id), droppable=self.clock == "realtime", data=encode(Command(
             agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, solve=solve,
             run_id=self.run_id)))]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         self.unsent_solves.append(solve)
-        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)))]
+        out = [Publish(keys.plan(self.run, self.id), encode(replace(plan, run_id=self.run_id)),
+                       droppable=self.clock == "realtime")]
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "
@@ -262,8 +290,11 @@ class AgentSession:
             return []
         step = st.tick // self.ctrl.rate
         out = []
+        if self.ctrl.plan is None and st.tick < self.ctrl.first_step * self.ctrl.rate:
+            self.state = None  # joined mid-run: the plant drives this body until the first plan
+            return []
         if not self.ctrl.has_plan(step):
-            if self.clock != "realtime" or step == 0:
+            if self.clock != "realtime" or self.ctrl.plan is None:
                 if self.waiting_since is None:
                     self.waiting_since = now
                 return []
@@ -280,17 +311,20 @@ class AgentSession:
         step = self.ctrl.next_step
         if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
             return False
-        if step == 0 and not (self.state is not None and self.consumers <= self.subscribers | self.lost):
-            return False
+        if self.ctrl.plan is None and not (self.state is not None and self.state.tick == step * self.ctrl.rate
+                                           and self.consumers <= self.subscribers | self.lost):
+            return False  # the first plan (step 0, or a rejoin) starts from the measured state
         return not self.ctrl.waiting_for(step)
 
     def work(self, now: float) -> list:
         """One solve of Algorithm 1 (call only when can_work())."""
         step = self.ctrl.next_step
-        plan, solve = self.ctrl.make_plan(step, self.state.x if step == 0 else None)
+        plan, solve = self.ctrl.make_plan(step, self.state.x if self.ctrl.plan is None else None)
         return self._publish_plan(plan, solve)
 
     def next_deadline(self) -> float | None:
+        if self.plant_gone_at is not None and self.phase != "done":
+            return self.plant_gone_at + PLANT_GRACE
         if self.phase in ("joining", "discovering", "ready"):
             return self.deadline
         if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
@@ -302,6 +336,8 @@ class AgentSession:
         dl = self.next_deadline()
         if dl is None or now < dl:
             return []
+        if self.plant_gone_at is not None:
+            return self._fail("the plant left the run")
         if self.phase == "joining":
             return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
         if self.phase == "discovering":
@@ -311,7 +347,7 @@ class AgentSession:
         if self.phase == "ready":
             return self._fail("the plant sent no state within the join timeout")
         step = self.ctrl.next_step
-        if step == 0:
+        if self.ctrl.plan is None and not self.consumers <= self.subscribers | self.lost:
             return self._fail(f"agents {sorted(self.consumers - self.subscribers)} never subscribed to its plans")
         return self._fail(f"no step-{step} plan from agents {list(self.ctrl.waiting_for(step))} within "
                           f"{LOCKSTEP_PLAN_TIMEOUT:.0f} s")

@@ -16,7 +16,7 @@ import numpy as np
 
 from tubempc.agents.tube import Design
 from tubempc.plant.recorder import Recorder
-from tubempc.plant.world import World
+from tubempc.plant.world import World, WorldError
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
@@ -57,7 +57,9 @@ class PlantSession:
         self.tick_times: list[float] = []
         self.latency: list[float] = []  # state out -> command in, per agent and tick
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
+        self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
         self.last_heard: dict[int, float] = {}
+        self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
         self.loop_time = 0.0
         self._loop_t0 = 0.0
 
@@ -91,6 +93,11 @@ class PlantSession:
         return self._event(f"agent {i} lost at t = {self.world.t:.2f} s ({why}); the terminal controller u_loc is "
                            "applied to it and the others go on", "WARN")
 
+    def _safe_command(self, i: int) -> Command:
+        spec = self.scn.agent(i)
+        return Command(agent_id=i, tick=self.world.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
+                       u_bar=np.full(spec.m, np.nan), solve=None)
+
     def _safe_input(self, i: int) -> np.ndarray:
         d, spec = self.design.agents[i], self.scn.agent(i)
         u = d.u_ss - d.terminal.K @ (self.world.x[i] - spec.x_des)
@@ -123,6 +130,8 @@ class PlantSession:
             out = [] if i in self.alive else self._event(
                 f"agent {i} joined" + ("" if i in self.ids else " (not in the scenario)"))
             self.alive.add(i)
+            if i in self.lost and self.phase in ("running", "waiting"):  # a restart: let it join the run
+                out.append(Publish(keys.control(self.run), self._control("start")))
             return out
         self.alive.discard(i)
         if i in self.ids and (self.phase == "starting" or (self.phase == "running" and self.world.tick == 0)):
@@ -162,6 +171,10 @@ class PlantSession:
             out = self._event(f"agent {r.agent_id} discovered neighbours {list(r.neighbours)}, the scenario gives "
                               f"{list(want)}", "WARN")
         self.ready[r.agent_id] = r.neighbours
+        step = self.world.tick // self.scn.feedback_rate
+        if r.agent_id in self.lost and r.from_step > step and r.agent_id not in self.rejoining:
+            self.rejoining[r.agent_id] = r.from_step
+            out += self._event(f"agent {r.agent_id} is back; it rejoins at step {r.from_step}", "WARN")
         return out
 
     def _plan(self, p: Plan) -> list:
@@ -188,7 +201,10 @@ class PlantSession:
         if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
+        if c.agent_id in self.lost:  # its body is driven by the safe input until it rejoins
+            return out
         self.cmds[c.agent_id] = c
+        self.silent[c.agent_id] = 0
         self.last_heard[c.agent_id] = now
         self.latency.append(now - self.tick_start)
         return out
@@ -263,6 +279,12 @@ class PlantSession:
     def _states(self, now: float) -> list:
         w = self.world
         self.cmds, self.tick_start = {}, now
+        out = []
+        for i in sorted(i for i, s in self.rejoining.items() if s * self.scn.feedback_rate <= w.tick):
+            del self.rejoining[i]
+            self.lost.discard(i)
+            self.last_heard[i] = now
+            out += self._event(f"agent {i} rejoined the run at t = {w.t:.2f} s", "WARN")
         if self.clock == "lockstep" or w.tick == 0:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
         else:
@@ -270,8 +292,9 @@ class PlantSession:
         bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
-        return [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
-                                                              run_id=self.run_id))) for i in self.scn.ids]
+        return out + [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
+                                                                    run_id=self.run_id)),
+                              droppable=self.clock == "realtime") for i in self.scn.ids]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
@@ -281,9 +304,7 @@ class PlantSession:
         if self.phase == "done":
             return False
         for i in self.lost:
-            spec = self.scn.agent(i)
-            self.cmds[i] = Command(agent_id=i, tick=w.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
-                                   u_bar=np.full(spec.m, np.nan), solve=None)
+            self.cmds[i] = self._safe_command(i)
         complete = self.ids <= set(self.cmds)
         if self.clock == "lockstep" or w.tick == 0:
             if not complete:
@@ -296,6 +317,14 @@ class PlantSession:
                 return False
             for i in sorted(self.ids - set(self.cmds)):
                 self.rec.counters["missed_commands"] += 1
+                self.silent[i] = self.silent.get(i, 0) + 1
+                if self.silent[i] >= self.scn.feedback_rate:  # a held command is outside Lemma 2's tube
+                    out += self._event(f"agent {i} sent no command for a whole sampling period (t = {w.t:.2f} s): "
+                                       "its body gets the safe input until it is back", "WARN")
+                    self.lost.add(i)
+                    self.rec.counters["unreachable"] += 1
+                    self.cmds[i] = self._safe_command(i)
+                    continue
                 out += self._event(f"agent {i} missed the deadline of tick {w.tick}; previous command held", "WARN")
                 if i in self.last:
                     self.cmds[i] = self.last[i]
@@ -307,7 +336,11 @@ class PlantSession:
             self.loop_time = now - self._loop_t0
             self.phase, self.deadline = "draining", now + DRAIN
             return True
-        w.step({i: c.u for i, c in self.cmds.items()})
+        try:
+            w.step({i: c.u for i, c in self.cmds.items()})
+        except WorldError as exc:
+            out += self._fail(str(exc))
+            return False
         if self.clock == "realtime":
             if self.t0 is None:  # the wall clock starts after tick 0 (the first solves)
                 self.t0 = now - w.h

@@ -255,8 +255,9 @@ def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
         if not bus.step():
             bus.now += 0.001
     bus.remove(plant)
-    for _ in range(5):
+    for _ in range(15):  # past the grace for a `stop` that may still be on its way
         bus.step()
+        bus.now += 0.1
     assert agents[1].finished.status == "failed" and "the plant left the run" in agents[1].finished.reason
 
 
@@ -301,3 +302,24 @@ def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
     assert agents[1].s.counters["rejected"] == 2  # the stop and the state
     assert agents[2].s.counters["rejected"] == 2  # the stop and agent 1's plan
+
+
+def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):
+    s4 = short(scn, 4, priority="colour")
+    assert s4.rank != scn.rank  # agent 2 (the middle of the path) now solves before 1 and 3
+    ref = sim_rows(s4, des)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s4, des, RUN))
+    for i in s4.ids:
+        bus.add(i, agent(s4, des, i))
+    bus.run(plant)
+    assert plant.finished.status == "completed"
+    for i in s4.ids:
+        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+
+
+def test_a_run_that_ends_before_its_first_tick_still_writes_a_summary(scn, des, tmp_path):
+    s = Recorder(scn, des).write(tmp_path, {"mode": "plant-lockstep", "wall_time_s": 0.0}, "failed", "no agent came")
+    assert s["run"]["status"] == "failed" and s["run"]["reason"] == "no agent came"
+    assert s["agents"]["1"]["final_error"] is None and s["agents"]["1"]["workspace_violation"] is None
+    assert (tmp_path / "trajectory.csv").read_text().count("\n") == 1  # the header

@@ -1,4 +1,4 @@
-"""The `tubempc` command line: design, generate, sim, run, agent, plant, report.
+"""The `tubempc` command line: design, generate, sim, run, agent, plant, report, secure, router.
 
 Every user error is one line on stderr and exit code 2, never a traceback.
 """
@@ -15,46 +15,9 @@ class UserError(Exception):
     """A problem the user can fix; printed as one line."""
 
 
-def _fmt_box(box) -> str:
-    return " x ".join(f"[{lo:.4f}, {hi:.4f}]" for lo, hi in box)
-
-
-def _fmt(v, digits=4) -> str:
-    return "-" if v is None else f"{v:.{digits}g}"
-
-
-def print_design(d, out=sys.stdout) -> None:
-    scn = d.scenario
-    w = out.write
-    w(f"Tube design for '{scn.name}' ({scn.path}); constants = {scn.constants}, cost = {scn.cost}\n\n")
-    w(f"{'agent':>5} {'w decl':>7} {'w comp':>7} {'L decl':>7} {'L comp':>7} {'L 1-sd':>7} {'J decl':>7} "
-      f"{'J comp':>7} {'k':>7} {'z_tilde':>8} {'eta':>9}  certified\n")
-    for a in d.agents.values():
-        w(f"{a.id:>5} {_fmt(a.w_bound['declared']):>7} {_fmt(a.w_bound['computed']):>7} "
-          f"{_fmt(a.lipschitz['declared']):>7} {_fmt(a.lipschitz['computed']):>7} {_fmt(a.lipschitz['one_sided']):>7} "
-          f"{_fmt(a.j_lower['declared']):>7} {_fmt(a.j_lower['computed']):>7} {a.k:>7.4g} {a.z_tilde:>8.4g} "
-          f"{a.terminal.eta:>9.4g}  {'yes' if a.certified else 'NO'}\n")
-    w("\n")
-    for a in d.agents.values():
-        w(f"agent {a.id}: neighbours {list(a.neighbours)}; u_ss = {[round(float(v), 4) for v in a.u_ss]}\n")
-        w(f"  E_bar = {_fmt_box(a.error_box_tightened)}   U_bar = {_fmt_box(a.input_box_tightened)}\n")
-        at = a.attained
-        w(f"  L attained at x = {[round(v, 4) for v in at['lipschitz']['x']]}; J_lower at x = "
-          f"{[round(v, 4) for v in at['j_lower']['x']]}, u = {[round(v, 4) for v in at['j_lower']['u']]}; "
-          f"eta limited by {a.terminal.limited_by}\n")
-        for msg in a.warnings:
-            w(f"  ! {msg}\n")
-    w("\ncoupling limits d_i - eps - z_i - z_j: "
-      + ", ".join(f"{c['i']}-{c['j']}: {c['limit']:.4g}" for c in d.coupling) + "\n")
-    for msg in d.warnings:
-        w(f"! {msg}\n")
-    if d.certified:
-        w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
-          "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
-          "Lemma 2 and Theorem 1 apply.\n")
-    else:
-        w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
-          "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")
+def summary_text(summary, out_dir) -> str:
+    from tubempc.plant.recorder import summary_text as text
+    return text(summary, out_dir)
 
 
 def _load(path):
@@ -93,7 +56,7 @@ def cmd_design(args) -> int:
         json.dump(d.to_json(), sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        print_design(d)
+        sys.stdout.write(d.text())
         sys.stdout.write(f"\n(design took {time.perf_counter() - t0:.2f} s)\n")
     return 0
 
@@ -150,25 +113,8 @@ def cmd_sim(args) -> int:
     finally:
         if obs:
             obs.close()
-    print_summary(summary, args.out)
+    sys.stdout.write(summary_text(summary, args.out))
     return 0
-
-
-def print_summary(s: dict, out_dir) -> None:
-    r = s["run"]
-    print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
-          f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
-          f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
-    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
-          f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
-    for i, a in s["agents"].items():
-        print(f"{i:>5} {a['final_error']:>10.4f} {a['max_tube_deviation']:>13.4f} {a['tube_radius']:>8.4f} "
-              f"{_fmt(a['min_neighbour_distance']):>9} {_fmt(a['max_neighbour_distance']):>9} "
-              f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
-              f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")
-    from pathlib import Path
-    files = [f for f in ("trajectory.csv", "solves.csv", "summary.json", "run.rrd") if (Path(out_dir) / f).exists()]
-    print(f"written to {out_dir}/ ({', '.join(files)})")
 
 
 def cmd_report(args) -> int:
@@ -210,17 +156,35 @@ def _run_name(args) -> str:
         raise UserError(f"--run: {exc}") from None
 
 
+def _zenoh_config(args, name: str) -> str | None:
+    """The Zenoh config file of this process: DIR/<name>.json5 with --secure (checked, tls/ endpoints only),
+    else --zenoh-config (or $ZENOH_CONFIG, read by tubempc.net.config)."""
+    if not getattr(args, "secure", None):
+        return args.zenoh_config
+    from tubempc.secure import SecureError, check_endpoints, config_path
+    if args.zenoh_config:
+        raise UserError("--secure and --zenoh-config exclude each other")
+    try:
+        check_endpoints(args.listen, "--listen")
+        check_endpoints(args.connect, "--connect")
+        return str(config_path(args.secure, name))
+    except SecureError as exc:
+        raise UserError(str(exc)) from None
+
+
 def cmd_agent(args) -> int:
     from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.net import NetError
+    from tubempc.secure import process_name
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     try:
         ids = parse_ids(args.id)
     except ValueError as exc:
         raise UserError(f"--id: {exc}") from None
+    zenoh_config = _zenoh_config(args, process_name(ids))
     try:
-        agent_main(scn, ids, _run_name(args), args.listen, args.connect, args.zenoh_config, args.mode,
+        agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
                    args.solver, args.join_timeout)
     except NetError as exc:
         raise UserError(str(exc)) from None
@@ -238,10 +202,11 @@ def cmd_plant(args) -> int:
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     run = _run_name(args)
+    zenoh_config = _zenoh_config(args, "plant")
     d = runnable_design(scn)
     _out_dir(args.out)
     try:
-        session = open_session(config(args.listen, args.connect, args.zenoh_config, args.mode))
+        session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
     except NetError as exc:
         raise UserError(str(exc)) from None
     obs = plant = None
@@ -281,7 +246,7 @@ def cmd_plant(args) -> int:
             plant.close()
         session.close()
     if not args.quiet:
-        print_summary(summary, args.out)
+        sys.stdout.write(summary_text(summary, args.out))
     return 0
 
 
@@ -289,13 +254,22 @@ def cmd_run(args) -> int:
     from tubempc.launcher import LaunchFailure, launch
     scn = _load(args.scenario)
     runnable_design(scn)  # fail here, once, rather than in every child
+    if args.secure:
+        from tubempc.launcher import groups
+        from tubempc.secure import SecureError, config_path, process_name
+        try:
+            for name in ["plant", *(process_name(g) for g in groups(scn.ids, args.agents_per_process))]:
+                config_path(args.secure, name)
+        except SecureError as exc:
+            raise UserError(str(exc)) from None
     _out_dir(args.out)
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
-                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process)
+                         run=args.run, verbose=args.verbose, per_process=args.agents_per_process,
+                         secure=args.secure)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
-    print_summary(summary, args.out)
+    sys.stdout.write(summary_text(summary, args.out))
     return 0
 
 
@@ -320,13 +294,62 @@ def cmd_generate(args) -> int:
     return 0
 
 
-def _net_args(p) -> None:
-    p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--run", default="default", help="run name: the root of every key (default: %(default)s)")
+def cmd_secure(args) -> int:
+    from tubempc.secure import SecureError, write
+    scn = _load(args.scenario)
+    groups = []
+    if args.agents_per_process is not None:
+        from tubempc.launcher import groups as chunks
+        if args.agents_per_process < 1:
+            raise UserError("--agents-per-process: must be at least 1")
+        groups += chunks(scn.ids, args.agents_per_process)
+    if args.group:
+        from tubempc.agents.process import parse_ids
+        try:
+            groups += [parse_ids(g) for g in args.group]
+        except ValueError as exc:
+            raise UserError(f"--group: {exc}") from None
+    try:
+        paths = write(scn, args.out, hosts=args.host, run=args.run, days=args.days, groups=groups)
+    except (SecureError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"wrote a CA (ca.pem, ca.key), a certificate per process and {len(paths)} Zenoh configs to {args.out}/: "
+          + ", ".join(p.name for p in paths))
+    print(f"every process runs with --secure {args.out} on tls/ endpoints; keep ca.key off the hosts, and give "
+          "each host only its own <name>.json5 (it embeds that process's private key)")
+    return 0
+
+
+def cmd_router(args) -> int:
+    """A Zenoh router in this process (a stand-in for zenohd), until SIGINT/SIGTERM."""
+    from tubempc.net import STOP, NetError, config, open_session
+    _setup_process(args.verbose)
+    zenoh_config = _zenoh_config(args, "router")
+    try:
+        session = open_session(config(args.listen, args.connect, zenoh_config, "router"))
+    except NetError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        print(f"router {session.info.zid()} listening on {', '.join(args.listen) or 'the configured endpoints'}"
+              + (f" (secured by {args.secure})" if args.secure else ""), flush=True)
+        while not STOP.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+def _net_args(p, run: bool = True) -> None:
+    if run:
+        p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+        p.add_argument("--run", default="default", help="run name: the root of every key (default: %(default)s)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="repeatable")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config (else $ZENOH_CONFIG)")
-    p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
+    p.add_argument("--secure", metavar="DIR", help="the TLS + mTLS + ACL config of this process in DIR, written "
+                   "by `tubempc secure` (tls/ endpoints only)")
+    if run:
+        p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -380,8 +403,24 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
+    p.add_argument("--secure", metavar="DIR", help="TLS + mTLS + ACL from `tubempc secure` (tls/ on loopback)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("secure", help="a CA, a certificate and a TLS + mTLS + ACL Zenoh config per process")
+    p.add_argument("scenario")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a host name or address the processes are reached at (besides localhost); repeatable")
+    p.add_argument("--run", default=None, help="allow only this run name in the ACL (default: any)")
+    p.add_argument("--days", type=int, default=365, help="certificate validity (default: %(default)s)")
+    p.add_argument("--group", action="append", default=[], metavar="IDS",
+                   help="agents hosted by one process (`agent --id IDS`, e.g. 1-25 or 1,4,7-9); repeatable")
+    p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
+                   help="the groups of `tubempc run --agents-per-process K`")
+    p.set_defaults(fn=cmd_secure)
+    p = sub.add_parser("router", help="a Zenoh router (a stand-in for zenohd) until interrupted")
+    _net_args(p, run=False)
+    p.set_defaults(fn=cmd_router)
     return ap
 
 
