@@ -136,3 +136,17 @@ def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
     assert len(first["attempt_times_s"].split(";")) == 2
     strip = [{k: v for k, v in r.items() if "time" not in k} for r in rows["sim"]]
     assert strip == [{k: v for k, v in r.items() if "time" not in k} for r in rows["run"]]
+
+
+def test_disk_cache_keeps_the_newest_entries_under_its_limit(tmp_path, monkeypatch):
+    import os
+    import time
+    from tubempc.problem import cache
+    monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path))
+    monkeypatch.setenv("TUBEMPC_CACHE_MB", "1")
+    for i in range(30):
+        cache.store(f"e{i}", b"x" * 100_000)
+        os.utime(tmp_path / f"e{i}", (time.time() + i, time.time() + i))  # strictly increasing ages
+    names = set(os.listdir(tmp_path))
+    assert sum((tmp_path / n).stat().st_size for n in names) <= 1_000_000
+    assert "e29" in names and "e0" not in names and cache.load("e29") == b"x" * 100_000

@@ -2,7 +2,9 @@
 
 Entries live in $TUBEMPC_CACHE (default ~/.cache/tubempc) under the SHA-256 of everything they
 depend on, and are written atomically (a temporary file renamed), so concurrent processes that
-build the same entry agree.  Set TUBEMPC_CACHE=off to disable it.
+build the same entry agree.  Set TUBEMPC_CACHE=off to disable it.  When a write takes the folder
+over $TUBEMPC_CACHE_MB (default 256) megabytes, the least recently modified entries go until it is
+under three quarters of that.
 """
 from __future__ import annotations
 
@@ -51,4 +53,25 @@ def store(name: str, data: bytes) -> None:
         part.write_bytes(data)
         part.replace(p)
     except OSError:
-        pass
+        return
+    trim(p.parent)
+
+
+def trim(d: Path, limit_mb: float | None = None) -> None:
+    """Evict the oldest entries (by modification time) once the folder exceeds the limit."""
+    limit = float(os.environ.get("TUBEMPC_CACHE_MB", 256) if limit_mb is None else limit_mb) * 1e6
+    try:
+        entries = [(e.stat().st_mtime, e.stat().st_size, Path(e.path)) for e in os.scandir(d) if e.is_file()]
+    except OSError:
+        return
+    total = sum(size for _, size, _ in entries)
+    if total <= limit:
+        return
+    for _, size, path in sorted(entries):
+        if total <= 0.75 * limit:
+            break
+        try:
+            path.unlink()
+            total -= size
+        except OSError:
+            pass
