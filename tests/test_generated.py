@@ -144,9 +144,10 @@ def test_disk_cache_keeps_the_newest_entries_under_its_limit(tmp_path, monkeypat
     from tubempc.problem import cache
     monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path))
     monkeypatch.setenv("TUBEMPC_CACHE_MB", "1")
+    t0 = time.time() - 100
     for i in range(30):
         cache.store(f"e{i}", b"x" * 100_000)
-        os.utime(tmp_path / f"e{i}", (time.time() + i, time.time() + i))  # strictly increasing ages
+        os.utime(tmp_path / f"e{i}", (t0 + i, t0 + i))  # strictly increasing, all older than a new write
     names = set(os.listdir(tmp_path))
     assert sum((tmp_path / n).stat().st_size for n in names) <= 1_000_000
     assert "e29" in names and "e0" not in names and cache.load("e29") == b"x" * 100_000
