@@ -9,12 +9,18 @@ with the neighbour's predicted trajectory y_j as a parameter (Algorithm 1).
 """
 from __future__ import annotations
 
+import os
+import subprocess
+import tempfile
 import time
+import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from tubempc.problem import cache
 from tubempc.problem import scenario
 from tubempc.problem.dynamics import rk4_fixed_u
 
@@ -38,7 +44,234 @@ SOLVERS = {
                                   "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
                         "print_time": False, "error_on_fail": False}),
 }
+SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see compiled_nlpsol)
+COMPILED = {"sqpmethod-c"}
+CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
 assert tuple(SOLVERS) == scenario.SOLVERS
+
+
+def _nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
+    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+
+
+def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
+    """ca.nlpsol, or the same solver deserialized from the disk cache (built once per problem:
+    its derivatives and sparsity patterns are not computed again)."""
+    entry = f"solver-{_nlp_key(nlp, plugin, opts)}.casadi"
+    blob = cache.load(entry)
+    if blob is not None:
+        try:
+            return ca.Function.deserialize(zlib.decompress(blob).decode())
+        except Exception:  # noqa: BLE001 - a damaged entry is rebuilt
+            pass
+    solver = ca.nlpsol(name, plugin, nlp, opts)
+    cache.store(entry, zlib.compress(solver.serialize().encode(), 1))  # 2.6 MB -> 0.35 MB for the paper's OCP
+    return solver
+
+
+def _lib_dir() -> Path:
+    return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
+
+
+def _compile(code: str, lib: Path):
+    """Start the system compiler on `code` in the background; returns the function that waits for
+    it and moves the library into place (atomically: concurrent builds of the same problem agree).
+    The compilers of several OCPs built one after the other thus run in parallel."""
+    if lib in _COMPILING:  # the same function of another OCP of this process: one compiler run
+        return _COMPILING[lib]
+    cc = os.environ.get("CC", "gcc")
+    tag = f"{os.getpid()}-{len(_COMPILING)}"
+    src = lib.with_name(f"{lib.stem}.{tag}.c")
+    part = lib.with_name(f"{lib.stem}.{tag}.so")
+    src.write_text(code)
+    try:
+        proc = subprocess.Popen([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+    except OSError as exc:
+        src.unlink(missing_ok=True)
+        raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
+
+    def finish() -> None:
+        if proc.returncode is not None and lib.exists():
+            return
+        _, err = proc.communicate()
+        src.unlink(missing_ok=True)
+        if proc.returncode:
+            raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
+        part.replace(lib)
+    _COMPILING[lib] = finish
+    return finish
+
+
+_COMPILING: dict[Path, object] = {}  # library -> its compiler's finish(), this process
+
+# The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
+# them into two exported globals (the only change to casadi's code).  Each pattern must match.
+_SQP_PATCHES = (
+    (r"(casadi_int iter_count=0, ls_iter=0;)", r"\1 tubempc_iter_count = 0; tubempc_status = 0;"),
+    (r"(iter_count\+\+;)", r"\1 tubempc_iter_count = iter_count;"),
+    (r"if \((iter_count >= 0 && pr_inf < [^)]*)\) break;", r"if (\1) { tubempc_status = 1; break; }"),
+    (r"if \((iter_count >= \d+)\) break;", r"if (\1) { tubempc_status = 2; break; }"),
+    (r"if \((iter_count >= 1 && [^)]*dx_norminf <= [^)]*)\) break;", r"if (\1) { tubempc_status = 3; break; }"),
+)
+_SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceeded",
+               3: "Search_Direction_Becomes_Too_Small"}
+
+
+def _instrument(code: str) -> str:
+    import re
+    for pat, rep in _SQP_PATCHES:
+        code, k = re.subn(pat, rep, code)
+        if not k:
+            raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
+                               f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
+    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
+
+
+def _generate(lib_path: Path, make, edit=None):
+    """None if the library is cached, else start compiling casadi's code of make() (see _compile)."""
+    if lib_path.exists():
+        return None
+    lib_path.parent.mkdir(parents=True, exist_ok=True)
+    fn = make()
+    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    cg.add(fn)
+    code = cg.dump()
+    return _compile(edit(code) if edit else code, lib_path)
+
+
+class _Compiled:
+    """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
+
+    _pending = None
+
+    def _prepare(self, lib_path: Path, name: str, outs: list[np.ndarray], finish=None) -> None:
+        """Bind the library now, or, while its compiler still runs, at the first call."""
+        if finish is None:
+            self._bind(lib_path, name, outs)
+        else:
+            self._pending = (lib_path, name, outs, finish)
+
+    def _after_bind(self, lib) -> None:
+        pass
+
+    def _bind(self, lib_path: Path, name: str, outs: list[np.ndarray]) -> None:
+        import ctypes
+        lib = ctypes.CDLL(str(lib_path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(lib, f"{name}_work")(*[ctypes.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        getattr(lib, f"{name}_incref")()
+        self._mem = getattr(lib, f"{name}_checkout")()
+        if self._mem < 0:
+            raise RuntimeError(f"{lib_path}: no free memory for '{name}' (more than 256 copies in one process)")
+        self._lib, self._fn, self._out = lib, getattr(lib, name), outs
+        self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
+        self._argv = (ctypes.c_void_p * max(n_arg, 8))()
+        self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
+        for i, o in enumerate(outs):
+            self._resv[i] = o.ctypes.data
+        self._iw_p, self._w_p = self._iw.ctypes.data_as(ctypes.c_void_p), self._w.ctypes.data_as(ctypes.c_void_p)
+        self._after_bind(lib)
+
+    def _run(self, args: list[np.ndarray]) -> int:
+        if self._pending is not None:
+            lib_path, name, outs, finish = self._pending
+            finish()
+            self._pending = None
+            self._bind(lib_path, name, outs)
+        argv = self._argv
+        for i, a in enumerate(args):
+            argv[i] = a.ctypes.data if a.size else None
+        return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
+
+
+class CompiledSolver(_Compiled):
+    """The whole SQP method (sqpmethod + qrqp: the loop, the QP solver, every function) as C code
+    generated by casadi, compiled once by the system compiler and cached on disk under the hash of
+    the NLP (its serialized expression graph), the options, the flags and the casadi version; called
+    through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
+    interface as _CasadiSolver."""
+
+    def __init__(self, name: str, plugin: str, nlp: dict, opts: dict):
+        lib_path = _lib_dir() / f"sqp-{_nlp_key(nlp, plugin, opts)}.so"
+        finish = _generate(lib_path, lambda: ca.nlpsol(name, plugin, nlp, opts), _instrument)
+        nx, ng, npar = nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel()
+        self._ret = 0
+        self._prepare(lib_path, name, [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng),
+                                       np.zeros(max(npar, 1))], finish)
+
+    def _after_bind(self, lib) -> None:
+        import ctypes
+        self._iter = ctypes.c_longlong.in_dll(lib, "tubempc_iter_count")
+        self._status = ctypes.c_int.in_dll(lib, "tubempc_status")
+
+    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
+        self._ret = self._run(args)
+        o = self._out
+        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
+
+    def status(self) -> tuple[str, int]:
+        if self._ret:
+            return "Function_Evaluation_Failed", int(self._iter.value)
+        return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
+
+
+class CompiledFunction(_Compiled):
+    """A small casadi Function (dense inputs and outputs) compiled like CompiledSolver and called
+    through ctypes: a few microseconds instead of casadi's Python call overhead (~17 us on the
+    benchmark machine).  Called with numpy arrays, returns numpy arrays shaped like np.asarray(DM)."""
+
+    def __init__(self, fn: ca.Function):
+        name = fn.name()
+        lib_path = _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
+        finish = _generate(lib_path, lambda: fn)
+        self._prepare(lib_path, name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())], finish)
+        self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+
+    @staticmethod
+    def dense(fn: ca.Function) -> bool:
+        return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
+            all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+
+    def __call__(self, *args):
+        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
+            raise RuntimeError("compiled function failed")
+        out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
+        return out[0] if len(out) == 1 else out
+
+
+class _CasadiSolver:
+    """A casadi nlpsol, called with lists (numpy -> DM conversion costs more than the solve itself)."""
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+
+    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+        r = self.fn.call([a.tolist() for a in args])
+        return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
+                np.array(r[4].nonzeros())]
+
+    def status(self) -> tuple[str, int]:
+        st = self.fn.stats()
+        return str(st.get("return_status", "")), int(st.get("iter_count", -1))
+
+
+RESCUE = "ipopt-rescue"  # the ladder's second rung: IPOPT from the primal guess alone, restoration phase on
+RESCUE_OPTS = ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 500},
+                         "print_time": False, "error_on_fail": False})
+COLD_STARTS = ("hold", "rollout", "line")
+
+
+@dataclass(frozen=True)
+class Attempt:
+    solver: str
+    status: str
+    iterations: int
+    time_s: float
+    accepted: bool
 
 
 @dataclass
@@ -50,16 +283,19 @@ class Solution:
     u_bar: np.ndarray  # (N, m)
     status: str
     iterations: int
-    solve_time_s: float
+    solve_time_s: float  # all attempts
     violation: float
     accepted: bool
+    solver: str = ""  # the rung whose solution this is
+    attempts: tuple[Attempt, ...] = ()
 
 
 class NominalOCP:
     """One agent's tightened nominal OCP with `n_nb` neighbour trajectories as parameters."""
 
     def __init__(self, f: ca.Function, *, n: int, m: int, N: int, delta: float, x_des, u_ss, Q, R, P, eta: float,
-                 x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod"):
+                 x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod", K=None,
+                 ladder: bool = True):
         self.n, self.m, self.N, self.n_nb = n, m, N, len(limits)
         self.limits = np.asarray(limits, dtype=float)
         xs = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
@@ -94,6 +330,7 @@ class NominalOCP:
         self._coupling_rows = np.array([[k * (n + self.n_nb) + n + j for j in range(self.n_nb)] for k in range(N)],
                                        dtype=int).reshape(N, self.n_nb)
         x_box, u_box = np.asarray(x_box, float), np.asarray(u_box, float)
+        self.f, self.x_box = f, x_box
         lbw, ubw = [], []
         for _ in range(N):
             lbw += list(x_box[:, 0]) + list(u_box[:, 0])
@@ -102,22 +339,86 @@ class NominalOCP:
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
-        self._lbg_list = self._lbg.tolist()
+        self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
         self._no_p = np.zeros(0)
-        self._zeros = ([0.0] * self.nw, [0.0] * self.ng)
+        self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
-        nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
-        self.solver = ca.nlpsol(f"ocp_{solver.replace('-', '_')}", plugin, nlp, opts)
-        self._g = ca.Function("g", [nlp["x"], Y], [nlp["g"]])
+        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
+        name = f"ocp_{solver.replace('-', '_')}"
+        if solver in COMPILED:
+            self.solver = CompiledSolver(name, plugin, self._nlp, opts)
+        else:
+            self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
+        self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
         self.solver_name = solver
+        self.ladder = ladder
+        self._rescue: ca.Function | None = None  # built on first need, once
+        self._cold: dict[str, ca.Function] = {}  # built on first use, once
+        self._cold_args = (f, n, m, N, delta, x_des, u_ss, K, u_box)
+
+    @staticmethod
+    def _cold_start_fn(kind: str, f, n, m, N, delta, x_des, u_ss, K, u_box) -> ca.Function | None:
+        """w0 for the t=0 problem as compiled functions of x0 (each an SX function, built once):
+        hold: x0 repeated with u_ss; rollout: the terminal controller u = u_ss - K (x - x_des) clipped
+        to U_bar, integrated by the OCP's own RK4 (so the guess satisfies (19b) exactly); line: the
+        straight line to x_des with inverse-dynamics inputs (3 Newton steps on f(x_k, u) = dx/delta)
+        projected into U_bar."""
+        x0 = ca.SX.sym("x0", n)
+        xd, us = ca.DM(x_des), ca.DM(u_ss)
+        lo, hi = ca.DM(u_box[:, 0]), ca.DM(u_box[:, 1])
+        if kind == "hold":
+            return ca.Function("cold_hold", [x0], [ca.vertcat(*([x0, us] * N), x0)])
+        if kind == "rollout" and K is not None:
+            Kd, x, w = ca.DM(K), x0, []
+            for _ in range(N):
+                u = ca.fmin(ca.fmax(us - Kd @ (x - xd), lo), hi)
+                w += [x, u]
+                x = rk4_fixed_u(f, x, u, delta)
+            return ca.Function("cold_rollout", [x0], [ca.vertcat(*w, x)])
+        if kind == "line" and m == n:
+            xs, uu = ca.SX.sym("xs", n), ca.SX.sym("uu", m)
+            fx = f(xs, uu)
+            newton = ca.Function("newton", [xs, uu], [ca.jacobian(fx, uu), fx])
+            w = []
+            for k in range(N):
+                xk, xn = x0 + (k / N) * (xd - x0), x0 + ((k + 1) / N) * (xd - x0)
+                u, v = us, (xn - xk) / delta
+                for _ in range(3):
+                    Ju, fv = newton(0.5 * (xk + xn), u)
+                    u = u - ca.solve(Ju, fv - v)
+                w += [xk, ca.fmin(ca.fmax(u, lo), hi)]
+            return ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
+        return None
+
+    def fast(self, fn: ca.Function):
+        """fn itself, or fn compiled (CompiledFunction) when this OCP's solver is a compiled one:
+        for the controller's small per-step functions, so that the whole step stays out of Python."""
+        return CompiledFunction(fn) if self.solver_name in COMPILED and CompiledFunction.dense(fn) else fn
+
+    def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
+        """The t=0 initial guess w0 (see _cold_start_fn)."""
+        fn = self._cold.get(kind)
+        if fn is None:
+            fn = self._cold[kind] = self._cold_start_fn(kind, *self._cold_args)
+        if fn is None:
+            raise ValueError(f"cold start '{kind}' unavailable (known: {', '.join(COLD_STARTS)}; rollout needs K, "
+                             "line needs m = n)")
+        return np.asarray(fn(x0)).ravel()
+
+    def rescue(self) -> "_CasadiSolver":
+        if self._rescue is None:
+            plugin, opts = RESCUE_OPTS
+            self._rescue = _CasadiSolver(cached_nlpsol("ocp_ipopt_rescue", plugin, self._nlp, opts))
+        return self._rescue
 
     def set_limits(self, limits) -> None:
         """New coupling limits (they enter only the constraint bounds, so nothing is rebuilt)."""
         self.limits = np.asarray(limits, dtype=float)
         if self.n_nb:
             self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
+        self._ubg_active = {}
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, m, N = self.n, self.m, self.N
@@ -139,31 +440,51 @@ class NominalOCP:
 
     def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> Solution:
-        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve."""
+        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve.
+
+        The ladder: the configured solver; if its result is not accepted (not finite, or a
+        constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
+        primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
+        one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
-        ubg = self._ubg.copy()
-        if self.n_nb:
-            ubg[self._coupling_rows[:, ~active]] = np.inf
-        p = Y.reshape(-1) if self.n_nb else self._no_p
+        key = active.tobytes()
+        ubg = self._ubg_active.get(key)
+        if ubg is None:
+            ubg = self._ubg.copy()
+            if self.n_nb:
+                ubg[self._coupling_rows[:, ~active]] = np.inf
+            self._ubg_active[key] = ubg
+        p = np.ascontiguousarray(Y.reshape(-1), dtype=float) if self.n_nb else self._no_p
         zeros_x, zeros_g = self._zeros
-        # positional call with lists: numpy -> DM conversion costs more than the solve itself
+        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, self._lbg, ubg,
+                zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
+                zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
+        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg)
+        if sol.accepted or not self.ladder:
+            return sol
+        first = sol
+        args[6:8] = zeros_x, zeros_g  # IPOPT starts from the primal guess; its multipliers start at zero
+        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg)
+        if not sol.accepted:
+            sol, first = first, sol  # every rung failed: the first rung's point, as without the ladder
+        sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
+        sol.solve_time_s += first.solve_time_s
+        return sol
+
+    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        r = self.solver.call([w0.tolist(), p.tolist(), lbw.tolist(), ubw.tolist(), self._lbg_list, ubg.tolist(),
-                              zeros_x if lam_x0 is None else lam_x0.tolist(),
-                              zeros_g if lam_g0 is None else lam_g0.tolist()])
+        w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
-        st = self.solver.stats()
-        w = np.array(r[0].nonzeros())
-        g = np.array(r[2].nonzeros())
-        viol = float(max(np.max(lbw - w, initial=0), np.max(w - ubw, initial=0),
-                         np.max(self._lbg - g, initial=0), np.max(g - ubg, initial=0)))
+        status, iters = solver.status()
+        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
+        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((self._lbg - g).max()),
+                   float((g - ubg).max()), 0.0)
         x, u = self.unpack(w)
-        finite = bool(np.all(np.isfinite(w)))
+        finite = bool(np.isfinite(w).all() and np.isfinite(g).all())  # (Python's max skips a later NaN)
         accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
-        return Solution(w, np.array(r[3].nonzeros()), np.array(r[4].nonzeros()), x, u,
-                        str(st.get("return_status", "")), int(st.get("iter_count", -1)),
-                        elapsed, viol, accepted)
+        return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
+                        (Attempt(name, status, iters, elapsed, accepted),))
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray) -> list[tuple[float, str]]:
         """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""

@@ -16,11 +16,15 @@ from tubempc.agents.tube import Design
 from tubempc.problem.graph import coupling_limit, pairs
 
 
-SOLVE_COLUMNS = ["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback"]
+# solver: whose solution was used (the fast solver, "ipopt-rescue", or "candidate" = Appendix B);
+# attempt_times_s: each solver tried, in ladder order, ";"-separated
+SOLVE_COLUMNS = ["agent", "step", "t", "status", "iterations", "solve_time_s", "fallback", "solver", "attempts",
+                 "attempt_times_s"]
 
 
 def _solve_row(s: tuple) -> list:
-    return [s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6]]
+    return [s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6], s[7], s[8],
+            ";".join(repr(float(v)) for v in s[9])]
 
 
 def _violation(v: np.ndarray, box: np.ndarray) -> float:
@@ -84,7 +88,8 @@ class Recorder:
     def solve(self, agent: int, info) -> None:
         """A solve of `agent`, recorded at its instant whenever it arrives."""
         t = info.step * self.scn.feedback_rate * (self.scn.delta / self.scn.feedback_rate)  # = World.t of its tick
-        self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback)))
+        self.solves.append((agent, info.step, t, info.status, info.iterations, info.solve_time_s, int(info.fallback),
+                            info.solver, info.attempts, info.attempt_times_s))
         self.counters["late_plans"] += info.late_plans
         self.counters["fallbacks"] += int(info.fallback)
         self.counters["candidates"] += int(info.status.startswith("candidate"))

@@ -40,7 +40,8 @@ from .messages import (
 )
 
 SCHEMA_VERSION = 3
-"""Raised on every change of the wire layout (2: Plan lost its delta field)."""
+"""Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
+attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan)."""
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1

@@ -221,10 +221,16 @@ class SolveInfo(_Message):
     step: int
     status: str
     iterations: int
-    solve_time_s: Annotated[float, Ge(0)]
+    solve_time_s: Annotated[float, Ge(0)]  # all attempts of the ladder together
     fallback: bool
     late_plans: int
     rejected: int
+    solver: str = field(default="")  # whose solution was used: a solver name, or "candidate" (Appendix B)
+    attempt_times_s: tuple[Annotated[float, Ge(0)], ...] = field(default=())  # one per solver tried, in order
+
+    @property
+    def attempts(self) -> int:
+        return len(self.attempt_times_s)
 
 
 @message("plan")

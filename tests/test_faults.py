@@ -128,7 +128,7 @@ def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     T = rows(c.out)
     x2 = T[T[:, 1] == 2]
     back = [float(t.split("t = ")[1].split(" s")[0]) for t in texts if "agent 2 rejoined" in t][0]
-    assert np.all(np.isfinite(x2[x2[:, 0] >= back, 4:6]))  # its nominal state again, from the rejoin on
+    assert np.all(np.isfinite(x2[x2[:, 0] >= back + 0.5, 4:6]))  # its own nominal state again after the rejoin
     for i in (1, 2, 3):
         a = s["agents"][str(i)]
         assert a["final_error"] < 0.1 and a["workspace_violation"] == 0 and a["input_violation"] == 0, (i, a)

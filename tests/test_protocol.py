@@ -179,7 +179,7 @@ def test_plain_msgpack_sees_documented_structure() -> None:
         "x_bar": {"shape": [3, 2], "data": _f8(0.0, 1.0, 2.0, 3.0, 4.0, 5.0)},
         "u_bar": {"shape": [2, 1], "data": _f8(1.0, 2.0)}, "run_id": 0,
         "solve": {"step": 7, "status": "solved", "iterations": 12, "solve_time_s": 0.003, "fallback": False,
-                  "late_plans": 0, "rejected": 1},
+                  "late_plans": 0, "rejected": 1, "solver": "", "attempt_times_s": []},
     }
     assert msgpack.unpackb(encode(Ready(1, (3, 2), 9)), raw=False) == {"v": SCHEMA_VERSION, "k": "ready",
                                                                         "agent_id": 1, "neighbours": [3, 2], "run_id": 9,
@@ -626,3 +626,14 @@ def test_keys_valid_for_zenoh(run: str, i: int) -> None:
     assert agent_id_of(zenoh.KeyExpr(keys.plan(run, i))) == i
     zenoh.KeyExpr(keys.control(run))
     zenoh.KeyExpr(keys.plant_alive(run))
+
+
+def test_solve_info_carries_the_ladder_attempts():
+    info = SolveInfo(3, "Solve_Succeeded", 12, 0.02, False, 0, 0, solver="ipopt-rescue",
+                     attempt_times_s=(0.008, 0.012))
+    plan = Plan(2, 3, 0.3, 0.1, np.zeros((3, 2)), np.zeros((2, 2)), solve=info)
+    back = decode(encode(plan))
+    assert back == plan and back.solve.attempts == 2 and back.solve.solver == "ipopt-rescue"
+    wire = msgpack.unpackb(encode(plan), raw=False)
+    wire["solve"]["attempt_times_s"] = [0.1, -1.0]
+    _reject(wire, "attempt_times_s", "range")

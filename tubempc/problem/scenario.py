@@ -22,7 +22,7 @@ from tubempc.problem.graph import PRIORITIES, neighbours, pair_limit, priority_r
 __all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "parse"]
 
 CONSTANTS = ("declared", "computed", "one_sided")
-SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt")  # built by agents/ocp.py
+SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt", "sqpmethod-c")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
 
 
