@@ -34,6 +34,12 @@ def _why(exc: Exception) -> str:
     return re.sub(r"\s*at /\S+\.rs:\d+\.?", "", text).strip() or type(exc).__name__
 
 
+_WAIT_BEFORE_DROP = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+WAIT_BEFORE_DROP_US = 20000  # a droppable (realtime) message waits up to 20 ms for a full queue before it is dropped:
+# long enough that a CPU-starved sender loses nothing (1 ms lost plans), short enough that a partitioned peer costs
+# a publisher at most 20 ms per message
+
+
 def config(listen: list[str], connect: list[str], config_file: str | None = None,
            mode: str | None = None) -> zenoh.Config:
     """A Zenoh config: the JSON5 file (or $ZENOH_CONFIG) if given, else an embedded default
@@ -57,6 +63,8 @@ def config(listen: list[str], connect: list[str], config_file: str | None = None
             conf.insert_json5("connect/endpoints", json.dumps(connect))
     except Exception as exc:  # noqa: BLE001
         raise NetError(f"invalid --listen/--connect/--mode: {_why(exc)}") from None
+    if conf.get_json(_WAIT_BEFORE_DROP) == "1000":  # Zenoh's default, 1 ms: too short on a busy machine
+        conf.insert_json5(_WAIT_BEFORE_DROP, str(WAIT_BEFORE_DROP_US))
     return conf
 
 
