@@ -64,10 +64,6 @@ class PlantProcess:
     def first_solve_at(self):
         return self.session.first_solve_at
 
-    @property
-    def tick_times(self):
-        return self.session.tick_times
-
     def abort(self, reason: str) -> None:
         try:
             self.shell.perform(self.session.abort(reason))

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_runtime import Cluster
+from test_runtime import cluster  # noqa: F401 - the fixture
 
 from common import PAPER
 
@@ -34,19 +34,6 @@ def wait_for_t(out: Path, t: float, timeout: float = 90) -> None:
             return
         time.sleep(0.05)
     pytest.fail(f"the run never reached t = {t}")
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    made = []
-
-    def make(**kw):
-        c = Cluster(tmp_path / f"c{len(made)}", **kw)
-        made.append(c)
-        return c
-    yield make
-    for c in made:
-        c.kill()
 
 
 def scenario(tmp_path: Path, duration: float, extra: str = "") -> Path:

@@ -17,8 +17,7 @@ from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, State
 
 from common import ENV, EXE, ROOT
-from test_faults import cluster  # noqa: F401 - the fixture
-from test_runtime import read, sim_out  # noqa: F401 - the fixture
+from test_runtime import cluster, read, sim_out  # noqa: F401 - the fixtures
 
 
 def intruder(c) -> zenoh.Session:

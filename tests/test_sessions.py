@@ -150,6 +150,13 @@ def agent(scn, des, i, run=RUN):
     return AgentSession(scn, d, ctrl, run, lambda z, rank: AgentController(scn, d, z, None, rank))
 
 
+def on_bus(s, des, **plant_kw):
+    """A bus with the plant and every agent of `s` on it."""
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s, des, RUN, **plant_kw))
+    return bus, plant, {i: bus.add(i, agent(s, des, i)) for i in s.ids}
+
+
 def sim_rows(scn, des):
     rec = Recorder(scn, des)
     sim.closed_loop(scn, des, in_process(scn, des), World(scn), rec)
@@ -176,9 +183,7 @@ def test_lockstep_through_the_sessions_equals_sim_whatever_the_join_order(scn, d
 def test_a_start_that_is_repeated_or_duplicated_changes_nothing(scn, des):
     s3 = short(scn, 3)
     ref = sim_rows(s3, des)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s3, des, RUN))
-    agents = {i: bus.add(i, agent(s3, des, i)) for i in s3.ids}
+    bus, plant, agents = on_bus(s3, des)
     start = encode(Control(kind="start", roster=s3.ids, run_id=RID))
 
     def dup(b):
@@ -192,9 +197,7 @@ def test_a_start_that_is_repeated_or_duplicated_changes_nothing(scn, des):
 def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejected_and_harmless(scn, des):
     s4 = short(scn, 4)
     ref = sim_rows(s4, des)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s4, des, RUN))
-    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    bus, plant, agents = on_bus(s4, des)
     N = s4.N
     bad = [
         (keys.state(RUN, 2), encode(State(run_id=RID, agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
@@ -229,9 +232,7 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
 
 def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
     s6 = short(scn, 6)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s6, des, RUN, clock="realtime"))
-    agents = {i: bus.add(i, agent(s6, des, i)) for i in s6.ids}
+    bus, plant, agents = on_bus(s6, des, clock="realtime")
     gone = []
 
     def kill(b):
@@ -248,9 +249,7 @@ def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
 
 def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
     s3 = short(scn, 3)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s3, des, RUN))
-    agents = {i: bus.add(i, agent(s3, des, i)) for i in s3.ids}
+    bus, plant, agents = on_bus(s3, des)
     while plant.s.world.tick < 5:
         if not bus.step():
             bus.now += 0.001
@@ -265,9 +264,7 @@ def test_a_plan_not_ready_in_time_is_replaced_by_the_candidate_and_published(scn
     """realtime: agent 2 never gets agent 1's step-2 plan (dropped), so at its tick it publishes
     the Appendix B candidate as its own step-2 plan; agent 3 uses that."""
     s4 = short(scn, 4)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s4, des, RUN, clock="realtime"))
-    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    bus, plant, agents = on_bus(s4, des, clock="realtime")
     bus.drop = lambda peer, key: peer.name == 2 and key == keys.plan(RUN, 1) and agents[1].s.ctrl.plan.step == 2
     bus.run(plant)
     assert plant.finished.status == "completed"
@@ -281,9 +278,7 @@ def test_a_plan_not_ready_in_time_is_replaced_by_the_candidate_and_published(scn
 def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_rejected(scn, des):
     s4 = short(scn, 4)
     ref = sim_rows(s4, des)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s4, des, RUN))
-    agents = {i: bus.add(i, agent(s4, des, i)) for i in s4.ids}
+    bus, plant, agents = on_bus(s4, des)
     second = []
     N = s4.N
 
@@ -308,10 +303,7 @@ def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):
     s4 = short(scn, 4, priority="colour")
     assert s4.rank != scn.rank  # agent 2 (the middle of the path) now solves before 1 and 3
     ref = sim_rows(s4, des)
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s4, des, RUN))
-    for i in s4.ids:
-        bus.add(i, agent(s4, des, i))
+    bus, plant, _ = on_bus(s4, des)
     bus.run(plant)
     assert plant.finished.status == "completed"
     for i in s4.ids:
