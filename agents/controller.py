@@ -34,6 +34,23 @@ class InfeasibleStart(RuntimeError):
 
 
 @dataclass
+class PlanJob:
+    """The inputs of one DFHOCP solve, as data: `NominalOCP.solve_job` solves it anywhere (in this
+    process or a solver worker), `AgentController.complete` adopts the result."""
+    agent_id: int
+    step: int
+    epoch: int  # the controller's restart count: a job of an earlier epoch is stale
+    x_init: np.ndarray  # x_bar(t_k), eq. (19b)
+    Y: np.ndarray  # neighbour predictions (n_nb, N+1, n)
+    active: np.ndarray
+    w0: np.ndarray
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
+    limits: np.ndarray  # the coupling limits the OCP must have
+    late: int  # higher-priority neighbours whose step-k plan was missing
+
+
+@dataclass
 class Output:
     tick: int
     u: np.ndarray
@@ -85,6 +102,7 @@ class AgentController:
         self._sol: Solution | None = None
         self.lost: set[int] = set()  # neighbours that left the run: no longer coupled
         self.first_step = 0
+        self.epoch = 0
         self.fallbacks = 0
         self.late_plans = 0
         self.set_neighbour_z(neighbour_z)
@@ -156,6 +174,7 @@ class AgentController:
         (Algorithm 2's step 0 for this agent alone)."""
         self.plan, self._sol, self.plans = None, None, {}  # after an outage: start over from the measurement
         self.first_step = step
+        self.epoch += 1
 
     def has_plan(self, step: int) -> bool:
         return step in self.plans
@@ -169,10 +188,55 @@ class AgentController:
         return Output(tick, u, x_bar.copy(), u_bar.copy())
 
     def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
-        """Solve the DFHOCP of instant `step` (x0: the measurement, used at step 0 only)."""
+        """Solve the DFHOCP of instant `step` here (x0: the measurement, used at the first step only)."""
+        job = self.prepare(step, x0)
+        return self.complete(job, self.ocp.solve_job(job))
+
+    def prepare(self, step: int, x0: np.ndarray | None = None) -> PlanJob:
+        """The solve of instant `step` as a job (x0: the measurement, used at the first step only)."""
         if step != self.next_step:
             raise ValueError(f"agent {self.id}: asked to plan step {step}, the next is {self.next_step}")
-        return self._sample(step, None if x0 is None else np.asarray(x0, dtype=float))
+        if self._sol is None:
+            if x0 is None:
+                raise ValueError(f"agent {self.id}: the first plan needs the measured x(0)")
+            x_init = np.array(x0, dtype=float)  # Algorithm 2, step 0: e(0) = e_bar(0)
+            w0 = self.ocp.cold_start(x_init, COLD_START)
+            lam = (None, None)
+        else:
+            xc, uc = self._candidate()
+            x_init = xc[0]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            w0 = NominalOCP.pack(xc, uc)
+            lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
+        Y, active, late = self._neighbour_trajectories(step)
+        return PlanJob(self.id, step, self.epoch, x_init, Y, active, w0, *lam, self.ocp.limits.copy(), late)
+
+    def complete(self, job: PlanJob, sol: Solution) -> tuple[Plan, SolveInfo] | None:
+        """Adopt the solution of `job` as the plan of its step; None if the job is stale (its step was
+        replaced by the candidate meanwhile, or the controller restarted)."""
+        if job.epoch != self.epoch or job.step != self.next_step:
+            return None
+        self.late_plans += job.late
+        fallback = False
+        if not sol.accepted:
+            if self._sol is None:
+                # named at the rollout, which meets (19b) and U_bar by construction, rather than at a
+                # failed solver's last iterate (whose worst row is often an arbitrary dynamics defect)
+                at_guess = COLD_START == "rollout"
+                worst = self.ocp.violations(job.w0 if at_guess else sol.w, job.Y, job.active, job.x_init)
+                what = worst[0][1] if worst else f"solver status {sol.status}"
+                if worst and at_guess:
+                    what += " (along the terminal controller's rollout from x0)"
+                for c, j in enumerate(self.neighbours):
+                    what = what.replace(f"neighbour #{c}", f"agent {j}")
+                tried = "; ".join(f"{a.solver}: {a.status}" for a in sol.attempts)
+                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({tried}); "
+                                      f"most violated: {what}")
+            xc, uc = self._candidate()
+            sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
+                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False, "candidate",
+                           sol.attempts)
+            fallback = True
+        return self._adopt(job.step, sol, fallback, job.late, sol.status)
 
     def candidate(self, step: int) -> tuple[Plan, SolveInfo]:
         """Appendix B's candidate as the plan of `step`: for a plan not ready in time."""
@@ -211,43 +275,6 @@ class AgentController:
         u_loc = self.u_ss - self.d.terminal.K @ (xN - self.x_des)
         xn = np.asarray(self._loc_step(xN)).ravel()
         return np.vstack([x[1:], xn]), np.vstack([u[1:], u_loc])
-
-    def _sample(self, step: int, x: np.ndarray | None) -> tuple[Plan, SolveInfo]:
-        if self._sol is None:
-            if x is None:
-                raise ValueError(f"agent {self.id}: the first plan needs the measured x(0)")
-            x_init = x.copy()  # Algorithm 2, step 0: e(0) = e_bar(0)
-            w0 = self.ocp.cold_start(x_init, COLD_START)
-            lam = (None, None)
-        else:
-            xc, uc = self._candidate()
-            x_init = xc[0]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
-            w0 = NominalOCP.pack(xc, uc)
-            lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
-        Y, active, late = self._neighbour_trajectories(step)
-        self.late_plans += late
-        sol = self.ocp.solve(x_init, Y, active, w0, *lam)
-        fallback = False
-        if not sol.accepted:
-            if self._sol is None:
-                # named at the rollout, which meets (19b) and U_bar by construction, rather than at a
-                # failed solver's last iterate (whose worst row is often an arbitrary dynamics defect)
-                at_guess = COLD_START == "rollout"
-                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init)
-                what = worst[0][1] if worst else f"solver status {sol.status}"
-                if worst and at_guess:
-                    what += " (along the terminal controller's rollout from x0)"
-                for c, j in enumerate(self.neighbours):
-                    what = what.replace(f"neighbour #{c}", f"agent {j}")
-                tried = "; ".join(f"{a.solver}: {a.status}" for a in sol.attempts)
-                raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({tried}); "
-                                      f"most violated: {what}")
-            xc, uc = self._candidate()
-            sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
-                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False, "candidate",
-                           sol.attempts)
-            fallback = True
-        return self._adopt(step, sol, fallback, late, sol.status)
 
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)

@@ -290,6 +290,9 @@ class Solution:
     attempts: tuple[Attempt, ...] = ()
 
 
+_COLD_FNS: dict[tuple, tuple] = {}  # cold-start functions, one per model, horizon and input box
+
+
 class NominalOCP:
     """One agent's tightened nominal OCP with `n_nb` neighbour trajectories as parameters."""
 
@@ -355,29 +358,33 @@ class NominalOCP:
         self.solver_name = solver
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
-        self._cold: dict[str, ca.Function] = {}  # built on first use, once
-        self._cold_args = (f, n, m, N, delta, x_des, u_ss, K, u_box)
+        self._cold_args = (f, n, m, N, delta, u_box)
+        self._cold_params = (np.asarray(x_des, float), np.asarray(u_ss, float), None if K is None else np.asarray(K, float))
 
     @staticmethod
-    def _cold_start_fn(kind: str, f, n, m, N, delta, x_des, u_ss, K, u_box) -> ca.Function | None:
-        """w0 for the t=0 problem as compiled functions of x0 (each an SX function, built once):
+    def _cold_start_fn(kind: str, f, n, m, N, delta, u_box) -> ca.Function | None:
+        """w0 for the t=0 problem as a function of (x0, x_des, u_ss, K), an SX function built once per
+        model, horizon and input box and shared by every agent with them:
         hold: x0 repeated with u_ss; rollout: the terminal controller u = u_ss - K (x - x_des) clipped
         to U_bar, integrated by the OCP's own RK4 (so the guess satisfies (19b) exactly); line: the
         straight line to x_des with inverse-dynamics inputs (3 Newton steps on f(x_k, u) = dx/delta)
         projected into U_bar."""
-        x0 = ca.SX.sym("x0", n)
-        xd, us = ca.DM(x_des), ca.DM(u_ss)
+        key = (kind, id(f), n, m, N, delta, np.asarray(u_box, float).tobytes())
+        if key in _COLD_FNS:
+            return _COLD_FNS[key][1]
+        x0, xd, us, Kd = ca.SX.sym("x0", n), ca.SX.sym("x_des", n), ca.SX.sym("u_ss", m), ca.SX.sym("K", m, n)
         lo, hi = ca.DM(u_box[:, 0]), ca.DM(u_box[:, 1])
+        fn = None
         if kind == "hold":
-            return ca.Function("cold_hold", [x0], [ca.vertcat(*([x0, us] * N), x0)])
-        if kind == "rollout" and K is not None:
-            Kd, x, w = ca.DM(K), x0, []
+            fn = ca.vertcat(*([x0, us] * N), x0)
+        elif kind == "rollout":
+            x, w = x0, []
             for _ in range(N):
                 u = ca.fmin(ca.fmax(us - Kd @ (x - xd), lo), hi)
                 w += [x, u]
                 x = rk4_fixed_u(f, x, u, delta)
-            return ca.Function("cold_rollout", [x0], [ca.vertcat(*w, x)])
-        if kind == "line" and m == n:
+            fn = ca.vertcat(*w, x)
+        elif kind == "line" and m == n:
             xs, uu = ca.SX.sym("xs", n), ca.SX.sym("uu", m)
             fx = f(xs, uu)
             newton = ca.Function("newton", [xs, uu], [ca.jacobian(fx, uu), fx])
@@ -389,8 +396,11 @@ class NominalOCP:
                     Ju, fv = newton(0.5 * (xk + xn), u)
                     u = u - ca.solve(Ju, fv - v)
                 w += [xk, ca.fmin(ca.fmax(u, lo), hi)]
-            return ca.Function("cold_line", [x0], [ca.vertcat(*w, xd)])
-        return None
+            fn = ca.vertcat(*w, xd)
+        if fn is not None:
+            fn = ca.Function(f"cold_{kind}", [x0, xd, us, Kd], [fn])
+        _COLD_FNS[key] = (f, fn)  # f kept alive, so that its id stays its own
+        return fn
 
     def fast(self, fn: ca.Function):
         """fn itself, or fn compiled (CompiledFunction) when this OCP's solver is a compiled one:
@@ -399,13 +409,12 @@ class NominalOCP:
 
     def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
         """The t=0 initial guess w0 (see _cold_start_fn)."""
-        fn = self._cold.get(kind)
-        if fn is None:
-            fn = self._cold[kind] = self._cold_start_fn(kind, *self._cold_args)
+        xd, us, K = self._cold_params
+        fn = None if kind == "rollout" and K is None else self._cold_start_fn(kind, *self._cold_args)
         if fn is None:
             raise ValueError(f"cold start '{kind}' unavailable (known: {', '.join(COLD_STARTS)}; rollout needs K, "
                              "line needs m = n)")
-        return np.asarray(fn(x0)).ravel()
+        return np.asarray(fn(x0, xd, us, np.zeros((self.m, self.n)) if K is None else K)).ravel()
 
     def rescue(self) -> "_CasadiSolver":
         if self._rescue is None:
@@ -471,6 +480,12 @@ class NominalOCP:
         sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
         sol.solve_time_s += first.solve_time_s
         return sol
+
+    def solve_job(self, job) -> Solution:
+        """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
+        if not np.array_equal(job.limits, self.limits):
+            self.set_limits(job.limits)
+        return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g)
 
     def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control

@@ -2,8 +2,9 @@
 
 Each hosted agent is an `AgentSession` with its own keys, liveliness token and
 controller, so moving one to another host changes nothing.  The loop: drain every
-event into the sessions, answer the newest states (`respond`: microseconds), then
-one solve (`work`) if nothing is waiting, round robin over the hosted agents.
+event into the sessions (solutions included), answer the newest states (`respond`:
+microseconds), then hand every solve that can start to the solver (agents/worker.py:
+a forked process by default), round robin over the hosted agents.
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import zenoh
 
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.agents.tube import DesignError, design_agent
+from tubempc.agents.worker import InlineSolver, make_solver
 from tubempc.net import NetError, Shell, config, open_session
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
@@ -45,14 +47,25 @@ def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, jo
 
 
 class AgentHost:
-    def __init__(self, sessions: list[AgentSession], shell: Shell):
+    def __init__(self, sessions: list[AgentSession], shell: Shell, solver=None):
         self.sessions, self.shell = sessions, shell
         self.by_id = {s.id: s for s in sessions}
         self.done: dict[int, object] = {}
+        self.jobs: dict[int, object] = {}  # agent id -> its job out with the solver
+        self.solver = solver or InlineSolver({s.id: s.ctrl_ready.ocp for s in sessions})
+        self.solver.attach(shell.inbox.q.put)
         self._next = 0
 
     def _route(self, ev, now: float) -> None:
         kind, key, value = ev
+        if kind == "solved":
+            s = self.by_id[key]
+            job = self.jobs.pop(key)
+            if s.id not in self.done:
+                self._perform(s, s.finish_work(job, value, now))
+            return
+        if kind == "solver_failed":
+            raise AgentFailure(f"agent {key}: solve failed: {value}" if key else value)
         for s in self._targets(key):
             if s.id in self.done:
                 continue
@@ -83,6 +96,18 @@ class AgentHost:
         if self.shell.finished is not None:
             self.done[s.id] = self.shell.finished
 
+    def _submit(self) -> None:
+        """Hand every solve that can start to the solver, round robin over the hosted agents."""
+        live = [s for s in self.sessions if s.id not in self.done]
+        for k in range(len(live)):
+            s = live[(self._next + k) % len(live)]
+            if s.id in self.done or s.id in self.jobs or not s.can_work():
+                continue
+            job = s.begin_work(time.monotonic())
+            self.jobs[s.id] = job
+            self.solver.submit(s.id, job)
+        self._next = (self._next + 1) % max(len(live), 1)
+
     def run(self) -> None:
         for s in self.sessions:
             self._perform(s, s.start(time.monotonic()))
@@ -90,26 +115,18 @@ class AgentHost:
             live = [s for s in self.sessions if s.id not in self.done]
             deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
             wait = (min(deadlines) - time.monotonic()) if deadlines else 0.5
-            busy = any(s.can_work() for s in live)
-            ev = self.shell.inbox.get(None if busy else max(wait, 0.0))
+            ev = self.shell.inbox.get(max(wait, 0.0))
             while ev is not None:  # drain: newest state wins
-                self._route(ev, time.monotonic())
+                try:
+                    self._route(ev, time.monotonic())
+                except InfeasibleStart as exc:
+                    raise AgentFailure(str(exc)) from None
                 ev = self.shell.inbox.get(None)
             now = time.monotonic()
             for s in live:
                 if s.id not in self.done:
                     self._perform(s, s.respond(now) + s.advance(now))
-            live = [s for s in self.sessions if s.id not in self.done]
-            for k in range(len(live)):  # one solve, round robin
-                s = live[(self._next + k) % len(live)]
-                if s.can_work():
-                    self._next = (self._next + k + 1) % len(live)
-                    try:
-                        self._perform(s, s.work(time.monotonic()))
-                    except InfeasibleStart as exc:
-                        raise AgentFailure(str(exc)) from None
-                    self._perform(s, s.respond(time.monotonic()))
-                    break
+            self._submit()
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:
             raise AgentFailure(failed[0].reason)
@@ -133,16 +150,22 @@ def parse_ids(text: str) -> list[int]:
 
 
 def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_config, mode, solver=None,
-         join_timeout: float = JOIN_TIMEOUT) -> None:
+         join_timeout: float = JOIN_TIMEOUT, solve_in: str = "worker") -> None:
     sessions = [build_session(scn, i, run, solver, join_timeout) for i in agent_ids]
     conf = config(listen, connect, zenoh_config, mode)
-    session = open_session(conf)
-    shell = Shell(session, log)
+    placement = make_solver(solve_in, {s.id: s.ctrl_ready.ocp for s in sessions})  # forks before Zenoh starts
     try:
-        AgentHost(sessions, shell).run()
+        session = open_session(conf)
+        try:
+            shell = Shell(session, log)
+            try:
+                AgentHost(sessions, shell, placement).run()
+            finally:
+                shell.close()
+        finally:
+            session.close()
     finally:
-        shell.close()
-        session.close()
+        placement.close()
 
 
 __all__ = ["AgentFailure", "AgentHost", "main", "NetError", "parse_ids", "zenoh"]

@@ -13,6 +13,7 @@ the same process.
 from __future__ import annotations
 
 import argparse
+import itertools
 import dataclasses
 import importlib.util
 import statistics
@@ -74,7 +75,9 @@ def main() -> None:
             data = p.encode(msg)
             assert p.decode(data, **kw) == msg
             cases.append((vname, mname, "encode", len(data), lambda p=p, msg=msg: p.encode(msg)))
-            cases.append((vname, mname, "decode", len(data), lambda p=p, data=data, kw=kw: p.decode(data, **kw)))
+            copies = [bytes(bytearray(data)) for _ in range(2)]  # alternate: decode's one-payload memo never hits
+            cases.append((vname, mname, "decode", len(data),
+                          lambda p=p, nxt=itertools.cycle(copies).__next__, kw=kw: p.decode(nxt(), **kw)))
 
     clock = time.perf_counter_ns
     times: list[list[int]] = [[] for _ in cases]

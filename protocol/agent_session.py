@@ -23,7 +23,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from tubempc.agents.controller import AgentController
+from tubempc.agents.controller import AgentController, PlanJob
+from tubempc.agents.ocp import Solution
 from tubempc.agents.tube import AgentDesign
 from tubempc.problem.graph import neighbours, priority_rank
 from tubempc.problem.scenario import Scenario
@@ -68,7 +69,8 @@ class AgentSession:
         self.state: State | None = None  # the newest unanswered state
         self.last_tick = -1
         self.waiting_since: float | None = None
-        self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0}
+        self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0, "stale_solves": 0}
+        self.solving = False  # a job from begin_work is out (with its shell's solver)
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -307,7 +309,7 @@ class AgentSession:
 
     def can_work(self) -> bool:
         """A solve is possible now: the next plan's inputs are all here."""
-        if self.phase != "running" or self.ctrl is None:
+        if self.phase != "running" or self.ctrl is None or self.solving:
             return False
         step = self.ctrl.next_step
         if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
@@ -318,10 +320,26 @@ class AgentSession:
         return not self.ctrl.waiting_for(step)
 
     def work(self, now: float) -> list:
-        """One solve of Algorithm 1 (call only when can_work())."""
-        step = self.ctrl.next_step
-        plan, solve = self.ctrl.make_plan(step, self.state.x if self.ctrl.plan is None else None)
-        return self._publish_plan(plan, solve)
+        """One solve of Algorithm 1, here (call only when can_work())."""
+        job = self.begin_work(now)
+        return self.finish_work(job, self.ctrl.ocp.solve_job(job), now)
+
+    def begin_work(self, now: float) -> PlanJob:
+        """The next solve as a job for the shell's solver (call only when can_work()); its solution
+        goes to finish_work.  Feedback goes on meanwhile."""
+        self.solving = True
+        return self.ctrl.prepare(self.ctrl.next_step, self.state.x if self.ctrl.plan is None else None)
+
+    def finish_work(self, job: PlanJob, sol: Solution, now: float) -> list:
+        """Publish the plan of a solved job; a job overtaken meanwhile (its step got the candidate, or the
+        agent restarted) is dropped and counted."""
+        self.solving = False
+        adopted = self.ctrl.complete(job, sol)
+        if adopted is None:
+            self.counters["stale_solves"] += 1
+            return [Log("WARN", f"agent {self.id}: the step-{job.step} solve ended after its plan was replaced "
+                                f"({sol.solve_time_s * 1e3:.1f} ms); dropped")]
+        return self._publish_plan(*adopted)
 
     def next_deadline(self) -> float | None:
         if self.plant_gone_at is not None and self.phase != "done":

@@ -390,6 +390,25 @@ def encode(msg: Message) -> bytes:
     return data  # type: ignore[no-any-return]
 
 
+_last: tuple[Any, Any] = (None, None)  # the last payload parsed and its message (messages are never mutated)
+
+
+def _parse(data: bytes | bytearray) -> Any:
+    try:
+        obj = _unpack(data)
+    except ProtocolError:
+        raise
+    except Exception as e:
+        detail = f": {_clip(str(e))}" if str(e) else ""
+        raise ProtocolError(f"not valid msgpack ({type(e).__name__}{detail})") from e
+    try:
+        return _parse_top(obj)
+    except ProtocolError:
+        raise
+    except Exception as e:
+        raise ProtocolError(f"invalid message ({type(e).__name__}: {_clip(str(e))})") from e
+
+
 def decode(
     data: bytes,
     *,
@@ -414,19 +433,13 @@ def decode(
         raise ProtocolError(f"payload must be bytes, got {_tname(data)}", "type")
     if len(data) > MAX_PAYLOAD:
         raise ProtocolError(f"payload of {len(data)} bytes exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size")
-    try:
-        obj = _unpack(data)
-    except ProtocolError:
-        raise
-    except Exception as e:
-        detail = f": {_clip(str(e))}" if str(e) else ""
-        raise ProtocolError(f"not valid msgpack ({type(e).__name__}{detail})") from e
-    try:
-        msg = _parse_top(obj)
-    except ProtocolError:
-        raise
-    except Exception as e:
-        raise ProtocolError(f"invalid message ({type(e).__name__}: {_clip(str(e))})") from e
+    global _last
+    if type(data) is bytes and data is _last[0]:
+        msg = _last[1]  # the same payload handed to several hosted agents: parsed and checked once
+    else:
+        msg = _parse(data)
+        if type(data) is bytes:
+            _last = (data, msg)
     cls = type(msg)
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected {expect.__name__}, got {cls.__name__}", "tag")

@@ -26,7 +26,7 @@ LAYERS = [
     ("core", ["tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.recorder"]),
     ("protocol", ["tubempc.protocol.codec", "tubempc.protocol.keys", "tubempc.protocol.agent_session",
                   "tubempc.protocol.plant_session", "tubempc.protocol"]),
-    ("shells", ["tubempc.net", "tubempc.agents.process", "tubempc.plant.process", "tubempc.plant.rerun_log",
+    ("shells", ["tubempc.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process", "tubempc.plant.rerun_log",
                 "tubempc.plant.report", "tubempc.sim", "tubempc.launcher", "tubempc.secure", "tubempc.cli",
                 "tubempc.agents", "tubempc.plant", "tubempc"]),
 ]

@@ -238,7 +238,9 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     try:
         time.sleep(5.0)  # in the middle of the run
         children = psutil.Process(p.pid).children(recursive=True)
-        assert len(children) == 4
+        direct = psutil.Process(p.pid).children()
+        assert len(direct) == 4  # the plant and three agents, each agent with its solver process
+        assert sorted(len(c.children()) for c in direct) == [0, 1, 1, 1] and len(children) == 7
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
         assert p.returncode == 1 and "interrupted; every process was stopped" in err

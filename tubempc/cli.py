@@ -185,7 +185,7 @@ def cmd_agent(args) -> int:
     zenoh_config = _zenoh_config(args, process_name(ids))
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
-                   args.solver, args.join_timeout)
+                   args.solver, args.join_timeout, args.solve_in)
     except NetError as exc:
         raise UserError(str(exc)) from None
     except AgentFailure as exc:
@@ -266,7 +266,7 @@ def cmd_run(args) -> int:
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
                          run=args.run, verbose=args.verbose, per_process=args.agents_per_process,
-                         secure=args.secure)
+                         secure=args.secure, solve_in=args.solve_in)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     sys.stdout.write(summary_text(summary, args.out))
@@ -384,6 +384,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True)
     p.add_argument("--id", required=True, help="agent id(s) hosted by this process: 3, 1-25 or 1,4,7-9")
     p.add_argument("--solver", default=None, choices=SOLVERS)
+    p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
+                   help="where the solves run: a forked solver process per agent process (default), or inline in it")
     p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
@@ -403,6 +405,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
+    p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
+                   help="where the solves run: a forked solver process per agent process (default), or inline in it")
     p.add_argument("--secure", metavar="DIR", help="TLS + mTLS + ACL from `tubempc secure` (tls/ on loopback)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)

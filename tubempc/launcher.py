@@ -30,7 +30,8 @@ def groups(ids, per_process: int) -> list[list[int]]:
 
 
 def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
-             verbose: bool = False, per_process: int = 1, secure: str | None = None) -> dict[str, list[str]]:
+             verbose: bool = False, per_process: int = 1, secure: str | None = None,
+             solve_in: str = "worker") -> dict[str, list[str]]:
     """The command line of every process, keyed by a readable name; `per_process` agents share one."""
     gs = groups(ids, per_process)
     ports = free_ports(len(gs) + 1)
@@ -48,7 +49,7 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
     for k, g in enumerate(gs, start=1):
         name = f"agent {g[0]}" if len(g) == 1 else f"agents {g[0]}-{g[-1]}"
         cmds[name] = exe + ["agent", "--scenario", scenario_path, "--id", ",".join(map(str, g))] + net(k) + (
-            ["--solver", solver] if solver else [])
+            ["--solver", solver] if solver else []) + (["--solve-in", solve_in] if solve_in != "worker" else [])
     return cmds
 
 
@@ -69,11 +70,11 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
-           per_process: int = 1, secure: str | None = None) -> dict:
+           per_process: int = 1, secure: str | None = None, solve_in: str = "worker") -> dict:
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
-    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process, secure)
+    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process, secure, solve_in)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
