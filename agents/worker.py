@@ -82,7 +82,10 @@ class SolverWorker:
                 ev = self.conn.recv()
             except (EOFError, OSError):
                 if self.sink is not None:
-                    self.sink(("solver_failed", 0, f"the solver process exited (code {self.proc.exitcode})"))
+                    self.proc.join(1.0)
+                    code = self.proc.exitcode
+                    how = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
+                    self.sink(("solver_failed", 0, f"the solver process exited ({how})"))
                 return
             self.sink(ev)
 

@@ -67,6 +67,23 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
           f"{np.linalg.norm(x1 - x2, axis=1).max():.3f}; missed {s['run']['missed_commands']}")
 
 
+def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_on(cluster, tmp_path):
+    import psutil
+    c = cluster(scenario=scenario(tmp_path, 30.0))
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 1.0)
+    (solver,) = psutil.Process(c.procs[3].pid).children()  # agent 3's forked solver process
+    solver.kill()
+    c.procs[3].wait(timeout=30)
+    err = c.procs[3].stderr.read()
+    assert c.procs[3].returncode == 1, err
+    assert "the solver process exited (signal 9)" in err and "Traceback" not in err, err
+    del c.procs[3]
+    s = c.wait()
+    assert s["run"]["status"] == "completed" and s["run"]["lost"] == [3]
+
+
 def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tmp_path):
     c = cluster(scenario=scenario(tmp_path, 100.0, 'on_agent_loss = "stop"'))
     for who in ("plant", 1, 2, 3):

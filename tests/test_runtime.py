@@ -115,6 +115,16 @@ def test_run_lockstep_equals_sim(tmp_path, sim_out):
     assert s["run"]["missed_commands"] == 0 and s["run"]["rejected_messages"] == 0
 
 
+def test_two_agents_per_process_with_inline_solves_equals_sim_to_the_bit(tmp_path, sim_out):
+    """The solver placement (a forked solver process by default, inline here) and the hosting change no bit."""
+    out = tmp_path / "run"
+    r = subprocess.run(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off", "--agents-per-process", "2",
+                              "--solve-in", "inline"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    a, b = read(sim_out), read(out)
+    assert a.shape == b.shape and np.abs(a - b).max() == 0.0
+
+
 @pytest.mark.parametrize("order", [("1", "2", "3", "plant"), ("plant", "1", "2", "3"), ("3", "2", "1", "plant")],
                          ids=["plant-last", "plant-first", "agents-reversed"])
 def test_start_order_does_not_matter(cluster, sim_out, order):

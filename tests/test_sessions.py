@@ -96,6 +96,12 @@ class Bus:
             elif isinstance(a, Observe):
                 p.observed.append(a)
 
+    held: list = []  # (job, solution, when it is delivered)
+
+    @staticmethod
+    def solve_delay(agent_id, step) -> float:
+        return 0.0
+
     def inject(self, key: str, data: bytes) -> None:
         self.perform(Peer("intruder", None), [Publish(key, data)])
 
@@ -112,8 +118,16 @@ class Bus:
                 continue
             if isinstance(p.s, AgentSession):
                 acts = p.s.respond(self.now) + p.s.advance(self.now)
+                for job, sol, due in [h for h in self.held if h[0].agent_id == p.name and h[2] <= self.now]:
+                    self.held.remove((job, sol, due))
+                    acts += p.s.finish_work(job, sol, self.now) + p.s.respond(self.now)
                 if p.s.can_work():
-                    acts += p.s.work(self.now) + p.s.respond(self.now)
+                    delay = self.solve_delay(p.name, p.s.ctrl.next_step)
+                    if delay:  # a slow solve: its solution arrives `delay` s later, the feedback goes on
+                        job = p.s.begin_work(self.now)
+                        self.held.append((job, p.s.ctrl.ocp.solve_job(job), self.now + delay))
+                    else:
+                        acts += p.s.work(self.now) + p.s.respond(self.now)
             else:
                 acts = p.s.advance(self.now)
             moved = moved or bool(acts)
@@ -273,6 +287,32 @@ def test_a_plan_not_ready_in_time_is_replaced_by_the_candidate_and_published(scn
     assert any(s == 2 for s in agents[3].s.ctrl.inbox[2])
     fallbacks = [s for s in plant.s.rec.solves if s[0] == 2 and s[6]]
     assert fallbacks and fallbacks[0][1] == 2 and c2.fallbacks >= 1
+
+
+def test_a_solve_that_ends_after_its_plan_was_replaced_is_dropped_and_feedback_never_waits(scn, des):
+    """realtime: agent 2's step-2 solve takes two sampling periods (as in a solver process that fell
+    behind); the feedback goes on, the candidate becomes its step-2 plan, and the late solution is
+    dropped and counted, never published over the plan its neighbours already use."""
+    s5 = short(scn, 5)
+    bus, plant, agents = on_bus(s5, des, clock="realtime")
+    bus.held = []
+    bus.solve_delay = lambda i, step: 2 * s5.delta if (i, step) == (2, 2) else 0.0
+    sent = []
+    perform = bus.perform
+
+    def spy(p, actions):
+        sent.extend(decode(a.data) for a in actions if isinstance(a, Publish) and a.key == keys.plan(RUN, 2))
+        perform(p, actions)
+    bus.perform = spy
+    bus.run(plant)
+    assert plant.finished.status == "completed", plant.logs
+    s2 = agents[2].s
+    assert s2.counters["stale_solves"] == 1 and s2.counters["candidates"] >= 1
+    assert any("step-2 solve ended after its plan was replaced" in t for t in agents[2].logs)
+    steps = [p.step for p in sent]
+    assert steps == sorted(set(steps)) and steps[-1] == s5.steps  # one plan per step, in order, to the end
+    assert [p.solve.fallback for p in sent if p.step == 2] == [True]
+    assert plant.s.rec.counters["missed_commands"] == 0  # the feedback never waited for the slow solve
 
 
 def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_rejected(scn, des):
