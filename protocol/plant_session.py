@@ -59,6 +59,7 @@ class PlantSession:
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
         self.last_heard: dict[int, float] = {}
         self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
+        self.missed: dict[int, int] = {}  # missed deadlines per agent (the first ten logged, then every hundredth)
         self.loop_time = 0.0
         self._loop_t0 = 0.0
 
@@ -203,6 +204,8 @@ class PlantSession:
         self.last_tick[c.agent_id] = c.tick
         out = []
         if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
+            if not worth_logging(self.missed.get(c.agent_id, 1)):
+                return out
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
         if c.agent_id in self.lost:  # its body is driven by the safe input until it rejoins
@@ -318,7 +321,10 @@ class PlantSession:
                     self.rec.counters["unreachable"] += 1
                     self.cmds[i] = self._safe_command(i)
                     continue
-                out += self._event(f"agent {i} missed the deadline of tick {w.tick}; previous command held", "WARN")
+                self.missed[i] = self.missed.get(i, 0) + 1
+                if worth_logging(self.missed[i]):
+                    out += self._event(f"agent {i} missed the deadline of tick {w.tick} (its miss #{self.missed[i]}); "
+                                       "previous command held", "WARN")
                 if i in self.last:
                     self.cmds[i] = self.last[i]
             if not self.ids <= set(self.cmds):
