@@ -14,7 +14,7 @@ import time
 import zenoh
 
 from tubempc.agents.controller import AgentController, InfeasibleStart
-from tubempc.agents.tube import DesignError, design_agent
+from tubempc.agents.tube import DesignError, design_agent_cached
 from tubempc.agents.worker import InlineSolver, make_solver
 from tubempc.net import NetError, Shell, config, open_session
 from tubempc.problem.scenario import Scenario
@@ -36,7 +36,7 @@ def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, jo
     except KeyError:
         raise AgentFailure(f"agent id {agent_id} is not in {scn.path} (ids: {list(scn.ids)})") from None
     try:
-        d = design_agent(scn, spec, scn.graph[agent_id])
+        d = design_agent_cached(scn, spec, scn.graph[agent_id])
     except DesignError as exc:
         raise AgentFailure(str(exc)) from None
     ctrl = AgentController(scn, d, {j: d.z_tilde for j in d.neighbours}, solver)

@@ -434,27 +434,37 @@ def _exceed_fraction(a: AgentSpec, w: float) -> float | None:
     return float(np.mean(np.asarray(fn.map(ts.size)(ts.reshape(1, -1))).ravel() > w))
 
 
-def design(scn: Scenario) -> Design:
-    """The design of a scenario; a pure function of the scenario, the models' expressions and this
-    module's code, so it is kept in the disk cache under the hash of those."""
+def _cached(what: str, scn: Scenario, extra: bytes, compute):
+    """compute(), kept in the disk cache under the hash of the scenario (its name and path aside), `extra`, the
+    models' expressions and this module's code: a design is a pure function of those."""
     import dataclasses
     import pickle
     from pathlib import Path
     from tubempc.problem import cache
     bare = dataclasses.replace(scn, name="", path="")
-    entry = "design-" + cache.key(pickle.dumps(bare), Path(__file__).read_bytes(), np.__version__, ca.__version__,
-                                  *(agent_dynamics(a).serialize() for a in scn.agents)) + ".pickle"
+    entry = f"{what}-" + cache.key(pickle.dumps(bare), extra, Path(__file__).read_bytes(), np.__version__,
+                                   ca.__version__, *(agent_dynamics(a).serialize() for a in scn.agents)) + ".pickle"
     blob = cache.load(entry)
     if blob is not None:
         try:
-            d = pickle.loads(blob)
-            d.scenario = scn
-            return d
+            return pickle.loads(blob)
         except Exception:  # noqa: BLE001 - a damaged entry is recomputed
             pass
-    d = _design(scn)
-    cache.store(entry, pickle.dumps(d))
+    out = compute()
+    cache.store(entry, pickle.dumps(out))
+    return out
+
+
+def design(scn: Scenario) -> Design:
+    """The design of a scenario (disk-cached, see _cached)."""
+    d = _cached("design", scn, b"", lambda: _design(scn))
+    d.scenario = scn
     return d
+
+
+def design_agent_cached(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
+    """design_agent, disk-cached: a process hosting 25 agents of a 100-agent grid starts in a second, not five."""
+    return _cached("agent-design", scn, repr((a.id, tuple(nb))).encode(), lambda: design_agent(scn, a, nb))
 
 
 def _design(scn: Scenario) -> Design:

@@ -44,6 +44,21 @@ def worth_logging(count: int) -> bool:
     return count <= 10 or count % 100 == 0
 
 
+_last_graph: tuple = (None, None)
+
+
+def _graph_and_rank(anns: dict[int, Announce], priority: str) -> tuple[dict, dict]:
+    """The neighbour graph of the announced x0 and ranges, and its priority rank; the agents a process
+    hosts see the same announcements, so it is computed once for all of them (O(N^2))."""
+    global _last_graph
+    key = (priority, tuple((j, a.x0.tobytes(), a.sensing_range) for j, a in sorted(anns.items())))
+    if _last_graph[0] != key:
+        positions = {j: a.x0 for j, a in anns.items()}
+        graph = {j: neighbours(j, positions, anns[j].sensing_range) for j in anns}
+        _last_graph = (key, (graph, priority_rank(graph, priority)))
+    return _last_graph[1]
+
+
 class AgentSession:
     def __init__(self, scn: Scenario, design: AgentDesign, controller: AgentController, run: str,
                  make_controller=None, join_timeout: float = JOIN_TIMEOUT):
@@ -242,14 +257,12 @@ class AgentSession:
         return out + self._join(found)
 
     def _join(self, anns: dict[int, Announce]) -> list:
-        positions = {j: a.x0 for j, a in anns.items()}
-        graph = {j: neighbours(j, positions, anns[j].sensing_range) for j in anns}
+        graph, rank = _graph_and_rank(anns, self.scn.priority)
         nb = graph[self.id]
         if not nb:
             return self._fail(f"no announced agent lies within sensing range {self.spec.sensing_range} of "
                               f"x0 = {self.spec.x0.tolist()}")
         self.consumers = {j for j in anns if self.id in graph[j]}
-        rank = priority_rank(graph, self.scn.priority)
         z = {j: anns[j].z_tilde for j in nb}
         out = []
         if set(nb) == set(self.ctrl_ready.neighbours) and rank == self.ctrl_ready.rank:
