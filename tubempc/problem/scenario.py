@@ -83,9 +83,13 @@ class Scenario:
     def steps(self) -> int:
         return int(round(self.duration / self.delta))
 
-    @property
+    @cached_property
     def ids(self) -> tuple[int, ...]:
         return tuple(a.id for a in self.agents)
+
+    @cached_property
+    def _by_id(self) -> dict[int, AgentSpec]:
+        return {a.id: a for a in self.agents}
 
     @cached_property
     def graph(self) -> dict[int, tuple[int, ...]]:
@@ -103,10 +107,7 @@ class Scenario:
         return pair_limit({a.id: a.sensing_range for a in self.agents}, self.graph, self.epsilon, i, j)
 
     def agent(self, i: int) -> AgentSpec:
-        for a in self.agents:
-            if a.id == i:
-                return a
-        raise KeyError(i)
+        return self._by_id[i]  # KeyError for an unknown id
 
 
 # ---------------------------------------------------------------- parsing
