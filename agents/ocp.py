@@ -304,7 +304,11 @@ class NominalOCP:
         xs = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
         us = [ca.SX.sym(f"u{k}", m) for k in range(N)]
         Y = ca.SX.sym("Y", self.n_nb * (N + 1) * n)
-        xd, uref = ca.DM(x_des), ca.DM(u_ss) if cost == "tracking" else ca.DM.zeros(m)
+        # x_des and the input reference are parameters, so that agents that differ only in them share one solver
+        ref = ca.SX.sym("ref", n + m)
+        xd, uref = ref[:n], ref[n:]
+        self._ref = np.concatenate([np.asarray(x_des, float).ravel(),
+                                    np.asarray(u_ss, float).ravel() if cost == "tracking" else np.zeros(m)])
         Qd, Rd, Pd = ca.DM(Q), ca.DM(R), ca.DM(P)
         J = 0
         g, lbg, ubg = [], [], []
@@ -343,18 +347,17 @@ class NominalOCP:
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self.nw, self.ng = len(lbw), len(lbg)
         self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
-        self._no_p = np.zeros(0)
         self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
-        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
+        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": ca.vertcat(Y, ref)}
         name = f"ocp_{solver.replace('-', '_')}"
         if solver in COMPILED:
             self.solver = CompiledSolver(name, plugin, self._nlp, opts)
         else:
             self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
-        self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
+        self._g = ca.Function("g", [self._nlp["x"], self._nlp["p"]], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
@@ -464,7 +467,7 @@ class NominalOCP:
             if self.n_nb:
                 ubg[self._coupling_rows[:, ~active]] = np.inf
             self._ubg_active[key] = ubg
-        p = np.ascontiguousarray(Y.reshape(-1), dtype=float) if self.n_nb else self._no_p
+        p = self._p(Y)
         zeros_x, zeros_g = self._zeros
         args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, self._lbg, ubg,
                 zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
@@ -480,6 +483,10 @@ class NominalOCP:
         sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
         sol.solve_time_s += first.solve_time_s
         return sol
+
+    def _p(self, Y: np.ndarray) -> np.ndarray:
+        """The NLP's parameters: the neighbour predictions, then x_des and the input reference."""
+        return np.concatenate([np.asarray(Y, dtype=float).reshape(-1) if self.n_nb else self._ref[:0], self._ref])
 
     def solve_job(self, job) -> Solution:
         """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
@@ -505,7 +512,7 @@ class NominalOCP:
         """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""
         n, N = self.n, self.N
         out = []
-        g = np.asarray(self._g(w, Y.reshape(-1) if self.n_nb else np.zeros(0))).ravel()
+        g = np.asarray(self._g(w, self._p(Y))).ravel()
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:n] = ubw[:n] = x_init
         sg = n + self.n_nb
