@@ -41,6 +41,7 @@ class Progress:
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Progress | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
+    readers = {i: [j for j in order if i in controllers[j].neighbours] for i in order}  # who uses i's plans
     while True:
         tick, t = world.tick, world.t
         outputs = {}
@@ -48,7 +49,7 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
             out = controllers[i].on_tick(tick, world.x[i])
             outputs[i] = out
             if out.plan is not None:
-                for j in order:
+                for j in readers[i]:
                     controllers[j].receive_plan(out.plan)
                 recorder.solve(i, out.solve)
                 if observer:
