@@ -19,7 +19,7 @@ from tubempc.agents.worker import InlineSolver, make_solver
 from tubempc.net import NetError, Shell, config, open_session
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.agent_session import JOIN_TIMEOUT, AgentSession
+from tubempc.protocol.agent_session import JOIN_TIMEOUT, AgentSession, commands_message
 
 log = logging.getLogger("tubempc.agent")
 
@@ -73,15 +73,13 @@ class AgentHost:
             self._perform(s, acts)
 
     def _targets(self, key: str) -> list[AgentSession]:
-        """The hosted sessions an event is for: states to their agent, plans to the agents that
+        """The hosted sessions an event is for: plans to the agents that
         subscribed to them, a token alive/sub/<s>/<p> to p, the rest to all (a stray message goes
         to one session, which rejects and counts it)."""
         parts = key.split("/")
         try:
-            if len(parts) == 5 and parts[2] == "agent" and parts[4] in ("state", "plan"):
+            if len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
                 j = int(parts[3])
-                if parts[4] == "state":
-                    return [self.by_id[j]] if j in self.by_id else self.sessions[:1]
                 subs = [s for s in self.sessions if s.ctrl is not None and j in s.ctrl.neighbours]
                 return subs or self.sessions[:1]
             if len(parts) == 6 and parts[2:4] == ["alive", "sub"] and int(parts[5]) in self.by_id:
@@ -95,6 +93,11 @@ class AgentHost:
         self.shell.perform(acts, lambda replies: s.receive_replies(replies, time.monotonic()))
         if self.shell.finished is not None:
             self.done[s.id] = self.shell.finished
+
+    def _send_answers(self) -> None:
+        """This pass's commands of every hosted agent as one message (one per process and pass, not per agent)."""
+        answers, self.shell.answers = self.shell.answers, []
+        self.shell.perform(commands_message(answers, self.by_id))
 
     def _submit(self) -> None:
         """Hand every solve that can start to the solver, round robin over the hosted agents."""
@@ -126,6 +129,7 @@ class AgentHost:
             for s in live:
                 if s.id not in self.done:
                     self._perform(s, s.respond(now) + s.advance(now))
+            self._send_answers()
             self._submit()
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:

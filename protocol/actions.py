@@ -51,6 +51,15 @@ class Publish:
 
 
 @dataclass(frozen=True)
+class Answer:
+    """An agent's command for the plant; the shell sends the answers of one pass together, as
+    `commands_message` makes them (one Commands message per process and pass)."""
+    run: str
+    command: Any  # messages.Command
+    droppable: bool = False
+
+
+@dataclass(frozen=True)
 class Log:
     level: str  # "INFO" | "WARN"
     text: str
@@ -73,4 +82,4 @@ class Finish:
     detail: Any = None
 
 
-Action = Subscribe | Watch | Token | Serve | Query | Publish | Log | Observe | Finish
+Action = Subscribe | Watch | Token | Serve | Query | Publish | Answer | Log | Observe | Finish

@@ -29,9 +29,9 @@ from tubempc.agents.tube import AgentDesign
 from tubempc.problem.graph import neighbours, priority_rank
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.actions import Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
+from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States
 
 JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
@@ -42,6 +42,15 @@ PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its 
 def worth_logging(count: int) -> bool:
     """Log the first ten rejected messages, then every hundredth: a flood must not flood the log."""
     return count <= 10 or count % 100 == 0
+
+
+def commands_message(answers: list[Answer], ids) -> list[Publish]:
+    """The answers of one pass of a process hosting agents `ids` as one Commands message on cmds/<ids>."""
+    if not answers:
+        return []
+    cmds = tuple(a.command for a in answers)
+    return [Publish(keys.cmds(answers[0].run, ids), encode(Commands(commands=cmds, run_id=cmds[0].run_id)),
+                    droppable=answers[0].droppable)]
 
 
 _last_graph: tuple = (None, None)
@@ -86,6 +95,9 @@ class AgentSession:
         self.waiting_since: float | None = None
         self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0, "stale_solves": 0}
         self.solving = False  # a job from begin_work is out (with its shell's solver)
+        ends = np.cumsum([0] + [a.n for a in scn.agents])
+        k = scn.ids.index(self.id)
+        self._offset, self._total_n = (int(ends[k]), int(ends[k + 1])), int(ends[-1])
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -94,7 +106,7 @@ class AgentSession:
         self.deadline = now + self.join_timeout
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
                               sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde))
-        return [Subscribe(keys.state(run, i)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
+        return [Subscribe(keys.states(run)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
 
@@ -115,8 +127,8 @@ class AgentSession:
         try:
             if key == keys.control(self.run):
                 return self._control(decode(data, expect=Control), now)
-            if key == keys.state(self.run, self.id):
-                return self._state(decode(data, expect=State, key_agent_id=self.id), now)
+            if key == keys.states(self.run):
+                return self._state(self._own(decode(data, expect=States)), now)
             j = keys.agent_id_of(key)
             return self._plan(decode(data, expect=Plan, key_agent_id=j))
         except ProtocolError as exc:
@@ -150,6 +162,14 @@ class AgentSession:
             self.querying = True
             return [Query(keys.announce_all(self.run))]
         return []
+
+    def _own(self, sts: States) -> State:
+        """This agent's state in the plant's States of a tick."""
+        if sts.x.shape != (self._total_n,):
+            raise ProtocolError(f"states of {sts.x.size} values at tick {sts.tick}; the scenario's agents have "
+                                f"{self._total_n}", "shape")
+        a, b = self._offset
+        return State(agent_id=self.id, tick=sts.tick, t=sts.t, x=sts.x[a:b], run_id=sts.run_id)
 
     def _state(self, st: State, now: float) -> list:
         if self.ctrl is None:
@@ -282,8 +302,8 @@ class AgentSession:
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
         out = self.ctrl.feedback(st.tick, st.x)
-        return [Publish(keys.cmd(self.run, self.id), droppable=self.clock == "realtime", data=encode(Command(
-            agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar, run_id=self.run_id)))]
+        return [Answer(self.run, Command(agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar,
+                                         run_id=self.run_id), droppable=self.clock == "realtime")]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         solve = replace(solve, rejected=self.counters["rejected"])

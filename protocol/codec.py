@@ -39,7 +39,7 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
 attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan)."""
 MAX_PAYLOAD = 65536
@@ -175,14 +175,15 @@ def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> Decoder:
     def dec(v: Any) -> tuple[Any, ...]:
         if type(v) is not list:
             raise ProtocolError(f"{w}: expected list, got {_tname(v)}", "type")
+        out = []
         for i, x in enumerate(v):
             try:
-                elem_dec(x)
+                out.append(elem_dec(x))
             except ProtocolError as e:
                 raise ProtocolError(e.reason.replace(f"{w}[]", f"{w}[{i}]", 1), e.category) from None
-        if distinct and len(set(v)) != len(v):
+        if distinct and len(set(out)) != len(out):
             raise ProtocolError(f"{w}: duplicate values", "range")
-        return tuple(v)
+        return tuple(out)
 
     return dec
 

@@ -12,11 +12,17 @@ alive/plant         plant_alive                   liveliness  plant        agent
 alive/sub/<s>/<p>   subscribed, subscribed_to     liveliness  agent s      agent p          --
 agent/<i>/announce  announce, announce_all        queryable   agent i      agents (get)     Announce
 agent/<i>/plan      plan, plan_all                pub/sub     agent i      neighbours of i  Plan
-agent/<i>/state     state, state_all              pub/sub     plant        agent i          State
-agent/<i>/cmd       cmd, cmd_all                  pub/sub     agent i      plant            Command
+states              states                        pub/sub     plant        every agent      States
+cmds/<ids>          cmds, cmds_all                pub/sub     process      plant            Commands
 agent/<i>/ready     ready, ready_all              pub/sub     agent i      plant            Ready
 control             control                       pub/sub     plant        all agents       Control
 ==================  ============================  ==========  ===========  ===============  ========
+
+``<ids>`` names the agents one process hosts, ascending, runs of consecutive ids as ``a-b``, joined
+by ``_`` (``3``, ``1-25``, ``1_4_7-9``): a process publishes its agents' commands of one pass as one
+message there, and the plant accepts on it only commands of those agents (with ``--secure``, the ACL
+lets each process put on its own ``cmds/<ids>`` only).  The plant publishes every state of a tick as
+one message: per-agent messages cost the plant 156 µs per agent and tick (bench/bench_tick_cost.py).
 
 The root is ``tubempc/<run>/``. ``alive/sub/<s>/<p>`` means "agent s has
 declared its subscriber on ``plan(p)``"; agent p watches
@@ -42,8 +48,9 @@ _AGENT_KEY_RE = re.compile(
     rf"{ROOT}/[A-Za-z0-9_-]{{1,64}}/"
     rf"(?:alive/agent/(?P<a>{_ID})"
     rf"|alive/sub/(?P<s>{_ID})/{_ID}"
-    rf"|agent/(?P<i>{_ID})/(?:announce|plan|state|cmd|ready))"
+    rf"|agent/(?P<i>{_ID})/(?:announce|plan|ready))"
 )
+_CMDS_RE = re.compile(rf"{ROOT}/[A-Za-z0-9_-]{{1,64}}/cmds/{_ID}(?:-{_ID})?(?:_{_ID}(?:-{_ID})?)*")
 
 
 def validate_run_name(run: str) -> str:
@@ -110,24 +117,50 @@ def plan_all(run: str) -> str:
     return f"{_root(run)}/agent/*/plan"
 
 
-def state(run: str, i: int) -> str:
-    """States of agent ``i``, published by the plant."""
-    return f"{_root(run)}/agent/{_id(i)}/state"
+def states(run: str) -> str:
+    """The states of every agent at a tick, published by the plant."""
+    return f"{_root(run)}/states"
 
 
-def state_all(run: str) -> str:
-    """States of all agents."""
-    return f"{_root(run)}/agent/*/state"
+def ids_spec(ids) -> str:
+    """The ``<ids>`` chunk of a process hosting ``ids``: ``1-3_7_9-11``."""
+    xs = sorted({_id(i) for i in ids})
+    if not xs:
+        raise ValueError("no agent ids")
+    runs, start = [], xs[0]
+    for a, b in zip(xs, xs[1:] + [None]):
+        if b != a + 1:
+            runs.append(str(start) if start == a else f"{start}-{a}")
+            start = b
+    return "_".join(runs)
 
 
-def cmd(run: str, i: int) -> str:
-    """Commands published by agent ``i``."""
-    return f"{_root(run)}/agent/{_id(i)}/cmd"
+def cmds(run: str, ids) -> str:
+    """Commands of the agents ``ids`` hosted by one process."""
+    return f"{_root(run)}/cmds/{ids_spec(ids)}"
 
 
-def cmd_all(run: str) -> str:
-    """Commands of all agents."""
-    return f"{_root(run)}/agent/*/cmd"
+def cmds_all(run: str) -> str:
+    """Commands of every process."""
+    return f"{_root(run)}/cmds/*"
+
+
+def ids_of_cmds(key: str) -> tuple[int, ...]:
+    """The agent ids a ``cmds/<ids>`` key speaks for; ProtocolError unless it is one, in canonical form."""
+    text = key if isinstance(key, str) else str(key)
+    if not _CMDS_RE.fullmatch(text):
+        raise ProtocolError(f"not a commands key: {text[:120]!r}", "malformed")
+    spec = text.rpartition("/")[2]
+    ids: list[int] = []
+    for part in spec.split("_"):
+        lo, _, hi = part.partition("-")
+        a, b = int(lo), int(hi or lo)
+        if not 0 <= b - a <= 100000 or b > MAX_AGENT_ID:
+            raise ProtocolError(f"commands key {text[:120]!r}: bad range {part}", "malformed")
+        ids += range(a, b + 1)
+    if ids_spec(ids) != spec:
+        raise ProtocolError(f"commands key {text[:120]!r} is not in canonical form", "malformed")
+    return tuple(ids)
 
 
 def ready(run: str, i: int) -> str:

@@ -205,7 +205,7 @@ class Announce(_Message):
 
 @message("state")
 class State(_Message):
-    """Measured state of one agent, published by the plant every tick."""
+    """Measured state of one agent at a tick: an agent's view of the plant's States (no key carries it alone)."""
 
     agent_id: AgentId
     tick: Annotated[int, Seq()]
@@ -249,13 +249,32 @@ class Plan(_Message):
 
 @message("cmd")
 class Command(_Message):
-    """Input applied by the plant for one agent, with its nominal pair."""
+    """Input applied by the plant for one agent, with its nominal pair (travels in a Commands message)."""
 
     agent_id: AgentId
     tick: Annotated[int, Seq()]
     u: Annotated[FloatArray, Shape("m")]
     x_bar: Annotated[FloatArray, Shape("n")]
     u_bar: Annotated[FloatArray, Shape("m")]
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+
+
+@message("states")
+class States(_Message):
+    """Measured states of every agent at one tick, published by the plant: the agents in scenario order,
+    each with its n values (one message per tick instead of one per agent)."""
+
+    tick: Annotated[int, Seq()]
+    t: float
+    x: Annotated[FloatArray, Shape("total")]
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+
+
+@message("cmds")
+class Commands(_Message):
+    """The commands one process's agents answered in one pass, on the process's cmds/<ids> key."""
+
+    commands: tuple[Command, ...]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
 
@@ -283,4 +302,4 @@ class Control(_Message):
 MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(_TOP_LEVEL)
 """Wire tag -> class of every top-level message. SolveInfo is nested only and not listed."""
 
-Message = Announce | State | Plan | Command | Ready | Control
+Message = Announce | State | States | Plan | Command | Commands | Ready | Control

@@ -22,7 +22,7 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.agent_session import JOIN_TIMEOUT, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Command, Control, Plan, Ready, State
+from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States
 
 LOCKSTEP_TIMEOUT = 60.0  # s without a command for a lockstep tick: the agent has failed
 START_REPEAT = 0.5  # s between repeated `start` broadcasts (a put can race a fresh subscription)
@@ -35,6 +35,7 @@ class PlantSession:
         """run_id: this run's identity (the shell draws it at random): agents bind to it and
         messages of any other run are rejected."""
         self.scn, self.design, self.run, self.clock, self.run_id = scn, design, run, clock, run_id
+        self._cmds_prefix = keys.cmds_all(run)[:-1]
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
@@ -74,7 +75,7 @@ class PlantSession:
             self.phase = "done"
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
-        return [Subscribe(keys.cmd_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
+        return [Subscribe(keys.cmds_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))]
 
     def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
@@ -144,11 +145,13 @@ class PlantSession:
         if self.phase == "done":
             return []
         try:
+            if key.startswith(self._cmds_prefix):
+                return self._commands(keys.ids_of_cmds(key), decode(data, expect=Commands), key, now)
             i = keys.agent_id_of(key)
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
             kind = key.rsplit("/", 1)[-1]
-            typ = {"ready": Ready, "plan": Plan, "cmd": Command}.get(kind)
+            typ = {"ready": Ready, "plan": Plan}.get(kind)
             if typ is None:
                 raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
             msg = decode(data, expect=typ, key_agent_id=i)
@@ -156,13 +159,30 @@ class PlantSession:
                 raise ProtocolError(f"{kind} of run id {msg.run_id}, not this run's", "run_id")
             if kind == "ready":
                 return self._ready(msg)
-            if kind == "plan":
-                return self._plan(msg, now)
-            if msg.tick <= self.last_tick[i]:
-                raise ProtocolError(f"command for tick {msg.tick}, not after {self.last_tick[i]}", "stale")
-            return self._command(msg, now)
+            return self._plan(msg, now)
         except ProtocolError as exc:
             return self._reject(key, exc)
+
+    def _commands(self, ids: tuple[int, ...], msg: Commands, key: str, now: float) -> list:
+        """A process's commands of one pass: each judged alone, and only for the agents its key names."""
+        if msg.run_id != self.run_id:
+            raise ProtocolError(f"commands of run id {msg.run_id}, not this run's", "run_id")
+        out = []
+        for c in msg.commands:
+            try:
+                i = c.agent_id
+                if i not in ids:
+                    raise ProtocolError(f"command for agent {i} on the key of agents {list(ids)}", "agent_id")
+                if i not in self.ids:
+                    raise ProtocolError(f"command for agent {i}, who is not in the scenario", "agent_id")
+                if c.run_id != self.run_id:
+                    raise ProtocolError(f"command of run id {c.run_id}, not this run's", "run_id")
+                if c.tick <= self.last_tick[i]:
+                    raise ProtocolError(f"command for tick {c.tick}, not after {self.last_tick[i]}", "stale")
+                out += self._command(c, now)
+            except ProtocolError as exc:
+                out += self._reject(key, exc)
+        return out
 
     def _ready(self, r: Ready) -> list:
         out = []
@@ -288,9 +308,9 @@ class PlantSession:
         bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
-        return out + [Publish(keys.state(self.run, i), encode(State(agent_id=i, tick=w.tick, t=w.t, x=w.x[i],
-                                                                    run_id=self.run_id)),
-                              droppable=self.clock == "realtime") for i in self.scn.ids]
+        x = np.concatenate([w.x[i] for i in self.scn.ids])
+        return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id)),
+                              droppable=self.clock == "realtime")]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world

@@ -14,7 +14,7 @@ import zenoh
 
 from tubempc.net import free_ports
 from tubempc.protocol.codec import decode, encode
-from tubempc.protocol.messages import Command, Control, Plan, State
+from tubempc.protocol.messages import Command, Commands, Control, Plan, States
 
 from common import ENV, EXE, ROOT
 from test_runtime import cluster, read, sim_out  # noqa: F401 - the fixtures
@@ -32,18 +32,22 @@ def intruder(c) -> zenoh.Session:
     return s
 
 
+def cmds(*commands: Command) -> bytes:
+    return encode(Commands(commands=commands, run_id=commands[0].run_id))
+
+
 def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_sim(cluster, sim_out):  # noqa: F811
     c = cluster()
     s = intruder(c)
 
     def watch(sample):  # the run id and the tick are in the clear in an unsecured run
         try:
-            st = decode(sample.payload.to_bytes(), expect=State)
+            st = decode(sample.payload.to_bytes(), expect=States)
             seen["run_id"], seen["tick"] = st.run_id, st.tick
         except Exception:  # noqa: BLE001
             pass
     seen = {"run_id": None, "tick": 0}
-    subs = [s.declare_subscriber(f"tubempc/{c.run}/agent/2/state", watch)]
+    subs = [s.declare_subscriber(f"tubempc/{c.run}/states", watch)]
     for who in ("plant", 1, 2, 3):
         c.start(who)
     done, sent = threading.Event(), [0]
@@ -55,22 +59,24 @@ def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_
                 continue
             N = 20
             for key, msg in [
-                ("agent/2/state", State(run_id=rid, agent_id=2, tick=tick + 50, t=0.0, x=np.zeros(2))),  # future
-                ("agent/2/state", State(run_id=rid, agent_id=2, tick=tick + 1, t=0.0, x=np.zeros(3))),  # size
+                ("states", States(run_id=rid, tick=tick + 50, t=0.0, x=np.zeros(6))),  # future
+                ("states", States(run_id=rid, tick=tick + 1, t=0.0, x=np.zeros(7))),  # size
                 ("agent/1/plan", Plan(run_id=rid, agent_id=1, step=tick // 10 + 40, t=0.0, z_tilde=0.3,
                                       x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2)))),
                 ("agent/1/plan", Plan(run_id=rid, agent_id=1, step=tick // 10 + 1, t=0.0, z_tilde=0.3,
                                       x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2)))),
-                ("agent/2/cmd", Command(run_id=rid, agent_id=2, tick=tick, u=np.array([40.0, 0.0]),
-                                        x_bar=np.zeros(2), u_bar=np.zeros(2))),  # outside U
-                ("agent/2/cmd", Command(run_id=rid, agent_id=2, tick=tick + 30, u=np.zeros(2), x_bar=np.zeros(2),
-                                        u_bar=np.zeros(2))),  # future
+                ("cmds/2", cmds(Command(run_id=rid, agent_id=2, tick=tick, u=np.array([40.0, 0.0]),
+                                        x_bar=np.zeros(2), u_bar=np.zeros(2)))),  # outside U
+                ("cmds/2", cmds(Command(run_id=rid, agent_id=2, tick=tick + 30, u=np.zeros(2), x_bar=np.zeros(2),
+                                        u_bar=np.zeros(2)))),  # future
+                ("cmds/2", cmds(Command(run_id=rid, agent_id=1, tick=tick, u=np.zeros(2), x_bar=np.zeros(2),
+                                        u_bar=np.zeros(2)))),  # agent 1's command on agent 2's key
                 ("control", Control(kind="stop", roster=(1, 2, 3), run_id=rid + 1)),  # another run
-                ("agent/2/state", State(run_id=rid + 1, agent_id=2, tick=tick + 1, t=0.0, x=np.zeros(2))),
+                ("states", States(run_id=rid + 1, tick=tick + 1, t=0.0, x=np.zeros(6))),
             ]:
-                s.put(f"tubempc/{c.run}/{key}", encode(msg))
+                s.put(f"tubempc/{c.run}/{key}", msg if isinstance(msg, bytes) else encode(msg))
                 sent[0] += 1
-            s.put(f"tubempc/{c.run}/agent/2/state", b"\x81\xa1v\x01" + b"\x00" * 8)  # not a message
+            s.put(f"tubempc/{c.run}/states", b"\x81\xa1v\x01" + b"\x00" * 8)  # not a message
             sent[0] += 1
     t = threading.Thread(target=inject)
     t.start()

@@ -22,12 +22,14 @@ from tubempc.protocol import (
     SCHEMA_VERSION,
     Announce,
     Command,
+    Commands,
     Control,
     Plan,
     ProtocolError,
     Ready,
     SolveInfo,
     State,
+    States,
     agent_id_of,
     codec,
     decode,
@@ -104,7 +106,17 @@ controls = st.builds(
     st.text(max_size=40),
 )
 
-messages = st.one_of(announces(), states(), plans(), commands(), readies(), controls)
+@st.composite
+def states_all(draw: st.DrawFn) -> States:
+    return States(draw(counts), draw(finite), draw(arrays(draw(dims))), draw(counts))
+
+
+@st.composite
+def commands_all(draw: st.DrawFn) -> Commands:
+    return Commands(tuple(draw(st.lists(commands(), min_size=1, max_size=5))), draw(counts))
+
+
+messages = st.one_of(announces(), states(), states_all(), plans(), commands(), commands_all(), readies(), controls)
 
 
 def assert_bit_exact(a: Any, b: Any) -> None:
@@ -156,7 +168,7 @@ def test_wire_layout() -> None:
     assert list(wire)[:2] == ["v", "k"]
     assert wire["v"] == SCHEMA_VERSION and wire["k"] == "plan"
     assert wire["x_bar"] == {"shape": [3, 2], "data": np.zeros((3, 2)).astype("<f8").tobytes()}
-    assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "cmd", "ready", "control"}
+    assert set(MESSAGE_TYPES) == {"announce", "state", "states", "plan", "cmd", "cmds", "ready", "control"}
 
 
 def _f8(*values: float) -> bytes:
@@ -548,7 +560,7 @@ def test_error_pickles() -> None:
 
 run_names = st.text(alphabet="abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-",
                     min_size=1, max_size=64)
-AGENT_KEYS = [keys.agent_alive, keys.announce, keys.plan, keys.state, keys.cmd, keys.ready]
+AGENT_KEYS = [keys.agent_alive, keys.announce, keys.plan, keys.ready]
 
 
 @SETTINGS
@@ -572,10 +584,10 @@ def test_key_strings() -> None:
     assert keys.announce_all(r) == "tubempc/run-1/agent/*/announce"
     assert keys.plan(r, 3) == "tubempc/run-1/agent/3/plan"
     assert keys.plan_all(r) == "tubempc/run-1/agent/*/plan"
-    assert keys.state(r, 3) == "tubempc/run-1/agent/3/state"
-    assert keys.state_all(r) == "tubempc/run-1/agent/*/state"
-    assert keys.cmd(r, 3) == "tubempc/run-1/agent/3/cmd"
-    assert keys.cmd_all(r) == "tubempc/run-1/agent/*/cmd"
+    assert keys.states(r) == "tubempc/run-1/states"
+    assert keys.cmds(r, [3]) == "tubempc/run-1/cmds/3"
+    assert keys.cmds(r, [9, 1, 2, 3, 7, 10, 11]) == "tubempc/run-1/cmds/1-3_7_9-11"
+    assert keys.cmds_all(r) == "tubempc/run-1/cmds/*"
     assert keys.ready(r, 3) == "tubempc/run-1/agent/3/ready"
     assert keys.ready_all(r) == "tubempc/run-1/agent/*/ready"
     assert keys.control(r) == "tubempc/run-1/control"
@@ -584,7 +596,7 @@ def test_key_strings() -> None:
 def test_agent_id_of_rejects() -> None:
     r = "r"
     bad = [keys.agent_alive_all(r), keys.plant_alive(r), keys.subscribed_to(r, 2),
-           keys.announce_all(r), keys.plan_all(r), keys.cmd_all(r), keys.ready_all(r),
+           keys.announce_all(r), keys.plan_all(r), keys.cmds_all(r), keys.ready_all(r), keys.states(r),
            keys.control(r), "tubempc/r/agent/0/plan", "tubempc/r/agent/03/plan",
            "tubempc/r/agent/-1/plan", "tubempc/r/agent/3/other", "other/r/agent/3/plan",
            "tubempc/r/agent/3/plan/extra", "tubempc/r/agent/99999999999999999999/plan",
@@ -593,6 +605,22 @@ def test_agent_id_of_rejects() -> None:
         with pytest.raises(ProtocolError):
             agent_id_of(key)
     assert agent_id_of("tubempc/r/agent/9223372036854775807/plan") == 2**63 - 1
+
+
+@SETTINGS
+@given(run_names, st.lists(ids, min_size=1, max_size=30, unique=True))
+def test_commands_keys_name_exactly_their_agents(run: str, group: list[int]) -> None:
+    key = keys.cmds(run, group)
+    assert keys.ids_of_cmds(key) == tuple(sorted(group))
+
+
+def test_commands_keys_reject_what_is_not_canonical() -> None:
+    for bad in ["tubempc/r/cmds/3-1", "tubempc/r/cmds/1-1", "tubempc/r/cmds/1_2", "tubempc/r/cmds/2_1",
+                "tubempc/r/cmds/1-3_3", "tubempc/r/cmds/01", "tubempc/r/cmds/", "tubempc/r/cmds/1-",
+                "tubempc/r/cmds/1-2000000", "tubempc/r/cmds/x", "tubempc/r/agent/1/cmd", "tubempc/r/cmds/1/2",
+                "tubempc/r/cmds/9223372036854775808"]:
+        with pytest.raises(ProtocolError):
+            keys.ids_of_cmds(bad)
 
 
 def test_run_name_validation() -> None:
@@ -614,8 +642,8 @@ def test_run_name_validation() -> None:
 def test_keys_valid_for_zenoh(run: str, i: int) -> None:
     zenoh = pytest.importorskip("zenoh")
     pairs = [(keys.agent_alive_all, keys.agent_alive), (keys.announce_all, keys.announce),
-             (keys.plan_all, keys.plan), (keys.state_all, keys.state),
-             (keys.cmd_all, keys.cmd), (keys.ready_all, keys.ready)]
+             (keys.plan_all, keys.plan), (keys.ready_all, keys.ready),
+             (keys.cmds_all, lambda r, i: keys.cmds(r, [i])), (keys.cmds_all, lambda r, i: keys.cmds(r, [i, max(i - 2, 1)]))]
     for wild, concrete in pairs:
         w, c = zenoh.KeyExpr(wild(run)), zenoh.KeyExpr(concrete(run, i))
         assert str(c) == concrete(run, i)

@@ -150,8 +150,8 @@ def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
     def inject():  # garbage on three keys every 20 ms, for as long as the run lasts
         while not done.wait(0.02):
             s.put(f"tubempc/{c.run}/agent/1/plan", b"\x93garbage")
-            s.put(f"tubempc/{c.run}/agent/2/cmd", b"\xc1")
-            s.put(f"tubempc/{c.run}/agent/3/state", b"not msgpack at all")
+            s.put(f"tubempc/{c.run}/cmds/2", b"\xc1")
+            s.put(f"tubempc/{c.run}/states", b"not msgpack at all")
     injector = threading.Thread(target=inject)
     injector.start()
     try:

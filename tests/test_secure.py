@@ -29,7 +29,7 @@ from tubempc.net import free_ports
 from tubempc.problem.scenario import load
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Announce, Control, Plan, State
+from tubempc.protocol.messages import Announce, Control, Plan, States
 from tubempc.protocol.actions import Publish, Query, Serve, Subscribe, Token, Watch
 from tubempc.protocol.plant_session import PlantSession
 from tubempc.secure import agent_name, process_name, roles
@@ -92,7 +92,7 @@ class Intruder:
         self.sent = self.max_links = 0
         self.done = threading.Event()
         self.thread: threading.Thread | None = None
-        for key in (keys.control(run), keys.plan(run, 2), keys.state_all(run)):
+        for key in (keys.control(run), keys.plan(run, 2), keys.states(run)):
             self.s.declare_subscriber(key, self._hear)
 
     def _hear(self, sample) -> None:
@@ -104,7 +104,7 @@ class Intruder:
         except ProtocolError:
             return
         self.heard[str(sample.key_expr)] = msg
-        if isinstance(msg, State):
+        if isinstance(msg, States):
             self.heard_state.set()
 
     def forgeries(self):
@@ -118,10 +118,9 @@ class Intruder:
                                              x_bar=np.zeros((SCN.N + 1, 2)), u_bar=np.zeros((SCN.N, 2)))
         out += [(keys.plan(run, 2), replace(p, x_bar=p.x_bar + 1.0)),
                 (keys.plan(run, 2), replace(p, step=p.step + 1, t=p.t + SCN.delta, x_bar=p.x_bar + 1.0))]
-        for i in SCN.ids:
-            st = h.get(keys.state(run, i)) or State(agent_id=i, tick=0, t=0.0, x=np.zeros(2))
-            out += [(keys.state(run, i), replace(st, x=st.x + 0.5)),
-                    (keys.state(run, i), replace(st, tick=st.tick + 1, x=st.x + 0.5))]
+        sts = h.get(keys.states(run)) or States(tick=0, t=0.0, x=np.zeros(2 * len(SCN.ids)))
+        out += [(keys.states(run), replace(sts, x=sts.x + 0.5)),
+                (keys.states(run), replace(sts, tick=sts.tick + 1, x=sts.x + 0.5))]
         return out
 
     def start(self, armed: threading.Event | None = None) -> None:
@@ -152,7 +151,7 @@ class Witness:
     def __init__(self, conf: zenoh.Config, run: str):
         self.s = zenoh.open(conf)
         self.got: list[bytes] = []
-        for key in (keys.control(run), keys.plan(run, 2), keys.state(run, 1)):
+        for key in (keys.control(run), keys.plan(run, 2), keys.states(run)):
             self.s.declare_subscriber(key, lambda sample: self.got.append(sample.payload.to_bytes()))
 
     def forged_received(self, intruders) -> int:
@@ -431,9 +430,10 @@ def test_secure_writes_a_config_per_process_with_the_acl_of_its_role(dirs):
         out = [p for p in acl["policies"] if p["id"] == f"{name}-out"][0]
         rules = {r["id"]: r for r in acl["rules"]}
         puts = {k for rid in out["rules"] for k in rules[rid]["key_exprs"] if rules[rid]["messages"] == ["put"]}
-        expected = {"plant": {"tubempc/*/control", *(f"tubempc/*/agent/{i}/state" for i in (1, 2, 3))},
-                    "agent-2": {f"tubempc/*/agent/2/{k}" for k in ("plan", "cmd", "ready")},
-                    "agents-1-2": {f"tubempc/*/agent/{i}/{k}" for i in (1, 2) for k in ("plan", "cmd", "ready")}}
+        expected = {"plant": {"tubempc/*/control", "tubempc/*/states"},
+                    "agent-2": {"tubempc/*/agent/2/plan", "tubempc/*/agent/2/ready", "tubempc/*/cmds/2"},
+                    "agents-1-2": {*(f"tubempc/*/agent/{i}/{k}" for i in (1, 2) for k in ("plan", "ready")),
+                                   "tubempc/*/cmds/1-2"}}
         if name in expected:
             assert puts == expected[name]
         assert (d / f"{name}.json5").stat().st_mode & 0o077 == 0  # holds a private key

@@ -18,10 +18,10 @@ from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem import scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token, Watch
-from tubempc.protocol.agent_session import AgentSession
+from tubempc.protocol.actions import Answer, Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.agent_session import AgentSession, commands_message
 from tubempc.protocol.codec import decode, encode
-from tubempc.protocol.messages import Command, Control, Plan, State
+from tubempc.protocol.messages import Command, Commands, Control, Plan, States
 from tubempc.protocol.plant_session import PlantSession
 
 from common import PAPER
@@ -89,6 +89,8 @@ class Bus:
                 for q in self.peers:
                     if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
                         q.inbox.append(("msg", a.key, a.data))
+            elif isinstance(a, Answer):
+                self.perform(p, commands_message([a], [a.command.agent_id]))
             elif isinstance(a, Finish):
                 p.finished = p.finished or a
             elif isinstance(a, Log):
@@ -154,6 +156,10 @@ def des(scn):
     return design(scn)
 
 
+def cmds(*commands: Command) -> bytes:
+    return encode(Commands(commands=commands, run_id=commands[0].run_id))
+
+
 def short(scn, steps=5, **kw):
     return replace(scn, duration=steps * scn.delta, **kw)
 
@@ -214,19 +220,21 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
     bus, plant, agents = on_bus(s4, des)
     N = s4.N
     bad = [
-        (keys.state(RUN, 2), encode(State(run_id=RID, agent_id=2, tick=500, t=0.0, x=np.zeros(2)))),  # the future
-        (keys.state(RUN, 2), encode(State(run_id=RID, agent_id=2, tick=1, t=0.0, x=np.zeros(3)))),  # wrong size
+        (keys.states(RUN), encode(States(run_id=RID, tick=500, t=0.0, x=np.zeros(6)))),  # the future
+        (keys.states(RUN), encode(States(run_id=RID, tick=1, t=0.0, x=np.zeros(7)))),  # wrong size
         (keys.plan(RUN, 1), encode(Plan(run_id=RID, agent_id=1, step=50, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2))))),
         (keys.plan(RUN, 1), encode(Plan(run_id=RID, agent_id=1, step=1, t=0.0, z_tilde=0.3,
                                         x_bar=np.zeros((N + 1, 3)), u_bar=np.zeros((N, 2))))),
-        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(2)))),  # outside U
-        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(3)))),
-        (keys.cmd(RUN, 2), encode(Command(run_id=RID, agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
-                                          u_bar=np.zeros(2)))),
-        (keys.cmd(RUN, 9), b"\x93garbage"),
+        (keys.cmds(RUN, [2]), cmds(Command(run_id=RID, agent_id=2, tick=0, u=np.array([50.0, 0.0]), x_bar=np.zeros(2),
+                                           u_bar=np.zeros(2)))),  # outside U
+        (keys.cmds(RUN, [2]), cmds(Command(run_id=RID, agent_id=2, tick=0, u=np.zeros(3), x_bar=np.zeros(2),
+                                           u_bar=np.zeros(3)))),
+        (keys.cmds(RUN, [2]), cmds(Command(run_id=RID, agent_id=2, tick=40, u=np.zeros(2), x_bar=np.zeros(2),
+                                           u_bar=np.zeros(2)))),
+        (keys.cmds(RUN, [2]), cmds(Command(run_id=RID, agent_id=3, tick=0, u=np.zeros(2), x_bar=np.zeros(2),
+                                           u_bar=np.zeros(2)))),  # agent 3's command on agent 2's key
+        (keys.cmds(RUN, [9]), b"\x93garbage"),
     ]
     sent = []
 
@@ -239,9 +247,9 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
     assert plant.finished.status == "completed"
     for i in s4.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
-    assert agents[2].s.counters["rejected"] == 4  # two states, two plans of agent 1
-    assert plant.s.rejected == 6  # the same two plans (it hears every plan), four commands
-    assert agents[1].s.counters["rejected"] == agents[3].s.counters["rejected"] == 0
+    assert agents[2].s.counters["rejected"] == 4  # two States, two plans of agent 1
+    assert plant.s.rejected == 7  # the same two plans (it hears every plan), five commands
+    assert agents[1].s.counters["rejected"] == agents[3].s.counters["rejected"] == 2  # the two States
 
 
 def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
@@ -326,8 +334,8 @@ def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_
         if plant.s.phase == "running" and not second:
             second.append(b.add("plant2", PlantSession(s4, des, RUN, run_id=2)))
             b.inject(keys.control(RUN), encode(Control(kind="stop", roster=s4.ids, run_id=2)))
-            b.inject(keys.state(RUN, 1), encode(State(run_id=2, agent_id=1, tick=plant.s.world.tick + 1, t=0.0,
-                                                      x=np.zeros(2))))
+            b.inject(keys.states(RUN), encode(States(run_id=2, tick=plant.s.world.tick + 1, t=0.0,
+                                                     x=np.zeros(6))))
             b.inject(keys.plan(RUN, 1), encode(Plan(run_id=2, agent_id=1, step=1, t=0.0, z_tilde=0.3,
                                                     x_bar=np.zeros((N + 1, 2)), u_bar=np.zeros((N, 2)))))
     bus.run(plant, each=intrude)
@@ -335,8 +343,8 @@ def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_
     assert plant.finished.status == "completed"
     for i in s4.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
-    assert agents[1].s.counters["rejected"] == 2  # the stop and the state
-    assert agents[2].s.counters["rejected"] == 2  # the stop and agent 1's plan
+    assert agents[1].s.counters["rejected"] == 2  # the stop and the States
+    assert agents[2].s.counters["rejected"] == 3  # the stop, the States and agent 1's plan
 
 
 def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):

@@ -126,6 +126,7 @@ class Shell:
         self.pubs: dict[tuple[str, bool], object] = {}
         self.subscribed: set[str] = set()
         self.finished = None  # the first Finish action
+        self.answers: list = []  # Answer actions, sent together by the host (protocol.agent_session.commands_message)
 
     def perform(self, actions, on_replies=None) -> list:
         """Carry out `actions` in order; replies of a Query go to on_replies(replies) whose
@@ -138,6 +139,8 @@ class Shell:
                     pub = self.pubs[(a.key, a.droppable)] = publisher(self.s, a.key, a.droppable)
                     self.decls.append(pub)
                 pub.put(a.data)
+            elif kind == "Answer":
+                self.answers.append(a)
             elif kind == "Subscribe":
                 if a.key not in self.subscribed:
                     self.subscribed.add(a.key)

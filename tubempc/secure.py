@@ -31,7 +31,7 @@ import ipaddress
 import json
 import operator
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tubempc.protocol import keys
@@ -54,16 +54,7 @@ def process_name(ids) -> str:
     """The certificate name of an agent process: ``agent-<i>``, or ``agents-<ranges>`` for several agents
     (ranges joined by ``_``: [1, 2, 3] -> ``agents-1-3``, [1, 4, 7, 8, 9] -> ``agents-1_4_7-9``)."""
     ids = list(ids)
-    if len(ids) == 1:
-        return agent_name(ids[0])
-    parts, k = [], 0
-    while k < len(ids):
-        j = k
-        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
-            j += 1
-        parts.append(str(ids[k]) if j == k else f"{ids[k]}-{ids[j]}")
-        k = j + 1
-    return "agents-" + "_".join(parts)
+    return agent_name(ids[0]) if len(ids) == 1 else "agents-" + keys.ids_spec(ids)  # as the cmds/<ids> key
 
 
 def names(ids, groups=()) -> list[str]:
@@ -109,9 +100,9 @@ def _subs_of(run: str, i: int) -> str:
 
 def plant_emissions(ids) -> Emissions:
     return Emissions(
-        put=(keys.control(_RUN), *(keys.state(_RUN, i) for i in ids)),
+        put=(keys.control(_RUN), keys.states(_RUN)),
         liveliness_token=(keys.plant_alive(_RUN),),
-        declare_subscriber=(keys.cmd_all(_RUN), keys.plan_all(_RUN), keys.ready_all(_RUN)),
+        declare_subscriber=(keys.cmds_all(_RUN), keys.plan_all(_RUN), keys.ready_all(_RUN)),
         # the plant also asks whether another plant already holds the run's plant token
         liveliness=(keys.agent_alive_all(_RUN), keys.plant_alive(_RUN)),
     )
@@ -119,12 +110,12 @@ def plant_emissions(ids) -> Emissions:
 
 def agent_emissions(i: int) -> Emissions:
     return Emissions(
-        put=(keys.plan(_RUN, i), keys.cmd(_RUN, i), keys.ready(_RUN, i)),
+        put=(keys.plan(_RUN, i), keys.cmds(_RUN, [i]), keys.ready(_RUN, i)),
         liveliness_token=(keys.agent_alive(_RUN, i), _subs_of(_RUN, i)),
         declare_queryable=(keys.announce(_RUN, i),),
         reply=(keys.announce(_RUN, i),),
         query=(keys.announce_all(_RUN),),
-        declare_subscriber=(keys.state(_RUN, i), keys.control(_RUN), keys.plan_all(_RUN)),
+        declare_subscriber=(keys.states(_RUN), keys.control(_RUN), keys.plan_all(_RUN)),
         liveliness=(keys.subscribed_to(_RUN, i), keys.plant_alive(_RUN), keys.agent_alive_all(_RUN)),
     )
 
@@ -132,7 +123,9 @@ def agent_emissions(i: int) -> Emissions:
 def roles(ids, groups=()) -> dict[str, Emissions]:
     out = {PLANT: plant_emissions(ids), **{agent_name(i): agent_emissions(i) for i in ids}}
     for g in groups:
-        out[process_name(g)] = functools.reduce(operator.or_, (agent_emissions(i) for i in g))
+        em = functools.reduce(operator.or_, (agent_emissions(i) for i in g))
+        own = keys.cmds(_RUN, g)  # a process's commands travel on its own cmds/<ids> key only
+        out[process_name(g)] = replace(em, put=tuple(k for k in em.put if "/cmds/" not in k) + (own,))
     return out
 
 
