@@ -9,7 +9,10 @@ u = u_bar - k (x - x_bar), eqs. (15)/(20), from the plan of the tick's instant.
 time.  `on_tick` = plan if due + feedback, the in-process loop's one call.
 Neighbour plans arrive through `receive_plan`; which plan is used for which
 neighbour is decided here (Algorithm 1 with the priority `rank`), so the
-in-process loop and the multi-process runtime behave identically.
+in-process loop and the multi-process runtime behave identically.  So is the
+event-triggered exchange (`exchange = "triggered"`): `outgoing` turns a new plan
+into the message to send (the plan, or an `Unchanged` notice when it stays within
+delta_j of the last sent plan, shifted) and `receive_unchanged` takes a neighbour's.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ from tubempc.agents.ocp import NominalOCP, Solution
 from tubempc.agents.tube import AgentDesign, Design
 from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
 from tubempc.problem.graph import coupling_limit
-from tubempc.protocol.messages import Plan, SolveInfo
+from tubempc.protocol.messages import Plan, SolveInfo, Unchanged, hold_shift
 from tubempc.problem.scenario import Scenario
 
 
@@ -54,7 +57,7 @@ class AgentController:
     (announced by j over the network, or taken from a full design in-process)."""
 
     def __init__(self, scn: Scenario, d: AgentDesign, neighbour_z: dict[int, float], solver: str | None = None,
-                 rank: dict[int, int] | None = None):
+                 rank: dict[int, int] | None = None, neighbour_trigger: dict[int, float] | None = None):
         agent_id = d.id
         self.rank = rank or scn.rank  # Algorithm 1's priority: a smaller rank solves first
         a = scn.agent(agent_id)
@@ -87,14 +90,23 @@ class AgentController:
         self.first_step = 0
         self.fallbacks = 0
         self.late_plans = 0
-        self.set_neighbour_z(neighbour_z)
+        self.triggered = scn.exchange == "triggered"
+        self.trigger = a.trigger  # delta_j: the band around the last sent plan
+        self.sent: Plan | None = None  # the last plan sent in full (triggered exchange)
+        self.basis: dict[int, Plan] = {}  # j -> the newest full plan received from j
+        self.notices: dict[int, dict[int, int]] = {j: {} for j in self.neighbours}  # j -> step -> since, unresolved
+        self.set_neighbour_z(neighbour_z, neighbour_trigger)
 
-    def set_neighbour_z(self, neighbour_z: dict[int, float]) -> None:
-        """The neighbours' announced tube radii, for a controller built before they were known."""
+    def set_neighbour_z(self, neighbour_z: dict[int, float], neighbour_trigger: dict[int, float] | None = None) -> None:
+        """The neighbours' announced tube radii (and triggers delta_j; None: the scenario's), for a controller
+        built before they were known."""
         if set(neighbour_z) != set(self.neighbours):
             raise ValueError(f"neighbours {sorted(neighbour_z)} differ from {list(self.neighbours)}")
         a = self.scn.agent(self.id)
-        self.ocp.set_limits([coupling_limit(a.sensing_range, self.scn.epsilon, self.z_tilde, neighbour_z[j])
+        if neighbour_trigger is None:
+            neighbour_trigger = {j: self.scn.agent(j).trigger for j in self.neighbours}
+        delta = {j: neighbour_trigger[j] if self.triggered else 0.0 for j in self.neighbours}
+        self.ocp.set_limits([coupling_limit(a.sensing_range, self.scn.epsilon, self.z_tilde, neighbour_z[j], delta[j])
                              for j in self.neighbours])
 
     # ------------------------------------------------------------ inputs
@@ -102,9 +114,55 @@ class AgentController:
         """Keep the last few plans of each neighbour (plans of non-neighbours are ignored)."""
         box = self.inbox.get(plan.agent_id)
         if box is not None:
-            box[plan.step] = plan
-            for old in [s for s in box if s < plan.step - 2]:
-                del box[old]
+            self._keep(box, plan)
+            j = plan.agent_id
+            if self.triggered and (j not in self.basis or plan.step > self.basis[j].step):
+                self.basis[j] = plan
+                for step, since in sorted(self.notices[j].items()):  # a notice that came before its plan
+                    self._notice(j, step, since)
+
+    @staticmethod
+    def _keep(box: dict[int, Plan], plan: Plan) -> None:
+        box[plan.step] = plan
+        for old in [s for s in box if s < plan.step - 2]:
+            del box[old]
+
+    def receive_unchanged(self, note: Unchanged) -> None:
+        """j's notice "unchanged at step k": its last sent plan (step `since`), shifted to k, is its step-k
+        plan y_j (kept until that plan is here, if the notice overtook it).  Notices of non-neighbours are ignored."""
+        if note.agent_id in self.notices:
+            self._notice(note.agent_id, note.step, note.since)
+
+    def _notice(self, j: int, step: int, since: int) -> None:
+        pending, basis = self.notices[j], self.basis.get(j)
+        if basis is None or basis.step != since:
+            pending[step] = since
+            for old in [s for s in pending if s < step - 2]:
+                del pending[old]
+            return
+        pending.pop(step, None)
+        self._keep(self.inbox[j], basis.shifted(step, step * self.delta))
+
+    def receive(self, msg: Plan | Unchanged) -> None:
+        """A neighbour's plan or notice."""
+        (self.receive_plan if isinstance(msg, Plan) else self.receive_unchanged)(msg)
+
+    def as_sent(self, msg: Plan | Unchanged) -> Plan:
+        """What this agent's message says its plan is: the plan, or for a notice the last sent plan, shifted."""
+        return msg if isinstance(msg, Plan) else self.sent.shifted(msg.step, msg.step * self.delta)
+
+    def outgoing(self, plan: Plan, solve: SolveInfo) -> Plan | Unchanged:
+        """What to send of a new plan: with exchange = "triggered", a notice if it stays within delta_j of
+        y_j, the last sent plan shifted to its step (max_k ||x_bar_new(k) - y_j(k)|| <= delta_j), else the plan."""
+        last = self.sent
+        if not self.triggered:
+            return plan
+        if last is not None and last.step < plan.step:
+            gap = np.linalg.norm(plan.x_bar - hold_shift(last.x_bar, plan.step - last.step), axis=1).max()
+            if gap <= self.trigger:
+                return Unchanged(agent_id=self.id, step=plan.step, since=last.step, solve=solve)
+        self.sent = plan
+        return plan
 
     def _higher(self, j: int) -> bool:
         return self.rank[j] < self.rank[self.id]
@@ -133,6 +191,8 @@ class AgentController:
         self.lost.add(j)
         for s in [s for s in self.inbox[j]]:
             del self.inbox[j][s]
+        self.basis.pop(j, None)
+        self.notices[j].clear()
 
     # ------------------------------------------------------------ the loop
     def on_tick(self, tick: int, x: np.ndarray) -> Output:
@@ -155,6 +215,7 @@ class AgentController:
         """Join a running run: the first plan is of instant `step`, from the measurement then
         (Algorithm 2's step 0 for this agent alone)."""
         self.plan, self._sol, self.plans = None, None, {}  # after an outage: start over from the measurement
+        self.sent = None  # and its first plan goes out in full
         self.first_step = step
 
     def has_plan(self, step: int) -> bool:
@@ -198,9 +259,7 @@ class AgentController:
             if p is None:
                 Y[c] = self.x_des
                 continue
-            s = step - p.step
-            idx = np.minimum(np.arange(N + 1) + s, p.x_bar.shape[0] - 1)  # shift, holding the last point
-            Y[c] = p.x_bar[idx]
+            Y[c] = hold_shift(p.x_bar, step - p.step)[:N + 1]  # shift, holding the last point
             active[c] = True
         return Y, active, late
 

@@ -75,6 +75,7 @@ class Design:
     agents: dict[int, AgentDesign]
     coupling: list[dict]
     warnings: list[str]
+    trigger_max: dict[int, float] = field(default_factory=dict)  # the largest admissible delta_j (see _design)
 
     @property
     def certified(self) -> bool:
@@ -89,7 +90,8 @@ class Design:
     def to_json(self) -> dict:
         return {"scenario": self.scenario.name, "constants": self.scenario.constants,
                 "certified": self.certified, "agents": [a.to_json() for a in self.agents.values()],
-                "coupling": self.coupling, "warnings": self.warnings}
+                "coupling": self.coupling, "warnings": self.warnings,
+                "exchange": self.scenario.exchange, "trigger_max": {str(j): v for j, v in self.trigger_max.items()}}
 
 
 class DesignError(ValueError):
@@ -460,6 +462,7 @@ def design(scn: Scenario) -> Design:
 def _design(scn: Scenario) -> Design:
     agents = {a.id: design_agent(scn, a, scn.graph[a.id]) for a in scn.agents}
     coupling, warnings = [], []
+    trigger_max = {a.id: math.inf for a in scn.agents}
     for a in scn.agents:
         for j in agents[a.id].neighbours:
             lim = coupling_limit(a.sensing_range, scn.epsilon, agents[a.id].z_tilde, agents[j].z_tilde)
@@ -477,7 +480,18 @@ def _design(scn: Scenario) -> Design:
             if not d0 <= lim:
                 warnings.append(f"agents {a.id}-{j}: initial positions are {d0:.4g} apart, beyond the tightened "
                                 f"coupling limit {lim:.4g}: t=0 is infeasible")
-    return Design(scn, agents, coupling, warnings)
+            # event-triggered exchange: a holds j's last sent plan, so its limit is tightened by delta_j too; the
+            # largest delta_j keeps x_des (strictly) and x0 inside it
+            room = lim - max(d_des, d0)
+            trigger_max[j] = min(trigger_max[j], room)
+            delta_j = scn.agent(j).trigger
+            tight = coupling_limit(a.sensing_range, scn.epsilon, agents[a.id].z_tilde, agents[j].z_tilde, delta_j)
+            if scn.exchange == "triggered" and delta_j > 0 and room > 0 and not (d_des < tight and d0 <= tight):
+                raise DesignError(f"agents {a.id}-{j}: agent[id={j}].trigger = {delta_j:.4g} is too large: the "
+                                  f"limit d_i - eps - z_i - z_j - delta_j = {tight:.4g} does not keep the desired "
+                                  f"configuration ({d_des:.4g} apart) and t=0 ({d0:.4g} apart) feasible; "
+                                  f"delta_{j} must stay below {room:.4g}")
+    return Design(scn, agents, coupling, warnings, trigger_max)
 
 
 # ------------------------------------------------------------------ text
@@ -515,6 +529,9 @@ def _write_design(d, out) -> None:
       + ", ".join(f"{c['i']}-{c['j']}: {c['limit']:.4g}" for c in d.coupling) + "\n")
     for msg in d.warnings:
         w(f"! {msg}\n")
+    w(f"event-triggered exchange (exchange = '{scn.exchange}'): trigger delta_j must stay below "
+      + ", ".join(f"{j}: {v:.4g}" if v > 0 else f"{j}: none" for j, v in d.trigger_max.items())
+      + " (the tightened limits d_i - eps - z_i - z_j - delta_j at x_des and x0)\n")
     g = scn.graph
     w("Algorithm 1 rounds per sampling step (the chain of sequential solves): "
       f"priority 'id' {chain_length(g, priority_rank(g, 'id'))}, 'colour' {chain_length(g, priority_rank(g, 'colour'))}"

@@ -49,6 +49,9 @@ class Recorder:
         self.counters = {"late_plans": 0, "missed_commands": 0, "rejected_messages": 0, "fallbacks": 0,
                          "candidates": 0, "lost_agents": 0, "unreachable": 0}
         self.events: list[dict] = []  # {"t", "level", "text"}: faults and other notable events
+        # what each agent sent of its plans: full plans and "unchanged" notices (event-triggered exchange)
+        self.exchange = {i: {"plans_sent": 0, "plan_bytes": 0, "notices_sent": 0, "notice_bytes": 0}
+                         for i in self.ids}
         self._files = None
         self._written = 0  # ticks already in trajectory.csv
         self._solves_written = 0
@@ -94,6 +97,12 @@ class Recorder:
         self.counters["fallbacks"] += int(info.fallback)
         self.counters["candidates"] += int(info.status.startswith("candidate"))
 
+    def sent(self, agent: int, kind: str, nbytes: int) -> None:
+        """One message of `agent`'s plan exchange: kind "plan" or "notice", its encoded size."""
+        c = self.exchange[agent]
+        c[f"{kind}s_sent"] += 1
+        c[f"{kind}_bytes"] += nbytes
+
     def header(self) -> list[str]:
         n, m = self.n, self.m
         return (["t", "agent"] + [f"x_{k}" for k in range(n)] + [f"xbar_{k}" for k in range(n)]
@@ -126,6 +135,7 @@ class Recorder:
                 "solve_time_median_s": float(np.median(st)) if st.size else None,
                 "solve_time_p95_s": float(np.percentile(st, 95)) if st.size else None,
                 "fallbacks": int(sum(s[6] for s in self.solves if s[0] == a.id)),
+                **self.exchange[a.id],
             }
             if not c:  # the run ended before its first tick was recorded: no figure to give
                 agents[str(a.id)].update({k: None for k in ("min_neighbour_distance", "max_neighbour_distance",

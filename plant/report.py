@@ -640,6 +640,30 @@ def _checks(data: RunData, aid: int) -> list[str]:
     return out
 
 
+def guarantees(data: RunData) -> dict[int, dict[str, Any]]:
+    """The guarantees recomputed from trajectory.csv alone, per agent: the largest ||x - x_bar|| against z~ (Lemma
+    2's tube), the largest distance to a neighbour against the pair's real limit d - eps (connectivity), and how
+    far x leaves D and u leaves U (0 inside; the recorder's measure).  `ok` is all four kept."""
+    from tubempc.plant.recorder import _violation
+    D = data.workspace
+    out: dict[int, dict[str, Any]] = {}
+    for aid in data.agent_ids:
+        s = data.series[aid]
+        dev = float(np.max(np.linalg.norm(s.x - s.xbar, axis=1))) if len(s.t) else math.inf
+        z = data.z_tilde(aid)
+        links = [(_pair_distance(data, aid, j)[1], _pair_limit(data, aid, j)[1]) for j in data.neighbours(aid)
+                 if j in data.series]
+        slack = min((lim - float(d.max()) for d, lim in links if lim is not None and d.size), default=math.inf)
+        U = data.input_box(aid)
+        g = {"max_tube_deviation": dev, "tube_radius": z, "connectivity_slack": slack,
+             "workspace_violation": _violation(s.x, D) if D is not None else None,
+             "input_violation": _violation(s.u, U) if U is not None else None}
+        g["ok"] = bool(z is not None and dev <= z and slack >= 0 and g["workspace_violation"] == 0
+                       and g["input_violation"] == 0)
+        out[aid] = g
+    return out
+
+
 def _markdown(data: RunData, figures: list[tuple[str, str]]) -> str:
     lines = [f"# Run report: {data.run_dir.resolve().name}", ""]
     lines.append("Decentralized tube-based MPC (Nikou & Dimarogonas), figures as in Section 5.")

@@ -30,7 +30,7 @@ from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
+from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State, Unchanged
 
 JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
@@ -76,7 +76,7 @@ class AgentSession:
         run, i = self.run, self.id
         self.deadline = now + self.join_timeout
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
-                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde))
+                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger))
         return [Subscribe(keys.state(run, i)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
@@ -101,7 +101,8 @@ class AgentSession:
             if key == keys.state(self.run, self.id):
                 return self._state(decode(data, expect=State, key_agent_id=self.id), now)
             j = keys.agent_id_of(key)
-            return self._plan(decode(data, expect=Plan, key_agent_id=j))
+            msg = decode(data, expect=(Plan, Unchanged), key_agent_id=j)
+            return self._plan(msg) if isinstance(msg, Plan) else self._unchanged(msg)
         except ProtocolError as exc:
             return self._reject(key, exc)
 
@@ -163,14 +164,27 @@ class AgentSession:
         self.last_tick, self.state, self.phase = st.tick, st, "running"
         return out
 
-    def _plan(self, p: Plan) -> list:
+    def _neighbours_message(self, p: Plan | Unchanged, what: str = "plan") -> None:
+        """The checks every plan or notice of a neighbour passes."""
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
-            raise ProtocolError(f"plan of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
+            raise ProtocolError(f"{what} of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
         if p.run_id != self.run_id:
-            raise ProtocolError(f"plan of run id {p.run_id}, not of this run", "run_id")
+            raise ProtocolError(f"{what} of run id {p.run_id}, not of this run", "run_id")
         newest = max(self.last_tick, 0) // self.scn.feedback_rate
         if p.step > newest + PLAN_WINDOW:
-            raise ProtocolError(f"plan for step {p.step} while step {newest} is the newest", "range")
+            raise ProtocolError(f"{what} for step {p.step} while step {newest} is the newest", "range")
+
+    def _unchanged(self, u: Unchanged) -> list:
+        """A neighbour's "unchanged at step k": its last sent plan, shifted, is its plan of step k."""
+        if self.scn.exchange != "triggered":
+            raise ProtocolError(f"unchanged notice of agent {u.agent_id} in a run with exchange = "
+                                f"'{self.scn.exchange}'", "tag")
+        self._neighbours_message(u, "notice")
+        self.ctrl.receive_unchanged(u)
+        return []
+
+    def _plan(self, p: Plan) -> list:
+        self._neighbours_message(p)
         spec = self.scn.agent(p.agent_id)
         want = ((self.scn.N + 1, spec.n), (self.scn.N, spec.m))
         if (p.x_bar.shape, p.u_bar.shape) != want:
@@ -249,14 +263,16 @@ class AgentSession:
         self.consumers = {j for j in anns if self.id in graph[j]}
         rank = priority_rank(graph, self.scn.priority)
         z = {j: anns[j].z_tilde for j in nb}
+        trigger = {j: anns[j].trigger for j in nb}  # delta_j: the coupling limit is tightened by it (triggered)
         out = []
         if set(nb) == set(self.ctrl_ready.neighbours) and rank == self.ctrl_ready.rank:
-            self.ctrl_ready.set_neighbour_z(z)
+            self.ctrl_ready.set_neighbour_z(z, trigger)
             self.ctrl = self.ctrl_ready
         else:
             out.append(Log("WARN", f"agent {self.id}: discovered neighbours {list(nb)}, the scenario gives "
                                    f"{list(self.ctrl_ready.neighbours)}"))
             self.ctrl = self.make_controller(z, rank)
+            self.ctrl.set_neighbour_z(z, trigger)
         for j in nb:
             out += [Subscribe(keys.plan(self.run, j)), Token(keys.subscribed(self.run, self.id, j))]
         out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
@@ -272,8 +288,11 @@ class AgentSession:
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         solve = replace(solve, rejected=self.counters["rejected"])
-        data = encode(replace(plan, run_id=self.run_id, solve=solve))
-        self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1} | {plan.step: data}
+        msg = self.ctrl.outgoing(plan, solve)  # the plan, or a notice that it stays within delta_j (triggered)
+        data = encode(replace(msg, run_id=self.run_id, solve=solve))
+        basis = self.ctrl.sent.step if self.ctrl.sent is not None else -1  # a notice's plan, for a late joiner
+        self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1 or s == basis} \
+            | {plan.step: data}
         out = [Publish(keys.plan(self.run, self.id), data, droppable=self.clock == "realtime")]
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans

@@ -26,6 +26,7 @@ import numpy as np
 
 from .messages import (
     MESSAGE_TYPES,
+    Below,
     Distinct,
     Excludes,
     Ge,
@@ -39,9 +40,10 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
-attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan)."""
+attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan;
+4: Announce gained trigger, and the Unchanged notice of the event-triggered exchange)."""
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1
@@ -232,7 +234,7 @@ class _Schema:
         declared: tuple[tuple[str, Any], ...] = cls.SCHEMA  # type: ignore[attr-defined]
         self.keys = frozenset(name for name, _ in declared)
         self.decoders = tuple((name, _field(f"{where}.{name}", tp)) for name, tp in declared)
-        self.checks = tuple(_shape_checks(where, declared)) + tuple(_exclude_checks(where, declared))
+        self.checks = tuple(_shape_checks(where, declared)) + tuple(_cross_checks(where, declared))
 
     def key_error(self, d: dict[Any, Any], reserved: frozenset[str] = frozenset()) -> ProtocolError:
         """The error for a map whose keys are not the declared fields (plus ``reserved``)."""
@@ -286,16 +288,19 @@ def _shape_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
         yield check
 
 
-def _exclude_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
+def _cross_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
+    """One check per field declared against another: Excludes (a tuple without it), Below (an int below it)."""
     names = {name for name, _ in declared}
     for name, tp in declared:
         for m in split(tp)[1]:
-            if isinstance(m, Excludes):
-                assert m.other in names, f"{where}.{name}: Excludes names no field {m.other!r}"
+            if isinstance(m, (Excludes, Below)):
+                assert m.other in names, f"{where}.{name}: {type(m).__name__} names no field {m.other!r}"
 
-                def check(msg: Any, name: str = name, other: str = m.other) -> None:
-                    value = getattr(msg, other)
-                    if value in getattr(msg, name):
+                def check(msg: Any, name: str = name, other: str = m.other, below: bool = isinstance(m, Below)) -> None:
+                    mine, value = getattr(msg, name), getattr(msg, other)
+                    if below and not mine < value:
+                        raise ProtocolError(f"{where}.{name}: {mine} is not below {other} {value}", "range")
+                    if not below and value in mine:
                         raise ProtocolError(f"{where}.{name}: contains {other} {value}", "range")
 
                 yield check
@@ -393,20 +398,21 @@ def encode(msg: Message) -> bytes:
 def decode(
     data: bytes,
     *,
-    expect: type | None = None,
+    expect: type | tuple[type, ...] | None = None,
     key_agent_id: int | None = None,
     after: int | None = None,
 ) -> Message:
     """Decode and validate one message; raise :class:`ProtocolError` on any bad input.
 
-    ``expect``: required message class. ``key_agent_id``: the agent id of the
+    ``expect``: required message class (or a tuple of the classes allowed). ``key_agent_id``: the agent id of the
     key the payload arrived on; the message's ``agent_id`` must match
     (ignored for types without one). ``after``: the last accepted value of the
     message's ``Seq`` field (Plan.step, State.tick, Command.tick); anything
     ``<= after`` is stale (ignored for types without one).
     Pass Zenoh payloads as ``sample.payload.to_bytes()``.
     """
-    if expect is not None and expect not in _SCHEMAS:
+    allowed = expect if isinstance(expect, tuple) else (expect,)
+    if expect is not None and not all(c in _SCHEMAS for c in allowed):
         raise TypeError(f"expect must be one of {[c.__name__ for c in _SCHEMAS]}, got {expect!r}")
     if isinstance(data, memoryview):
         data = data.tobytes()
@@ -428,8 +434,8 @@ def decode(
     except Exception as e:
         raise ProtocolError(f"invalid message ({type(e).__name__}: {_clip(str(e))})") from e
     cls = type(msg)
-    if expect is not None and cls is not expect:
-        raise ProtocolError(f"expected {expect.__name__}, got {cls.__name__}", "tag")
+    if expect is not None and cls not in allowed:
+        raise ProtocolError(f"expected {' or '.join(c.__name__ for c in allowed)}, got {cls.__name__}", "tag")
     if key_agent_id is not None and hasattr(msg, "agent_id"):
         if msg.agent_id != key_agent_id:
             raise ProtocolError(f"agent id {msg.agent_id} arrived on key of agent {key_agent_id}", "agent_id")

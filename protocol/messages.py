@@ -73,6 +73,13 @@ class Excludes:
     other: str
 
 
+@dataclass(frozen=True)
+class Below:
+    """Int below the value of another int field of the message."""
+
+    other: str
+
+
 AgentId = Annotated[int, Ge(1)]
 AgentIds = Annotated[tuple[AgentId, ...], Distinct()]
 
@@ -160,6 +167,8 @@ def describe(tp: Any) -> str:
             text += ", distinct"
         elif isinstance(m, Excludes):
             text += f", without {m.other}"
+        elif isinstance(m, Below):
+            text += f" < {m.other}"
         elif isinstance(m, Seq):
             text += ", sequence number"
     return text
@@ -201,6 +210,7 @@ class Announce(_Message):
     radius: Annotated[float, Gt(0)]
     sensing_range: Annotated[float, Gt(0)]
     z_tilde: float
+    trigger: Annotated[float, Ge(0)] = field(default=0.0)  # delta_j: neighbours tighten by it (exchange = triggered)
 
 
 @message("state")
@@ -246,6 +256,29 @@ class Plan(_Message):
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
     solve: SolveInfo | None = field(default=None)  # how it was made: recorded by the plant however late
 
+    def shifted(self, step: int, t: float) -> "Plan":
+        """y_j at a later `step` (time t): this plan shifted, holding its last point (as its consumers use it)."""
+        s = step - self.step
+        return Plan(agent_id=self.agent_id, step=step, t=t, z_tilde=self.z_tilde, x_bar=hold_shift(self.x_bar, s),
+                    u_bar=hold_shift(self.u_bar, s), run_id=self.run_id)
+
+
+def hold_shift(a: FloatArray, s: int) -> FloatArray:
+    """Rows of a trajectory s samples on, the last row held: a[min(k + s, last)]."""
+    return a[np.minimum(np.arange(a.shape[0]) + s, a.shape[0] - 1)]
+
+
+@message("unchanged")
+class Unchanged(_Message):
+    """Event-triggered exchange: agent_id's plan of `step` stays within its trigger delta_j of its plan of
+    step `since` (its last sent), shifted: neighbours use that one, shifted, as its step-`step` plan."""
+
+    agent_id: AgentId
+    step: Annotated[int, Seq()]
+    since: Annotated[int, Below("step")]
+    solve: SolveInfo  # the solve it reports: recorded by the plant like a plan's
+    run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+
 
 @message("cmd")
 class Command(_Message):
@@ -283,4 +316,4 @@ class Control(_Message):
 MESSAGE_TYPES: Mapping[str, type[_Message]] = MappingProxyType(_TOP_LEVEL)
 """Wire tag -> class of every top-level message. SolveInfo is nested only and not listed."""
 
-Message = Announce | State | Plan | Command | Ready | Control
+Message = Announce | State | Plan | Unchanged | Command | Ready | Control

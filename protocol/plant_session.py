@@ -22,7 +22,7 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.agent_session import JOIN_TIMEOUT, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
-from tubempc.protocol.messages import Command, Control, Plan, Ready, State
+from tubempc.protocol.messages import Command, Control, Plan, Ready, State, Unchanged
 
 LOCKSTEP_TIMEOUT = 60.0  # s without a command for a lockstep tick: the agent has failed
 START_REPEAT = 0.5  # s between repeated `start` broadcasts (a put can race a fresh subscription)
@@ -43,6 +43,7 @@ class PlantSession:
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
         self.recorded: set[tuple[int, int]] = set()  # (agent, step) of every plan recorded
+        self.sent: dict[int, Plan] = {}  # each agent's newest full plan: what its notices refer to
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self.last_tick = {i: -1 for i in scn.ids}
@@ -147,7 +148,7 @@ class PlantSession:
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
             kind = key.rsplit("/", 1)[-1]
-            typ = {"ready": Ready, "plan": Plan, "cmd": Command}.get(kind)
+            typ = {"ready": Ready, "plan": (Plan, Unchanged), "cmd": Command}.get(kind)
             if typ is None:
                 raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
             msg = decode(data, expect=typ, key_agent_id=i)
@@ -156,7 +157,7 @@ class PlantSession:
             if kind == "ready":
                 return self._ready(msg)
             if kind == "plan":
-                return self._plan(msg, now)
+                return self._plan(msg, now, len(data))
             if msg.tick <= self.last_tick[i]:
                 raise ProtocolError(f"command for tick {msg.tick}, not after {self.last_tick[i]}", "stale")
             return self._command(msg, now)
@@ -176,19 +177,32 @@ class PlantSession:
             out += self._event(f"agent {r.agent_id} is back; it rejoins at step {r.from_step}", "WARN")
         return out
 
-    def _plan(self, p: Plan, now: float) -> list:
-        """A plan, with the record of its solve: recorded once, however late it arrives."""
+    def _plan(self, p: Plan | Unchanged, now: float, nbytes: int) -> list:
+        """A plan or an "unchanged" notice, with the record of its solve: recorded once, however late it
+        arrives.  What is recorded (and shown) is what was sent: for a notice, the last sent plan, shifted."""
         spec, newest = self.scn.agent(p.agent_id), self.world.tick // self.scn.feedback_rate
+        what = "plan" if isinstance(p, Plan) else "notice"
+        if what == "notice" and self.scn.exchange != "triggered":
+            raise ProtocolError(f"unchanged notice in a run with exchange = '{self.scn.exchange}'", "tag")
         if p.step > newest + 2 or p.step > self.scn.steps:  # plans are made one sampling period ahead
-            raise ProtocolError(f"plan for step {p.step} during step {newest}", "range")
-        if (p.x_bar.shape, p.u_bar.shape) != ((self.scn.N + 1, spec.n), (self.scn.N, spec.m)):
+            raise ProtocolError(f"{what} for step {p.step} during step {newest}", "range")
+        if what == "plan" and (p.x_bar.shape, p.u_bar.shape) != ((self.scn.N + 1, spec.n), (self.scn.N, spec.m)):
             raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape} for agent {p.agent_id}", "shape")
         if p.solve is None or p.solve.step != p.step:
-            raise ProtocolError(f"plan for step {p.step} without the record of its solve", "field")
+            raise ProtocolError(f"{what} for step {p.step} without the record of its solve", "field")
         if (p.agent_id, p.step) in self.recorded:  # re-sent for a neighbour that rejoined: the first counts
             return []
         self.recorded.add((p.agent_id, p.step))
-        return self._solve(p.agent_id, p.solve, now) + [Observe("plan", (p, p.solve))]
+        self.rec.sent(p.agent_id, what, nbytes)
+        if what == "plan":
+            if p.agent_id not in self.sent or p.step > self.sent[p.agent_id].step:
+                self.sent[p.agent_id] = p
+            shown = p
+        else:
+            last = self.sent.get(p.agent_id)
+            shown = last.shifted(p.step, p.step * self.scn.delta) if last is not None and last.step == p.since \
+                else None
+        return self._solve(p.agent_id, p.solve, now) + ([Observe("plan", (shown, p.solve))] if shown else [])
 
     def _command(self, c: Command, now: float) -> list:
         spec = self.scn.agent(c.agent_id)

@@ -156,7 +156,7 @@ def test_wire_layout() -> None:
     assert list(wire)[:2] == ["v", "k"]
     assert wire["v"] == SCHEMA_VERSION and wire["k"] == "plan"
     assert wire["x_bar"] == {"shape": [3, 2], "data": np.zeros((3, 2)).astype("<f8").tobytes()}
-    assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "cmd", "ready", "control"}
+    assert set(MESSAGE_TYPES) == {"announce", "state", "plan", "unchanged", "cmd", "ready", "control"}
 
 
 def _f8(*values: float) -> bytes:

@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 
 from tubempc.agents.controller import AgentController, in_process
 from tubempc.agents.tube import Design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem.scenario import Scenario
+from tubempc.protocol.codec import encode
+from tubempc.protocol.messages import Plan
 
 
 class Progress:
@@ -48,11 +51,14 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
             out = controllers[i].on_tick(tick, world.x[i])
             outputs[i] = out
             if out.plan is not None:
+                msg = controllers[i].outgoing(out.plan, out.solve)  # the plan, or a notice (triggered exchange)
                 for j in order:
-                    controllers[j].receive_plan(out.plan)
+                    controllers[j].receive(msg)
                 recorder.solve(i, out.solve)
+                sent = send_size(msg, out.solve)
+                recorder.sent(i, *sent)
                 if observer:
-                    observer.plan(out.plan, out.solve)
+                    observer.plan(controllers[i].as_sent(msg), out.solve)
         w = {i: world.disturbance(i) for i in order}
         recorder.record(tick, t, world.x, outputs, w)
         if observer:
@@ -62,6 +68,13 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
         if world.done:
             break
         world.step({i: outputs[i].u for i in order})
+
+
+def send_size(msg, solve) -> tuple[str, int]:
+    """("plan" | "notice", bytes) of a message as an agent process publishes it (run_id 0)."""
+    if isinstance(msg, Plan):
+        return "plan", len(encode(replace(msg, solve=solve)))
+    return "notice", len(encode(msg))
 
 
 def run(scn: Scenario, design: Design, out_dir, observer=None, solver: str | None = None) -> dict:

@@ -15,10 +15,11 @@ def consumers(i: int, positions: dict[int, np.ndarray], ranges: dict[int, float]
     return tuple(j for j in sorted(positions) if j != i and i in neighbours(j, positions, ranges[j]))
 
 
-def coupling_limit(d_i: float, epsilon: float, z_i: float = 0.0, z_j: float = 0.0) -> float:
-    """d_i - eps - z_i - z_j: the nominal limit of (19), tightened by both tubes so that the real
-    positions keep ||x_i - x_j|| <= d_i - eps (z = 0 gives that real limit)."""
-    return d_i - epsilon - z_i - z_j
+def coupling_limit(d_i: float, epsilon: float, z_i: float = 0.0, z_j: float = 0.0, delta_j: float = 0.0) -> float:
+    """d_i - eps - z_i - z_j - delta_j: the nominal limit of (19), tightened by both tubes so that the real
+    positions keep ||x_i - x_j|| <= d_i - eps (z = 0 gives that real limit), and by j's trigger delta_j when
+    i holds only j's last sent plan y_j, within delta_j of j's nominal x_bar_j (event-triggered exchange)."""
+    return d_i - epsilon - z_i - z_j - delta_j
 
 
 def pair_limit(d: dict[int, float], nb: dict[int, tuple[int, ...]], epsilon: float, i: int, j: int) -> float:

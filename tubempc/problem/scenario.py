@@ -24,6 +24,7 @@ __all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "pars
 CONSTANTS = ("declared", "computed", "one_sided")
 SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt", "sqpmethod-c")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
+EXCHANGES = ("always", "triggered")  # plan exchange: every plan, or only plans that leave the trigger band
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class AgentSpec:
     L: float | None = None
     J_lower: float | None = None
     w_bound: float | None = None
+    trigger: float = 0.0  # delta_j of the event-triggered exchange: the band around the last sent plan
 
     @property
     def n(self) -> int:
@@ -72,6 +74,7 @@ class Scenario:
     priority: str = "id"
     on_agent_loss: str = "continue"  # "continue": the others go on; "stop": the run fails
     agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
+    exchange: str = "always"  # "always": every plan is sent; "triggered": a notice when within delta_j
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
 
     @property
@@ -113,10 +116,10 @@ class Scenario:
 
 TOP_KEYS = {"name", "problem", "defaults", "agent"}
 AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_box", "disturbance",
-              "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
+              "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound", "trigger"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
                 "feedback_rate", "world_substeps", "solver", "priority",
-                "on_agent_loss", "agent_timeout"}
+                "on_agent_loss", "agent_timeout", "exchange"}
 
 
 def _is_number(v) -> bool:
@@ -174,6 +177,7 @@ def _agent(raw: dict, k: int, n_ws: int) -> AgentSpec:
         model=name, model_params=mparams, input_box=U, disturbance=dist, Q=Q, R=R, P=P,
         rho=num(raw.get("rho", 1.0), f"{w}.rho", positive=True),
         k_under=num(raw.get("k_under", 1.0), f"{w}.k_under", positive=True),
+        trigger=num(raw.get("trigger", 0.0), f"{w}.trigger", nonneg=True),
         **opt,
     )
 
@@ -273,6 +277,7 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         priority=choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
         on_agent_loss=choice(prob.get("on_agent_loss", "continue"), "problem.on_agent_loss", ("continue", "stop")),
         agent_timeout=num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),
+        exchange=choice(prob.get("exchange", "always"), "problem.exchange", EXCHANGES),
         agents=tuple(agents),
     )
 
