@@ -11,12 +11,16 @@ alive/agent/<i>     agent_alive, agent_alive_all  liveliness  agent i      plant
 alive/plant         plant_alive                   liveliness  plant        agents           --
 alive/sub/<s>/<p>   subscribed, subscribed_to     liveliness  agent s      agent p          --
 agent/<i>/announce  announce, announce_all        queryable   agent i      agents (get)     Announce
-agent/<i>/plan      plan, plan_all                pub/sub     agent i      neighbours of i  Plan
+agent/<i>/plan      plan, plan_all                pub/sub     agent i      neighbours of i  Plan, Unchanged
 agent/<i>/state     state, state_all              pub/sub     plant        agent i          State
 agent/<i>/cmd       cmd, cmd_all                  pub/sub     agent i      plant            Command
 agent/<i>/ready     ready, ready_all              pub/sub     agent i      plant            Ready
 control             control                       pub/sub     plant        all agents       Control
 ==================  ============================  ==========  ===========  ===============  ========
+
+``Unchanged`` (``exchange = "triggered"`` only) is agent i's "my last sent plan, shifted, is my plan of
+step k": it shares the plan key so that, published in order by one publisher, it never overtakes the plan
+it refers to, and the subscription tokens and access lists of plans cover it.
 
 The root is ``tubempc/<run>/``. ``alive/sub/<s>/<p>`` means "agent s has
 declared its subscriber on ``plan(p)``"; agent p watches
