@@ -11,7 +11,7 @@ alive/agent/<i>     agent_alive, agent_alive_all  liveliness  agent i      plant
 alive/plant         plant_alive                   liveliness  plant        agents           --
 alive/sub/<s>/<p>   subscribed, subscribed_to     liveliness  agent s      agent p          --
 agent/<i>/announce  announce, announce_all        queryable   agent i      agents (get)     Announce
-agent/<i>/plan      plan, plan_all                pub/sub     agent i      neighbours of i  Plan
+agent/<i>/plan      plan, plan_all                pub/sub     agent i      neighbours of i  Plan, Unchanged
 states              states                        pub/sub     plant        every agent      States
 cmds/<ids>          cmds, cmds_all                pub/sub     process      plant            Commands
 agent/<i>/ready     ready, ready_all              pub/sub     agent i      plant            Ready
@@ -23,6 +23,10 @@ by ``_`` (``3``, ``1-25``, ``1_4_7-9``): a process publishes its agents' command
 message there, and the plant accepts on it only commands of those agents (with ``--secure``, the ACL
 lets each process put on its own ``cmds/<ids>`` only).  The plant publishes every state of a tick as
 one message: per-agent messages cost the plant 156 µs per agent and tick (bench/bench_tick_cost.py).
+
+``Unchanged`` (``exchange = "triggered"`` only) is agent i's "my last sent plan, shifted, is my plan of
+step k": it shares the plan key so that, published in order by one publisher, it never overtakes the plan
+it refers to, and the subscription tokens and access lists of plans cover it.
 
 The root is ``tubempc/<run>/``. ``alive/sub/<s>/<p>`` means "agent s has
 declared its subscriber on ``plan(p)``"; agent p watches
