@@ -20,6 +20,7 @@ import numpy as np
 
 from tubempc.agents.ocp import NominalOCP, Solution
 from tubempc.agents.tube import AgentDesign, Design
+from tubempc.problem import models, spatial
 from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
 from tubempc.problem.graph import coupling_limit
 from tubempc.protocol.messages import Plan, SolveInfo
@@ -31,6 +32,10 @@ COLD_START = "rollout"  # the t=0 initial guess, see NominalOCP.cold_start (meas
 
 class InfeasibleStart(RuntimeError):
     """The t=0 problem has no feasible point: Theorem 1 needs it feasible."""
+
+
+class TooManyNear(InfeasibleStart):
+    """More agents near than the OCP has collision slots (stops the run like an infeasible start)."""
 
 
 @dataclass
@@ -45,8 +50,13 @@ class Output:
 
 def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict[int, "AgentController"]:
     """All controllers of a scenario, for the in-process loop."""
-    return {i: AgentController(scn, d, {j: design.agents[j].z_tilde for j in d.neighbours}, solver, scn.rank)
-            for i, d in design.agents.items()}
+    ctrls = {i: AgentController(scn, d, {j: design.agents[j].z_tilde for j in d.neighbours}, solver, scn.rank)
+             for i, d in design.agents.items()}
+    if scn.collision_avoidance:
+        bodies = {a.id: (a.x0, a.radius, design.agents[a.id].z_tilde, design.agents[a.id].speed) for a in scn.agents}
+        for c in ctrls.values():
+            c.set_bodies(bodies)
+    return ctrls
 
 
 class AgentController:
@@ -68,7 +78,8 @@ class AgentController:
         self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
                               P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
                               limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver,
-                              K=d.terminal.K)
+                              K=d.terminal.K, slots=scn.collision_slots,
+                              position=spatial.position_of(models.resolve(a.model)))
         x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
         h = self.delta / self.rate
         sub, xk = [], x
@@ -88,6 +99,76 @@ class AgentController:
         self.fallbacks = 0
         self.late_plans = 0
         self.set_neighbour_z(neighbour_z)
+        self.collide = scn.collision_avoidance
+        self.reach: spatial.Reach | None = None  # collision avoidance: every agent's (x0, r, z, v), see set_bodies
+        self.near_inbox: dict[int, dict[int, Plan]] = {}  # j -> step -> plan, every other agent
+        self.own_positions: dict[int, np.ndarray] = {}  # step k -> p_i^k
+
+    # ------------------------------------------------------------ collision avoidance (README)
+    def set_bodies(self, bodies: dict[int, tuple]) -> None:
+        """Every agent's (x0, radius, z_tilde, speed), announced (or from the full design in-process)."""
+        self.reach = spatial.Reach({j: (float(r), float(z), float(v)) for j, (_, r, z, v) in bodies.items()},
+                                   self.scn.horizon, self.delta)
+        self._pos = {j: spatial.position_of(models.resolve(self.scn.agent(j).model)) for j in bodies}
+        self._x0 = {j: np.asarray(x0, dtype=float)[list(self._pos[j])] for j, (x0, *_) in bodies.items()}
+        self.near_inbox = {j: {} for j in sorted(bodies) if j != self.id}  # by id: the slots' order
+
+    def position(self, j: int, step: int) -> np.ndarray | None:
+        """p_j^step: x0 before the first plan, else stage 1 of plan step-1 (None if it is not here)."""
+        if step <= 0:
+            return self._x0[j]
+        if j == self.id:
+            return self.own_positions.get(step)
+        p = self.near_inbox[j].get(step - 1)
+        return None if p is None else p.x_bar[1, list(self._pos[j])]
+
+    def _watched(self, step: int) -> list[int]:
+        """The agents whose plan step-1 this one waits for: ||p_i^{k-E} - p_j^{k-E}|| < the watch radius."""
+        k = step - spatial.LAG
+        pi = self.position(self.id, k)
+        out = []
+        for j in self.near_inbox:
+            if j in self.lost:
+                continue
+            pj = self.position(j, k)
+            if pi is not None and pj is not None and spatial.distance(pi, pj) < self.reach.watch(self.id, j):
+                out.append(j)
+        return out
+
+    def near(self, step: int) -> list[int]:
+        """The watched agents near at `step` (both positions from plans step-1): those this solve avoids."""
+        pi = self.position(self.id, step)
+        return [j for j in self._watched(step) if self.position(j, step) is not None
+                and spatial.distance(pi, self.position(j, step)) < self.reach.near(self.id, j)]
+
+    def _collision_waiting(self, step: int) -> list[int]:
+        """Plan step-1 of every watched agent; then plan `step` of a higher-priority one near at `step`."""
+        missing = [j for j in self._watched(step) if step >= 1 and (step - 1) not in self.near_inbox[j]]
+        if missing:
+            return missing
+        return [j for j in self.near(step) if self._higher(j) and step not in self.near_inbox[j]]
+
+    def _collision_trajectories(self, step: int):
+        """(C, lower) for NominalOCP.solve: the step-k plan of a higher-priority agent near, the step-(k-1)
+        plan of a lower one shifted (holding its last point); s_ij^2 as the rows' lower bound."""
+        M, N = self.ocp.slots, self.N
+        C, lower = np.zeros((M, N + 1, 2)), np.full(M, -np.inf)
+        used = []
+        for j in self.near(step):
+            newest = step if self._higher(j) else step - 1
+            steps = [s for s in self.near_inbox[j] if s <= newest]
+            if not steps:  # step 0, lower priority: the pair is enforced by the lower one (Algorithm 1)
+                continue
+            used.append(j)
+            if len(used) > M:
+                raise TooManyNear(f"agent {self.id}: {len(self.near(step))} agents near at step {step} "
+                                  f"({self.near(step)}), more than its M = {M} collision slots "
+                                  "(problem.collision_slots)")
+            p = self.near_inbox[j][max(steps)]
+            idx = np.minimum(np.arange(N + 1) + step - p.step, N)
+            C[len(used) - 1] = p.x_bar[idx][:, list(self._pos[j])]
+            lower[len(used) - 1] = self.reach.safety(self.id, j) ** 2
+        return C, lower
 
     def set_neighbour_z(self, neighbour_z: dict[int, float]) -> None:
         """The neighbours' announced tube radii, for a controller built before they were known."""
@@ -104,6 +185,16 @@ class AgentController:
         if box is not None:
             box[plan.step] = plan
             for old in [s for s in box if s < plan.step - 2]:
+                del box[old]
+        if self.collide:
+            self._keep_near(plan)
+
+    def _keep_near(self, plan: Plan) -> None:
+        """Collision avoidance: the plans of steps k-E-1 .. k+1 of any other agent (positions and trajectories)."""
+        box = self.near_inbox.get(plan.agent_id)
+        if box is not None:
+            box[plan.step] = plan
+            for old in [s for s in box if s < plan.step - spatial.LAG - 3]:
                 del box[old]
 
     def _higher(self, j: int) -> bool:
@@ -126,13 +217,16 @@ class AgentController:
             need = step if self._higher(j) else step - 1
             if need >= 0 and need not in self.inbox[j]:
                 out.append(j)
+        if self.collide:
+            out += [j for j in self._collision_waiting(step) if j not in out]
         return tuple(out)
 
     def drop(self, j: int) -> None:
         """Neighbour j left the run: its coupling constraint is dropped, nobody waits for its plans."""
         self.lost.add(j)
-        for s in [s for s in self.inbox[j]]:
+        for s in [s for s in self.inbox.get(j, ())]:
             del self.inbox[j][s]
+        self.near_inbox.get(j, {}).clear()
 
     # ------------------------------------------------------------ the loop
     def on_tick(self, tick: int, x: np.ndarray) -> Output:
@@ -226,14 +320,15 @@ class AgentController:
             lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
         Y, active, late = self._neighbour_trajectories(step)
         self.late_plans += late
-        sol = self.ocp.solve(x_init, Y, active, w0, *lam)
+        collide = self._collision_trajectories(step) if self.collide else None
+        sol = self.ocp.solve(x_init, Y, active, w0, *lam, collide=collide)
         fallback = False
         if not sol.accepted:
             if self._sol is None:
                 # named at the rollout, which meets (19b) and U_bar by construction, rather than at a
                 # failed solver's last iterate (whose worst row is often an arbitrary dynamics defect)
                 at_guess = COLD_START == "rollout"
-                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init)
+                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init, collide)
                 what = worst[0][1] if worst else f"solver status {sol.status}"
                 if worst and at_guess:
                     what += " (along the terminal controller's rollout from x0)"
@@ -258,6 +353,11 @@ class AgentController:
         self.plans[step] = (self.plan, x_ticks)
         for old in [s for s in self.plans if s < step - 1]:
             del self.plans[old]
+        if self.collide:  # p_i^k and p_i^{k+1}, kept for the watch decisions E steps on
+            pos = list(self._pos[self.id])
+            self.own_positions.update({step: sol.x_bar[0, pos], step + 1: sol.x_bar[1, pos]})
+            for old in [s for s in self.own_positions if s < step - spatial.LAG - 1]:
+                del self.own_positions[old]
         info = SolveInfo(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
                          fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
                          attempt_times_s=tuple(a.time_s for a in sol.attempts))

@@ -6,6 +6,9 @@ Constraints: x_k in x_des + E_bar_i and u_k in U_bar_i (19c) as simple bounds,
 V_i(x_N - x_des) <= eta_i (19d), and per neighbour j the coupling
 ||x_k - y_{j,k}||^2 <= (d_i - eps - z_i - z_j)^2 at every predicted stage,
 with the neighbour's predicted trajectory y_j as a parameter (Algorithm 1).
+With `slots` = M > 0 (collision avoidance), M more rows per stage: ||P x_k - c_{s,k}||^2 >= s_ij^2 with
+P x the position and c_s the trajectory of the agent in slot s, a parameter; an empty slot is relaxed
+through its bound (-inf), like an inactive coupling row.
 """
 from __future__ import annotations
 
@@ -295,12 +298,14 @@ class NominalOCP:
 
     def __init__(self, f: ca.Function, *, n: int, m: int, N: int, delta: float, x_des, u_ss, Q, R, P, eta: float,
                  x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod", K=None,
-                 ladder: bool = True):
+                 ladder: bool = True, slots: int = 0, position=(0, 1)):
         self.n, self.m, self.N, self.n_nb = n, m, N, len(limits)
+        self.slots, self.position = slots, list(position)
         self.limits = np.asarray(limits, dtype=float)
         xs = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
         us = [ca.SX.sym(f"u{k}", m) for k in range(N)]
         Y = ca.SX.sym("Y", self.n_nb * (N + 1) * n)
+        C = ca.SX.sym("C", slots * (N + 1) * 2)  # the trajectories (positions) of the M collision slots
         xd, uref = ca.DM(x_des), ca.DM(u_ss) if cost == "tracking" else ca.DM.zeros(m)
         Qd, Rd, Pd = ca.DM(Q), ca.DM(R), ca.DM(P)
         J = 0
@@ -317,6 +322,11 @@ class NominalOCP:
                 g.append(ca.dot(d, d))
                 lbg.append(-ca.inf)
                 ubg.append(float(self.limits[j]) ** 2)
+            for c in range(slots):  # collision avoidance with slot c at stage k+1: ||p - c||^2 >= s^2
+                d = xs[k + 1][self.position] - C[(c * (N + 1) + k + 1) * 2:(c * (N + 1) + k + 2) * 2]
+                g.append(ca.dot(d, d))
+                lbg.append(-ca.inf)
+                ubg.append(ca.inf)
         eN = xs[N] - xd
         J += ca.bilin(Pd, eN, eN)  # V_i, eq. (19a)
         g.append(ca.bilin(Pd, eN, eN))  # terminal set F_i, eq. (19d)
@@ -327,8 +337,11 @@ class NominalOCP:
             w += [xs[k], us[k]]
         w.append(xs[N])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._coupling_rows = np.array([[k * (n + self.n_nb) + n + j for j in range(self.n_nb)] for k in range(N)],
+        sg = n + self.n_nb + slots
+        self._coupling_rows = np.array([[k * sg + n + j for j in range(self.n_nb)] for k in range(N)],
                                        dtype=int).reshape(N, self.n_nb)
+        self._collision_rows = np.array([[k * sg + n + self.n_nb + c for c in range(slots)] for k in range(N)],
+                                        dtype=int).reshape(N, slots)
         x_box, u_box = np.asarray(x_box, float), np.asarray(u_box, float)
         self.f, self.x_box = f, x_box
         lbw, ubw = [], []
@@ -345,13 +358,14 @@ class NominalOCP:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
-        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": Y}
+        P = ca.vertcat(Y, C) if slots else Y
+        self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = f"ocp_{solver.replace('-', '_')}"
         if solver in COMPILED:
             self.solver = CompiledSolver(name, plugin, self._nlp, opts)
         else:
             self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
-        self._g = ca.Function("g", [self._nlp["x"], Y], [self._nlp["g"]])
+        self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
@@ -432,15 +446,27 @@ class NominalOCP:
 
     def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start."""
-        sw, sg = self.n + self.m, self.n + self.n_nb
+        sw, sg = self.n + self.m, self.n + self.n_nb + self.slots
         lx = np.concatenate([lam_x[sw:self.N * sw], lam_x[(self.N - 1) * sw:self.N * sw], lam_x[self.N * sw:]])
         lx[:self.n] = 0.0  # x_0 is fixed by its bounds
         lg = np.concatenate([lam_g[sg:self.N * sg], lam_g[(self.N - 1) * sg:self.N * sg], lam_g[self.N * sg:]])
         return lx, lg
 
+    def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
+        """lbg with the collision rows' lower bounds `lower` (M,): s_ij^2 of the agent in each slot, -inf when empty."""
+        lbg = self._lbg.copy()
+        lbg[self._collision_rows] = np.asarray(lower, dtype=float)[None, :]
+        return lbg
+
+    def _params(self, Y: np.ndarray, C: np.ndarray | None) -> np.ndarray:
+        if not self.slots:
+            return np.ascontiguousarray(Y.reshape(-1), dtype=float) if self.n_nb else self._no_p
+        return np.ascontiguousarray(np.concatenate([Y.reshape(-1), C.reshape(-1)]), dtype=float)
+
     def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
-              lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> Solution:
-        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve.
+              lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None, collide=None) -> Solution:
+        """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve;
+        collide: (C (M, N+1, 2) slot trajectories, (M,) lower bounds of their rows), when M > 0.
 
         The ladder: the configured solver; if its result is not accepted (not finite, or a
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
@@ -455,30 +481,34 @@ class NominalOCP:
             if self.n_nb:
                 ubg[self._coupling_rows[:, ~active]] = np.inf
             self._ubg_active[key] = ubg
-        p = np.ascontiguousarray(Y.reshape(-1), dtype=float) if self.n_nb else self._no_p
+        lbg = self._lbg
+        if self.slots:
+            C, lower = collide
+            lbg = self.collision_bounds(lower)
+        p = self._params(Y, C if self.slots else None)
         zeros_x, zeros_g = self._zeros
-        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, self._lbg, ubg,
+        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, lbg, ubg,
                 zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
                 zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
-        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg)
+        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg, lbg)
         if sol.accepted or not self.ladder:
             return sol
         first = sol
         args[6:8] = zeros_x, zeros_g  # IPOPT starts from the primal guess; its multipliers start at zero
-        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg)
+        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg, lbg)
         if not sol.accepted:
             sol, first = first, sol  # every rung failed: the first rung's point, as without the ladder
         sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
         sol.solve_time_s += first.solve_time_s
         return sol
 
-    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg) -> Solution:
+    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg, lbg) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
         w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
         status, iters = solver.status()
         # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
-        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((self._lbg - g).max()),
+        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((lbg - g).max()),
                    float((g - ubg).max()), 0.0)
         x, u = self.unpack(w)
         finite = bool(np.isfinite(w).all() and np.isfinite(g).all())  # (Python's max skips a later NaN)
@@ -486,14 +516,15 @@ class NominalOCP:
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),))
 
-    def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray) -> list[tuple[float, str]]:
+    def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray,
+                   collide=None) -> list[tuple[float, str]]:
         """Named constraint violations at w, largest first (for the t=0 infeasibility message)."""
         n, N = self.n, self.N
         out = []
-        g = np.asarray(self._g(w, Y.reshape(-1) if self.n_nb else np.zeros(0))).ravel()
+        g = np.asarray(self._g(w, self._params(Y, collide[0] if self.slots else None))).ravel()
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:n] = ubw[:n] = x_init
-        sg = n + self.n_nb
+        sg = n + self.n_nb + self.slots
         for k in range(N):
             dv = np.abs(g[k * sg:k * sg + n]).max()
             if dv > FEAS_TOL:
@@ -504,6 +535,12 @@ class NominalOCP:
                     out.append((float(np.sqrt(g[k * sg + n + j]) - self.limits[j]),
                                 f"coupling with neighbour #{j} at stage {k + 1}: distance beyond "
                                 f"{self.limits[j]:.4g}"))
+            for c in range(self.slots):
+                lo = collide[1][c]
+                v = lo - g[k * sg + n + self.n_nb + c]
+                if v > FEAS_TOL:
+                    out.append((float(np.sqrt(lo) - np.sqrt(max(g[k * sg + n + self.n_nb + c], 0.0))),
+                                f"collision with slot #{c} at stage {k + 1}: distance below {np.sqrt(lo):.4g}"))
         v = g[-1] - self._ubg[-1]
         if v > FEAS_TOL:
             out.append((float(v), f"terminal set (19d): V(e_bar(T)) = {g[-1]:.4g} > eta = {self._ubg[-1]:.4g}"))

@@ -61,8 +61,8 @@ class AgentHost:
 
     def _targets(self, key: str) -> list[AgentSession]:
         """The hosted sessions an event is for: states to their agent, plans to the agents that
-        subscribed to them, a token alive/sub/<s>/<p> to p, the rest to all (a stray message goes
-        to one session, which rejects and counts it)."""
+        subscribed to them, near-key plans to the agents subscribed to their cell, a token alive/sub/<s>/<p>
+        to p, the rest to all (a stray message goes to one session, which rejects and counts it)."""
         parts = key.split("/")
         try:
             if len(parts) == 5 and parts[2] == "agent" and parts[4] in ("state", "plan"):
@@ -73,6 +73,10 @@ class AgentHost:
                 return subs or self.sessions[:1]
             if len(parts) == 6 and parts[2:4] == ["alive", "sub"] and int(parts[5]) in self.by_id:
                 return [self.by_id[int(parts[5])]]
+            if len(parts) == 6 and parts[2] == "near":  # to the sessions subscribed to its cell, but its sender
+                cell, j = (int(parts[3]), int(parts[4])), int(parts[5])
+                subs = [s for s in self.sessions if cell in s.near_cells and s.id != j]
+                return subs if subs or j in self.by_id else self.sessions[:1]
         except ValueError:
             return self.sessions[:1]
         return self.sessions

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from tubempc.problem import models, spatial
 from tubempc.problem.dynamics import agent_dynamics
 from tubempc.problem.graph import chain_length, colouring, coupling_limit, priority_rank
 from tubempc.problem.scenario import AgentSpec, Scenario
@@ -53,6 +54,7 @@ class AgentDesign:
     certified: bool = False
     warnings: list[str] = field(default_factory=list)
     attained: dict = field(default_factory=dict)
+    speed: float | None = None  # v_i = sup ||f_pos(x, u)|| over D x U (collision avoidance only)
 
     def to_json(self) -> dict:
         return {
@@ -66,6 +68,7 @@ class AgentDesign:
                          "decrease_verified": self.terminal.decrease_verified},
             "neighbours": list(self.neighbours), "with_computed": self.with_computed,
             "certified": self.certified, "warnings": self.warnings, "attained": self.attained,
+            **({} if self.speed is None else {"speed": self.speed}),
         }
 
 
@@ -408,6 +411,12 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
                           f"{np.round(Uc, 4).tolist()}, which does not contain u_ss = {np.round(u_ss, 4).tolist()}")
     warnings = checks + warnings
     certified = not warnings and terminal.decrease_verified and terminal.eta > 0
+    speed = None
+    if scn.collision_avoidance:  # v_i of the spatial keys and the sampling term of s_ij (README)
+        pos = list(spatial.position_of(models.resolve(a.model)))
+        speed, pv = _extremum(_batched(f, n, m, lambda F: np.linalg.norm(F[:, pos, 0], axis=1), "f(x, u)"),
+                              lo, hi, +1, a.id + 3)
+        attained_speed = {"x": pv[:n].tolist(), "u": pv[n:].tolist()}
     return AgentDesign(
         id=a.id,
         w_bound={"declared": a.w_bound, "computed": w_c},
@@ -418,7 +427,9 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
         certified=certified, warnings=warnings,
         attained={"lipschitz": {"x": pL[:n].tolist(), "u": pL[n:].tolist()},
                   "one_sided": {"x": pO[:n].tolist(), "u": pO[n:].tolist()},
-                  "j_lower": {"x": pJ[:n].tolist(), "u": pJ[n:].tolist()}, "w_bound": {"t": t_w}},
+                  "j_lower": {"x": pJ[:n].tolist(), "u": pJ[n:].tolist()}, "w_bound": {"t": t_w},
+                  **({} if speed is None else {"speed": attained_speed})},
+        speed=speed,
     )
 
 
@@ -477,7 +488,37 @@ def _design(scn: Scenario) -> Design:
             if not d0 <= lim:
                 warnings.append(f"agents {a.id}-{j}: initial positions are {d0:.4g} apart, beyond the tightened "
                                 f"coupling limit {lim:.4g}: t=0 is infeasible")
+    if scn.collision_avoidance:
+        warnings += terminal_separation(scn, agents)
     return Design(scn, agents, coupling, warnings)
+
+
+def terminal_radius(a: AgentSpec, d: AgentDesign) -> float:
+    """The largest distance of a position in the terminal set {e'Pe <= eta} from x_des's position."""
+    pos = list(spatial.position_of(models.resolve(a.model)))
+    Pi = np.linalg.inv(d.terminal.P)[np.ix_(pos, pos)]
+    return math.sqrt(max(d.terminal.eta, 0.0) * float(np.linalg.eigvalsh(Pi)[-1]))
+
+
+def terminal_separation(scn: Scenario, agents: dict[int, AgentDesign]) -> list[str]:
+    """The condition under which the Appendix B candidate stays collision-free at its last stage (README):
+    the terminal sets of every two agents lie s_ij apart, ||x_des,i - x_des,j|| - rho_i - rho_j >= s_ij."""
+    out = []
+    specs = {a.id: a for a in scn.agents}
+    rho = {i: terminal_radius(specs[i], d) for i, d in agents.items()}
+    for i in agents:
+        for j in agents:
+            if j <= i:
+                continue
+            a, b, di, dj = specs[i], specs[j], agents[i], agents[j]
+            s = spatial.safety_distance(a.radius, b.radius, di.z_tilde, dj.z_tilde, di.speed, dj.speed, scn.delta)
+            pi, pj = (x.x_des[list(spatial.position_of(models.resolve(x.model)))] for x in (a, b))
+            gap = spatial.distance(pi, pj) - rho[i] - rho[j]
+            if gap < s:
+                out.append(f"agents {i}-{j}: terminal sets {gap:.4g} apart (x_des {spatial.distance(pi, pj):.4g} "
+                           f"apart, terminal radii {rho[i]:.4g} + {rho[j]:.4g}), less than the safety distance "
+                           f"s_ij = {s:.4g}: the fallback candidate's last stage is not proved collision-free")
+    return out
 
 
 # ------------------------------------------------------------------ text
@@ -519,6 +560,8 @@ def _write_design(d, out) -> None:
     w("Algorithm 1 rounds per sampling step (the chain of sequential solves): "
       f"priority 'id' {chain_length(g, priority_rank(g, 'id'))}, 'colour' {chain_length(g, priority_rank(g, 'colour'))}"
       f" ({len(set(colouring(g).values()))} colours); this scenario uses '{scn.priority}'\n")
+    if scn.collision_avoidance:
+        _write_collision(d, w)
     if d.certified:
         w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
           "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
@@ -526,3 +569,16 @@ def _write_design(d, out) -> None:
     else:
         w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
           "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")
+
+
+def _write_collision(d, w) -> None:
+    scn = d.scenario
+    specs = {a.id: a for a in scn.agents}
+    reach = spatial.Reach({i: (specs[i].radius, a.z_tilde, a.speed) for i, a in d.agents.items()}, scn.horizon,
+                          scn.delta)
+    w(f"collision avoidance: M = {scn.collision_slots} slots; speeds v_i = "
+      + ", ".join(f"{i}: {a.speed:.4g}" for i, a in d.agents.items())
+      + f"; terminal radii " + ", ".join(f"{i}: {terminal_radius(specs[i], a):.4g}" for i, a in d.agents.items())
+      + f"\n  largest safety distance S = {reach.S:.4g}, reach R = cell size = {reach.R:.4g} "
+      f"(S + 2V(T + {spatial.LAG} delta) + {2 * max(1, spatial.LAG - 1) + spatial.MARGIN_STEPS} V delta, V = {reach.V:.4g}); "
+      f"terminal sets {'separated by s_ij' if not any('terminal sets' in m for m in d.warnings) else 'NOT separated (see !)'}\n")

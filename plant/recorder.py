@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tubempc.agents.tube import Design
+from tubempc.problem import models, spatial
 from tubempc.problem.graph import coupling_limit, pairs
 
 
@@ -130,10 +131,11 @@ class Recorder:
             if not c:  # the run ended before its first tick was recorded: no figure to give
                 agents[str(a.id)].update({k: None for k in ("min_neighbour_distance", "max_neighbour_distance",
                                                             "workspace_violation", "input_violation")})
+        collide = self.separation() if scn.collision_avoidance else {}
         return {
             "agents": agents,
             "run": {**run, "sim_time_s": float(self.t[c - 1]) if c else 0.0, "steps": scn.steps,
-                    "certified": self.design.certified, **self.counters},
+                    "certified": self.design.certified, **self.counters, **collide},
             "scenario": {
                 "pairs": [{"i": i, "j": j, "limit": scn.pair_limit(i, j)} for i, j in pairs(scn.graph)],
                 "name": scn.name, "workspace": scn.workspace.tolist(), "epsilon": scn.epsilon,
@@ -146,6 +148,21 @@ class Recorder:
                            for a in scn.agents},
             },
         }
+
+    def separation(self) -> dict:
+        """Collision avoidance: min over the recorded ticks of ||p_i - p_j|| - (r_i + r_j), per pair and overall
+        (negative: the bodies overlapped), and `collision`."""
+        c = self.count
+        spec = {a.id: a for a in self.scn.agents}
+        pos = {i: self.rows[i][:c, list(spatial.position_of(models.resolve(spec[i].model)))] for i in self.ids}
+        pairs_ = {}
+        for i in self.ids:
+            for j in self.ids:
+                if i < j and c:
+                    gap = np.linalg.norm(pos[i] - pos[j], axis=1) - (spec[i].radius + spec[j].radius)
+                    pairs_[f"{i}-{j}"] = float(np.min(gap)) if np.isfinite(gap).all() else float("-inf")
+        low = min(pairs_.values(), default=None)
+        return {"min_separation": low, "min_separation_pairs": pairs_, "collision": bool(low is not None and low < 0)}
 
     def write(self, out: str | Path, run: dict, status: str = "completed", reason: str = "") -> dict:
         """Complete the files (solves sorted by step, agent) and write summary.json."""

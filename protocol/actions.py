@@ -15,6 +15,12 @@ class Subscribe:
 
 
 @dataclass(frozen=True)
+class Unsubscribe:
+    """Undo one Subscribe of `key` (collision avoidance's cells, as the agent moves)."""
+    key: str
+
+
+@dataclass(frozen=True)
 class Watch:
     """Follow the liveliness tokens under `key` (with history)."""
     key: str
@@ -73,4 +79,4 @@ class Finish:
     detail: Any = None
 
 
-Action = Subscribe | Watch | Token | Serve | Query | Publish | Log | Observe | Finish
+Action = Subscribe | Unsubscribe | Watch | Token | Serve | Query | Publish | Log | Observe | Finish

@@ -28,7 +28,8 @@ from tubempc.agents.tube import AgentDesign
 from tubempc.problem.graph import neighbours, priority_rank
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.problem import spatial
+from tubempc.protocol.actions import Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe, Watch
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Command, Control, Plan, Ready, State
 
@@ -69,6 +70,7 @@ class AgentSession:
         self.last_tick = -1
         self.waiting_since: float | None = None
         self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0}
+        self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -76,7 +78,7 @@ class AgentSession:
         run, i = self.run, self.id
         self.deadline = now + self.join_timeout
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
-                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde))
+                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, speed=self.d.speed or 0.0))
         return [Subscribe(keys.state(run, i)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
@@ -101,6 +103,9 @@ class AgentSession:
             if key == keys.state(self.run, self.id):
                 return self._state(decode(data, expect=State, key_agent_id=self.id), now)
             j = keys.agent_id_of(key)
+            cell = keys.cell_of_key(key)
+            if cell is not None:
+                return self._near_plan(cell, decode(data, expect=Plan, key_agent_id=j))
             return self._plan(decode(data, expect=Plan, key_agent_id=j))
         except ProtocolError as exc:
             return self._reject(key, exc)
@@ -166,6 +171,30 @@ class AgentSession:
     def _plan(self, p: Plan) -> list:
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
             raise ProtocolError(f"plan of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
+        self._check_plan(p)
+        out = []
+        if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
+            self.ctrl.lost.discard(p.agent_id)
+            out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
+        self.ctrl.receive_plan(p)
+        return out
+
+    def _near_plan(self, cell: tuple[int, int], p: Plan) -> list:
+        """A plan on a spatial key: validated as plans are, and its key's cell must be its position's."""
+        if p.agent_id == self.id:  # its own, back from a cell it subscribes to
+            return []
+        if self.ctrl is None or not self.ctrl.collide or p.agent_id not in self.ctrl.near_inbox:
+            raise ProtocolError(f"near plan of agent {p.agent_id}, not of another agent of this run", "agent_id")
+        self._check_plan(p)
+        pos = list(self.ctrl._pos[p.agent_id])
+        if spatial.cell_of(p.x_bar[0, pos], self.ctrl.reach.cell) != cell:
+            raise ProtocolError(f"near plan of agent {p.agent_id} under cell {cell}, not the cell of its position "
+                                f"{p.x_bar[0, pos].tolist()}", "range")
+        if p.agent_id not in self.ctrl.lost:
+            self.ctrl.receive_plan(p)
+        return []
+
+    def _check_plan(self, p: Plan) -> None:
         if p.run_id != self.run_id:
             raise ProtocolError(f"plan of run id {p.run_id}, not of this run", "run_id")
         newest = max(self.last_tick, 0) // self.scn.feedback_rate
@@ -176,12 +205,6 @@ class AgentSession:
         if (p.x_bar.shape, p.u_bar.shape) != want:
             raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
                                 "shape")
-        out = []
-        if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
-            self.ctrl.lost.discard(p.agent_id)
-            out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
-        self.ctrl.receive_plan(p)
-        return out
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase == "done":
@@ -215,6 +238,9 @@ class AgentSession:
             self.lost.add(j)
             self.ctrl.drop(j)
             return [Log("WARN", f"agent {self.id}: neighbour {j} left the run; its coupling constraint is dropped")]
+        if self.ctrl is not None and j in self.ctrl.near_inbox and j not in self.ctrl.lost:
+            self.ctrl.drop(j)  # nobody waits for the plans of an agent that left
+            return [Log("WARN", f"agent {self.id}: agent {j} left the run; it is no longer avoided")]
         return []
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
@@ -259,10 +285,42 @@ class AgentSession:
             self.ctrl = self.make_controller(z, rank)
         for j in nb:
             out += [Subscribe(keys.plan(self.run, j)), Token(keys.subscribed(self.run, self.id, j))]
+        if self.scn.collision_avoidance:
+            out += self._join_near(anns, set(nb))
         out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
         out.append(Publish(keys.ready(self.run, self.id), self._ready()))
         self.phase = "ready"
         return out
+
+    def _join_near(self, anns: dict[int, Announce], nb: set[int]) -> list:
+        """Collision avoidance: every agent's body, the cells around x0, and a token alive/sub/<i>/<j> for every
+        j whose first plan this agent may need (declared after the subscriptions: one link, in order), so that j
+        publishes it only once it can arrive; j, likewise, counts this agent among its consumers."""
+        self.ctrl.set_bodies({j: (a.x0, a.radius, a.z_tilde, a.speed) for j, a in anns.items()})
+        out = self._resubscribe([self.ctrl.position(self.id, 0)])
+        x0 = {j: self.ctrl.position(j, 0) for j in anns}
+        reach = self.ctrl.reach
+        near0 = {j for j in anns if j != self.id and spatial.distance(x0[self.id], x0[j]) < reach.first_consumer(self.id, j)}
+        self.consumers |= near0
+        out += [Token(keys.subscribed(self.run, self.id, j)) for j in sorted(near0 - nb)]
+        out.append(Log("INFO", f"agent {self.id}: collision avoidance, cell size {reach.cell:.4g}, "
+                               f"{len(self.near_cells)} cells subscribed, may need the first plans of {sorted(near0)}"))
+        return out
+
+    def _resubscribe(self, centres) -> list:
+        """Subscribe to the cells around `centres` first, then drop those no longer touched."""
+        cells = self.ctrl.reach.cells(centres)
+        new = [Subscribe(keys.near_cell(self.run, *c)) for c in sorted(cells - self.near_cells)]
+        gone = [Unsubscribe(keys.near_cell(self.run, *c)) for c in sorted(self.near_cells - cells)]
+        self.near_cells = cells
+        return new + gone
+
+    def _near_publish(self, plan: Plan, data: bytes) -> list:
+        """The plan also under the cell of p_i^k, then the cells around p_i^k and p_i^{k+1}."""
+        pos = list(self.ctrl._pos[self.id])
+        cell = spatial.cell_of(plan.x_bar[0, pos], self.ctrl.reach.cell)
+        return [Publish(keys.near(self.run, *cell, self.id), data, droppable=self.clock == "realtime")] + \
+            self._resubscribe([plan.x_bar[0, pos], plan.x_bar[1, pos]])
 
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
@@ -275,6 +333,8 @@ class AgentSession:
         data = encode(replace(plan, run_id=self.run_id, solve=solve))
         self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1} | {plan.step: data}
         out = [Publish(keys.plan(self.run, self.id), data, droppable=self.clock == "realtime")]
+        if self.scn.collision_avoidance:
+            out += self._near_publish(plan, data)
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "

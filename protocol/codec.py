@@ -39,9 +39,10 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
-attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan)."""
+attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan;
+4: Announce gained speed)."""
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1

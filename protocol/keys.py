@@ -16,12 +16,16 @@ agent/<i>/state     state, state_all              pub/sub     plant        agent
 agent/<i>/cmd       cmd, cmd_all                  pub/sub     agent i      plant            Command
 agent/<i>/ready     ready, ready_all              pub/sub     agent i      plant            Ready
 control             control                       pub/sub     plant        all agents       Control
+near/<cx>/<cy>/<i>  near, near_cell               pub/sub     agent i      agents near      Plan
 ==================  ============================  ==========  ===========  ===============  ========
 
 The root is ``tubempc/<run>/``. ``alive/sub/<s>/<p>`` means "agent s has
 declared its subscriber on ``plan(p)``"; agent p watches
 ``subscribed_to(run, p)`` to learn who will receive its plans. A ``*_all``
 function returns the single-chunk wildcard (``*``) form of its key.
+``near/<cx>/<cy>/<i>`` (collision avoidance): agent i's plan of step k, also published under the grid
+cell (cx, cy) (signed decimal ints) of its nominal position at t_k; an agent subscribes to
+``near_cell`` (``near/<cx>/<cy>/*``) of every cell its reach touches (tubempc.problem.spatial).
 :func:`agent_id_of` recovers ``<i>`` (or ``<s>`` for ``alive/sub``) from any
 concrete agent key.
 """
@@ -42,8 +46,11 @@ _AGENT_KEY_RE = re.compile(
     rf"{ROOT}/[A-Za-z0-9_-]{{1,64}}/"
     rf"(?:alive/agent/(?P<a>{_ID})"
     rf"|alive/sub/(?P<s>{_ID})/{_ID}"
-    rf"|agent/(?P<i>{_ID})/(?:announce|plan|state|cmd|ready))"
+    rf"|agent/(?P<i>{_ID})/(?:announce|plan|state|cmd|ready)"
+    rf"|near/-?[0-9]{{1,19}}/-?[0-9]{{1,19}}/(?P<n>{_ID}))"
 )
+_NEAR_RE = re.compile(rf"{ROOT}/[A-Za-z0-9_-]{{1,64}}/near/(?P<x>-?(?:0|[1-9][0-9]{{0,17}}))/"
+                      rf"(?P<y>-?(?:0|[1-9][0-9]{{0,17}}))/{_ID}")
 
 
 def validate_run_name(run: str) -> str:
@@ -145,6 +152,28 @@ def control(run: str) -> str:
     return f"{_root(run)}/control"
 
 
+def _cell(c: int) -> int:
+    if isinstance(c, bool) or not isinstance(c, numbers.Integral) or abs(c) >= 10**18:
+        raise ValueError(f"invalid cell coordinate {c!r}: must be an int below 10**18 in magnitude")
+    return int(c)
+
+
+def near(run: str, cx: int, cy: int, i: int) -> str:
+    """Plans of agent ``i`` published under the grid cell (cx, cy) of its position."""
+    return f"{_root(run)}/near/{_cell(cx)}/{_cell(cy)}/{_id(i)}"
+
+
+def near_cell(run: str, cx: int, cy: int) -> str:
+    """Plans of every agent in the grid cell (cx, cy)."""
+    return f"{_root(run)}/near/{_cell(cx)}/{_cell(cy)}/*"
+
+
+def cell_of_key(key: str) -> tuple[int, int] | None:
+    """(cx, cy) of a concrete near key, None for any other key."""
+    m = _NEAR_RE.fullmatch(key if isinstance(key, str) else str(key))
+    return None if m is None else (int(m.group("x")), int(m.group("y")))
+
+
 def agent_id_of(key: str) -> int:
     """Agent id embedded in a concrete agent key (the subscriber for ``alive/sub``).
 
@@ -155,7 +184,7 @@ def agent_id_of(key: str) -> int:
     m = _AGENT_KEY_RE.fullmatch(text)
     if m is None:
         raise ProtocolError(f"no agent id in key {text[:120]!r}", "agent_id")
-    value = int(m.group("a") or m.group("s") or m.group("i"))
+    value = int(m.group("a") or m.group("s") or m.group("i") or m.group("n"))
     if value > MAX_AGENT_ID:
         raise ProtocolError(f"agent id {value} out of range in key {text[:120]!r}", "agent_id")
     return value

@@ -201,6 +201,7 @@ class Announce(_Message):
     radius: Annotated[float, Gt(0)]
     sensing_range: Annotated[float, Gt(0)]
     z_tilde: float
+    speed: Annotated[float, Ge(0)] = field(default=0.0)  # v_i of collision avoidance (0 when it is off)
 
 
 @message("state")

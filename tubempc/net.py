@@ -125,6 +125,8 @@ class Shell:
         self.decls: list = []
         self.pubs: dict[tuple[str, bool], object] = {}
         self.subscribed: set[str] = set()
+        self.refs: dict[str, int] = {}  # key -> Subscribes not yet undone (the sessions of a process share one)
+        self.subscribers: dict[str, object] = {}
         self.finished = None  # the first Finish action
 
     def perform(self, actions, on_replies=None) -> list:
@@ -139,9 +141,19 @@ class Shell:
                     self.decls.append(pub)
                 pub.put(a.data)
             elif kind == "Subscribe":
+                self.refs[a.key] = self.refs.get(a.key, 0) + 1
                 if a.key not in self.subscribed:
                     self.subscribed.add(a.key)
-                    self.decls.append(self.s.declare_subscriber(a.key, self.inbox.message_sink))
+                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, self.inbox.message_sink)
+                    self.decls.append(sub)
+            elif kind == "Unsubscribe":
+                self.refs[a.key] = self.refs.get(a.key, 0) - 1
+                if self.refs[a.key] <= 0 and a.key in self.subscribed:
+                    del self.refs[a.key]
+                    self.subscribed.discard(a.key)
+                    sub = self.subscribers.pop(a.key)
+                    self.decls.remove(sub)
+                    sub.undeclare()
             elif kind == "Watch":
                 self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
                                                                          history=True))

@@ -14,6 +14,7 @@ import numpy as np
 
 from tubempc.problem import models
 from tubempc.problem import disturbances
+from tubempc.problem import spatial
 from tubempc.problem.checks import (MAX_AGENTS, MAX_FEEDBACK_RATE, MAX_N, MAX_RECORD, MAX_SUBSTEPS, MAX_TICKS,
                                     MAX_WORLD_WORK, ScenarioError, box, capped, check_keys, choice, integer, mat,
                                     near, num, positive_definite, vec)
@@ -73,6 +74,8 @@ class Scenario:
     on_agent_loss: str = "continue"  # "continue": the others go on; "stop": the run fails
     agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
+    collision_avoidance: bool = False  # ||x_i - y_j|| >= s_ij against every agent near (README)
+    collision_slots: int = 0  # M, the OCP's collision slots (0: none, the option is off)
 
     @property
     def N(self) -> int:
@@ -116,7 +119,8 @@ AGENT_KEYS = {"id", "x0", "x_des", "radius", "sensing_range", "model", "input_bo
               "Q", "R", "P", "rho", "k_under", "L", "J_lower", "w_bound"}
 PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constants", "cost",
                 "feedback_rate", "world_substeps", "solver", "priority",
-                "on_agent_loss", "agent_timeout"}
+                "on_agent_loss", "agent_timeout", "collision_avoidance", "collision_slots"}
+MAX_SLOTS = 8  # default M = min(agents - 1, MAX_SLOTS): 2 rows per slot and stage in the OCP
 
 
 def _is_number(v) -> bool:
@@ -263,7 +267,9 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
             dist = float(np.linalg.norm(a.x_des - des[j]))
             if not dist < a.sensing_range:
                 raise ScenarioError(f"{w}.x_des", f"infeasible desired configuration: ||x_des - x_des of agent {j}|| = {dist:.4g} is not below d_i = {a.sensing_range} (Definition 6)")
+    collide, slots = _collision(prob, agents, D.shape[0])
     return Scenario(
+        collision_avoidance=collide, collision_slots=slots,
         name=doc.get("name", Path(path).stem), path=path, workspace=D, delta=delta, horizon=horizon,
         duration=duration, epsilon=epsilon,
         constants=choice(prob.get("constants", "computed"), "problem.constants", CONSTANTS),
@@ -275,6 +281,25 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         agent_timeout=num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),
         agents=tuple(agents),
     )
+
+
+def _collision(prob: dict, agents: list[AgentSpec], n: int) -> tuple[bool, int]:
+    """collision_avoidance (default false) and M = collision_slots (default min(agents - 1, MAX_SLOTS))."""
+    on = prob.get("collision_avoidance", False)
+    if not isinstance(on, bool):
+        raise ScenarioError("problem.collision_avoidance", f"expected true or false, got {on!r}")
+    if not on:
+        if "collision_slots" in prob:
+            raise ScenarioError("problem.collision_slots", "needs collision_avoidance = true")
+        return False, 0
+    slots = integer(prob.get("collision_slots", min(len(agents) - 1, MAX_SLOTS)), "problem.collision_slots",
+                    maximum=len(agents) - 1)
+    for a in agents:
+        pos = spatial.position_of(models.resolve(a.model))
+        if len(pos) != 2 or not all(isinstance(c, int) and 0 <= c < n for c in pos) or pos[0] == pos[1]:
+            raise ScenarioError(f"agent[id={a.id}].model", f"collision avoidance needs two distinct position "
+                                f"components among the {n} states (model '{a.model}' gives {pos!r})")
+    return True, slots
 
 
 def load(path: str | Path) -> Scenario:
