@@ -18,7 +18,7 @@ from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem import scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token, Unsubscribe, Watch
 from tubempc.protocol.agent_session import AgentSession
 from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, State
@@ -71,6 +71,8 @@ class Bus:
         for a in actions:
             if isinstance(a, Subscribe):
                 p.subs.add(a.key)
+            elif isinstance(a, Unsubscribe):
+                p.subs.discard(a.key)
             elif isinstance(a, Watch):
                 p.watches.add(a.key)
                 p.inbox.extend(("live", k, True) for k in self.tokens if match(a.key, k))

@@ -63,9 +63,10 @@ def cells_touching(centres, radius: float, size: float) -> frozenset[tuple[int, 
     out = set()
     for q in centres:
         qx, qy = float(q[0]), float(q[1])
-        for cx in range(math.floor((qx - radius) / size), math.floor((qx + radius) / size) + 1):
+        # one cell more on each side: a closed square touching the disc at its edge (floor rounds the edge away)
+        for cx in range(math.floor((qx - radius) / size) - 1, math.floor((qx + radius) / size) + 2):
             dx = max(cx * size - qx, 0.0, qx - (cx + 1) * size)
-            for cy in range(math.floor((qy - radius) / size), math.floor((qy + radius) / size) + 1):
+            for cy in range(math.floor((qy - radius) / size) - 1, math.floor((qy + radius) / size) + 2):
                 dy = max(cy * size - qy, 0.0, qy - (cy + 1) * size)
                 if dx * dx + dy * dy <= radius * radius:
                     out.add((cx, cy))
@@ -86,7 +87,7 @@ class Reach:
         self.V = max(v for _, _, v in self.bodies.values())
         self.S = max((self.safety(i, j) for i in ids for j in ids if i < j), default=0.0)
         self.R = reach(self.S, self.V, horizon, delta)
-        self.cell = self.R  # a disc of radius R meets at most 3 x 3 cells
+        self.cell = self.R  # a disc of radius R meets at most 4 x 4 cells (3 x 3 unless it touches their edges)
 
     def safety(self, i: int, j: int) -> float:
         (ri, zi, vi), (rj, zj, vj) = self.bodies[i], self.bodies[j]
