@@ -37,6 +37,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.encodings import Vec2DBatch
 
+from tubempc.problem import models, spatial
 from tubempc.problem.graph import pairs
 
 log = logging.getLogger(__name__)
@@ -223,6 +224,7 @@ class RerunObserver:
         self.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
 
         self._spec = {a.id: a for a in scn.agents}
+        self._position = {a.id: spatial.position_of(models.resolve(a.model)) for a in scn.agents}
         self.pairs = pairs(scn.graph)
         self.pair_limit = {(i, j): scn.pair_limit(i, j) for i, j in self.pairs}
         per_step = self.rate if self.every_tick else 1
@@ -318,6 +320,10 @@ class RerunObserver:
             rec.log(f"{base}/sensing", rr.Ellipses2D.from_fields(
                 half_sizes=[[a.sensing_range, a.sensing_range]], colors=[(*c, 90)], line_radii=0.01,
                 draw_order=5.0), static=True)
+            if scn.collision_avoidance:  # the safety disc: where Lemma 2 keeps the body, r_i + z_i around x_bar
+                rec.log(f"{base}/safety", rr.Ellipses2D.from_fields(
+                    half_sizes=[[a.radius + d.z_tilde, a.radius + d.z_tilde]], colors=[(*c, 200)], line_radii=0.02,
+                    draw_order=29.0), static=True)
             rec.log(f"{base}/real", rr.LineStrips2D.from_fields(colors=[c], radii=0.025, draw_order=25.0), static=True)
             rec.log(f"{base}/nominal", rr.LineStrips2D.from_fields(colors=[(*c, 150)], radii=0.012,
                                                                     draw_order=24.0), static=True)
@@ -485,6 +491,9 @@ class RerunObserver:
                 centers = rr.Ellipses2D.columns(centers=x[:, :2].astype(np.float32))
                 send(f"{base}/body", indexes=idx, columns=centers)
                 send(f"{base}/sensing", indexes=idx, columns=centers)
+                if self.scn.collision_avoidance:
+                    pos = list(self._position[i])
+                    send(f"{base}/safety", indexes=idx, columns=rr.Ellipses2D.columns(centers=xb[:, pos].astype(np.float32)))
                 scalars(f"{m}/error_norm", idx, np.linalg.norm(x - a.x_des, axis=1))
                 scalars(f"{m}/nominal_error_norm", idx, np.linalg.norm(xb - a.x_des, axis=1))
                 scalars(f"{m}/tube_deviation", idx, np.linalg.norm(x - xb, axis=1))

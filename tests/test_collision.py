@@ -227,3 +227,22 @@ def test_scenario_keys_are_checked():
     assert keys.cell_of_key(keys.near(RUN, -3, 12, 4)) == (-3, 12)
     assert keys.agent_id_of(keys.near(RUN, -3, 12, 4)) == 4
     assert keys.cell_of_key(keys.plan(RUN, 4)) is None
+
+
+def test_the_rerun_view_shows_the_safety_discs(tmp_path):
+    """`sim --rerun save` with the option on: every agent's safety disc (r_i + z_i around x_bar) at every step."""
+    from test_rerun_log import read_chunks, temporal
+    r = subprocess.run(EXE + ["sim", str(CROSSING), "--out", str(tmp_path), "--rerun", "save"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    scn = scenario.load(CROSSING)
+    chunks = read_chunks(tmp_path / "run.rrd")
+    d = design(scn)
+    for a in scn.agents:
+        base = f"/workspace/agent/{a.id}/safety"
+        static = [rb for rb, is_static in chunks[base] if is_static and "Ellipses2D:half_sizes" in rb.schema.names]
+        half = static[0].column("Ellipses2D:half_sizes").to_pylist()[0][0]
+        np.testing.assert_allclose(half, [a.radius + d.agents[a.id].z_tilde] * 2, rtol=1e-6)
+        idx, centres = temporal(chunks, base, "Ellipses2D:centers")
+        assert idx["step"] == list(range(scn.steps + 1))
+        np.testing.assert_allclose(centres[0][0], a.x0, atol=1e-6)
