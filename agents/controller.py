@@ -320,15 +320,15 @@ class AgentController:
             lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
         Y, active, late = self._neighbour_trajectories(step)
         self.late_plans += late
-        collide = self._collision_trajectories(step) if self.collide else None
-        sol = self.ocp.solve(x_init, Y, active, w0, *lam, collide=collide)
+        collide = {"collide": self._collision_trajectories(step)} if self.collide else {}  # only when on
+        sol = self.ocp.solve(x_init, Y, active, w0, *lam, **collide)
         fallback = False
         if not sol.accepted:
             if self._sol is None:
                 # named at the rollout, which meets (19b) and U_bar by construction, rather than at a
                 # failed solver's last iterate (whose worst row is often an arbitrary dynamics defect)
                 at_guess = COLD_START == "rollout"
-                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init, collide)
+                worst = self.ocp.violations(w0 if at_guess else sol.w, Y, active, x_init, **collide)
                 what = worst[0][1] if worst else f"solver status {sol.status}"
                 if worst and at_guess:
                     what += " (along the terminal controller's rollout from x0)"
