@@ -29,7 +29,9 @@ from tubempc.agents.tube import AgentDesign
 from tubempc.problem.graph import neighbours, priority_rank
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Watch
+from tubempc.problem import spatial
+from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe,
+                                      Watch)
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 
@@ -98,6 +100,7 @@ class AgentSession:
         ends = np.cumsum([0] + [a.n for a in scn.agents])
         k = scn.ids.index(self.id)
         self._offset, self._total_n = (int(ends[k]), int(ends[k + 1])), int(ends[-1])
+        self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -105,7 +108,8 @@ class AgentSession:
         run, i = self.run, self.id
         self.deadline = now + self.join_timeout
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
-                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger))
+                              sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger,
+                              speed=self.d.speed or 0.0))
         return [Subscribe(keys.states(run)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
@@ -130,6 +134,9 @@ class AgentSession:
             if key == keys.states(self.run):
                 return self._state(self._own(decode(data, expect=States)), now)
             j = keys.agent_id_of(key)
+            cell = keys.cell_of_key(key)
+            if cell is not None:
+                return self._near_plan(cell, decode(data, expect=Plan, key_agent_id=j))
             msg = decode(data, expect=(Plan, Unchanged), key_agent_id=j)
             return self._plan(msg) if isinstance(msg, Plan) else self._unchanged(msg)
         except ProtocolError as exc:
@@ -205,11 +212,21 @@ class AgentSession:
         """The checks every plan or notice of a neighbour passes."""
         if self.ctrl is None or p.agent_id not in self.ctrl.neighbours:
             raise ProtocolError(f"{what} of agent {p.agent_id}, not a neighbour of agent {self.id}", "agent_id")
+        self._check_window(p, what)
+
+    def _check_window(self, p: Plan | Unchanged, what: str = "plan") -> None:
         if p.run_id != self.run_id:
             raise ProtocolError(f"{what} of run id {p.run_id}, not of this run", "run_id")
         newest = max(self.last_tick, 0) // self.scn.feedback_rate
         if p.step > newest + PLAN_WINDOW:
             raise ProtocolError(f"{what} for step {p.step} while step {newest} is the newest", "range")
+
+    def _check_shape(self, p: Plan) -> None:
+        spec = self.scn.agent(p.agent_id)
+        want = ((self.scn.N + 1, spec.n), (self.scn.N, spec.m))
+        if (p.x_bar.shape, p.u_bar.shape) != want:
+            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
+                                "shape")
 
     def _unchanged(self, u: Unchanged) -> list:
         """A neighbour's "unchanged at step k": its last sent plan, shifted, is its plan of step k."""
@@ -222,17 +239,29 @@ class AgentSession:
 
     def _plan(self, p: Plan) -> list:
         self._neighbours_message(p)
-        spec = self.scn.agent(p.agent_id)
-        want = ((self.scn.N + 1, spec.n), (self.scn.N, spec.m))
-        if (p.x_bar.shape, p.u_bar.shape) != want:
-            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
-                                "shape")
+        self._check_shape(p)
         out = []
         if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
             self.ctrl.lost.discard(p.agent_id)
             out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
         self.ctrl.receive_plan(p)
         return out
+
+    def _near_plan(self, cell: tuple[int, int], p: Plan) -> list:
+        """A plan on a spatial key: validated as plans are, and its key's cell must be its position's."""
+        if p.agent_id == self.id:  # its own, back from a cell it subscribes to
+            return []
+        if self.ctrl is None or not self.ctrl.collide or p.agent_id not in self.ctrl.near_inbox:
+            raise ProtocolError(f"near plan of agent {p.agent_id}, not of another agent of this run", "agent_id")
+        self._check_window(p)
+        self._check_shape(p)
+        pos = list(self.ctrl._pos[p.agent_id])
+        if spatial.cell_of(p.x_bar[0, pos], self.ctrl.reach.cell) != cell:
+            raise ProtocolError(f"near plan of agent {p.agent_id} under cell {cell}, not the cell of its position "
+                                f"{p.x_bar[0, pos].tolist()}", "range")
+        if p.agent_id not in self.ctrl.lost:
+            self.ctrl.receive_plan(p)
+        return []
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase == "done":
@@ -266,6 +295,9 @@ class AgentSession:
             self.lost.add(j)
             self.ctrl.drop(j)
             return [Log("WARN", f"agent {self.id}: neighbour {j} left the run; its coupling constraint is dropped")]
+        if self.ctrl is not None and j in self.ctrl.near_inbox and j not in self.ctrl.lost:
+            self.ctrl.drop(j)  # nobody waits for the plans of an agent that left
+            return [Log("WARN", f"agent {self.id}: agent {j} left the run; it is no longer avoided")]
         return []
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
@@ -310,10 +342,42 @@ class AgentSession:
             self.ctrl.set_neighbour_z(z, trigger)
         for j in nb:
             out += [Subscribe(keys.plan(self.run, j)), Token(keys.subscribed(self.run, self.id, j))]
+        if self.scn.collision_avoidance:
+            out += self._join_near(anns, set(nb))
         out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
         out.append(Publish(keys.ready(self.run, self.id), self._ready()))
         self.phase = "ready"
         return out
+
+    def _join_near(self, anns: dict[int, Announce], nb: set[int]) -> list:
+        """Collision avoidance: every agent's body, the cells around x0, and a token alive/sub/<i>/<j> for every
+        j whose first plan this agent may need (declared after the subscriptions: one link, in order), so that j
+        publishes it only once it can arrive; j, likewise, counts this agent among its consumers."""
+        self.ctrl.set_bodies({j: (a.x0, a.radius, a.z_tilde, a.speed) for j, a in anns.items()})
+        out = self._resubscribe([self.ctrl.position(self.id, 0)])
+        x0 = {j: self.ctrl.position(j, 0) for j in anns}
+        reach = self.ctrl.reach
+        near0 = {j for j in anns if j != self.id and spatial.distance(x0[self.id], x0[j]) < reach.first_consumer(self.id, j)}
+        self.consumers |= near0
+        out += [Token(keys.subscribed(self.run, self.id, j)) for j in sorted(near0 - nb)]
+        out.append(Log("INFO", f"agent {self.id}: collision avoidance, cell size {reach.cell:.4g}, "
+                               f"{len(self.near_cells)} cells subscribed, may need the first plans of {sorted(near0)}"))
+        return out
+
+    def _resubscribe(self, centres) -> list:
+        """Subscribe to the cells around `centres` first, then drop those no longer touched."""
+        cells = self.ctrl.reach.cells(centres)
+        new = [Subscribe(keys.near_cell(self.run, *c)) for c in sorted(cells - self.near_cells)]
+        gone = [Unsubscribe(keys.near_cell(self.run, *c)) for c in sorted(self.near_cells - cells)]
+        self.near_cells = cells
+        return new + gone
+
+    def _near_publish(self, plan: Plan, data: bytes) -> list:
+        """The plan also under the cell of p_i^k, then the cells around p_i^k and p_i^{k+1}."""
+        pos = list(self.ctrl._pos[self.id])
+        cell = spatial.cell_of(plan.x_bar[0, pos], self.ctrl.reach.cell)
+        return [Publish(keys.near(self.run, *cell, self.id), data, droppable=self.clock == "realtime")] + \
+            self._resubscribe([plan.x_bar[0, pos], plan.x_bar[1, pos]])
 
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
@@ -329,6 +393,8 @@ class AgentSession:
         self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1 or s == basis} \
             | {plan.step: data}
         out = [Publish(keys.plan(self.run, self.id), data, droppable=self.clock == "realtime")]
+        if self.scn.collision_avoidance:
+            out += self._near_publish(plan, data)
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
             out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "

@@ -43,7 +43,7 @@ from .messages import (
 SCHEMA_VERSION = 4
 """Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
 attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan;
-4: Announce gained trigger, and the Unchanged notice of the event-triggered exchange)."""
+4: Announce gained trigger and speed, the Unchanged notice of the event-triggered exchange, States and Commands)."""
 MAX_PAYLOAD = 65536
 
 _INT_MAX = 2**63 - 1

@@ -211,6 +211,7 @@ class Announce(_Message):
     sensing_range: Annotated[float, Gt(0)]
     z_tilde: float
     trigger: Annotated[float, Ge(0)] = field(default=0.0)  # delta_j: neighbours tighten by it (exchange = triggered)
+    speed: Annotated[float, Ge(0)] = field(default=0.0)  # v_i of collision avoidance (0 when it is off)
 
 
 @message("state")

@@ -44,7 +44,7 @@ class Progress:
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Progress | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
-    readers = {i: [j for j in order if i in controllers[j].neighbours] for i in order}  # who uses i's plans
+    readers = {i: [j for j in order if controllers[j].reads(i)] for i in order}  # who uses i's plans
     while True:
         tick, t = world.tick, world.t
         outputs = {}
