@@ -46,6 +46,9 @@ def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, jo
     return AgentSession(scn, d, ctrl, run, make, join_timeout)
 
 
+SUBMIT_BURST = 4  # jobs prepared per pass of the loop: the states that arrive meanwhile wait for at most these
+
+
 class AgentHost:
     def __init__(self, sessions: list[AgentSession], shell: Shell, solver=None):
         self.sessions, self.shell = sessions, shell
@@ -55,6 +58,7 @@ class AgentHost:
         self.solver = solver or InlineSolver({s.id: s.ctrl_ready.ocp for s in sessions})
         self.solver.attach(shell.inbox.q.put)
         self._next = 0
+        self.states_key = keys.states(sessions[0].run)
 
     def _route(self, ev, now: float) -> None:
         kind, key, value = ev
@@ -103,38 +107,52 @@ class AgentHost:
         answers, self.shell.answers = self.shell.answers, []
         self.shell.perform(commands_message(answers, self.by_id))
 
-    def _submit(self) -> None:
-        """Hand every solve that can start to the solver, round robin over the hosted agents."""
+    def _submit(self, limit: int = SUBMIT_BURST) -> bool:
+        """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents; True
+        if more could start (the loop comes back at once, after the states that arrived meanwhile)."""
         live = [s for s in self.sessions if s.id not in self.done]
-        for k in range(len(live)):
-            s = live[(self._next + k) % len(live)]
-            if s.id in self.done or s.id in self.jobs or not s.can_work():
+        n = len(live)
+        for k in range(n):
+            s = live[(self._next + k) % n]
+            if s.id in self.jobs or not s.can_work():
                 continue
+            if limit == 0:
+                self._next = (self._next + k) % n
+                return True
             job = s.begin_work(time.monotonic())
             self.jobs[s.id] = job
             self.solver.submit(s.id, job)
-        self._next = (self._next + 1) % max(len(live), 1)
+            limit -= 1
+        self._next = (self._next + 1) % max(n, 1)
+        return False
+
+    def _answer(self, live: list[AgentSession]) -> None:
+        """The newest states answered (microseconds each), all in one Commands message, plus the time-outs."""
+        now = time.monotonic()
+        for s in live:
+            if s.id not in self.done:
+                self._perform(s, s.respond(now) + s.advance(now))
+        self._send_answers()
 
     def run(self) -> None:
         for s in self.sessions:
             self._perform(s, s.start(time.monotonic()))
+        more = False
         while len(self.done) < len(self.sessions):
             live = [s for s in self.sessions if s.id not in self.done]
             deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
-            wait = (min(deadlines) - time.monotonic()) if deadlines else 0.5
+            wait = 0.0 if more else (min(deadlines) - time.monotonic()) if deadlines else 0.5
             ev = self.shell.inbox.get(max(wait, 0.0))
             while ev is not None:  # drain: newest state wins
                 try:
                     self._route(ev, time.monotonic())
                 except InfeasibleStart as exc:
                     raise AgentFailure(str(exc)) from None
+                if ev[1] == self.states_key:  # the feedback first, before the plans and solutions queued behind
+                    self._answer(live)
                 ev = self.shell.inbox.get(None)
-            now = time.monotonic()
-            for s in live:
-                if s.id not in self.done:
-                    self._perform(s, s.respond(now) + s.advance(now))
-            self._send_answers()
-            self._submit()
+            self._answer(live)
+            more = self._submit()
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:
             raise AgentFailure(failed[0].reason)

@@ -19,6 +19,7 @@ from tubempc.agents.controller import PlanJob
 from tubempc.agents.ocp import NominalOCP
 
 SOLVERS = ("worker", "inline")
+NICE = 10  # the solver process's niceness: a solve has a sampling period of slack, a feedback tick has none
 
 
 class InlineSolver:
@@ -40,6 +41,7 @@ def _serve(conn, parent_end, ocps: dict[int, NominalOCP]) -> None:
     parent_end.close()  # so that the host's exit, however it happens, is an EOF here
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the host decides when to stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    os.nice(NICE)  # the feedback path (this host's main thread, the plant) preempts the solves, which have slack
     while True:
         try:
             msg = conn.recv()

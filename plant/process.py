@@ -29,7 +29,7 @@ class PlantProcess:
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
-        With out_dir, the CSV files are written as the run goes (flushed every sampling step)."""
+        With out_dir, the CSV files are written as the run goes (flushed every tick)."""
         ps, shell = self.session, self.shell
         flushed = 0
         shell.perform(ps.start(time.monotonic()), lambda replies: ps.receive_replies(replies, time.monotonic()))
@@ -45,8 +45,8 @@ class PlantProcess:
             shell.perform(ps.advance(time.monotonic()))
             if out_dir is not None and self.started and self.rec._files is None:
                 self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
-            if self.world.tick // ps.scn.feedback_rate > flushed:
-                flushed = self.world.tick // ps.scn.feedback_rate
+            if self.world.tick > flushed:  # every tick: a little each time, not a burst at the sampling instants
+                flushed = self.world.tick
                 self.rec.flush()
             if progress:
                 progress.update(self.world.tick)

@@ -71,9 +71,9 @@ class Recorder:
         if self._files is None:
             return
         tf, tw, sf, sw = self._files
-        for k in range(self._written, self.count):
-            for i in self.ids:
-                tw.writerow([repr(float(self.t[k])), i] + [repr(float(v)) for v in self.rows[i][k]])
+        for k in range(self._written, self.count):  # csv writes a float as its repr: exact
+            t = float(self.t[k])
+            tw.writerows([t, i, *self.rows[i][k].tolist()] for i in self.ids)
         self._written = self.count
         for s in self.solves[self._solves_written:]:
             sw.writerow(_solve_row(s))

@@ -131,6 +131,9 @@ class RunFailure(Exception):
     """A run that started but could not finish; exit code 1."""
 
 
+SWITCH_INTERVAL_S = 0.0005
+
+
 def _setup_process(verbose: bool) -> None:
     """Logging, and signals that stop the process at its next wait (so every Zenoh session is
     closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
@@ -146,6 +149,9 @@ def _setup_process(verbose: bool) -> None:
         STOP.set()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    # a Zenoh callback thread waits for the GIL up to this long while the main thread computes: 5 ms by default,
+    # half a 10 ms feedback tick
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
 def _run_name(args) -> str:
