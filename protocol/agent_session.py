@@ -19,6 +19,7 @@ replaced by the Appendix B candidate, published as this agent's plan of that ste
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -51,8 +52,13 @@ def commands_message(answers: list[Answer], ids) -> list[Publish]:
     if not answers:
         return []
     cmds = tuple(a.command for a in answers)
-    return [Publish(keys.cmds(answers[0].run, ids), encode(Commands(commands=cmds, run_id=cmds[0].run_id)),
+    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands(commands=cmds, run_id=cmds[0].run_id)),
                     droppable=answers[0].droppable)]
+
+
+@functools.lru_cache(maxsize=64)
+def _cmds_key(run: str, ids: tuple[int, ...]) -> str:
+    return keys.cmds(run, ids)
 
 
 _last_graph: tuple = (None, None)
