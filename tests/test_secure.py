@@ -340,6 +340,18 @@ def test_run_secure_equals_sim(tmp_path, dirs, sim_out):  # noqa: F811
     assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
 
 
+def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
+    """The ACL of a scenario with collision avoidance lets the agents put and hear plans on the near keys."""
+    crossing = PAPER.parent / "crossing.toml"
+    assert run_cli("secure", crossing, "--out", tmp_path / "tls", "--agents-per-process", "2").returncode == 0
+    r = run_cli("run", crossing, "--secure", tmp_path / "tls", "--out", tmp_path / "o", "--rerun", "off",
+                "--agents-per-process", "2")
+    assert r.returncode == 0, r.stderr
+    s = run_cli("sim", crossing, "--out", tmp_path / "sim", "--rerun", "off")
+    assert s.returncode == 0, s.stderr
+    assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (tmp_path / "sim" / "trajectory.csv").read_bytes()
+
+
 def _swap(path: Path, donor: Path, field: str, out: Path) -> Path:
     """`path` with the base64 `field` of `donor` instead of its own."""
     def value(p):
@@ -396,19 +408,21 @@ class Recording(Bus):
         super().perform(p, actions)
 
 
-def test_the_acl_allows_everything_the_protocol_sessions_do():
+@pytest.mark.parametrize("path", [PAPER, PAPER.parent / "crossing.toml"], ids=["paper", "collision-avoidance"])
+def test_the_acl_allows_everything_the_protocol_sessions_do(path):
     """Every subscription, liveliness watch and query, token, queryable and publication of a whole run through the
     protocol sessions is allowed to its process by the ACL that `secure` writes (and nothing is left out)."""
     from tubempc.agents.tube import design
-    des = design(SCN)
-    s3 = short(SCN, 3)
+    scn = load(path)
+    des = design(scn)
+    s3 = short(scn, 3)
     bus = Recording()
     plant = bus.add("plant", PlantSession(s3, des, RUN))
     for i in s3.ids:
         bus.add(agent_name(i), session(s3, des, i))
     bus.run(plant)
     assert plant.finished.status == "completed", plant.logs
-    allowed = {(role, kind, k) for role, em in roles(SCN.ids).items()
+    allowed = {(role, kind, k) for role, em in roles(scn.ids, collide=scn.collision_avoidance).items()
                for messages, ks in em.rules().values() for kind in messages for k in ks}
     for name, kind, key in sorted(bus.seen):
         k = zenoh.KeyExpr(key.replace(f"tubempc/{RUN}/", "tubempc/RUN/", 1))

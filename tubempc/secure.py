@@ -108,8 +108,8 @@ def plant_emissions(ids) -> Emissions:
     )
 
 
-def agent_emissions(i: int) -> Emissions:
-    return Emissions(
+def agent_emissions(i: int, collide: bool = False) -> Emissions:
+    em = Emissions(
         put=(keys.plan(_RUN, i), keys.cmds(_RUN, [i]), keys.ready(_RUN, i)),
         liveliness_token=(keys.agent_alive(_RUN, i), _subs_of(_RUN, i)),
         declare_queryable=(keys.announce(_RUN, i),),
@@ -118,12 +118,16 @@ def agent_emissions(i: int) -> Emissions:
         declare_subscriber=(keys.states(_RUN), keys.control(_RUN), keys.plan_all(_RUN)),
         liveliness=(keys.subscribed_to(_RUN, i), keys.plant_alive(_RUN), keys.agent_alive_all(_RUN)),
     )
+    if collide:  # its plans under the cell of its position, and the cells its reach touches
+        near = keys.near_cell(_RUN, 0, 0).rsplit("/", 3)[0]
+        em = em | Emissions(put=(f"{near}/*/*/{i}",), declare_subscriber=(f"{near}/*/*/*",))
+    return em
 
 
-def roles(ids, groups=()) -> dict[str, Emissions]:
-    out = {PLANT: plant_emissions(ids), **{agent_name(i): agent_emissions(i) for i in ids}}
+def roles(ids, groups=(), collide: bool = False) -> dict[str, Emissions]:
+    out = {PLANT: plant_emissions(ids), **{agent_name(i): agent_emissions(i, collide) for i in ids}}
     for g in groups:
-        em = functools.reduce(operator.or_, (agent_emissions(i) for i in g))
+        em = functools.reduce(operator.or_, (agent_emissions(i, collide) for i in g))
         own = keys.cmds(_RUN, g)  # a process's commands travel on its own cmds/<ids> key only
         out[process_name(g)] = replace(em, put=tuple(k for k in em.put if "/cmds/" not in k) + (own,))
     return out
@@ -135,9 +139,9 @@ def _key(k: str, run: str | None) -> str:
     return f"{keys.ROOT}/{run or '*'}/{k[len(prefix):]}"
 
 
-def access_control(ids, me: str, run: str | None = None, groups=()) -> dict:
+def access_control(ids, me: str, run: str | None = None, groups=(), collide: bool = False) -> dict:
     """The ``access_control`` section of process ``me`` (a name from :func:`names`)."""
-    all_roles = roles(ids, groups)
+    all_roles = roles(ids, groups, collide)
     rules, policies = [], []
 
     def add_rules(role: str, em: Emissions, flow: str) -> list[str]:
@@ -165,7 +169,7 @@ def access_control(ids, me: str, run: str | None = None, groups=()) -> dict:
 
 
 def zenoh_config(ids, me: str, ca_pem: bytes, cert_pem: bytes, key_pem: bytes, run: str | None = None,
-                 groups=()) -> dict:
+                 groups=(), collide: bool = False) -> dict:
     """The whole Zenoh config of process ``me``: TLS only, mTLS, no multicast scouting, the ACL."""
     b64 = lambda b: base64.b64encode(b).decode()  # noqa: E731
     return {
@@ -183,7 +187,7 @@ def zenoh_config(ids, me: str, ca_pem: bytes, cert_pem: bytes, key_pem: bytes, r
                 "verify_name_on_connect": True,
             },
         }},
-        "access_control": access_control(ids, me, run, groups),
+        "access_control": access_control(ids, me, run, groups, collide),
     }
 
 
@@ -294,7 +298,7 @@ def write(scn, out, hosts=(), run: str | None = None, days: int = DAYS, groups=(
             cert_pem, key_pem = cert.public_bytes(serialization.Encoding.PEM), _pem_key(key)
             _write(out / f"{n}.pem", cert_pem)
             _write(out / f"{n}.key", key_pem, private=True)
-            conf = zenoh_config(scn.ids, n, ca_pem, cert_pem, key_pem, run, groups)
+            conf = zenoh_config(scn.ids, n, ca_pem, cert_pem, key_pem, run, groups, scn.collision_avoidance)
             header = (f"// Zenoh config of '{n}' for scenario {scn.path}, written by `tubempc secure`:\n"
                       f"// TLS + mTLS (CA, certificate and private key embedded), access control by certificate CN.\n"
                       f"// It holds a private key: give it to that process only.\n")
