@@ -15,7 +15,7 @@ import zenoh
 
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.agents.tube import DesignError, design_agent_cached
-from tubempc.agents.worker import InlineSolver, make_solver
+from tubempc.agents.worker import make_solver
 from tubempc.net import NetError, Shell, config, open_session
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
@@ -50,12 +50,12 @@ SUBMIT_BURST = 4  # jobs prepared per pass of the loop: the states that arrive m
 
 
 class AgentHost:
-    def __init__(self, sessions: list[AgentSession], shell: Shell, solver=None):
+    def __init__(self, sessions: list[AgentSession], shell: Shell, solver):
         self.sessions, self.shell = sessions, shell
         self.by_id = {s.id: s for s in sessions}
         self.done: dict[int, object] = {}
         self.jobs: dict[int, object] = {}  # agent id -> its job out with the solver
-        self.solver = solver or InlineSolver({s.id: s.ctrl_ready.ocp for s in sessions})
+        self.solver = solver  # agents/worker.py: where the solves run
         self.solver.attach(shell.inbox.q.put)
         self._next = 0
         self.states_key = keys.states(sessions[0].run)

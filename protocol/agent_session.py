@@ -27,7 +27,7 @@ import numpy as np
 from tubempc.agents.controller import AgentController, PlanJob
 from tubempc.agents.ocp import Solution
 from tubempc.agents.tube import AgentDesign
-from tubempc.problem.graph import neighbours, priority_rank
+from tubempc.problem.graph import neighbour_graph, priority_rank
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.problem import spatial
@@ -70,8 +70,7 @@ def _graph_and_rank(anns: dict[int, Announce], priority: str) -> tuple[dict, dic
     global _last_graph
     key = (priority, tuple((j, a.x0.tobytes(), a.sensing_range) for j, a in sorted(anns.items())))
     if _last_graph[0] != key:
-        positions = {j: a.x0 for j, a in anns.items()}
-        graph = {j: neighbours(j, positions, anns[j].sensing_range) for j in anns}
+        graph = neighbour_graph({j: a.x0 for j, a in anns.items()}, {j: a.sensing_range for j, a in anns.items()})
         _last_graph = (key, (graph, priority_rank(graph, priority)))
     return _last_graph[1]
 

@@ -53,7 +53,7 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
     c.procs[3].wait()
     del c.procs[3]
     s = c.wait()
-    assert s["run"]["status"] == "completed" and s["run"]["lost"] == [3]
+    assert s["run"]["status"] == "completed" and s["run"]["lost"] == [3], [e["text"] for e in s["events"]]
     assert any("agent 3 lost" in e["text"] for e in s["events"])
     T = rows(c.out)
     for i in (1, 2):
@@ -69,7 +69,7 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
 
 def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_on(cluster, tmp_path):
     import psutil
-    c = cluster(scenario=scenario(tmp_path, 30.0))
+    c = cluster(scenario=scenario(tmp_path, 6.0), clock="realtime")  # paced by the clock: killed mid-run, surely
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)

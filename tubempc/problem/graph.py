@@ -10,6 +10,11 @@ def neighbours(i: int, positions: dict[int, np.ndarray], d_i: float) -> tuple[in
     return tuple(sorted(j for j, xj in positions.items() if j != i and float(np.linalg.norm(xi - xj)) < d_i))
 
 
+def neighbour_graph(positions: dict[int, np.ndarray], ranges: dict[int, float]) -> dict[int, tuple[int, ...]]:
+    """N_i of every agent from the positions and sensing ranges (Section 3.2)."""
+    return {i: neighbours(i, positions, ranges[i]) for i in positions}
+
+
 def consumers(i: int, positions: dict[int, np.ndarray], ranges: dict[int, float]) -> tuple[int, ...]:
     """{j : i in N_j}: the agents that need i's plans."""
     return tuple(j for j in sorted(positions) if j != i and i in neighbours(j, positions, ranges[j]))

@@ -18,7 +18,7 @@ from tubempc.problem import spatial
 from tubempc.problem.checks import (MAX_AGENTS, MAX_FEEDBACK_RATE, MAX_N, MAX_RECORD, MAX_SUBSTEPS, MAX_TICKS,
                                     MAX_WORLD_WORK, ScenarioError, box, capped, check_keys, choice, integer, mat,
                                     near, num, positive_definite, vec)
-from tubempc.problem.graph import PRIORITIES, neighbours, pair_limit, priority_rank
+from tubempc.problem.graph import PRIORITIES, neighbour_graph, neighbours, pair_limit, priority_rank
 
 __all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "parse"]
 
@@ -101,7 +101,7 @@ class Scenario:
     def graph(self) -> dict[int, tuple[int, ...]]:
         """N_i of every agent, from the initial positions (Section 3.2)."""
         positions = {a.id: a.x0 for a in self.agents}
-        return {a.id: neighbours(a.id, positions, a.sensing_range) for a in self.agents}
+        return neighbour_graph(positions, {a.id: a.sensing_range for a in self.agents})
 
     @cached_property
     def rank(self) -> dict[int, int]:
