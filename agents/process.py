@@ -56,7 +56,7 @@ class AgentHost:
         self.done: dict[int, object] = {}
         self.jobs: dict[int, object] = {}  # agent id -> its job out with the solver
         self.solver = solver  # agents/worker.py: where the solves run
-        self.solver.attach(shell.inbox.q.put)
+        self.solver.attach(shell.inbox.put)
         self._next = 0
         self.states_key = keys.states(sessions[0].run)
 

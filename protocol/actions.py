@@ -11,7 +11,10 @@ from typing import Any
 
 @dataclass(frozen=True)
 class Subscribe:
+    """urgent: the feedback path (states to an agent, commands to the plant): the shell hands these
+    messages over before anything else that is waiting."""
     key: str
+    urgent: bool = False
 
 
 @dataclass(frozen=True)

@@ -48,12 +48,13 @@ def worth_logging(count: int) -> bool:
 
 
 def commands_message(answers: list[Answer], ids) -> list[Publish]:
-    """The answers of one pass of a process hosting agents `ids` as one Commands message on cmds/<ids>."""
-    if not answers:
-        return []
-    cmds = tuple(a.command for a in answers)
-    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands(commands=cmds, run_id=cmds[0].run_id)),
-                    droppable=answers[0].droppable)]
+    """The answers of one pass of a process hosting agents `ids` on cmds/<ids>: one Commands message per tick
+    answered (always one, unless a session lags its process's others)."""
+    by_tick: dict[int, list[Command]] = {}
+    for a in answers:
+        by_tick.setdefault(a.command.tick, []).append(a.command)
+    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands.pack(cmds)), droppable=answers[0].droppable)
+            for _, cmds in sorted(by_tick.items())]
 
 
 @functools.lru_cache(maxsize=64)
@@ -115,7 +116,7 @@ class AgentSession:
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
                               sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger,
                               speed=self.d.speed or 0.0))
-        return [Subscribe(keys.states(run)), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
+        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
 

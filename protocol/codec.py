@@ -40,7 +40,7 @@ from .messages import (
     split,
 )
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Raised on every change of the wire layout (2: Plan lost its delta field; 3: SolveInfo gained solver and
 attempt_times_s, every message a run_id, Ready a from_step, and the solve record moved from Command to Plan;
 4: Announce gained trigger and speed, the Unchanged notice of the event-triggered exchange, States and Commands)."""

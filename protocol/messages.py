@@ -16,7 +16,7 @@ from __future__ import annotations
 import typing
 from dataclasses import MISSING, dataclass, field, fields
 from types import MappingProxyType, NoneType, UnionType
-from typing import Annotated, Any, Callable, ClassVar, Mapping, TypeVar
+from typing import Annotated, Any, Callable, ClassVar, Mapping, Sequence, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -292,6 +292,14 @@ class Command(_Message):
     u_bar: Annotated[FloatArray, Shape("m")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
+    @classmethod
+    def trusted(cls, **fields) -> "Command":
+        """Built from fields already checked (float64 arrays, ints): no copies."""
+        c = object.__new__(cls)
+        for k, v in fields.items():
+            object.__setattr__(c, k, v)
+        return c
+
 
 @message("states")
 class States(_Message):
@@ -306,10 +314,35 @@ class States(_Message):
 
 @message("cmds")
 class Commands(_Message):
-    """The commands one process's agents answered in one pass, on the process's cmds/<ids> key."""
+    """The commands one process's agents answered for one tick, on the process's cmds/<ids> key: the agents
+    `ids`, their u, x_bar and u_bar concatenated in that order (m, n and m values each), so that a pass of
+    25 agents is three arrays to decode, not 75."""
 
-    commands: tuple[Command, ...]
+    tick: Annotated[int, Seq()]
+    ids: AgentIds
+    u: Annotated[FloatArray, Shape("M")]
+    x_bar: Annotated[FloatArray, Shape("total")]
+    u_bar: Annotated[FloatArray, Shape("M")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+
+    @classmethod
+    def pack(cls, commands: "Sequence[Command]") -> "Commands":
+        """Commands of one tick (and run) in one message."""
+        c0 = commands[0]
+        if any(c.tick != c0.tick or c.run_id != c0.run_id for c in commands):
+            raise ValueError("Commands.pack: commands of different ticks or runs")
+        return cls(tick=c0.tick, ids=tuple(c.agent_id for c in commands), u=np.concatenate([c.u for c in commands]),
+                   x_bar=np.concatenate([c.x_bar for c in commands]),
+                   u_bar=np.concatenate([c.u_bar for c in commands]), run_id=c0.run_id)
+
+    def unpack(self, dims: "Sequence[tuple[int, int]]") -> "list[Command]":
+        """The commands, given each agent's (n, m) in the order of ids; their arrays are read-only views."""
+        out, a, b = [], 0, 0
+        for i, (n, m) in zip(self.ids, dims):
+            out.append(Command.trusted(agent_id=i, tick=self.tick, u=self.u[a:a + m], x_bar=self.x_bar[b:b + n],
+                                       u_bar=self.u_bar[a:a + m], run_id=self.run_id))
+            a, b = a + m, b + n
+        return out
 
 
 @message("ready")

@@ -36,6 +36,8 @@ class PlantSession:
         messages of any other run are rejected."""
         self.scn, self.design, self.run, self.clock, self.run_id = scn, design, run, clock, run_id
         self._cmds_prefix = keys.cmds_all(run)[:-1]
+        self._dims = {a.id: (a.n, a.m) for a in scn.agents}
+        self._boxes: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
@@ -76,7 +78,7 @@ class PlantSession:
             self.phase = "done"
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
-        return [Subscribe(keys.cmds_all(run)), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
+        return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))]
 
     def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
@@ -165,25 +167,45 @@ class PlantSession:
             return self._reject(key, exc)
 
     def _commands(self, ids: tuple[int, ...], msg: Commands, key: str, now: float) -> list:
-        """A process's commands of one pass: each judged alone, and only for the agents its key names."""
+        """A process's commands of one tick: each judged alone, and only for the agents its key names."""
         if msg.run_id != self.run_id:
             raise ProtocolError(f"commands of run id {msg.run_id}, not this run's", "run_id")
+        unknown = [i for i in msg.ids if i not in self.ids]
+        if unknown:
+            raise ProtocolError(f"commands for agent {unknown[0]}, who is not in the scenario", "agent_id")
+        dims = [self._dims[i] for i in msg.ids]
+        n, m = sum(d[0] for d in dims), sum(d[1] for d in dims)
+        if msg.x_bar.shape != (n,) or msg.u.shape != (m,):
+            raise ProtocolError(f"commands of {msg.u.size} inputs and {msg.x_bar.size} states for agents "
+                                f"{list(msg.ids)}, who have {m} and {n}", "shape")
+        if msg.tick > self.world.tick:
+            raise ProtocolError(f"commands for tick {msg.tick} during tick {self.world.tick}", "range")
+        lo, hi = self._box(msg.ids)
+        outside = bool(np.any(msg.u < lo) or np.any(msg.u > hi))
         out = []
-        for c in msg.commands:
+        for c in msg.unpack(dims):
             try:
                 i = c.agent_id
                 if i not in ids:
                     raise ProtocolError(f"command for agent {i} on the key of agents {list(ids)}", "agent_id")
-                if i not in self.ids:
-                    raise ProtocolError(f"command for agent {i}, who is not in the scenario", "agent_id")
-                if c.run_id != self.run_id:
-                    raise ProtocolError(f"command of run id {c.run_id}, not this run's", "run_id")
                 if c.tick <= self.last_tick[i]:
                     raise ProtocolError(f"command for tick {c.tick}, not after {self.last_tick[i]}", "stale")
+                U = self.scn.agent(i).input_box
+                if outside and (np.any(c.u < U[:, 0]) or np.any(c.u > U[:, 1])):
+                    raise ProtocolError(f"command u = {np.round(c.u, 6).tolist()} outside the input box "
+                                        f"{U.tolist()}", "range")
                 out += self._command(c, now)
             except ProtocolError as exc:
                 out += self._reject(key, exc)
         return out
+
+    def _box(self, ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The input boxes of agents `ids`, concatenated (kept per ids: a process sends the same ones)."""
+        box = self._boxes.get(ids)
+        if box is None:
+            U = np.concatenate([self.scn.agent(i).input_box for i in ids])
+            box = self._boxes[ids] = (U[:, 0], U[:, 1])
+        return box
 
     def _ready(self, r: Ready) -> list:
         out = []
@@ -226,15 +248,6 @@ class PlantSession:
         return self._solve(p.agent_id, p.solve, now) + ([Observe("plan", (shown, p.solve))] if shown else [])
 
     def _command(self, c: Command, now: float) -> list:
-        spec = self.scn.agent(c.agent_id)
-        if c.u.shape != (spec.m,) or c.x_bar.shape != (spec.n,):
-            raise ProtocolError(f"command of shapes {c.u.shape}, {c.x_bar.shape} for an agent with m = {spec.m}, "
-                                f"n = {spec.n}", "shape")
-        if c.tick > self.world.tick:
-            raise ProtocolError(f"command for tick {c.tick} during tick {self.world.tick}", "range")
-        U = spec.input_box
-        if np.any(c.u < U[:, 0]) or np.any(c.u > U[:, 1]):
-            raise ProtocolError(f"command u = {np.round(c.u, 6).tolist()} outside the input box {U.tolist()}", "range")
         self.last_tick[c.agent_id] = c.tick
         out = []
         if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed

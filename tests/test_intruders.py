@@ -33,7 +33,7 @@ def intruder(c) -> zenoh.Session:
 
 
 def cmds(*commands: Command) -> bytes:
-    return encode(Commands(commands=commands, run_id=commands[0].run_id))
+    return encode(Commands.pack(commands))
 
 
 def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_sim(cluster, sim_out):  # noqa: F811

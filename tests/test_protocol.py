@@ -113,7 +113,19 @@ def states_all(draw: st.DrawFn) -> States:
 
 @st.composite
 def commands_all(draw: st.DrawFn) -> Commands:
-    return Commands(tuple(draw(st.lists(commands(), min_size=1, max_size=5))), draw(counts))
+    agents = draw(st.lists(ids, unique=True, min_size=1, max_size=5))
+    n, m = sum(draw(dims) for _ in agents), sum(draw(dims) for _ in agents)
+    return Commands(draw(counts), tuple(agents), draw(arrays(m)), draw(arrays(n)), draw(arrays(m)), draw(counts))
+
+
+def test_commands_pack_and_unpack_are_inverse_and_keep_each_agents_values():
+    cs = [Command(3, 7, np.array([1.0]), np.array([2.0, 3.0]), np.array([4.0]), 9),
+          Command(5, 7, np.array([5.0, 6.0]), np.array([7.0]), np.array([8.0, 9.0]), 9)]
+    msg = decode(encode(Commands.pack(cs)), expect=Commands)
+    assert msg.ids == (3, 5) and msg.tick == 7 and msg.u.tolist() == [1.0, 5.0, 6.0]
+    assert msg.unpack([(2, 1), (1, 2)]) == cs
+    with pytest.raises(ValueError, match="different ticks"):
+        Commands.pack([cs[0], dataclasses.replace(cs[1], tick=8)])
 
 
 messages = st.one_of(announces(), states(), states_all(), plans(), commands(), commands_all(), readies(), controls)

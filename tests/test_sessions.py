@@ -160,7 +160,7 @@ def des(scn):
 
 
 def cmds(*commands: Command) -> bytes:
-    return encode(Commands(commands=commands, run_id=commands[0].run_id))
+    return encode(Commands.pack(commands))
 
 
 def short(scn, steps=5, **kw):

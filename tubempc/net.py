@@ -1,15 +1,15 @@
 """Zenoh sessions for the agent and plant processes: configuration and a single event inbox.
 
-Every Zenoh callback only pushes (kind, key, bytes) into one queue; the process's
+Every Zenoh callback only pushes (kind, key, bytes) into one inbox (urgent lane first); the process's
 main thread decodes and acts, so all control runs on one thread and every
 rejected message is counted in one place.
 """
 from __future__ import annotations
 
+import collections
 import json
-import re
 import os
-import queue
+import re
 import socket
 import threading
 from contextlib import closing
@@ -84,33 +84,49 @@ def publisher(session: zenoh.Session, key: str, droppable: bool = False):
 
 
 class Inbox:
-    """One FIFO of raw events from every Zenoh callback of a process: ("msg", key, bytes) or
-    ("live", key, alive)."""
+    """The raw events of every Zenoh callback of a process, ("msg", key, bytes) or ("live", key, alive),
+    in two FIFO lanes: the urgent one (the feedback path) is always handed out first, so that a state or
+    a command never waits behind the plans and solutions that arrived before it."""
 
     def __init__(self):
-        self.q: queue.Queue = queue.Queue()
+        self._cv = threading.Condition(threading.Lock())
+        self._urgent: collections.deque = collections.deque()
+        self._normal: collections.deque = collections.deque()
 
-    def message_sink(self, sample) -> None:
+    def put(self, event, urgent: bool = False) -> None:
+        with self._cv:
+            (self._urgent if urgent else self._normal).append(event)
+            self._cv.notify()
+
+    def message_sink(self, sample, urgent: bool = False) -> None:
         try:
-            self.q.put(("msg", str(sample.key_expr), sample.payload.to_bytes()))
+            self.put(("msg", str(sample.key_expr), sample.payload.to_bytes()), urgent)
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             pass
 
+    def urgent_sink(self, sample) -> None:
+        self.message_sink(sample, True)
+
     def liveliness_sink(self, sample) -> None:
         try:
-            self.q.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            self.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
         except Exception:  # noqa: BLE001
             pass
 
+    def __len__(self) -> int:
+        return len(self._urgent) + len(self._normal)
+
     def get(self, timeout: float | None):
-        """The next event, waiting at most `timeout` s (None: do not wait)."""
+        """The next event, urgent first, waiting at most `timeout` s (None: do not wait)."""
         if STOP.is_set():
             raise Stopped("interrupted")
-        try:
-            if timeout is None:
-                return self.q.get_nowait()
-            return self.q.get(timeout=min(max(timeout, 0.0), 0.5))
-        except queue.Empty:
+        with self._cv:
+            if timeout is not None and not (self._urgent or self._normal):
+                self._cv.wait(min(max(timeout, 0.0), 0.5))
+            if self._urgent:
+                return self._urgent.popleft()
+            if self._normal:
+                return self._normal.popleft()
             return None
 
 
@@ -147,7 +163,8 @@ class Shell:
                 self.refs[a.key] = self.refs.get(a.key, 0) + 1
                 if a.key not in self.subscribed:
                     self.subscribed.add(a.key)
-                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, self.inbox.message_sink)
+                    sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
+                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, sink)
                     self.decls.append(sub)
             elif kind == "Unsubscribe":
                 self.refs[a.key] = self.refs.get(a.key, 0) - 1
