@@ -108,15 +108,16 @@ class AgentHost:
         self.shell.perform(commands_message(answers, self.by_id))
 
     def _submit(self, limit: int = SUBMIT_BURST) -> bool:
-        """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents; True
-        if more could start (the loop comes back at once, after the states that arrived meanwhile)."""
+        """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents, and
+        none once a state is waiting (an inline solve holds the loop); True if more could start (the loop
+        comes back at once, after the states that arrived meanwhile)."""
         live = [s for s in self.sessions if s.id not in self.done]
         n = len(live)
         for k in range(n):
             s = live[(self._next + k) % n]
             if s.id in self.jobs or not s.can_work():
                 continue
-            if limit == 0:
+            if limit == 0 or self.shell.inbox.urgent_waiting():
                 self._next = (self._next + k) % n
                 return True
             job = s.begin_work(time.monotonic())

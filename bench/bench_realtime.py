@@ -1,9 +1,11 @@
 """Realtime runs as separate processes: missed commands, candidates, solves recorded, latency, tube.
 
     .venv/bin/python bench/bench_realtime.py SCENARIO [--runs 10] [--agents-per-process K] [--solve-in worker,inline]
+                                             [--feedback-rate N] [--probe]
 
 With several placements (`--solve-in worker,inline`) the runs alternate between them, so that both see the same
-machine.
+machine.  --probe: a thread of this process sleeps 1 ms at a time during each run and reports how late it woke
+(max, and how many wake-ups were more than 10 ms late): a stall there is the machine's, not the run's.
 """
 from __future__ import annotations
 
@@ -13,6 +15,8 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,6 +29,7 @@ def main() -> None:
     ap.add_argument("--agents-per-process", type=int, default=1)
     ap.add_argument("--solve-in", default="worker", help="comma-separated placements of the solves: worker, inline")
     ap.add_argument("--feedback-rate", type=int, default=None, help="override the scenario's feedback_rate")
+    ap.add_argument("--probe", action="store_true", help="measure the machine's wake-up lateness during each run")
     args = ap.parse_args()
     placements = args.solve_in.split(",")
     print(f"{args.scenario}, realtime, {args.runs} runs, {args.agents_per_process} agent(s) per process, "
@@ -34,7 +39,8 @@ def main() -> None:
     rate = args.feedback_rate or scn.feedback_rate
     commands = len(scn.ids) * (scn.steps * rate + 1)
     print(f"commands per run {commands}, solves per run {len(scn.ids) * (scn.steps + 1)}")
-    print("run  solves in  missed  candidates  solves  latency p50  p99      max |x-xbar|/z~  tube violated")
+    print("run  solves in  missed  candidates  solves  latency p50  p99      max |x-xbar|/z~  tube violated"
+          + ("  probe max  >10 ms" if args.probe else ""))
     for k in range(args.runs * len(placements)):
         where = placements[k % len(placements)]
         with tempfile.TemporaryDirectory() as out:
@@ -44,9 +50,11 @@ def main() -> None:
                 path = str(Path(out) / Path(args.scenario).name)
                 Path(path).write_text(text.replace(f"feedback_rate = {scn.feedback_rate}",
                                                    f"feedback_rate = {args.feedback_rate}"))
+            probe = Probe() if args.probe else None
             r = subprocess.run([sys.executable, "-m", "tubempc.cli", "run", path, "--out", out, "--rerun",
                                 "off", "--clock", "realtime", "--agents-per-process", str(args.agents_per_process),
                                 "--solve-in", where], cwd=ROOT, capture_output=True, text=True)
+            extra = probe.stop() if probe else ""
             if r.returncode != 0:
                 print(f"{k:>3}  {where:>9}  failed: {r.stderr.strip().splitlines()[-1]}")
                 continue
@@ -56,7 +64,31 @@ def main() -> None:
             ratio = max(a["max_tube_deviation"] / a["tube_radius"] for a in ags.values())
             print(f"{k:>3}  {where:>9}  {run['missed_commands']:>6}  {run['candidates']:>10}  {solves:>6}  "
                   f"{1e3 * run['latency_p50_s']:>8.2f} ms {1e3 * run['latency_p99_s']:>6.2f} ms"
-                  f"  {ratio:>14.3f}  {sum(a['tube_violated'] for a in ags.values())}")
+                  f"  {ratio:>14.3f}  {sum(a['tube_violated'] for a in ags.values()):>13}{extra}")
+
+
+class Probe:
+    """Wakes every 1 ms while a run goes on; how late it wakes is the machine's scheduling delay."""
+
+    def __init__(self):
+        self.late: list[float] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        prev = time.monotonic()
+        while not self._stop.is_set():
+            time.sleep(0.001)
+            now = time.monotonic()
+            self.late.append(now - prev - 0.001)
+            prev = now
+
+    def stop(self) -> str:
+        self._stop.set()
+        self._t.join()
+        worst = max(self.late, default=0.0)
+        return f"  {1e3 * worst:>6.1f} ms  {sum(x > 0.010 for x in self.late):>6}"
 
 
 if __name__ == "__main__":

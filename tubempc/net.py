@@ -113,8 +113,8 @@ class Inbox:
         except Exception:  # noqa: BLE001
             pass
 
-    def __len__(self) -> int:
-        return len(self._urgent) + len(self._normal)
+    def urgent_waiting(self) -> bool:
+        return bool(self._urgent)
 
     def get(self, timeout: float | None):
         """The next event, urgent first, waiting at most `timeout` s (None: do not wait)."""
