@@ -53,10 +53,12 @@ class Query:
 @dataclass(frozen=True)
 class Publish:
     """droppable: in realtime a late message is worth nothing, and waiting for a full queue (a
-    partitioned peer) would stall everyone; lockstep loses nothing."""
+    partitioned peer) would stall everyone; lockstep loses nothing.  urgent: the feedback path (states,
+    commands), sent at once on its own; the rest may share a batch (a burst of plans is one write)."""
     key: str
     data: bytes
     droppable: bool = False
+    urgent: bool = False
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,8 @@ def commands_message(answers: list[Answer], ids) -> list[Publish]:
     by_tick: dict[int, list[Command]] = {}
     for a in answers:
         by_tick.setdefault(a.command.tick, []).append(a.command)
-    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands.pack(cmds)), droppable=answers[0].droppable)
+    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands.pack(cmds)), droppable=answers[0].droppable,
+                    urgent=True)
             for _, cmds in sorted(by_tick.items())]
 
 

@@ -337,7 +337,7 @@ class PlantSession:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
         x = np.concatenate([w.x[i] for i in self.scn.ids])
         return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id)),
-                              droppable=self.clock == "realtime")]
+                              droppable=self.clock == "realtime", urgent=True)]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world

@@ -40,6 +40,10 @@ WAIT_BEFORE_DROP_US = 20000  # a droppable (realtime) message waits up to 20 ms 
 # a publisher at most 20 ms per message
 
 
+_DATA_QUEUE = "transport/link/tx/queue/size/data"
+DATA_QUEUE_BATCHES = 16  # Zenoh's maximum: a realtime message is dropped only when 16 batches wait for the link
+
+
 def config(listen: list[str], connect: list[str], config_file: str | None = None,
            mode: str | None = None) -> zenoh.Config:
     """A Zenoh config: the JSON5 file (or $ZENOH_CONFIG) if given, else an embedded default
@@ -65,6 +69,8 @@ def config(listen: list[str], connect: list[str], config_file: str | None = None
         raise NetError(f"invalid --listen/--connect/--mode: {_why(exc)}") from None
     if conf.get_json(_WAIT_BEFORE_DROP) == "1000":  # Zenoh's default, 1 ms: too short on a busy machine
         conf.insert_json5(_WAIT_BEFORE_DROP, str(WAIT_BEFORE_DROP_US))
+    if conf.get_json(_DATA_QUEUE) == "2":  # Zenoh's default: 2 batches, which a stalled sender fills in a burst
+        conf.insert_json5(_DATA_QUEUE, str(DATA_QUEUE_BATCHES))
     return conf
 
 
@@ -75,12 +81,13 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise NetError(f"cannot open a Zenoh session: {_why(exc)}") from None
 
 
-def publisher(session: zenoh.Session, key: str, droppable: bool = False):
-    """An express publisher (no batching delay). Not droppable: BLOCK congestion control (DROP loses
+def publisher(session: zenoh.Session, key: str, droppable: bool = False, express: bool = True):
+    """Express: sent at once in a batch of its own; else batched with what is queued with it (a burst of
+    plans then takes one queue slot, not one each). Not droppable: BLOCK congestion control (DROP loses
     messages when a queue fills, which stalls a lockstep run). Droppable (realtime data): DROP, so that a
     peer cut off by a partition cannot block the publisher, and through it everyone else."""
     cc = zenoh.CongestionControl.DROP if droppable else zenoh.CongestionControl.BLOCK
-    return session.declare_publisher(key, express=True, congestion_control=cc)
+    return session.declare_publisher(key, express=express, congestion_control=cc)
 
 
 class Inbox:
@@ -152,9 +159,9 @@ class Shell:
         for a in actions:
             kind = type(a).__name__
             if kind == "Publish":
-                pub = self.pubs.get((a.key, a.droppable))
+                pub = self.pubs.get((a.key, a.droppable, a.urgent))
                 if pub is None:
-                    pub = self.pubs[(a.key, a.droppable)] = publisher(self.s, a.key, a.droppable)
+                    pub = self.pubs[(a.key, a.droppable, a.urgent)] = publisher(self.s, a.key, a.droppable, a.urgent)
                     self.decls.append(pub)
                 pub.put(a.data)
             elif kind == "Answer":
