@@ -139,7 +139,8 @@ class AgentSession:
             if key == keys.control(self.run):
                 return self._control(decode(data, expect=Control), now)
             if key == keys.states(self.run):
-                return self._state(self._own(decode(data, expect=States)), now)
+                sts = decode(data, expect=States)
+                return self._state(self._own(sts), now, dropped=self.id in sts.lost)
             j = keys.agent_id_of(key)
             cell = keys.cell_of_key(key)
             if cell is not None:
@@ -186,7 +187,9 @@ class AgentSession:
         a, b = self._offset
         return State(agent_id=self.id, tick=sts.tick, t=sts.t, x=sts.x[a:b], run_id=sts.run_id)
 
-    def _state(self, st: State, now: float) -> list:
+    def _state(self, st: State, now: float, dropped: bool = False) -> list:
+        """dropped: the plant drives this agent's body with the safe input (it heard no command for a
+        sampling period: a link cut toward the plant alone, a stall) and has not taken it back."""
         if self.ctrl is None:
             raise ProtocolError(f"state for tick {st.tick} before the start", "stale")
         if st.run_id != self.run_id:
@@ -197,12 +200,17 @@ class AgentSession:
             raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
         out = []
         gap = self.last_tick >= 0 and self.clock == "realtime" and st.tick - self.last_tick > self.ctrl.rate
-        if (self.last_tick < 0 and st.tick > 0) or gap:
-            # joining a running run (a restart), or back after a whole sampling period without states (a
-            # partition: its nominal state is stale and the plant has driven its body): start over from the
-            # measurement three instants on, so that every neighbour plan it needs is made after now
+        # dropped while it thought itself running (not while it is restarting: no plan yet, or its first
+        # instant not reached, by which time the plant has its `ready`; if not, it asks again)
+        dropped = dropped and self.ctrl.plan is not None and st.tick >= self.ctrl.first_step * self.ctrl.rate
+        if (self.last_tick < 0 and st.tick > 0) or gap or dropped:
+            # joining a running run (a restart), back after a whole sampling period without states (a
+            # partition: its nominal state is stale and the plant has driven its body), or dropped by the
+            # plant: start over from the measurement three instants on, so that every neighbour plan it
+            # needs is made after now
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
-            why = f"no state for {st.tick - self.last_tick} ticks" if gap else "joined a running run"
+            why = f"no state for {st.tick - self.last_tick} ticks" if gap else \
+                "the plant drives its body with the safe input" if dropped else "joined a running run"
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
                                f"measurement at step {self.ctrl.first_step}")]

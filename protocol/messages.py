@@ -310,6 +310,7 @@ class States(_Message):
     t: float
     x: Annotated[FloatArray, Shape("total")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
+    lost: AgentIds = field(default=())  # agents whose bodies get the safe input and who are not rejoining yet
 
 
 @message("cmds")

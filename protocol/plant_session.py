@@ -336,7 +336,9 @@ class PlantSession:
         if bad:
             return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
         x = np.concatenate([w.x[i] for i in self.scn.ids])
-        return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id)),
+        lost = tuple(sorted(self.lost - set(self.rejoining)))  # an agent that finds itself here starts over
+        return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id,
+                                                                   lost=lost)),
                               droppable=self.clock == "realtime", urgent=True)]
 
     def _running(self, now: float, out: list) -> bool:

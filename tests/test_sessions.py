@@ -272,6 +272,22 @@ def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
     assert plant.s.rec.counters["lost_agents"] == 1
 
 
+def test_an_agent_whose_commands_alone_are_cut_off_is_told_so_and_rejoins(scn, des):
+    """realtime: agent 3's commands do not reach the plant for 1.5 sampling periods while it still gets
+    every state (a link cut toward the plant alone: it sees no gap). The plant drives its body with
+    u_loc and lists it as lost in its States; agent 3 starts over from the measurement and is taken back."""
+    s10 = short(scn, 10)
+    bus, plant, agents = on_bus(s10, des, clock="realtime")
+    bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
+    bus.run(plant)
+    assert plant.finished.status == "completed", plant.logs
+    c = plant.s.rec.counters
+    assert c["unreachable"] == 1 and plant.s.lost == set(), plant.logs
+    assert any("agent 3 rejoined the run" in t for t in plant.logs), plant.logs
+    assert any("the plant drives its body with the safe input" in t for t in agents[3].logs), agents[3].logs
+    assert agents[3].finished.status == "completed"
+
+
 def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
     s3 = short(scn, 3)
     bus, plant, agents = on_bus(s3, des)
