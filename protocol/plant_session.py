@@ -61,6 +61,7 @@ class PlantSession:
         self.latency: list[float] = []  # state out -> command in, per agent and tick
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
+        self.rejoined: dict[int, int] = {}  # agents taken back -> the tick from which they answer again
         self.last_heard: dict[int, float] = {}
         self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
         self.missed: dict[int, int] = {}  # missed deadlines per agent (the first ten logged, then every hundredth)
@@ -326,7 +327,8 @@ class PlantSession:
         for i in sorted(i for i, s in self.rejoining.items() if s * self.scn.feedback_rate <= w.tick):
             del self.rejoining[i]
             self.lost.discard(i)
-            self.last_heard[i] = now
+            self.last_heard[i], self.silent[i] = now, 0
+            self.rejoined[i] = w.tick  # its first command needs the solve from this tick's state: it may be late
             out += self._event(f"agent {i} rejoined the run at t = {w.t:.2f} s", "WARN")
         if self.clock == "lockstep" or w.tick == 0:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
@@ -362,6 +364,9 @@ class PlantSession:
                 return False
             for i in sorted(self.ids - set(self.cmds)):
                 self.rec.counters["missed_commands"] += 1
+                if self.rejoined.get(i) == w.tick:  # its first plan is being solved: u_loc once more, no strike
+                    self.cmds[i] = self._safe_command(i)
+                    continue
                 self.silent[i] = self.silent.get(i, 0) + 1
                 if self.silent[i] >= self.scn.feedback_rate:  # a held command is outside Lemma 2's tube
                     out += self._event(f"agent {i} sent no command for a whole sampling period (t = {w.t:.2f} s): "

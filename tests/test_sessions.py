@@ -288,6 +288,26 @@ def test_an_agent_whose_commands_alone_are_cut_off_is_told_so_and_rejoins(scn, d
     assert agents[3].finished.status == "completed"
 
 
+def test_a_rejoined_agent_whose_first_plan_is_late_is_not_dropped_again(scn, des):
+    """As above, and agent 3's first plan after its restart takes 1.5 ticks to solve, so its first command
+    misses its tick (it is solved from that tick's state). The plant gives its body u_loc for that tick and
+    keeps it: one strike, not a whole sampling period, and never a loop of restarts (each would lose the
+    plans of three instants)."""
+    s10 = short(scn, 10)
+    bus, plant, agents = on_bus(s10, des, clock="realtime")
+    bus.held = []
+    c3 = agents[3].s
+    bus.solve_delay = lambda i, step: 0.015 if i == 3 and c3.ctrl.plan is None and step > 0 else 0.0
+    bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
+    bus.run(plant)
+    assert plant.finished.status == "completed", plant.logs
+    assert plant.s.rec.counters["unreachable"] == 1 and plant.s.lost == set(), plant.logs
+    assert sum("the plant drives its body with the safe input" in t for t in agents[3].logs) == 1, agents[3].logs
+    recorded = {(s[0], s[1]) for s in plant.s.rec.solves}
+    gap = [k for k in range(s10.steps + 1) if (3, k) not in recorded]
+    assert len(gap) <= 3 and all((i, k) in recorded for i in (1, 2) for k in range(s10.steps + 1)), gap
+
+
 def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
     s3 = short(scn, 3)
     bus, plant, agents = on_bus(s3, des)
