@@ -290,10 +290,13 @@ class AgentController:
 
     def waiting_for(self, step: int) -> tuple[int, ...]:
         """Neighbours whose plan for this instant is missing: step k of higher-priority ones,
-        step k-1 of lower-priority ones (published before the previous command)."""
+        step k-1 of lower-priority ones (published before the previous command). The first plan after a
+        restart waits for the higher-priority ones only: a lower-priority neighbour that restarts at the same
+        instant makes no plan of k-1, and would wait for this one's plan of k."""
         out = []
+        restart = self.plan is None and self.first_step > 0
         for j in self.neighbours:
-            if j in self.lost:
+            if j in self.lost or (restart and not self._higher(j)):
                 continue
             need = step if self._higher(j) else step - 1
             if need >= 0 and need not in self.inbox[j]:

@@ -100,6 +100,7 @@ class AgentSession:
         self.sent_plans: dict[int, bytes] = {}  # the two newest plans published, for a neighbour joining late
         self.deadline: float | None = None
         self.state: State | None = None  # the newest unanswered state
+        self.first_state: State | None = None  # the measured state of the first plan's instant
         self.last_tick = -1
         self.waiting_since: float | None = None
         self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0, "stale_solves": 0}
@@ -203,14 +204,21 @@ class AgentSession:
         # dropped while it thought itself running (not while it is restarting: no plan yet, or its first
         # instant not reached, by which time the plant has its `ready`; if not, it asks again)
         dropped = dropped and self.ctrl.plan is not None and st.tick >= self.ctrl.first_step * self.ctrl.rate
-        if (self.last_tick < 0 and st.tick > 0) or gap or dropped:
+        # restarting, and the state of its first instant never came (dropped, or overtaken by a newer one):
+        # its first plan cannot start from it, so it asks for a later instant
+        missed = self.ctrl.plan is None and self.first_state is None and self.last_tick >= 0 and \
+            st.tick > self.ctrl.first_step * self.ctrl.rate
+        if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), or dropped by the
             # plant: start over from the measurement three instants on, so that every neighbour plan it
             # needs is made after now
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            self.first_state = None
             why = f"no state for {st.tick - self.last_tick} ticks" if gap else \
-                "the plant drives its body with the safe input" if dropped else "joined a running run"
+                "the plant drives its body with the safe input" if dropped else \
+                f"no solve from the state of its first instant {self.ctrl.first_step}" if missed else \
+                "joined a running run"
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
                                f"measurement at step {self.ctrl.first_step}")]
@@ -220,6 +228,8 @@ class AgentSession:
             raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
         if self.state is not None:  # newest state wins: the older one is never answered
             self.counters["dropped_states"] += 1
+        if self.ctrl.plan is None and st.tick == self.ctrl.first_step * self.ctrl.rate:
+            self.first_state = st  # the first plan starts from it, whenever Algorithm 1 lets it start
         self.last_tick, self.state, self.phase = st.tick, st, "running"
         return out
 
@@ -447,9 +457,10 @@ class AgentSession:
         step = self.ctrl.next_step
         if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
             return False
-        if self.ctrl.plan is None and not (self.state is not None and self.state.tick == step * self.ctrl.rate
+        first = self.first_state
+        if self.ctrl.plan is None and not (first is not None and first.tick == step * self.ctrl.rate
                                            and self.consumers <= self.subscribers | self.lost):
-            return False  # the first plan (step 0, or a rejoin) starts from the measured state
+            return False  # the first plan (step 0, or a rejoin) starts from the measured state of its instant
         return not self.ctrl.waiting_for(step)
 
     def work(self, now: float) -> list:
@@ -461,7 +472,7 @@ class AgentSession:
         """The next solve as a job for the shell's solver (call only when can_work()); its solution
         goes to finish_work.  Feedback goes on meanwhile."""
         self.solving = True
-        return self.ctrl.prepare(self.ctrl.next_step, self.state.x if self.ctrl.plan is None else None)
+        return self.ctrl.prepare(self.ctrl.next_step, self.first_state.x if self.ctrl.plan is None else None)
 
     def finish_work(self, job: PlanJob, sol: Solution, now: float) -> list:
         """Publish the plan of a solved job; a job overtaken meanwhile (its step got the candidate, or the

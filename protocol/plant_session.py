@@ -260,6 +260,7 @@ class PlantSession:
             return out
         self.cmds[c.agent_id] = c
         self.silent[c.agent_id] = 0
+        self.rejoined.pop(c.agent_id, None)
         self.last_heard[c.agent_id] = now
         self.latency.append(now - self.tick_start)
         return out
@@ -363,10 +364,12 @@ class PlantSession:
             if not complete and now < self.deadline:
                 return False
             for i in sorted(self.ids - set(self.cmds)):
-                self.rec.counters["missed_commands"] += 1
-                if self.rejoined.get(i) == w.tick:  # its first plan is being solved: u_loc once more, no strike
+                if i in self.rejoined:  # taken back, its first plan still being solved (from the state of the
+                    # rejoin tick, after its higher-priority neighbours'): u_loc until its first command, no
+                    # strike (agent_timeout still applies)
                     self.cmds[i] = self._safe_command(i)
                     continue
+                self.rec.counters["missed_commands"] += 1
                 self.silent[i] = self.silent.get(i, 0) + 1
                 if self.silent[i] >= self.scn.feedback_rate:  # a held command is outside Lemma 2's tube
                     out += self._event(f"agent {i} sent no command for a whole sampling period (t = {w.t:.2f} s): "
