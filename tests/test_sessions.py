@@ -301,11 +301,27 @@ def test_a_rejoined_agent_whose_first_plan_is_late_is_not_dropped_again(scn, des
     bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
     bus.run(plant)
     assert plant.finished.status == "completed", plant.logs
-    assert plant.s.rec.counters["unreachable"] == 1 and plant.s.lost == set(), plant.logs
+    assert plant.s.rec.counters["unreachable"] == 1 and plant.s.lost == set() and plant.s.rejoined == {}, plant.logs
     assert sum("the plant drives its body with the safe input" in t for t in agents[3].logs) == 1, agents[3].logs
     recorded = {(s[0], s[1]) for s in plant.s.rec.solves}
     gap = [k for k in range(s10.steps + 1) if (3, k) not in recorded]
     assert len(gap) <= 3 and all((i, k) in recorded for i in (1, 2) for k in range(s10.steps + 1)), gap
+
+
+def test_neighbours_dropped_together_restart_together_without_waiting_for_each_other(scn, des):
+    """realtime: every agent's commands are cut off at once (a host of all three, stalled), so all three
+    restart at the same instant. A lower-priority neighbour makes no plan of the instant before its
+    restart, so the first plans must not wait for it (they did, and no agent ever came back)."""
+    s10 = short(scn, 10)
+    bus, plant, agents = on_bus(s10, des, clock="realtime")
+    bus.drop = lambda peer, key: peer.name == "plant" and key.startswith(keys.cmds_all(RUN)[:-1]) \
+        and 15 <= plant.s.world.tick < 30
+    bus.run(plant)
+    assert plant.finished.status == "completed", plant.logs
+    assert plant.s.rec.counters["unreachable"] == 3 and plant.s.lost == set(), plant.logs
+    assert sum("rejoined the run" in t for t in plant.logs) == 3, plant.logs
+    assert plant.s.rejoined == {}  # each of them answered again, on its own plans
+    assert all((i, s10.steps) in {(s[0], s[1]) for s in plant.s.rec.solves} for i in s10.ids)
 
 
 def test_the_plant_leaving_ends_an_agent_with_a_clear_reason(scn, des):
