@@ -306,3 +306,25 @@ def test_bad_network_options_are_one_line_errors(tmp_path):
                            cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
+    from tubempc.net import Inbox
+    box = Inbox()
+    box.put(("msg", "plan/1", b"1"))
+    box.put(("solved", 1, None))
+    box.put(("msg", "states", b"s1"), urgent=True)
+    box.put(("msg", "states", b"s2"), urgent=True)
+    assert box.urgent_waiting()
+    got = [box.get(None) for _ in range(5)]
+    assert [e[2] for e in got[:4]] == [b"s1", b"s2", b"1", None] and got[4] is None
+    assert not box.urgent_waiting()
+    assert box.get(0.01) is None  # an empty inbox waits, then says so
+
+
+def test_the_data_queue_is_deepened_only_where_the_user_left_zenohs_default(tmp_path):
+    from tubempc.net import DATA_QUEUE_BATCHES, config
+    assert config([], []).get_json("transport/link/tx/queue/size/data") == str(DATA_QUEUE_BATCHES)
+    own = tmp_path / "z.json5"
+    own.write_text('{mode: "peer", transport: {link: {tx: {queue: {size: {data: 4}}}}}}')
+    assert config([], [], str(own)).get_json("transport/link/tx/queue/size/data") == "4"
