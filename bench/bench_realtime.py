@@ -1,4 +1,4 @@
-"""Realtime runs as separate processes: missed commands, candidates, solves recorded, latency, tube.
+"""Realtime runs as separate processes: missed commands, candidates, solves, agents dropped for silence, latency.
 
     .venv/bin/python bench/bench_realtime.py SCENARIO [--runs 10] [--agents-per-process K] [--solve-in worker,inline]
                                              [--feedback-rate N] [--probe]
@@ -39,7 +39,7 @@ def main() -> None:
     rate = args.feedback_rate or scn.feedback_rate
     commands = len(scn.ids) * (scn.steps * rate + 1)
     print(f"commands per run {commands}, solves per run {len(scn.ids) * (scn.steps + 1)}")
-    print("run  solves in  missed  candidates  solves  latency p50  p99      max |x-xbar|/z~  tube violated"
+    print("run  solves in  missed  candidates  solves  dropped  latency p50  p99      max |x-xbar|/z~  tube violated"
           + ("  probe max  >10 ms" if args.probe else ""))
     for k in range(args.runs * len(placements)):
         where = placements[k % len(placements)]
@@ -63,6 +63,7 @@ def main() -> None:
             solves = sum(1 for _ in open(Path(out) / "solves.csv")) - 1
             ratio = max(a["max_tube_deviation"] / a["tube_radius"] for a in ags.values())
             print(f"{k:>3}  {where:>9}  {run['missed_commands']:>6}  {run['candidates']:>10}  {solves:>6}  "
+                  f"{run['unreachable']:>7}  "
                   f"{1e3 * run['latency_p50_s']:>8.2f} ms {1e3 * run['latency_p99_s']:>6.2f} ms"
                   f"  {ratio:>14.3f}  {sum(a['tube_violated'] for a in ags.values()):>13}{extra}")
 

@@ -118,7 +118,8 @@ class AgentSession:
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
                               sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger,
                               speed=self.d.speed or 0.0))
-        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)), Serve(keys.announce(run, i), ann),
+        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)),
+                Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
 

@@ -79,7 +79,8 @@ class PlantSession:
             self.phase = "done"
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
-        return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)), Subscribe(keys.ready_all(run)),
+        return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)),
+                Subscribe(keys.ready_all(run)),
                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))]
 
     def _event(self, text: str, level: str = "INFO", observe: bool = True) -> list:
