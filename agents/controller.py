@@ -396,10 +396,7 @@ class AgentController:
                 tried = "; ".join(f"{a.solver}: {a.status}" for a in sol.attempts)
                 raise InfeasibleStart(f"agent {self.id}: the t=0 problem is infeasible ({tried}); "
                                       f"most violated: {what}")
-            xc, uc = self._candidate()
-            sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
-                           sol.status, sol.iterations, sol.solve_time_s, sol.violation, False, "candidate",
-                           sol.attempts)
+            sol = self._candidate_solution(sol.status, sol.iterations, sol.solve_time_s, sol.violation, sol.attempts)
             fallback = True
         return self._adopt(job.step, sol, fallback, job.late, sol.status)
 
@@ -407,10 +404,15 @@ class AgentController:
         """Appendix B's candidate as the plan of `step`: for a plan not ready in time."""
         if step != self.next_step or self._sol is None:
             raise ValueError(f"agent {self.id}: no candidate for step {step}")
-        xc, uc = self._candidate()
-        sol = Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
-                       "not ready in time", 0, 0.0, 0.0, False, "candidate")
+        sol = self._candidate_solution("not ready in time")
         return self._adopt(step, sol, fallback=True, late=0, status="candidate: not ready in time")
+
+    def _candidate_solution(self, status: str, iterations: int = 0, solve_time_s: float = 0.0,
+                            violation: float = 0.0, attempts: tuple = ()) -> Solution:
+        """Appendix B's candidate as a Solution, with the shifted duals of the last one as its warm start."""
+        xc, uc = self._candidate()
+        return Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
+                        status, iterations, solve_time_s, violation, False, "candidate", attempts)
 
     def _neighbour_trajectories(self, step: int) -> tuple[np.ndarray, np.ndarray, int]:
         """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones."""

@@ -58,6 +58,14 @@ def commands_message(answers: list[Answer], ids) -> list[Publish]:
             for _, cmds in sorted(by_tick.items())]
 
 
+def check_plan_shape(scn: Scenario, p: Plan) -> None:
+    """A plan has its agent's dimensions over the horizon: x_bar (N+1, n), u_bar (N, m)."""
+    spec = scn.agent(p.agent_id)
+    want = ((scn.N + 1, spec.n), (scn.N, spec.m))
+    if (p.x_bar.shape, p.u_bar.shape) != want:
+        raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}", "shape")
+
+
 @functools.lru_cache(maxsize=64)
 def _cmds_key(run: str, ids: tuple[int, ...]) -> str:
     return keys.cmds(run, ids)
@@ -211,8 +219,8 @@ class AgentSession:
             st.tick > self.ctrl.first_step * self.ctrl.rate
         if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
             # joining a running run (a restart), back after a whole sampling period without states (a
-            # partition: its nominal state is stale and the plant has driven its body), or dropped by the
-            # plant: start over from the measurement three instants on, so that every neighbour plan it
+            # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
+            # or without the state of its first instant: start over from the measurement three instants on, so that every neighbour plan it
             # needs is made after now
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
             self.first_state = None
@@ -248,11 +256,7 @@ class AgentSession:
             raise ProtocolError(f"{what} for step {p.step} while step {newest} is the newest", "range")
 
     def _check_shape(self, p: Plan) -> None:
-        spec = self.scn.agent(p.agent_id)
-        want = ((self.scn.N + 1, spec.n), (self.scn.N, spec.m))
-        if (p.x_bar.shape, p.u_bar.shape) != want:
-            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}",
-                                "shape")
+        check_plan_shape(self.scn, p)
 
     def _unchanged(self, u: Unchanged) -> list:
         """A neighbour's "unchanged at step k": its last sent plan, shifted, is its plan of step k."""

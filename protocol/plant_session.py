@@ -20,7 +20,7 @@ from tubempc.plant.world import World, WorldError
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
-from tubempc.protocol.agent_session import JOIN_TIMEOUT, worth_logging
+from tubempc.protocol.agent_session import JOIN_TIMEOUT, check_plan_shape, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
 
@@ -61,7 +61,7 @@ class PlantSession:
         self.latency: list[float] = []  # state out -> command in, per agent and tick
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
-        self.rejoined: dict[int, int] = {}  # agents taken back -> the tick from which they answer again
+        self.rejoined: set[int] = set()  # agents taken back whose first command has not come yet
         self.last_heard: dict[int, float] = {}
         self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
         self.missed: dict[int, int] = {}  # missed deadlines per agent (the first ten logged, then every hundredth)
@@ -225,14 +225,14 @@ class PlantSession:
     def _plan(self, p: Plan | Unchanged, now: float, nbytes: int) -> list:
         """A plan or an "unchanged" notice, with the record of its solve: recorded once, however late it
         arrives.  What is recorded (and shown) is what was sent: for a notice, the last sent plan, shifted."""
-        spec, newest = self.scn.agent(p.agent_id), self.world.tick // self.scn.feedback_rate
+        newest = self.world.tick // self.scn.feedback_rate
         what = "plan" if isinstance(p, Plan) else "notice"
         if what == "notice" and self.scn.exchange != "triggered":
             raise ProtocolError(f"unchanged notice in a run with exchange = '{self.scn.exchange}'", "tag")
         if p.step > newest + 2 or p.step > self.scn.steps:  # plans are made one sampling period ahead
             raise ProtocolError(f"{what} for step {p.step} during step {newest}", "range")
-        if what == "plan" and (p.x_bar.shape, p.u_bar.shape) != ((self.scn.N + 1, spec.n), (self.scn.N, spec.m)):
-            raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape} for agent {p.agent_id}", "shape")
+        if what == "plan":
+            check_plan_shape(self.scn, p)
         if p.solve is None or p.solve.step != p.step:
             raise ProtocolError(f"{what} for step {p.step} without the record of its solve", "field")
         if (p.agent_id, p.step) in self.recorded:  # re-sent for a neighbour that rejoined: the first counts
@@ -261,7 +261,7 @@ class PlantSession:
             return out
         self.cmds[c.agent_id] = c
         self.silent[c.agent_id] = 0
-        self.rejoined.pop(c.agent_id, None)
+        self.rejoined.discard(c.agent_id)
         self.last_heard[c.agent_id] = now
         self.latency.append(now - self.tick_start)
         return out
@@ -330,7 +330,7 @@ class PlantSession:
             del self.rejoining[i]
             self.lost.discard(i)
             self.last_heard[i], self.silent[i] = now, 0
-            self.rejoined[i] = w.tick  # its first command needs the solve from this tick's state: it may be late
+            self.rejoined.add(i)  # its first command needs the solve from this tick's state: it may be late
             out += self._event(f"agent {i} rejoined the run at t = {w.t:.2f} s", "WARN")
         if self.clock == "lockstep" or w.tick == 0:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)

@@ -301,7 +301,7 @@ def test_a_rejoined_agent_whose_first_plan_is_late_is_not_dropped_again(scn, des
     bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
     bus.run(plant)
     assert plant.finished.status == "completed", plant.logs
-    assert plant.s.rec.counters["unreachable"] == 1 and plant.s.lost == set() and plant.s.rejoined == {}, plant.logs
+    assert plant.s.rec.counters["unreachable"] == 1 and plant.s.lost == set() and plant.s.rejoined == set(), plant.logs
     assert sum("the plant drives its body with the safe input" in t for t in agents[3].logs) == 1, agents[3].logs
     recorded = {(s[0], s[1]) for s in plant.s.rec.solves}
     gap = [k for k in range(s10.steps + 1) if (3, k) not in recorded]
@@ -320,7 +320,7 @@ def test_neighbours_dropped_together_restart_together_without_waiting_for_each_o
     assert plant.finished.status == "completed", plant.logs
     assert plant.s.rec.counters["unreachable"] == 3 and plant.s.lost == set(), plant.logs
     assert sum("rejoined the run" in t for t in plant.logs) == 3, plant.logs
-    assert plant.s.rejoined == {}  # each of them answered again, on its own plans
+    assert plant.s.rejoined == set()  # each of them answered again, on its own plans
     assert all((i, s10.steps) in {(s[0], s[1]) for s in plant.s.rec.solves} for i in s10.ids)
 
 

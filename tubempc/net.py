@@ -41,7 +41,7 @@ WAIT_BEFORE_DROP_US = 20000  # a droppable (realtime) message waits up to 20 ms 
 
 
 _DATA_QUEUE = "transport/link/tx/queue/size/data"
-DATA_QUEUE_BATCHES = 16  # Zenoh's maximum: a realtime message is dropped only when 16 batches wait for the link
+DATA_QUEUE_BATCHES = 16  # a realtime message is dropped only when 16 batches wait for the link (Zenoh's default: 2)
 
 
 def config(listen: list[str], connect: list[str], config_file: str | None = None,
