@@ -2,6 +2,7 @@
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
+COPY problem problem
 COPY agents agents
 COPY plant plant
 COPY protocol protocol

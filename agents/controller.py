@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from tubempc.agents.ocp import NominalOCP, Solution
-from tubempc.agents.tube import AgentDesign, Design
+from tubempc.problem.tube import AgentDesign, Design
 from tubempc.problem import models, spatial
 from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
 from tubempc.problem.graph import coupling_limit

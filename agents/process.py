@@ -14,12 +14,13 @@ import time
 import zenoh
 
 from tubempc.agents.controller import AgentController, InfeasibleStart
-from tubempc.agents.tube import DesignError, design_agent_cached
+from tubempc.problem.tube import DesignError, design_agent_cached
 from tubempc.agents.worker import make_solver
-from tubempc.net import NetError, Shell, config, open_session
+from tubempc.protocol.net import NetError, Shell, config, open_session
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.agent_session import JOIN_TIMEOUT, AgentSession, commands_message
+from tubempc.agents.session import AgentSession, commands_message
+from tubempc.protocol.rules import JOIN_TIMEOUT
 
 log = logging.getLogger("tubempc.agent")
 

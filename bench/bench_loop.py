@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from tubempc.agents.controller import in_process  # noqa: E402
-from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
 from tubempc.plant.recorder import Recorder  # noqa: E402
 from tubempc.plant.world import World  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402

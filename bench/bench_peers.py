@@ -32,7 +32,7 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tubempc.agents.controller import AgentController  # noqa: E402
-from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402
 from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u  # noqa: E402
 

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from tubempc.agents.controller import InfeasibleStart, in_process  # noqa: E402
 from tubempc.agents.ocp import SOLVERS  # noqa: E402
-from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
 from tubempc.plant.recorder import Recorder  # noqa: E402
 from tubempc.plant.world import World  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402

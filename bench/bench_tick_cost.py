@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tubempc.net import Inbox, config, free_ports, open_session, publisher  # noqa: E402
+from tubempc.protocol.net import Inbox, config, free_ports, open_session, publisher  # noqa: E402
 from tubempc.protocol.codec import decode, encode  # noqa: E402
 from tubempc.protocol.messages import Command, State  # noqa: E402
 

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from tubempc.protocol.codec import decode, encode  # noqa: E402
 from tubempc.protocol.messages import Command, Plan, State  # noqa: E402
-from tubempc.net import Inbox, config, free_ports, open_session  # noqa: E402
+from tubempc.protocol.net import Inbox, config, free_ports, open_session  # noqa: E402
 
 
 def plan_msg(step: int) -> Plan:

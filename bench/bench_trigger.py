@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
 from tubempc.plant.report import guarantees, load_run  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402
 

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from tubempc.agents.tube import _care, _care_eig, care_residual  # noqa: E402
+from tubempc.problem.tube import _care, _care_eig, care_residual  # noqa: E402
 
 
 def solvers() -> dict:

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from tubempc.problem.dynamics import agent_dynamics  # noqa: E402
 from tubempc.problem.dynamics import rk4_fixed_u as rk4  # noqa: E402
-from tubempc.agents.tube import design  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402
 
 

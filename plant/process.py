@@ -7,11 +7,11 @@ import time
 
 import zenoh
 
-from tubempc.agents.tube import Design
-from tubempc.net import STOP, Shell, Stopped
+from tubempc.problem.tube import Design
+from tubempc.protocol.net import STOP, Shell, Stopped
 from tubempc.problem.scenario import Scenario
-from tubempc.protocol.agent_session import JOIN_TIMEOUT
-from tubempc.protocol.plant_session import PlantSession
+from tubempc.protocol.rules import JOIN_TIMEOUT
+from tubempc.plant.session import PlantSession
 
 log = logging.getLogger("tubempc.plant")
 

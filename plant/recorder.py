@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.agents.tube import Design
+from tubempc.problem.tube import Design
 from tubempc.problem import models, spatial
 from tubempc.problem.graph import coupling_limit, pairs
 

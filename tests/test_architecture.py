@@ -14,21 +14,22 @@ import pytest
 
 from common import ROOT
 
-# package -> folder, as pyproject's package-dir maps them
-FOLDERS = {"tubempc": ROOT / "tubempc", "tubempc.agents": ROOT / "agents", "tubempc.plant": ROOT / "plant",
-           "tubempc.protocol": ROOT / "protocol"}
+# package -> folder, as pyproject's package-dir maps them; the folders are layers, bottom first
+FOLDERS = {"tubempc.problem": ROOT / "problem", "tubempc.protocol": ROOT / "protocol", "tubempc.agents": ROOT / "agents",
+           "tubempc.plant": ROOT / "plant", "tubempc": ROOT / "tubempc"}
+FOLDER_RANK = {"tubempc.problem": 0, "tubempc.protocol": 1, "tubempc.agents": 2, "tubempc.plant": 2, "tubempc": 3}
 
-# the layering of the README's architecture section, bottom first
+# the layering of the modules (docs/architecture.md), bottom first
 LAYERS = [
     ("problem", ["tubempc.problem"]),
-    ("vocabulary", ["tubempc.protocol.messages", "tubempc.protocol.actions"]),
-    ("design", ["tubempc.agents.tube"]),
+    ("vocabulary", ["tubempc.protocol.messages", "tubempc.protocol.actions", "tubempc.protocol.codec",
+                    "tubempc.protocol.keys", "tubempc.protocol.rules", "tubempc.protocol"]),
     ("core", ["tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.recorder"]),
-    ("protocol", ["tubempc.protocol.codec", "tubempc.protocol.keys", "tubempc.protocol.agent_session",
-                  "tubempc.protocol.plant_session", "tubempc.protocol"]),
-    ("shells", ["tubempc.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process", "tubempc.plant.rerun_log",
-                "tubempc.plant.report", "tubempc.sim", "tubempc.launcher", "tubempc.secure", "tubempc.cli",
-                "tubempc.agents", "tubempc.plant", "tubempc"]),
+    ("sessions", ["tubempc.agents.session", "tubempc.plant.session"]),
+    ("shells", ["tubempc.protocol.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process",
+                "tubempc.plant.rerun_log", "tubempc.plant.rerun_child", "tubempc.plant.report", "tubempc.sim",
+                "tubempc.launcher", "tubempc.secure", "tubempc.generate", "tubempc.cli", "tubempc.agents",
+                "tubempc.plant", "tubempc"]),
 ]
 
 
@@ -38,11 +39,13 @@ def modules() -> dict[str, Path]:
         for path in folder.rglob("*.py"):
             rel = path.relative_to(folder).with_suffix("")
             parts = [p for p in rel.parts if p != "__init__"]
-            name = ".".join([pkg, *parts])
-            if pkg == "tubempc" and parts and parts[0] in ("agents", "plant", "protocol"):
-                continue
-            out[name] = path
+            out[".".join([pkg, *parts])] = path
     return out
+
+
+def folder_of(name: str) -> str:
+    """The package whose folder holds module `name`: the longest prefix among FOLDERS."""
+    return max((p for p in FOLDERS if name == p or name.startswith(p + ".")), key=len)
 
 
 def layer_of(name: str) -> int:
@@ -102,6 +105,20 @@ def test_every_import_points_down_and_none_runs_in_a_circle():
     for m in sorted(edges):
         if m not in state:
             visit(m, [m])
+
+
+def test_every_folder_imports_only_the_folders_below_it():
+    """problem/ <- protocol/ <- agents/, plant/ (siblings, never each other) <- tubempc/."""
+    mods = modules()
+    known = set(mods)
+    wrong = []
+    for m, p in mods.items():
+        for t in imports(m, p, known):
+            a, b = folder_of(m), folder_of(t)
+            if a != b and FOLDER_RANK[b] >= FOLDER_RANK[a]:
+                wrong.append(f"{m} ({FOLDERS[a].name}/) imports {t} ({FOLDERS[b].name}/)")
+    assert not wrong, "imports across folders that do not point down:\n" + "\n".join(sorted(wrong))
+    assert folder_of("tubempc.plant.world") == "tubempc.plant" and FOLDER_RANK["tubempc.agents"] == FOLDER_RANK["tubempc.plant"]
 
 
 def test_the_layer_check_can_fail(tmp_path):

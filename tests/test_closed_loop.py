@@ -16,7 +16,7 @@ from tubempc.problem.dynamics import agent_dynamics
 from tubempc.problem.graph import coupling_limit
 from tubempc.agents.controller import AgentController, InfeasibleStart, in_process
 from tubempc.problem.dynamics import rk4_fixed_u
-from tubempc.agents.tube import design
+from tubempc.problem.tube import design
 from tubempc.plant.world import World, WorldError
 from tubempc.protocol.messages import Plan
 from tubempc.problem import scenario

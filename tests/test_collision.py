@@ -13,7 +13,7 @@ from hypothesis import assume, given, settings, strategies as st
 
 from tubempc.agents.controller import in_process
 from tubempc.agents.ocp import NominalOCP
-from tubempc.agents.tube import design
+from tubempc.problem.tube import design
 from tubempc.problem import scenario, spatial
 from tubempc.problem.dynamics import agent_dynamics
 from tubempc.protocol import keys

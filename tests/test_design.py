@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tubempc.problem import models
-from tubempc.agents.tube import DesignError, _care, _care_eig, care_residual, design
+from tubempc.problem.tube import DesignError, _care, _care_eig, care_residual, design
 from tubempc.problem.scenario import load, parse
 
 from common import CERTIFIED, PAPER, run_cli

@@ -12,7 +12,7 @@ import threading
 import numpy as np
 import zenoh
 
-from tubempc.net import free_ports
+from tubempc.protocol.net import free_ports
 from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Commands, Control, Plan, States
 

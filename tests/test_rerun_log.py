@@ -17,7 +17,7 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from tubempc.agents import tube  # noqa: E402
+from tubempc.problem import tube  # noqa: E402
 from tubempc.plant import rerun_log  # noqa: E402
 from tubempc.plant.rerun_log import DEFAULT_URL, MODES, RerunObserver, parse_mode  # noqa: E402
 from tubempc import sim  # noqa: E402

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from tubempc.net import free_ports
+from tubempc.protocol.net import free_ports
 
 from common import ENV, EXE, PAPER, ROOT, reap, wait_all
 
@@ -309,7 +309,7 @@ def test_bad_network_options_are_one_line_errors(tmp_path):
 
 
 def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
-    from tubempc.net import Inbox
+    from tubempc.protocol.net import Inbox
     box = Inbox()
     box.put(("msg", "plan/1", b"1"))
     box.put(("solved", 1, None))
@@ -323,7 +323,7 @@ def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
 
 
 def test_the_data_queue_is_deepened_only_where_the_user_left_zenohs_default(tmp_path):
-    from tubempc.net import DATA_QUEUE_BATCHES, config
+    from tubempc.protocol.net import DATA_QUEUE_BATCHES, config
     assert config([], []).get_json("transport/link/tx/queue/size/data") == str(DATA_QUEUE_BATCHES)
     own = tmp_path / "z.json5"
     own.write_text('{mode: "peer", transport: {link: {tx: {queue: {size: {data: 4}}}}}}')

@@ -457,7 +457,7 @@ x_des = [1.5]
 
 
 def test_one_dimensional_scenario_designs():
-    from tubempc.agents.tube import design
+    from tubempc.problem.tube import design
     d = design(parse(tomllib.loads(ONE_D), "1d.toml"))
     assert all(a.terminal.eta > 0 for a in d.agents.values())
 
@@ -465,7 +465,7 @@ def test_one_dimensional_scenario_designs():
 @pytest.mark.parametrize("dist", ['{ name = "constant", value = [0.4, 0.0] }',
                                   '{ name = "uniform_ball", bound = 0.4, seed = 3 }'])
 def test_declared_bound_below_other_disturbances_is_a_warning(dist):
-    from tubempc.agents.tube import design
+    from tubempc.problem.tube import design
     text = edited(('disturbance = { name = "paper_sinusoid" }', f"disturbance = {dist}"))
     d = design(parse(tomllib.loads(text), "x.toml"))
     assert any("declared w_bound = 0.3 < computed" in w for w in d.agents[1].warnings)

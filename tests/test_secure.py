@@ -25,13 +25,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from tubempc.net import free_ports
+from tubempc.protocol.net import free_ports
 from tubempc.problem.scenario import load
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Control, Plan, States
 from tubempc.protocol.actions import Publish, Query, Serve, Subscribe, Token, Watch
-from tubempc.protocol.plant_session import PlantSession
+from tubempc.plant.session import PlantSession
 from tubempc.secure import agent_name, process_name, roles
 
 from common import ENV, EXE, PAPER, ROOT, reap, run_cli
@@ -412,7 +412,7 @@ class Recording(Bus):
 def test_the_acl_allows_everything_the_protocol_sessions_do(path):
     """Every subscription, liveliness watch and query, token, queryable and publication of a whole run through the
     protocol sessions is allowed to its process by the ACL that `secure` writes (and nothing is left out)."""
-    from tubempc.agents.tube import design
+    from tubempc.problem.tube import design
     scn = load(path)
     des = design(scn)
     s3 = short(scn, 3)

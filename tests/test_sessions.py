@@ -13,17 +13,17 @@ import pytest
 
 from tubempc import sim
 from tubempc.agents.controller import AgentController, in_process
-from tubempc.agents.tube import design
+from tubempc.problem.tube import design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem import scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import (Answer, Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token,
                                       Unsubscribe, Watch)
-from tubempc.protocol.agent_session import AgentSession, commands_message
+from tubempc.agents.session import AgentSession, commands_message
 from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Commands, Control, Plan, States
-from tubempc.protocol.plant_session import PlantSession
+from tubempc.plant.session import PlantSession
 
 from common import PAPER
 

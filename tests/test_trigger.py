@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tubempc.agents.controller import AgentController, in_process
-from tubempc.agents.tube import DesignError, design
+from tubempc.problem.tube import DesignError, design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem import scenario

@@ -29,7 +29,7 @@ def _load(path):
 
 
 def _design(scn):
-    from tubempc.agents.tube import DesignError, design
+    from tubempc.problem.tube import DesignError, design
     try:
         return design(scn)
     except DesignError as exc:
@@ -89,7 +89,7 @@ def _out_dir(path):
 
 
 def cmd_sim(args) -> int:
-    from tubempc.rerun_child import DeferredSave, wants_deferred_save
+    from tubempc.plant.rerun_child import DeferredSave, wants_deferred_save
     # save mode: a child process, started first, imports Rerun and writes run.rrd while this one runs
     child = DeferredSave() if wants_deferred_save(args.rerun) else None
     try:
@@ -139,7 +139,7 @@ def _setup_process(verbose: bool) -> None:
     closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
     import logging
     import signal
-    from tubempc.net import STOP
+    from tubempc.protocol.net import STOP
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(relativeCreated)6.0f ms  %(message)s" if verbose else "%(message)s")
 
@@ -164,7 +164,7 @@ def _run_name(args) -> str:
 
 def _zenoh_config(args, name: str) -> str | None:
     """The Zenoh config file of this process: DIR/<name>.json5 with --secure (checked, tls/ endpoints only),
-    else --zenoh-config (or $ZENOH_CONFIG, read by tubempc.net.config)."""
+    else --zenoh-config (or $ZENOH_CONFIG, read by tubempc.protocol.net.config)."""
     if not getattr(args, "secure", None):
         return args.zenoh_config
     from tubempc.secure import SecureError, check_endpoints, config_path
@@ -180,7 +180,7 @@ def _zenoh_config(args, name: str) -> str | None:
 
 def cmd_agent(args) -> int:
     from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
-    from tubempc.net import NetError
+    from tubempc.protocol.net import NetError
     from tubempc.secure import process_name
     _setup_process(args.verbose)
     scn = _load(args.scenario)
@@ -203,7 +203,7 @@ def cmd_plant(args) -> int:
     import time
     from tubempc.plant.process import PlantFailure, PlantProcess
     from tubempc.plant.world import WorldError
-    from tubempc.net import NetError, config, open_session
+    from tubempc.protocol.net import NetError, config, open_session
     from tubempc.sim import Progress
     _setup_process(args.verbose)
     scn = _load(args.scenario)
@@ -328,7 +328,7 @@ def cmd_secure(args) -> int:
 
 def cmd_router(args) -> int:
     """A Zenoh router in this process (a stand-in for zenohd), until SIGINT/SIGTERM."""
-    from tubempc.net import STOP, NetError, config, open_session
+    from tubempc.protocol.net import STOP, NetError, config, open_session
     _setup_process(args.verbose)
     zenoh_config = _zenoh_config(args, "router")
     try:
@@ -361,7 +361,7 @@ def _net_args(p, run: bool = True) -> None:
 
 def parser() -> argparse.ArgumentParser:
     from tubempc.problem.scenario import SOLVERS
-    from tubempc.protocol.agent_session import JOIN_TIMEOUT
+    from tubempc.protocol.rules import JOIN_TIMEOUT
     ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")

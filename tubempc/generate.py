@@ -122,7 +122,7 @@ def candidate(rng: np.random.Generator, n_agents: int, family: str | None = None
 def generate(seed: int, n_agents: int, family: str | None = None, graph: str = "random", duration: float = 5.0,
              max_tries: int = 500):
     """(document, Scenario, Design) of the first certified candidate drawn from `seed`."""
-    from tubempc.agents.tube import DesignError, design
+    from tubempc.problem.tube import DesignError, design
     from tubempc.problem.scenario import ScenarioError, parse
     if family is not None and family != "mixed" and family not in FAMILIES:
         raise GenerateError(f"unknown family '{family}' (known: {', '.join(FAMILIES)}, mixed)")

@@ -16,7 +16,7 @@ import time
 import uuid
 from pathlib import Path
 
-from tubempc.net import free_ports
+from tubempc.protocol.net import free_ports
 
 
 class LaunchFailure(RuntimeError):

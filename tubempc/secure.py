@@ -325,7 +325,7 @@ def config_path(directory, name: str) -> Path:
     try:
         conf = zenoh.Config.from_file(str(path))
     except Exception as exc:  # noqa: BLE001 - zenoh's own error type
-        from tubempc.net import _why
+        from tubempc.protocol.net import _why
         raise SecureError(f"--secure: cannot load '{path}': {_why(exc)}") from None
 
     def get(k):

@@ -10,7 +10,7 @@ import time
 from dataclasses import replace
 
 from tubempc.agents.controller import AgentController, in_process
-from tubempc.agents.tube import Design
+from tubempc.problem.tube import Design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem.scenario import Scenario

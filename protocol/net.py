@@ -151,7 +151,7 @@ class Shell:
         self.refs: dict[str, int] = {}  # key -> Subscribes not yet undone (the sessions of a process share one)
         self.subscribers: dict[str, object] = {}
         self.finished = None  # the first Finish action
-        self.answers: list = []  # Answer actions, sent together by the host (protocol.agent_session.commands_message)
+        self.answers: list = []  # Answer actions, sent together by the host (agents.session.commands_message)
 
     def perform(self, actions, on_replies=None) -> list:
         """Carry out `actions` in order; replies of a Query go to on_replies(replies) whose

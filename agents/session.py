@@ -26,7 +26,7 @@ import numpy as np
 
 from tubempc.agents.controller import AgentController, PlanJob
 from tubempc.agents.ocp import Solution
-from tubempc.agents.tube import AgentDesign
+from tubempc.problem.tube import AgentDesign
 from tubempc.problem.graph import neighbour_graph, priority_rank
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
@@ -35,16 +35,11 @@ from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve
                                       Watch)
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
+from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 
-JOIN_TIMEOUT = 120.0  # s: for the plant, the other agents and their subscriptions
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
 PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
-
-
-def worth_logging(count: int) -> bool:
-    """Log the first ten rejected messages, then every hundredth: a flood must not flood the log."""
-    return count <= 10 or count % 100 == 0
 
 
 def commands_message(answers: list[Answer], ids) -> list[Publish]:
@@ -56,14 +51,6 @@ def commands_message(answers: list[Answer], ids) -> list[Publish]:
     return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands.pack(cmds)), droppable=answers[0].droppable,
                     urgent=True)
             for _, cmds in sorted(by_tick.items())]
-
-
-def check_plan_shape(scn: Scenario, p: Plan) -> None:
-    """A plan has its agent's dimensions over the horizon: x_bar (N+1, n), u_bar (N, m)."""
-    spec = scn.agent(p.agent_id)
-    want = ((scn.N + 1, spec.n), (scn.N, spec.m))
-    if (p.x_bar.shape, p.u_bar.shape) != want:
-        raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}", "shape")
 
 
 @functools.lru_cache(maxsize=64)

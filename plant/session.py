@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from tubempc.agents.tube import Design
+from tubempc.problem.tube import Design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World, WorldError
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
-from tubempc.protocol.agent_session import JOIN_TIMEOUT, check_plan_shape, worth_logging
+from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
 

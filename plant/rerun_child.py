@@ -33,7 +33,7 @@ class DeferredSave:
 
     def __init__(self):
         """Start the child now: it imports Rerun until `begin` tells it what to record."""
-        self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.rerun_child"], stdin=subprocess.PIPE)
+        self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.plant.rerun_child"], stdin=subprocess.PIPE)
         self._calls: list[tuple[str, tuple]] = []
         self.closed = False
 
