@@ -81,6 +81,8 @@ class AgentHost:
         """The hosted sessions an event is for: plans to the agents that subscribed to them, near-key plans
         to the agents subscribed to their cell, a token alive/sub/<s>/<p> to p, the rest to all (a stray
         message goes to one session, which rejects and counts it)."""
+        if key == self.states_key:
+            return self.sessions
         parts = key.split("/")
         try:
             if len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
@@ -98,6 +100,8 @@ class AgentHost:
         return self.sessions
 
     def _perform(self, s: AgentSession, acts) -> None:
+        if not acts:
+            return
         self.shell.finished = None
         self.shell.perform(acts, lambda replies: s.receive_replies(replies, time.monotonic()))
         if self.shell.finished is not None:
@@ -105,8 +109,9 @@ class AgentHost:
 
     def _send_answers(self) -> None:
         """This pass's commands of every hosted agent as one message (one per process and pass, not per agent)."""
-        answers, self.shell.answers = self.shell.answers, []
-        self.shell.perform(commands_message(answers, self.by_id))
+        if self.shell.answers:
+            answers, self.shell.answers = self.shell.answers, []
+            self.shell.perform(commands_message(answers, self.by_id))
 
     def _submit(self, limit: int = SUBMIT_BURST) -> bool:
         """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents, and
@@ -145,15 +150,18 @@ class AgentHost:
             deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
             wait = 0.0 if more else (min(deadlines) - time.monotonic()) if deadlines else 0.5
             ev = self.shell.inbox.get(max(wait, 0.0))
+            answered = False  # the last event was a state, answered at once
             while ev is not None:  # drain: newest state wins
                 try:
                     self._route(ev, time.monotonic())
                 except InfeasibleStart as exc:
                     raise AgentFailure(str(exc)) from None
-                if ev[1] == self.states_key:  # the feedback first, before the plans and solutions queued behind
+                answered = ev[1] == self.states_key
+                if answered:  # the feedback first, before the plans and solutions queued behind
                     self._answer(live)
                 ev = self.shell.inbox.get(None)
-            self._answer(live)
+            if not answered:  # a plan or solution may have made a waiting state answerable; time-outs
+                self._answer(live)
             more = self._submit()
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:

@@ -104,6 +104,7 @@ class AgentSession:
         k = scn.ids.index(self.id)
         self._offset, self._total_n = (int(ends[k]), int(ends[k + 1])), int(ends[-1])
         self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
+        self._key_states, self._key_control = keys.states(run), keys.control(run)
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -133,11 +134,11 @@ class AgentSession:
         if self.phase == "done":
             return []
         try:
-            if key == keys.control(self.run):
-                return self._control(decode(data, expect=Control), now)
-            if key == keys.states(self.run):
+            if key == self._key_states:
                 sts = decode(data, expect=States)
                 return self._state(self._own(sts), now, dropped=self.id in sts.lost)
+            if key == self._key_control:
+                return self._control(decode(data, expect=Control), now)
             j = keys.agent_id_of(key)
             cell = keys.cell_of_key(key)
             if cell is not None:
@@ -182,7 +183,7 @@ class AgentSession:
             raise ProtocolError(f"states of {sts.x.size} values at tick {sts.tick}; the scenario's agents have "
                                 f"{self._total_n}", "shape")
         a, b = self._offset
-        return State(agent_id=self.id, tick=sts.tick, t=sts.t, x=sts.x[a:b], run_id=sts.run_id)
+        return State.trusted(agent_id=self.id, tick=sts.tick, t=sts.t, x=sts.x[a:b], run_id=sts.run_id)
 
     def _state(self, st: State, now: float, dropped: bool = False) -> list:
         """dropped: the plant drives this agent's body with the safe input (it heard no command for a
@@ -398,9 +399,10 @@ class AgentSession:
 
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
-        out = self.ctrl.feedback(st.tick, st.x)
-        return [Answer(self.run, Command(agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar, u_bar=out.u_bar,
-                                         run_id=self.run_id), droppable=self.clock == "realtime")]
+        out = self.ctrl.feedback(st.tick, st.x)  # checked finite when its Commands is encoded
+        return [Answer(self.run, Command.trusted(agent_id=self.id, tick=st.tick, u=out.u, x_bar=out.x_bar,
+                                                 u_bar=out.u_bar, run_id=self.run_id),
+                       droppable=self.clock == "realtime")]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
         solve = replace(solve, rejected=self.counters["rejected"])

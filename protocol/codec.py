@@ -360,19 +360,21 @@ def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     return d
 
 
+_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_bin_len=MAX_PAYLOAD, max_str_len=MAX_PAYLOAD,
+               max_array_len=MAX_PAYLOAD, max_map_len=MAX_PAYLOAD, max_ext_len=0)
+
+
 def _unpack(data: bytes) -> Any:
-    return msgpack.unpackb(
-        data,
-        raw=False,
-        strict_map_key=True,
-        use_list=True,
-        object_pairs_hook=_pairs_to_dict,
-        max_bin_len=MAX_PAYLOAD,
-        max_str_len=MAX_PAYLOAD,
-        max_array_len=MAX_PAYLOAD,
-        max_map_len=MAX_PAYLOAD,
-        max_ext_len=0,
-    )
+    """The payload's msgpack value; a map with a duplicate key is an error.  Fast path: unpacked in C, it is
+    accepted when it packs back to the same bytes (what `encode` emits always does), which no payload with a
+    duplicate key can (one of its entries is gone); anything else is unpacked again entry by entry."""
+    try:
+        obj = msgpack.unpackb(data, **_LIMITS)
+        if msgpack.packb(obj, use_bin_type=True, use_single_float=False) == data:
+            return obj
+    except Exception:  # noqa: BLE001 - the strict path below raises the error to report
+        pass
+    return msgpack.unpackb(data, object_pairs_hook=_pairs_to_dict, **_LIMITS)
 
 
 def encode(msg: Message) -> bytes:

@@ -109,6 +109,15 @@ class _Message:
         for name in self._TUPLES:
             object.__setattr__(self, name, tuple(getattr(self, name)))
 
+    @classmethod
+    def trusted(cls, **fields: Any) -> Any:
+        """Built from fields already checked (read-only float64 arrays, tuples, ints): no copies, no checks.
+        For the feedback path, from values a decoded message or the session's own controller vouches for."""
+        c = object.__new__(cls)
+        for k, v in fields.items():
+            object.__setattr__(c, k, v)
+        return c
+
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
@@ -292,14 +301,6 @@ class Command(_Message):
     u_bar: Annotated[FloatArray, Shape("m")]
     run_id: int = field(default=0)  # the run identity the plant chose at its start (0: none yet)
 
-    @classmethod
-    def trusted(cls, **fields) -> "Command":
-        """Built from fields already checked (float64 arrays, ints): no copies."""
-        c = object.__new__(cls)
-        for k, v in fields.items():
-            object.__setattr__(c, k, v)
-        return c
-
 
 @message("states")
 class States(_Message):
@@ -332,9 +333,11 @@ class Commands(_Message):
         c0 = commands[0]
         if any(c.tick != c0.tick or c.run_id != c0.run_id for c in commands):
             raise ValueError("Commands.pack: commands of different ticks or runs")
-        return cls(tick=c0.tick, ids=tuple(c.agent_id for c in commands), u=np.concatenate([c.u for c in commands]),
-                   x_bar=np.concatenate([c.x_bar for c in commands]),
-                   u_bar=np.concatenate([c.u_bar for c in commands]), run_id=c0.run_id)
+        u, x_bar, u_bar = (np.concatenate([getattr(c, f) for c in commands]) for f in ("u", "x_bar", "u_bar"))
+        for a in (u, x_bar, u_bar):
+            a.setflags(write=False)
+        return cls.trusted(tick=c0.tick, ids=tuple(c.agent_id for c in commands), u=u, x_bar=x_bar, u_bar=u_bar,
+                           run_id=c0.run_id)
 
     def unpack(self, dims: "Sequence[tuple[int, int]]") -> "list[Command]":
         """The commands, given each agent's (n, m) in the order of ids; their arrays are read-only views."""

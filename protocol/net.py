@@ -9,6 +9,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import queue
 import re
 import socket
 import threading
@@ -93,17 +94,17 @@ def publisher(session: zenoh.Session, key: str, droppable: bool = False, express
 class Inbox:
     """The raw events of every Zenoh callback of a process, ("msg", key, bytes) or ("live", key, alive),
     in two FIFO lanes: the urgent one (the feedback path) is always handed out first, so that a state or
-    a command never waits behind the plans and solutions that arrived before it."""
+    a command never waits behind the plans and solutions that arrived before it.  The lanes are deques;
+    a C `SimpleQueue` holds one token per event, so that a wait and a wake-up cost no Python-level lock."""
 
     def __init__(self):
-        self._cv = threading.Condition(threading.Lock())
+        self._tokens: queue.SimpleQueue = queue.SimpleQueue()
         self._urgent: collections.deque = collections.deque()
         self._normal: collections.deque = collections.deque()
 
     def put(self, event, urgent: bool = False) -> None:
-        with self._cv:
-            (self._urgent if urgent else self._normal).append(event)
-            self._cv.notify()
+        (self._urgent if urgent else self._normal).append(event)  # before its token: a token always finds one
+        self._tokens.put(None)
 
     def message_sink(self, sample, urgent: bool = False) -> None:
         try:
@@ -127,14 +128,14 @@ class Inbox:
         """The next event, urgent first, waiting at most `timeout` s (None: do not wait)."""
         if STOP.is_set():
             raise Stopped("interrupted")
-        with self._cv:
-            if timeout is not None and not (self._urgent or self._normal):
-                self._cv.wait(min(max(timeout, 0.0), 0.5))
-            if self._urgent:
-                return self._urgent.popleft()
-            if self._normal:
-                return self._normal.popleft()
+        try:
+            if timeout is None or timeout <= 0.0:
+                self._tokens.get_nowait()
+            else:
+                self._tokens.get(timeout=min(timeout, 0.5))
+        except queue.Empty:
             return None
+        return self._urgent.popleft() if self._urgent else self._normal.popleft()
 
 
 class Shell:

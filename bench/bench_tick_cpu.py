@@ -1,0 +1,224 @@
+"""CPU per feedback tick of every process of a realtime run, as a ratio to the bare Zenoh floor measured alongside.
+
+    .venv/bin/python bench/bench_tick_cpu.py SCENARIO [--agents-per-process K] [--window 3] [--rounds 1]
+
+1. `tubempc run SCENARIO --clock realtime --rerun off`: once the plant's trajectory grows, the CPU time of every
+   process (user + system, all threads, from /proc through psutil) is sampled over `--window` seconds of the
+   steady state; per tick = CPU / (window / h), h = delta / feedback_rate. Missed commands from summary.json.
+2. The floor, in the same invocation and the same layout: a bare plant process that puts one message per tick
+   (the size of `States`) and takes the answers, and as many bare responder processes as the run has agent
+   processes, each answering in its Zenoh callback (peer mode, tcp on loopback, a full mesh like `run`'s).
+Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _cpu(p) -> float:
+    t = p.cpu_times()
+    return t.user + t.system
+
+
+def sample(procs: dict[str, object], window: float) -> dict[str, float]:
+    """CPU seconds each process spent over `window` s of wall time (processes gone meanwhile are left out)."""
+    import psutil
+    c0 = {}
+    for name, p in procs.items():
+        try:
+            c0[name] = _cpu(p)
+        except psutil.Error:
+            pass
+    t0 = time.monotonic()
+    time.sleep(window)
+    wall = time.monotonic() - t0
+    out = {}
+    for name, p in procs.items():
+        try:
+            if name in c0:
+                out[name] = (_cpu(p) - c0[name]) * window / wall
+        except psutil.Error:
+            pass
+    return out
+
+
+def classify(launcher) -> dict[str, object]:
+    """The run's processes by role: plant, agent <ids>, solver <ids> (an agent process's forked children)."""
+    out = {}
+    for ch in launcher.children():
+        cmd = ch.cmdline()
+        if "plant" in cmd:
+            out["plant"] = ch
+        elif "agent" in cmd:
+            ids = cmd[cmd.index("--id") + 1]
+            out[f"agent {ids}"] = ch
+            for k, g in enumerate(ch.children()):
+                out[f"solver {ids}" + (f".{k}" if k else "")] = g
+    return out
+
+
+def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str]) -> dict:
+    import psutil
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "tubempc.cli", "run", scenario, "--out", out, "--rerun", "off", "--clock",
+               "realtime", "--agents-per-process", str(per_process), *extra]
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            traj = Path(out) / "trajectory.csv"
+            deadline = time.monotonic() + 300
+            while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the run did not start within 300 s")
+                time.sleep(0.05)
+            time.sleep(0.5)  # past the start's transient
+            procs = classify(psutil.Process(p.pid))
+            cpu = sample(procs, window)
+            _, err = p.communicate(timeout=600)
+            if p.returncode != 0:
+                raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
+            s = json.loads((Path(out) / "summary.json").read_text())["run"]
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    ticks = window / h
+    return {"us": {k: 1e6 * v / ticks for k, v in cpu.items()}, "missed": s["missed_commands"],
+            "candidates": s["candidates"], "p99": s["latency_p99_s"]}
+
+
+# ---------------------------------------------------------------- the floor: bare Zenoh processes
+def floor_plant(endpoint: str, connect: list[str], responders: int, h: float, size: int, seconds: float) -> None:
+    import threading
+    from tubempc.protocol.net import config, open_session, publisher
+    s = open_session(config([endpoint], connect))
+    got = [0]
+    lock = threading.Lock()
+
+    def on_answer(sample):
+        with lock:
+            got[0] += 1
+    sub = s.declare_subscriber("floor/c/*", on_answer)
+    pub = publisher(s, "floor/s", droppable=True)
+    ready = s.liveliness().declare_subscriber("floor/alive/*", lambda _s: None, history=True)
+    while len(list(s.liveliness().get("floor/alive/*", timeout=1.0))) < responders:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    payload = bytes(size)
+    t_next = time.monotonic()
+    end = t_next + seconds
+    print("ticking", flush=True)
+    while time.monotonic() < end:
+        pub.put(payload)
+        t_next += h
+        time.sleep(max(t_next - time.monotonic(), 0.0))
+    print(f"answers {got[0]}", flush=True)
+    for d in (sub, pub, ready):
+        d.undeclare()
+    s.close()
+
+
+def floor_responder(k: int, endpoint: str, connect: list[str], size: int) -> None:
+    import threading
+    from tubempc.protocol.net import config, open_session, publisher
+    s = open_session(config([endpoint], connect))
+    pub = publisher(s, f"floor/c/{k}", droppable=True)
+    answer = bytes(size)
+    last = [time.monotonic() + 60]  # leaves 2 s after the last state (or 60 s without any)
+
+    def on_state(sample):
+        sample.payload.to_bytes()
+        pub.put(answer)
+        last[0] = time.monotonic()
+    sub = s.declare_subscriber("floor/s", on_state)
+    tok = s.liveliness().declare_token(f"floor/alive/{k}")
+    while time.monotonic() - last[0] < 2.0:
+        time.sleep(0.5)
+    for d in (tok, sub, pub):
+        d.undeclare()
+    s.close()
+
+
+def measure_floor(responders: int, h: float, window: float, state_size: int, answer_size: int) -> dict:
+    import psutil
+    from tubempc.protocol.net import free_ports
+    ports = free_ports(responders + 1)
+    eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+    me = [sys.executable, __file__]
+    seconds = window + 3.0
+    procs = {"plant": subprocess.Popen(me + ["--floor-plant", eps[0], str(responders), str(h), str(state_size),
+                                             str(seconds)], stdout=subprocess.PIPE, text=True)}
+    for k in range(1, responders + 1):
+        procs[f"responder {k}"] = subprocess.Popen(me + ["--floor-responder", str(k), str(answer_size), *eps[:k + 1]])
+    try:
+        plant = procs["plant"]
+        line = plant.stdout.readline()
+        if line.strip() != "ticking":
+            raise RuntimeError("the floor plant did not start")
+        time.sleep(1.0)
+        cpu = sample({k: psutil.Process(p.pid) for k, p in procs.items()}, window)
+        answers = plant.stdout.readline()
+        plant.wait(timeout=60)
+    finally:
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    ticks = window / h
+    us = {k: 1e6 * v / ticks for k, v in cpu.items()}
+    return {"plant": us["plant"], "responder": statistics.median(v for k, v in us.items() if k != "plant"),
+            "answers": answers.strip()}
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--floor-plant":
+        ep, n, h, size, secs = sys.argv[2:7]
+        return floor_plant(ep, [], int(n), float(h), int(size), float(secs))
+    if len(sys.argv) > 1 and sys.argv[1] == "--floor-responder":
+        k, size, *eps = sys.argv[2:]
+        return floor_responder(int(k), eps[-1], eps[:-1], int(size))
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenario")
+    ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--window", type=float, default=3.0)
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`, e.g. '--rt-priority 10'")
+    args = ap.parse_args()
+    from tubempc.launcher import groups
+    from tubempc.problem.scenario import load
+    scn = load(args.scenario)
+    h = scn.delta / scn.feedback_rate
+    nproc = len(groups(scn.ids, args.agents_per_process))
+    n_total = sum(a.n for a in scn.agents)
+    m_max = max(a.m for a in scn.agents)
+    print(f"{args.scenario}: {len(scn.ids)} agents in {nproc} agent process(es), h = {1e3 * h:g} ms, "
+          f"window {args.window:g} s, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+    print("round  what      plant us  agent proc us (median / max)  solver us  missed  cand.  |  floor plant us  "
+          "floor responder us  |  plant/floor  agent/floor")
+    for r in range(args.rounds):
+        fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40)
+        run = measure_run(args.scenario, args.agents_per_process, args.window, h, args.run_args.split())
+        us = run["us"]
+        ag = [v for k, v in us.items() if k.startswith("agent")]
+        sv = [v for k, v in us.items() if k.startswith("solver")]
+        print(f"{r:>5}  run     {us.get('plant', float('nan')):>9.0f}  {statistics.median(ag):>13.0f} / "
+              f"{max(ag):>6.0f}          {statistics.median(sv) if sv else 0:>8.0f}  {run['missed']:>6}  "
+              f"{run['candidates']:>5}  |  {fl['plant']:>14.0f}  {fl['responder']:>18.0f}  |  "
+              f"{us.get('plant', float('nan')) / fl['plant']:>11.2f}  {statistics.median(ag) / fl['responder']:>11.2f}"
+              f"   (floor {fl['answers']}, p99 {1e3 * run['p99']:.1f} ms)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
