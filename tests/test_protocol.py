@@ -677,3 +677,48 @@ def test_solve_info_carries_the_ladder_attempts():
     wire = msgpack.unpackb(encode(plan), raw=False)
     wire["solve"]["attempt_times_s"] = [0.1, -1.0]
     _reject(wire, "attempt_times_s", "range")
+
+
+def _strict_unpack(data: bytes):
+    from tubempc.protocol.codec import _LIMITS, _pairs_to_dict
+    return msgpack.unpackb(data, object_pairs_hook=_pairs_to_dict, **_LIMITS)
+
+
+def test_a_duplicate_key_nested_or_hidden_by_repacking_is_still_refused() -> None:
+    """The C fast path accepts only payloads that pack back to themselves: a duplicate key anywhere fails it."""
+    from tubempc.protocol.codec import _unpack
+    states = _wire(States(tick=3, t=0.03, x=np.arange(4.0)))
+    good = msgpack.packb(states, use_bin_type=True)
+    assert _unpack(good) == _strict_unpack(good)
+    # the same map with the array's "shape" entry written twice: msgpack alone would keep the last one
+    x = states["x"]
+    dup = good.replace(msgpack.packb(x, use_bin_type=True),
+                       b"\x83" + msgpack.packb("shape") + msgpack.packb([9]) + msgpack.packb(x, use_bin_type=True)[1:])
+    assert msgpack.unpackb(dup)["x"]["shape"] == [4]  # what a plain unpack would accept
+    _reject(dup, "duplicate key in map", "malformed")
+    # a non-canonical encoding of a valid message (an int in 8 bytes) is still accepted, by the strict path
+    wide = good.replace(msgpack.packb("tick") + msgpack.packb(3), msgpack.packb("tick") + b"\xcf" + (3).to_bytes(8, "big"))
+    assert wide != good and decode(wide, expect=States) == decode(good, expect=States)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.recursive(st.none() | st.booleans() | st.integers(-2**64, 2**64) | st.floats() | st.text(max_size=5)
+                    | st.binary(max_size=16),
+                    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=3), kids, max_size=4),
+                    max_leaves=12), st.binary(max_size=8))
+def test_the_fast_unpack_agrees_with_the_strict_one(value, junk) -> None:
+    from tubempc.protocol.codec import _unpack
+    try:
+        data = msgpack.packb(value, use_bin_type=True)
+    except (OverflowError, ValueError):
+        return
+    for payload in (data, data + junk, junk + data, data[: len(data) // 2]):
+        try:
+            want = ("ok", _strict_unpack(payload))
+        except Exception as exc:  # noqa: BLE001
+            want = ("err", type(exc))
+        try:
+            got = ("ok", _unpack(payload))
+        except Exception as exc:  # noqa: BLE001
+            got = ("err", type(exc))
+        assert repr(got) == repr(want)
