@@ -16,7 +16,7 @@ import zenoh
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.problem.tube import DesignError, design_agent_cached
 from tubempc.agents.worker import make_solver
-from tubempc.protocol.net import NetError, Shell, config, open_session
+from tubempc.protocol.net import NetError, Shell, config, open_session, set_rt_priority
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.agents.session import AgentSession, commands_message
@@ -186,11 +186,12 @@ def parse_ids(text: str) -> list[int]:
 
 
 def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_config, mode, solver=None,
-         join_timeout: float = JOIN_TIMEOUT, solve_in: str = "worker") -> None:
+         join_timeout: float = JOIN_TIMEOUT, solve_in: str = "worker", rt_priority: int | None = None) -> None:
     sessions = [build_session(scn, i, run, solver, join_timeout) for i in agent_ids]
     conf = config(listen, connect, zenoh_config, mode)
     placement = make_solver(solve_in, {s.id: s.ctrl_ready.ocp for s in sessions})  # forks before Zenoh starts
     try:
+        set_rt_priority(rt_priority)  # this thread and Zenoh's; the solver process, forked, stays SCHED_OTHER
         session = open_session(conf)
         try:
             shell = Shell(session, log)

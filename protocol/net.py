@@ -75,6 +75,53 @@ def config(listen: list[str], connect: list[str], config_file: str | None = None
     return conf
 
 
+def set_rt_priority(priority: int | None) -> None:
+    """SCHED_FIFO at `priority` for the calling thread and the threads it starts from now on (open the Zenoh
+    session after this call, so that its receive threads inherit it); a solver process forked before keeps
+    SCHED_OTHER. None: unchanged. A refusal by the OS is a NetError of one line."""
+    if priority is None:
+        return
+    if not 1 <= priority <= 99:
+        raise NetError(f"--rt-priority {priority}: SCHED_FIFO priorities are 1 to 99")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        raise NetError(f"--rt-priority {priority}: the OS refused SCHED_FIFO ({exc.strerror}; it needs root or "
+                       "CAP_SYS_NICE, or an RLIMIT_RTPRIO of at least the priority)") from None
+
+
+def check_rt_priority(priority: int | None) -> None:
+    """NetError of one line if this process could not set SCHED_FIFO at `priority` (tried in a passing thread)."""
+    if priority is None:
+        return
+    err: list[NetError] = []
+
+    def probe() -> None:
+        try:
+            set_rt_priority(priority)
+        except NetError as exc:
+            err.append(exc)
+    t = threading.Thread(target=probe, name="tubempc-rt-probe")
+    t.start()
+    t.join()
+    if err:
+        raise err[0]
+
+
+class normal_priority:
+    """SCHED_OTHER for the calling thread within the block (and for the threads started in it), then back."""
+
+    def __enter__(self):
+        self._policy, self._param = os.sched_getscheduler(0), os.sched_getparam(0)
+        if self._policy != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._policy != os.SCHED_OTHER:
+            os.sched_setscheduler(0, self._policy, self._param)
+
+
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)

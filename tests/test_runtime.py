@@ -331,3 +331,68 @@ def test_the_data_queue_is_deepened_only_where_the_user_left_zenohs_default(tmp_
     own = tmp_path / "z.json5"
     own.write_text('{mode: "peer", transport: {link: {tx: {queue: {size: {data: 4}}}}}}')
     assert config([], [], str(own)).get_json("transport/link/tx/queue/size/data") == "4"
+
+
+def _sched(pid: int, tid: int) -> tuple[int, int, int]:
+    """(policy, rt priority, nice) of one thread, from /proc (fields 41, 40 and 19 of stat)."""
+    f = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rpartition(")")[2].split()
+    return int(f[38]), int(f[37]), int(f[16])
+
+
+def _rx(proc) -> list[int]:
+    """The ids of Zenoh's receive threads of a process."""
+    return [t.id for t in proc.threads() if Path(f"/proc/{proc.pid}/task/{t.id}/comm").read_text().startswith("rx-")]
+
+
+def test_rt_priority_puts_the_feedback_path_in_sched_fifo_and_leaves_the_solvers_at_nice_10(tmp_path):
+    import psutil
+    p = subprocess.Popen(EXE + ["run", str(PAPER), "--out", str(tmp_path / "o"), "--rerun", "off", "--clock",
+                                "realtime", "--rt-priority", "3"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # the plant, three agents, their solver processes, Zenoh's threads up
+            kids = psutil.Process(p.pid).children()
+            if len(kids) == 4 and sum(len(k.children()) for k in kids) == 3 and all(_rx(k) for k in kids):
+                break
+            time.sleep(0.2)
+        kids = psutil.Process(p.pid).children()
+        assert len(kids) == 4
+        for k in kids:
+            assert _sched(k.pid, k.pid)[:2] == (os.SCHED_FIFO, 3), k.cmdline()  # the main thread
+            rx = _rx(k)
+            assert rx and all(_sched(k.pid, t)[:2] == (os.SCHED_FIFO, 3) for t in rx)
+            for solver in k.children():  # an agent's forked solver process
+                assert _sched(solver.pid, solver.pid) == (os.SCHED_OTHER, 0, 10)
+        assert sum(len(k.children()) for k in kids) == 3
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def test_rt_priority_the_os_refuses_is_one_line_before_any_process_starts(tmp_path):
+    r = subprocess.run(["setpriv", "--bounding-set", "-sys_nice", *EXE, "run", str(PAPER), "--out",
+                        str(tmp_path / "o"), "--rerun", "off", "--rt-priority", "3"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--rt-priority 3: the OS refused SCHED_FIFO" in r.stderr
+    assert not (tmp_path / "o" / "trajectory.csv").exists()
+    r = subprocess.run(EXE + ["plant", "--scenario", str(PAPER), "--out", str(tmp_path / "p"), "--rt-priority", "100"],
+                       cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "priorities are 1 to 99" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_agents_per_process_auto_puts_about_two_agent_processes_on_a_core():
+    from tubempc.launcher import auto_per_process, groups
+    assert [auto_per_process(n, 2) for n in (1, 3, 12, 30, 100)] == [1, 1, 3, 8, 25]
+    assert auto_per_process(30, 8) == 2 and auto_per_process(5, None) == 3
+    for n in range(1, 60):
+        for cores in (1, 2, 4, 16):
+            k = auto_per_process(n, cores)
+            assert len(groups(range(1, n + 1), k)) <= max(1, min(n, 2 * cores))
+    r = subprocess.run(EXE + ["run", str(PAPER), "--agents-per-process", "many"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "expected a positive integer or auto, got 'many'" in r.stderr

@@ -191,7 +191,7 @@ def cmd_agent(args) -> int:
     zenoh_config = _zenoh_config(args, process_name(ids))
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
-                   args.solver, args.join_timeout, args.solve_in)
+                   args.solver, args.join_timeout, args.solve_in, args.rt_priority)
     except NetError as exc:
         raise UserError(str(exc)) from None
     except AgentFailure as exc:
@@ -203,7 +203,7 @@ def cmd_plant(args) -> int:
     import time
     from tubempc.plant.process import PlantFailure, PlantProcess
     from tubempc.plant.world import WorldError
-    from tubempc.protocol.net import NetError, config, open_session
+    from tubempc.protocol.net import NetError, config, normal_priority, open_session, set_rt_priority
     from tubempc.sim import Progress
     _setup_process(args.verbose)
     scn = _load(args.scenario)
@@ -212,6 +212,7 @@ def cmd_plant(args) -> int:
     d = runnable_design(scn)
     _out_dir(args.out)
     try:
+        set_rt_priority(args.rt_priority)  # the plant's loop and Zenoh's threads
         session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
     except NetError as exc:
         raise UserError(str(exc)) from None
@@ -227,7 +228,8 @@ def cmd_plant(args) -> int:
             "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
             **plant.session.run_info()}, status, reason)
     try:
-        obs = _observer(args, scn, d, args.out, recording_id=run)
+        with normal_priority():  # Rerun's threads are not on the feedback path
+            obs = _observer(args, scn, d, args.out, recording_id=run)
         plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
         progress = Progress(plant.world.ticks, f"plant ({args.clock})")
         loop = plant.run(progress, args.out)
@@ -256,12 +258,34 @@ def cmd_plant(args) -> int:
     return 0
 
 
+def _per_process(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or auto, got {text!r}") from None
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {k}")
+    return k
+
+
 def cmd_run(args) -> int:
-    from tubempc.launcher import LaunchFailure, launch
+    import os
+    from tubempc.launcher import LaunchFailure, auto_per_process, groups, launch
     scn = _load(args.scenario)
+    if args.agents_per_process == "auto":
+        args.agents_per_process = auto_per_process(len(scn.ids), os.cpu_count())
+        print(f"tubempc run: --agents-per-process auto: {args.agents_per_process} agent(s) per process, "
+              f"{len(groups(scn.ids, args.agents_per_process))} agent process(es) on {os.cpu_count()} cores",
+              file=sys.stderr)
     runnable_design(scn)  # fail here, once, rather than in every child
+    from tubempc.protocol.net import NetError, check_rt_priority
+    try:
+        check_rt_priority(args.rt_priority)
+    except NetError as exc:
+        raise UserError(str(exc)) from None
     if args.secure:
-        from tubempc.launcher import groups
         from tubempc.secure import SecureError, config_path, process_name
         try:
             for name in ["plant", *(process_name(g) for g in groups(scn.ids, args.agents_per_process))]:
@@ -272,7 +296,7 @@ def cmd_run(args) -> int:
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
                          run=args.run, verbose=args.verbose, per_process=args.agents_per_process,
-                         secure=args.secure, solve_in=args.solve_in)
+                         secure=args.secure, solve_in=args.solve_in, rt_priority=args.rt_priority)
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     sys.stdout.write(summary_text(summary, args.out))
@@ -393,6 +417,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
                    help="where the solves run: a forked solver process per agent process (default), or inline in it")
     p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                   help="SCHED_FIFO at P (1-99) for the feedback path (main thread, Zenoh's threads); solvers stay SCHED_OTHER")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
     p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
@@ -401,6 +427,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
     p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for every agent")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                   help="SCHED_FIFO at P (1-99) for the feedback path (main thread, Zenoh's threads); solvers stay SCHED_OTHER")
     _net_args(p)
     p.set_defaults(fn=cmd_plant)
     p = sub.add_parser("run", help="the plant and one process per agent on this machine (localhost peers)")
@@ -410,10 +438,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
-    p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
+    p.add_argument("--agents-per-process", type=_per_process, default=1, metavar="K",
+                   help="host K agents per process (default 1: one per agent, the deployment), or auto: about two "
+                        "agent processes per core")
     p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
                    help="where the solves run: a forked solver process per agent process (default), or inline in it")
     p.add_argument("--secure", metavar="DIR", help="TLS + mTLS + ACL from `tubempc secure` (tls/ on loopback)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                   help="SCHED_FIFO at P (1-99) for the feedback path (main thread, Zenoh's threads); solvers stay SCHED_OTHER")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("secure", help="a CA, a certificate and a TLS + mTLS + ACL Zenoh config per process")

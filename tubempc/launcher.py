@@ -29,9 +29,18 @@ def groups(ids, per_process: int) -> list[list[int]]:
     return [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
 
 
+PROCESSES_PER_CORE = 2  # each agent process costs a fixed floor per tick (Zenoh's wake-ups, BENCHMARKS.md)
+
+
+def auto_per_process(n_agents: int, cores: int | None) -> int:
+    """`--agents-per-process auto`: about two agent processes per core, the agents split evenly among them."""
+    processes = max(1, min(n_agents, PROCESSES_PER_CORE * (cores or 1)))
+    return -(-n_agents // processes)
+
+
 def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, solver: str | None,
              verbose: bool = False, per_process: int = 1, secure: str | None = None,
-             solve_in: str = "worker") -> dict[str, list[str]]:
+             solve_in: str = "worker", rt_priority: int | None = None) -> dict[str, list[str]]:
     """The command line of every process, keyed by a readable name; `per_process` agents share one."""
     gs = groups(ids, per_process)
     ports = free_ports(len(gs) + 1)
@@ -43,7 +52,8 @@ def commands(scenario_path: str, ids, out, clock: str, rerun: str, run: str, sol
         out_args = ["--run", run, "--listen", eps[k]]
         for ep in eps[:k]:
             out_args += ["--connect", ep]
-        return out_args + (["--secure", str(secure)] if secure else []) + (["-v"] if verbose else [])
+        return out_args + (["--secure", str(secure)] if secure else []) + (["-v"] if verbose else []) + (
+            ["--rt-priority", str(rt_priority)] if rt_priority is not None else [])
     cmds = {"plant": exe + ["plant", "--scenario", scenario_path, "--out", str(out), "--clock", clock,
                             "--rerun", rerun, "--quiet"] + net(0)}
     for k, g in enumerate(gs, start=1):
@@ -70,11 +80,13 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
-           per_process: int = 1, secure: str | None = None, solve_in: str = "worker") -> dict:
+           per_process: int = 1, secure: str | None = None, solve_in: str = "worker",
+           rt_priority: int | None = None) -> dict:
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
-    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process, secure, solve_in)
+    cmds = commands(scenario_path, scn.ids, out, clock, rerun, run, solver, verbose, per_process, secure, solve_in,
+                    rt_priority)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
