@@ -1,12 +1,42 @@
 """One disk cache (designs, built and compiled solvers) per test session, shared with the
-processes the tests start, so that a run never depends on what an earlier one left behind."""
+processes the tests start, so that a run never depends on what an earlier one left behind;
+and the fixtures built on tests/harness."""
 import os
 import shutil
+import subprocess
 import tempfile
 
+import pytest
+
 _CACHE = tempfile.mkdtemp(prefix="tubempc-test-cache-")
-os.environ["TUBEMPC_CACHE"] = _CACHE
+os.environ["TUBEMPC_CACHE"] = _CACHE  # before harness.cli copies the environment for the processes it starts
+
+from harness.cli import ENV, EXE, PAPER, ROOT  # noqa: E402
+from harness.cluster import Cluster  # noqa: E402
 
 
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def sim_out(tmp_path_factory):
+    """`tubempc sim` of the paper scenario: the run directory every "equals sim" of the paper run is held to."""
+    out = tmp_path_factory.mktemp("sim")
+    subprocess.run(EXE + ["sim", str(PAPER), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
+                   capture_output=True)
+    return out
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """cluster(**kw) makes a Cluster (harness/cluster.py) under tmp_path; every process of each is killed after."""
+    made = []
+
+    def make(**kw):
+        c = Cluster(tmp_path / f"c{len(made)}", **kw)
+        made.append(c)
+        return c
+    yield make
+    for c in made:
+        c.kill()

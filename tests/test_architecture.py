@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from common import ROOT
+from harness.cli import ROOT
 
 # package -> folder, as pyproject's package-dir maps them; the folders are layers, bottom first
 FOLDERS = {"tubempc.problem": ROOT / "problem", "tubempc.protocol": ROOT / "protocol", "tubempc.agents": ROOT / "agents",
@@ -126,6 +126,28 @@ def test_the_layer_check_can_fail(tmp_path):
     src.write_text("from tubempc.cli import main\n")
     assert "tubempc.cli" in imports("tubempc.problem.mod", src, {"tubempc.cli", "tubempc.problem.mod"})
     assert layer_of("tubempc.cli") > layer_of("tubempc.problem.scenario")
+
+
+def sideways(path: Path, local: set[str]) -> list[str]:
+    """The modules of `local` (the test modules and conftest) that the file at `path` imports, lazily or not."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            found.append(node.module or "")
+    return [n for n in found if n.split(".")[0] in local]
+
+
+def test_test_modules_share_only_the_harness_and_never_import_each_other(tmp_path):
+    """What tests share lives in tests/harness/ (its fixtures in conftest.py); no test module imports another."""
+    tests = ROOT / "tests"
+    local = {p.stem for p in tests.glob("*.py")}
+    wrong = [f"{p.relative_to(ROOT)} imports {n}" for p in sorted([*tests.glob("*.py"), *tests.glob("harness/*.py")])
+             for n in sideways(p, local)]
+    assert not wrong, "imports between test modules (move what they share to tests/harness/):\n" + "\n".join(wrong)
+    (tmp_path / "test_a.py").write_text("def f():\n    from test_b import g\n")  # the check can fail
+    assert sideways(tmp_path / "test_a.py", {"test_a", "test_b"}) == ["test_b"]
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,8 @@ from tubempc.plant.world import World, WorldError
 from tubempc.protocol.messages import Plan
 from tubempc.problem import scenario
 
-from common import CERTIFIED, PAPER, run_cli, run_main
+from harness.cli import CERTIFIED, PAPER, run_cli, run_main
+from harness.equal import assert_equals_sim, trajectory
 
 
 def sim(path, out: Path) -> dict:
@@ -30,14 +31,8 @@ def sim(path, out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
-def load_traj(out: Path) -> tuple[list[str], np.ndarray]:
-    with open(out / "trajectory.csv") as fh:
-        rows = list(csv.reader(fh))
-    return rows[0], np.array(rows[1:], dtype=float)
-
-
 def check_acceptance(summary: dict, out: Path, scn) -> None:
-    header, T = load_traj(out)
+    header, T = trajectory(out)
     n = 2
     for a in scn.agents:
         s = summary["agents"][str(a.id)]
@@ -83,7 +78,7 @@ def test_paper_cost_leaves_agent_2_offset(tmp_path):
     p = tmp_path / "paper-cost.toml"
     p.write_text(text)
     summary = sim(p, tmp_path / "out")
-    _, T = load_traj(tmp_path / "out")
+    _, T = trajectory(tmp_path / "out")
     last = T[T[:, 1] == 2][-1]
     nominal_offset = np.linalg.norm(last[4:6] - [2.0, 0.0])
     assert 0.45 < nominal_offset < 0.52, nominal_offset  # u'Ru pulls u to 0; holding x_des needs (-0.5, -0.92)
@@ -92,7 +87,7 @@ def test_paper_cost_leaves_agent_2_offset(tmp_path):
 
 
 def test_trajectory_header(paper_run):
-    header, _ = load_traj(paper_run[1])
+    header, _ = trajectory(paper_run[1])
     assert header == ["t", "agent", "x_0", "x_1", "xbar_0", "xbar_1", "ubar_0", "ubar_1", "u_0", "u_1", "w_0", "w_1"]
 
 
@@ -102,7 +97,7 @@ def test_feedback_rate_one_is_algorithm_2_zero_order_hold(tmp_path):
     p = tmp_path / "zoh.toml"
     p.write_text(text)
     sim(p, tmp_path / "out")
-    _, T = load_traj(tmp_path / "out")
+    _, T = trajectory(tmp_path / "out")
     assert len(T) == 3 * 31
     r = T[T[:, 1] == 1]
     # one command per sampling period: u = u_bar - k (x - x_bar) evaluated at t_k
@@ -272,8 +267,8 @@ def test_compiled_solver_is_bit_identical_and_run_equals_sim(tmp_path):
         assert r.returncode == 0, r.stderr
     r = run_cli("run", p, "--out", tmp_path / "run", "--rerun", "off", "--solver", "sqpmethod-c")
     assert r.returncode == 0, r.stderr
-    traj = {k: (tmp_path / k / "trajectory.csv").read_bytes() for k in ("vm", "c", "run")}
-    assert traj["vm"] == traj["c"] == traj["run"]
+    assert_equals_sim(tmp_path / "c", tmp_path / "vm")
+    assert_equals_sim(tmp_path / "run", tmp_path / "vm")
     solves = {k: list(csv.DictReader(open(tmp_path / k / "solves.csv"))) for k in ("vm", "c")}
     assert [(s["status"], s["iterations"]) for s in solves["vm"]] == [(s["status"], s["iterations"])
                                                                       for s in solves["c"]]

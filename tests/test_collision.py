@@ -20,8 +20,10 @@ from tubempc.protocol import keys
 from tubempc.protocol.codec import encode
 from tubempc.protocol.messages import Plan
 
-from common import EXE, ENV, ROOT
-from test_sessions import RUN, RID, on_bus, sim_rows
+from harness.bus import RID, RUN, on_bus, sim_rows
+from harness.cli import ENV, EXE, ROOT
+from harness.equal import assert_equals_sim
+from harness.rrd import read_chunks, temporal
 
 CROSSING = ROOT / "scenarios" / "crossing.toml"
 
@@ -159,8 +161,7 @@ def test_far_groups_never_hear_each_other_and_the_sessions_equal_sim():
                 published[i].add(spatial.cell_of(pos, p.s.ctrl.reach.cell))
     bus.run(plant, each=spy)
     assert plant.finished.status == "completed", plant.logs
-    for i in scn.ids:
-        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert_equals_sim(plant.s.rec, ref)
     left, right = {1, 2, 3, 4}, {5, 6, 7, 8}
     for a, b in ((left, right), (right, left)):
         assert not set().union(*(subscribed[i] for i in a)) & set().union(*(published[j] for j in b))
@@ -192,8 +193,7 @@ def test_near_plans_are_validated_like_plans(crossing):
     assert plant.finished.status == "completed" and sent
     assert agents[1].s.counters["rejected"] == 3
     assert any("not the cell of its position" in t for t in agents[1].logs)
-    for i in s.ids:
-        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert_equals_sim(plant.s.rec, ref)
 
 
 def test_run_lockstep_with_agents_sharing_processes_equals_sim(tmp_path, crossing):
@@ -208,8 +208,7 @@ def test_run_lockstep_with_agents_sharing_processes_equals_sim(tmp_path, crossin
                            env=ENV, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         outs[mode] = out
-    a, b = ((outs[m] / "trajectory.csv").read_text() for m in ("sim", "run"))
-    assert a == b
+    assert_equals_sim(outs["run"], outs["sim"])
     s = json.loads((outs["run"] / "summary.json").read_text())["run"]
     assert s["collision"] is False and s["min_separation"] > 0 and s["min_separation_pairs"]["1-3"] > 0
     assert s["rejected_messages"] == 0 and s["fallbacks"] == 0
@@ -232,7 +231,6 @@ def test_scenario_keys_are_checked():
 
 def test_the_rerun_view_shows_the_safety_discs(tmp_path):
     """`sim --rerun save` with the option on: every agent's safety disc (r_i + z_i around x_bar) at every step."""
-    from test_rerun_log import read_chunks, temporal
     r = subprocess.run(EXE + ["sim", str(CROSSING), "--out", str(tmp_path), "--rerun", "save"], cwd=ROOT, env=ENV,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -18,7 +18,7 @@ from tubempc.problem import models
 from tubempc.problem.tube import DesignError, _care, _care_eig, care_residual, design
 from tubempc.problem.scenario import load, parse
 
-from common import CERTIFIED, PAPER, run_cli
+from harness.cli import CERTIFIED, PAPER, run_cli
 
 TOL = 1e-3
 

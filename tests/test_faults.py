@@ -1,57 +1,19 @@
 """Faults with real processes: a lost agent is not the end of the run, and what was recorded survives."""
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from test_runtime import cluster  # noqa: F401 - the fixture
-
-from common import PAPER
-
-
-def rows(out: Path) -> np.ndarray:
-    """trajectory.csv as written so far (the last line may be incomplete)."""
-    try:
-        with open(out / "trajectory.csv") as fh:
-            lines = list(csv.reader(fh))[1:]
-    except FileNotFoundError:
-        return np.zeros((0, 2))
-    return np.array([r for r in lines if len(r) == len(lines[0])], dtype=float) if lines else np.zeros((0, 2))
-
-
-def stalled(s: dict) -> set[int]:
-    """Agents the plant dropped for a sampling period of silence (a machine stall under load, say) and that
-    had no time left to rejoin: lost at the end of a realtime run for a reason other than the test's."""
-    return {int(e["text"].split()[1]) for e in s["events"] if "sent no command for a whole sampling" in e["text"]}
-
-
-def wait_for_t(out: Path, t: float, timeout: float = 90) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        r = rows(out)
-        if r.size and r[:, 0].max() >= t:
-            return
-        time.sleep(0.05)
-    pytest.fail(f"the run never reached t = {t}")
-
-
-def scenario(tmp_path: Path, duration: float, extra: str = "") -> Path:
-    p = tmp_path / "s.toml"
-    p.write_text(PAPER.read_text().replace("duration = 10.0", f"duration = {duration}")
-                 .replace("[problem]", "[problem]\n" + extra))
-    return p
+from harness.cluster import rows, scenario_file, stalled, wait_for_t
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_path, clock):
-    c = cluster(scenario=scenario(tmp_path, 10.0 if clock == "realtime" else 30.0), clock=clock)
+    c = cluster(scenario=scenario_file(tmp_path, 10.0 if clock == "realtime" else 30.0), clock=clock)
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
@@ -77,7 +39,7 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
 
 def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_on(cluster, tmp_path):
     import psutil
-    c = cluster(scenario=scenario(tmp_path, 6.0), clock="realtime")  # paced by the clock: killed mid-run, surely
+    c = cluster(scenario=scenario_file(tmp_path, 6.0), clock="realtime")  # paced by the clock: killed mid-run, surely
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)
@@ -93,7 +55,7 @@ def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_o
 
 
 def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tmp_path):
-    c = cluster(scenario=scenario(tmp_path, 100.0, 'on_agent_loss = "stop"'))
+    c = cluster(scenario=scenario_file(tmp_path, 100.0, 'on_agent_loss = "stop"'))
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)
@@ -109,7 +71,7 @@ def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tm
 
 
 def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster, tmp_path):
-    c = cluster(scenario=scenario(tmp_path, 20.0), clock="realtime")
+    c = cluster(scenario=scenario_file(tmp_path, 20.0), clock="realtime")
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 3.0)
@@ -125,7 +87,7 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
 def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     # realtime: the rejoin step, three sampling periods on, is 0.3 s of wall time (in lockstep, a few tens of
     # ms: a subscription may not have propagated by then, see RELIABILITY.md)
-    c = cluster(scenario=scenario(tmp_path, 20.0), clock="realtime")
+    c = cluster(scenario=scenario_file(tmp_path, 20.0), clock="realtime")
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)

@@ -23,7 +23,8 @@ from tubempc.generate import FAMILIES, GenerateError, generate, to_toml
 from tubempc.problem.scenario import parse
 from tubempc.sim import closed_loop
 
-from common import ROOT, run_cli
+from harness.cli import ROOT, run_cli
+from harness.equal import assert_equals_sim
 
 N_SCENARIOS = 60
 
@@ -128,7 +129,7 @@ def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
     for mode in ("sim", "run"):
         r = run_cli(mode, p, "--out", tmp_path / mode, "--rerun", "off")
         assert r.returncode == 0, r.stderr
-    assert (tmp_path / "sim" / "trajectory.csv").read_bytes() == (tmp_path / "run" / "trajectory.csv").read_bytes()
+    assert_equals_sim(tmp_path / "run", tmp_path / "sim")
     import csv
     rows = {m: list(csv.DictReader(open(tmp_path / m / "solves.csv"))) for m in ("sim", "run")}
     first = [r for r in rows["sim"] if r["agent"] == "1" and r["step"] == "0"][0]

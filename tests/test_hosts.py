@@ -7,15 +7,15 @@ elsewhere the test says why it cannot run.
 """
 from __future__ import annotations
 
-import csv
 import os
 import shutil
 import subprocess
 
-import numpy as np
 import pytest
 
-from common import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
+from harness.cluster import wait_for_t
+from harness.equal import assert_equals_sim
 
 
 def ip(*args: str, ns: str | None = None) -> None:
@@ -65,7 +65,7 @@ def hosts():
 
 
 @pytest.mark.parametrize("secured", [False, True], ids=["tcp", "secure"])
-def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured):
+def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured, sim_out):
     (ns0, plant_addr), *agents = hosts
     run, out = f"hosts{os.getpid()}", tmp_path / "out"
     proto, sec = "tcp", []
@@ -88,14 +88,7 @@ def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured):
         wait_all(procs)
     finally:
         reap(procs)
-    sim_out = tmp_path / "sim"
-    subprocess.run(EXE + ["sim", str(PAPER), "--out", str(sim_out), "--rerun", "off"], cwd=ROOT, env=ENV,
-                   check=True, capture_output=True)
-
-    def read(d):
-        with open(d / "trajectory.csv") as fh:
-            return np.array(list(csv.reader(fh))[1:], dtype=float)
-    assert np.abs(read(out) - read(sim_out)).max() <= 1e-9
+    assert_equals_sim(out, sim_out)
 
 
 def test_a_two_second_partition_of_one_host_recovers(hosts, tmp_path):
@@ -106,7 +99,6 @@ def test_a_two_second_partition_of_one_host_recovers(hosts, tmp_path):
     import json
     import threading
     import time
-    from test_faults import wait_for_t
     (ns0, plant_addr), *agents = hosts
     run, out = f"part{os.getpid()}", tmp_path / "out"
     scn = tmp_path / "s.toml"  # 15 s: time to settle after the restart

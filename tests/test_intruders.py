@@ -14,10 +14,12 @@ import zenoh
 
 from tubempc.protocol.net import free_ports
 from tubempc.protocol.codec import decode, encode
-from tubempc.protocol.messages import Command, Commands, Control, Plan, States
+from tubempc.protocol.messages import Command, Control, Plan, States
 
-from common import ENV, EXE, ROOT
-from test_runtime import cluster, read, sim_out  # noqa: F401 - the fixtures
+from harness.bus import cmds
+from harness.cli import ENV, EXE, ROOT
+from harness.cluster import scenario_file, wait_for_t
+from harness.equal import assert_equals_sim
 
 
 def intruder(c) -> zenoh.Session:
@@ -32,11 +34,7 @@ def intruder(c) -> zenoh.Session:
     return s
 
 
-def cmds(*commands: Command) -> bytes:
-    return encode(Commands.pack(commands))
-
-
-def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_sim(cluster, sim_out):  # noqa: F811
+def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_sim(cluster, sim_out):
     c = cluster()
     s = intruder(c)
 
@@ -90,12 +88,11 @@ def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_
         s.close()
     assert sent[0] > 100
     assert summary["run"]["rejected_messages"] >= sent[0] // 2  # each reaches the plant or an agent, or both
-    assert np.abs(read(sim_out) - read(c.out)).max() == 0.0
+    assert_equals_sim(c.out, sim_out)
 
 
-def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_path):  # noqa: F811
-    from test_faults import scenario, wait_for_t
-    longer = scenario(tmp_path, 30.0)  # the first run must outlast the second plant's start
+def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_path):
+    longer = scenario_file(tmp_path, 30.0)  # the first run must outlast the second plant's start
     ref = tmp_path / "sim"
     subprocess.run(EXE + ["sim", str(longer), "--out", str(ref), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
                    capture_output=True)
@@ -111,4 +108,4 @@ def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_p
     err = p2.stderr.read()
     assert p2.returncode == 1 and f"another plant is already running run '{c.run}'" in err, err
     c.wait()
-    assert np.abs(read(ref) - read(c.out)).max() == 0.0
+    assert_equals_sim(c.out, ref)

@@ -333,7 +333,12 @@ def test_field_garbage_only_protocol_error(msg: Any, data: st.DataObject) -> Non
         out = decode(_pack(wire))
     except ProtocolError:
         return
-    assert encode(out)
+    # accepted: a valid message of the same type, the garbage (a value the field accepts) in that field alone, and
+    # one that survives its own round trip
+    assert type(out) is type(msg)
+    kept = dataclasses.replace(msg, **{name: getattr(out, name)}) if hasattr(msg, name) else msg
+    assert_bit_exact(kept, out)
+    assert_bit_exact(out, decode(encode(out), expect=type(msg)))
 
 
 mutation = st.one_of(

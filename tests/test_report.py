@@ -126,6 +126,23 @@ def hlines(ax) -> list[float]:
     return out
 
 
+def assert_full_report(run: Path, paths: list[Path], agents) -> list[str]:
+    """write_report returned exactly the figures of `agents` and report.md, all in run/report, every figure a PNG of
+    sensible size with something drawn; the figure names are returned."""
+    out = run / "report"
+    expected = [f"agent_{i}_{kind}.png" for i in agents for kind in ("tube", "error")] \
+        + ["workspace.png", "distances.png", "inputs.png"]
+    assert sorted(p.name for p in paths) == sorted(expected + ["report.md"])  # each once
+    assert all(Path(p).parent == out for p in paths), paths
+    for name in expected:
+        p = out / name
+        assert p.is_file()
+        w, h = png_size(p)
+        assert 300 <= w <= 3000 and 300 <= h <= 3000, (name, w, h)
+        assert p.stat().st_size > 10_000, name
+    return expected
+
+
 # --------------------------------------------------------------------- write_report
 
 
@@ -133,16 +150,7 @@ def test_write_report_all_files(tmp_path):
     run = make_run(tmp_path)
     paths = write_report(run)
     out = run / "report"
-    expected = [f"agent_{i}_{kind}.png" for i in (1, 2, 3) for kind in ("tube", "error")] \
-        + ["workspace.png", "distances.png", "inputs.png"]
-    names = {p.name for p in paths}
-    assert names == set(expected) | {"report.md"}
-    for name in expected:
-        p = out / name
-        assert p.is_file()
-        w, h = png_size(p)
-        assert 300 <= w <= 3000 and 300 <= h <= 3000, (name, w, h)
-        assert p.stat().st_size > 10_000, name
+    expected = assert_full_report(run, paths, (1, 2, 3))
     md = (out / "report.md").read_text()
     assert md.startswith("# ")
     for name in expected:
@@ -154,7 +162,9 @@ def test_write_report_all_files(tmp_path):
 
 def test_write_report_1000_ticks(tmp_path):
     run = make_run(tmp_path, ticks=1000)
-    assert len(write_report(run)) == 10
+    expected = assert_full_report(run, write_report(run), (1, 2, 3))
+    md = (run / "report" / "report.md").read_text()
+    assert all(f"]({name})" in md for name in expected)
 
 
 def test_write_report_two_agents_and_str_path(tmp_path):

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +22,10 @@ from tubempc.plant.rerun_log import DEFAULT_URL, MODES, RerunObserver, parse_mod
 from tubempc import sim  # noqa: E402
 from tubempc.problem import scenario  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "scenarios" / "paper.toml"
+from harness.cli import PAPER, run_cli  # noqa: E402
+from harness.rrd import NS, STEPS, assert_one_row_per_step, read_chunks, temporal  # noqa: E402
+
 RERUN_CLI = Path(sys.executable).parent / "rerun"
-STEPS = list(range(101))  # sampling steps 0..100 of the 10 s paper run
-NS = 1_000_000_000
 
 
 class Tee:
@@ -61,39 +59,6 @@ def saved(paper, tmp_path_factory):
     obs.event("run finished", "INFO")
     obs.close()
     return scn, d, out, obs, tee.calls, summary
-
-
-def read_chunks(path, store=None):
-    """entity path -> list of (record batch, is_static) of the recording (or given) store."""
-    reader = RrdReader(path)
-    out = defaultdict(list)
-    for c in reader.stream(store=store).to_chunks():
-        out[c.entity_path].append((c.to_record_batch(), c.is_static))
-    return out
-
-
-def temporal(chunks, entity, component):
-    """Rows of `component` on `entity` over all temporal chunks: {timeline: values}, [values]."""
-    index, values = defaultdict(list), []
-    for rb, static in chunks[entity]:
-        if static or component not in rb.schema.names:
-            continue
-        for name in ("step", "tick", "sim_time"):
-            if name in rb.schema.names:
-                col = rb.column(name)
-                index[name] += [v.value if hasattr(v, "value") else v for v in col.cast("int64").to_pylist()] \
-                    if name == "sim_time" else col.to_pylist()
-        values += rb.column(component).to_pylist()
-    order = np.argsort(index["step"], kind="stable")
-    return {k: [v[o] for o in order] for k, v in index.items()}, [values[o] for o in order]
-
-
-def assert_one_row_per_step(chunks, entity, component, delta):
-    idx, vals = temporal(chunks, entity, component)
-    assert idx["step"] == STEPS, f"{entity} {component}: steps {idx['step'][:5]}..."
-    assert len(vals) == len(STEPS)
-    assert idx["sim_time"] == [round(k * delta * NS) for k in STEPS], f"{entity}: sim_time"
-    return idx, vals
 
 
 # ---------------------------------------------------------------- the saved run
@@ -340,7 +305,6 @@ def test_cli_save_records_in_a_child_the_same_data(saved, tmp_path):
     """`tubempc sim --rerun save` hands the loop's calls to a child process that imported Rerun
     meanwhile: its run.rrd holds the same entities and the same per-step values as the in-process
     observer's."""
-    from common import run_cli
     _, _, out, _, _, _ = saved
     r = run_cli("sim", PAPER, "--out", tmp_path, "--rerun", "save")
     assert r.returncode == 0, r.stderr

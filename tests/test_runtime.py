@@ -1,7 +1,6 @@
 """The distributed runtime: real processes, real Zenoh sessions on loopback, ports of their own."""
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -11,91 +10,15 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
 from tubempc.protocol.net import free_ports
 
-from common import ENV, EXE, PAPER, ROOT, reap, wait_all
-
-
-def read(out: Path) -> np.ndarray:
-    with open(out / "trajectory.csv") as fh:
-        rows = list(csv.reader(fh))
-    return np.array(rows[1:], dtype=float)
-
-
-@pytest.fixture(scope="module")
-def sim_out(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim")
-    subprocess.run(EXE + ["sim", str(PAPER), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
-                   capture_output=True)
-    return out
-
-
-class Cluster:
-    """Plant and agents started by hand as separate commands, each with its own port."""
-
-    def __init__(self, tmp: Path, scenario: Path = PAPER, ids=(1, 2, 3), run: str | None = None, clock="lockstep"):
-        self.ids, self.scenario, self.clock = ids, scenario, clock
-        self.run = run or f"t{os.getpid()}-{time.monotonic_ns() % 10**9}"
-        ports = free_ports(len(ids) + 1)
-        self.eps = {name: f"tcp/127.0.0.1:{p}" for name, p in zip(["plant", *ids], ports)}
-        self.out = tmp / "out"
-        self.procs: dict = {}
-
-    def net(self, me) -> list[str]:
-        args = ["--run", self.run, "--listen", self.eps[me]]
-        for name, ep in self.eps.items():
-            if name != me:
-                args += ["--connect", ep]
-        return args
-
-    def start(self, who) -> None:
-        if who == "plant":
-            cmd = EXE + ["plant", "--scenario", str(self.scenario), "--out", str(self.out), "--clock", self.clock,
-                         "--rerun", "off", "--join-timeout", "60"] + self.net("plant")
-        else:
-            cmd = EXE + ["agent", "--scenario", str(self.scenario), "--id", str(who), "--join-timeout", "60"] \
-                + self.net(who)
-        self.procs[who] = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                           start_new_session=True, text=True)
-
-    def wait(self, timeout=120) -> dict:
-        deadline = time.monotonic() + timeout
-        for who, p in self.procs.items():
-            try:
-                p.wait(timeout=max(deadline - time.monotonic(), 1))
-            except subprocess.TimeoutExpired:
-                pytest.fail(f"{who} did not finish: {p.stderr.read() if p.stderr else ''}")
-            if p.returncode != 0:
-                rest = {w: q.stderr.read() if q.poll() is not None else "(running)" for w, q in self.procs.items()
-                        if w != who}
-                pytest.fail(f"{who} exited {p.returncode}: {p.stderr.read()}; the others: {rest}")
-        return json.loads((self.out / "summary.json").read_text())
-
-    def kill(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-            for s in (p.stdout, p.stderr):
-                if s:
-                    s.close()
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    made = []
-
-    def make(**kw):
-        c = Cluster(tmp_path / f"c{len(made)}", **kw)
-        made.append(c)
-        return c
-    yield make
-    for c in made:
-        c.kill()
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, wait_all
+from harness.cluster import wait_for_t
+from harness.equal import assert_equals_sim
+from harness.rrd import assert_one_row_per_step, read_chunks
 
 
 def test_run_lockstep_equals_sim(tmp_path, sim_out):
@@ -104,9 +27,7 @@ def test_run_lockstep_equals_sim(tmp_path, sim_out):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "plant-lockstep" in r.stdout
-    a, b = read(sim_out), read(out)
-    assert a.shape == b.shape
-    assert np.abs(a - b).max() <= 1e-9
+    assert_equals_sim(out, sim_out)
     s = json.loads((out / "summary.json").read_text())
     for i, ag in s["agents"].items():
         assert ag["final_error"] <= 0.1 and ag["max_tube_deviation"] <= ag["tube_radius"]
@@ -121,8 +42,7 @@ def test_two_agents_per_process_with_inline_solves_equals_sim_to_the_bit(tmp_pat
     r = subprocess.run(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off", "--agents-per-process", "2",
                               "--solve-in", "inline"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    a, b = read(sim_out), read(out)
-    assert a.shape == b.shape and np.abs(a - b).max() == 0.0
+    assert_equals_sim(out, sim_out)
 
 
 @pytest.mark.parametrize("order", [("1", "2", "3", "plant"), ("plant", "1", "2", "3"), ("3", "2", "1", "plant")],
@@ -133,7 +53,7 @@ def test_start_order_does_not_matter(cluster, sim_out, order):
         c.start("plant" if who == "plant" else int(who))
         time.sleep(0.3)
     c.wait()
-    assert np.abs(read(sim_out) - read(c.out)).max() <= 1e-9
+    assert_equals_sim(c.out, sim_out)
 
 
 def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
@@ -162,7 +82,7 @@ def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
         s.close()
     assert summary["run"]["rejected_messages"] >= 5
     # the run went on and stayed bit-identical to the in-process loop
-    assert np.abs(read(sim_out) - read(c.out)).max() <= 1e-9
+    assert_equals_sim(c.out, sim_out)
 
 
 def test_realtime_meets_every_deadline(cluster, tmp_path):
@@ -197,7 +117,6 @@ def test_an_agent_that_dies_is_named_and_the_run_goes_on(tmp_path):
                 if "--id" in ch.cmdline() and ch.cmdline()[ch.cmdline().index("--id") + 1] == "2":
                     victim = ch
             time.sleep(0.1)
-        from test_faults import wait_for_t
         wait_for_t(out, 1.0)
         victim.kill()
         _, err = p.communicate(timeout=60)
@@ -231,7 +150,6 @@ def test_run_with_rerun_save_writes_a_valid_recording(tmp_path):
                        capture_output=True, text=True)
     assert v.returncode == 0, v.stderr
     # the plant logged what the agents sent: every agent's plan and tube at every step
-    from test_rerun_log import assert_one_row_per_step, read_chunks
     chunks = read_chunks(out / "run.rrd")
     for i in (1, 2, 3):
         assert_one_row_per_step(chunks, f"/workspace/agent/{i}/plan", "LineStrips2D:strips", 0.1)
@@ -295,7 +213,7 @@ def test_clients_of_a_router_with_config_files(tmp_path, sim_out):
     finally:
         reap(procs)
         router.close()
-    assert np.abs(read(sim_out) - read(out)).max() <= 1e-9
+    assert_equals_sim(out, sim_out)
 
 
 def test_bad_network_options_are_one_line_errors(tmp_path):

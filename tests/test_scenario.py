@@ -19,7 +19,7 @@ from tubempc.problem.checks import MAX_FEEDBACK_RATE, MAX_N, MAX_SUBSTEPS, MAX_T
 from tubempc.problem.dynamics import agent_dynamics
 from tubempc.problem.scenario import ScenarioError, load, neighbours, parse
 
-from common import ENV, EXE, PAPER, ROOT, reap, run_cli, run_main
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli, run_main
 
 PAPER_TEXT = PAPER.read_text()
 

@@ -34,10 +34,11 @@ from tubempc.protocol.actions import Publish, Query, Serve, Subscribe, Token, Wa
 from tubempc.plant.session import PlantSession
 from tubempc.secure import agent_name, process_name, roles
 
-from common import ENV, EXE, PAPER, ROOT, reap, run_cli
-from test_runtime import Cluster, sim_out  # noqa: F401 - sim_out is a fixture
-from test_sessions import RUN, Bus, short
-from test_sessions import agent as session
+from harness.bus import RUN, Bus, short
+from harness.bus import agent as session
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli
+from harness.cluster import Cluster
+from harness.equal import assert_equals_sim
 
 SCN = load(PAPER)
 PERIOD = 0.02  # s between two volleys of an intruder
@@ -223,8 +224,8 @@ def report(name: str, ins: list[Intruder], witness: Witness, summary: dict) -> N
         print(f"  {i.name}: sent {i.sent}, links {i.max_links}")
 
 
-def assert_held(c: Cluster, sim_out: Path, ins: list[Intruder], witness: Witness, summary: dict) -> None:  # noqa: F811
-    assert (c.out / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+def assert_held(c: Cluster, sim_out: Path, ins: list[Intruder], witness: Witness, summary: dict) -> None:
+    assert_equals_sim(c.out, sim_out)
     assert summary["run"]["rejected_messages"] == 0  # no forgery even reached a process's decoder
     assert witness.forged_received(ins) == 0 and witness.got  # the witness heard the run, and no forgery
     assert all(i.sent > 0 for i in ins)
@@ -233,7 +234,7 @@ def assert_held(c: Cluster, sim_out: Path, ins: list[Intruder], witness: Witness
     assert all(i.max_links >= 1 for i in insiders)  # linked, so their forgeries were refused by the ACL
 
 
-def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
+def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):
     c = SecureCluster(tmp_path / "c", dirs[0])
     cleanup.append(c)
     wep = f"tls/127.0.0.1:{free_ports(1)[0]}"
@@ -255,7 +256,7 @@ def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out,
     assert all(i.max_links >= 5 for i in ins[2:])  # the plant, three agents, the witness
 
 
-def test_the_same_intruder_stops_an_unsecured_run(tmp_path, sim_out, cleanup):  # noqa: F811
+def test_the_same_intruder_stops_an_unsecured_run(tmp_path, sim_out, cleanup):
     c = Cluster(tmp_path / "c")
     cleanup.append(c)
     intruder = Intruder("plain tcp", zconf(connect=list(c.eps.values())), c.run)
@@ -291,7 +292,7 @@ def stop_router(router: subprocess.Popen) -> None:
     assert router.wait(timeout=10) == 0
 
 
-def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):  # noqa: F811
+def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):
     """docker-compose.yml: a router and the plant and the agents as its clients, over tcp."""
     rep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     router = start_router(["--listen", rep], cleanup)
@@ -304,11 +305,11 @@ def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):  # noq
     for who in ("plant", 1, 2, 3):
         c.start(who)
     c.wait()
-    assert (c.out / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+    assert_equals_sim(c.out, sim_out)
     stop_router(router)
 
 
-def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):  # noqa: F811
+def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):
     """docker-compose.secure.yml: a router with router.json5, the plant and the agents its clients with
     --secure; the router's ACL is the only one between them."""
     rep = f"tls/127.0.0.1:{free_ports(1)[0]}"
@@ -332,12 +333,12 @@ def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path,
     stop_router(router)
 
 
-def test_run_secure_equals_sim(tmp_path, dirs, sim_out):  # noqa: F811
+def test_run_secure_equals_sim(tmp_path, dirs, sim_out):
     """`tubempc run --secure`, agents 1 and 2 in one process (certificate agents-1-2), agent 3 in another."""
     r = run_cli("run", PAPER, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off",
                 "--agents-per-process", "2")
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (sim_out / "trajectory.csv").read_bytes()
+    assert_equals_sim(tmp_path / "o", sim_out)
 
 
 def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
@@ -349,7 +350,7 @@ def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
     assert r.returncode == 0, r.stderr
     s = run_cli("sim", crossing, "--out", tmp_path / "sim", "--rerun", "off")
     assert s.returncode == 0, s.stderr
-    assert (tmp_path / "o" / "trajectory.csv").read_bytes() == (tmp_path / "sim" / "trajectory.csv").read_bytes()
+    assert_equals_sim(tmp_path / "o", tmp_path / "sim")
 
 
 def _swap(path: Path, donor: Path, field: str, out: Path) -> Path:
@@ -390,7 +391,7 @@ def test_bad_secure_input_is_one_line_exit_2(tmp_path, dirs):
 
 
 class Recording(Bus):
-    """The in-memory bus of test_sessions, noting every action of every session: (name, ACL message, key)."""
+    """The in-memory bus (harness/bus.py), noting every action of every session: (name, ACL message, key)."""
 
     def __init__(self):
         super().__init__()

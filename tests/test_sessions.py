@@ -1,152 +1,21 @@
-"""The protocol sessions driven directly, without Zenoh: an in-memory bus stands in for the network.
-
-The bus delivers what a session publishes to every session subscribed to the key, liveliness
-tokens to every watcher (with history), and answers queries from the served announcements.
-"""
+"""The protocol sessions driven directly, without Zenoh, on the in-memory bus of tests/harness/bus.py."""
 from __future__ import annotations
-
-from collections import deque
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from tubempc import sim
-from tubempc.agents.controller import AgentController, in_process
 from tubempc.problem.tube import design
 from tubempc.plant.recorder import Recorder
-from tubempc.plant.world import World
 from tubempc.problem import scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import (Answer, Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token,
-                                      Unsubscribe, Watch)
-from tubempc.agents.session import AgentSession, commands_message
+from tubempc.protocol.actions import Publish
 from tubempc.protocol.codec import decode, encode
-from tubempc.protocol.messages import Command, Commands, Control, Plan, States
+from tubempc.protocol.messages import Command, Control, Plan, States
 from tubempc.plant.session import PlantSession
 
-from common import PAPER
-
-RUN = "t"
-RID = 1  # PlantSession's default run id
-
-
-def match(expr: str, key: str) -> bool:
-    a, b = expr.split("/"), key.split("/")
-    return len(a) == len(b) and all(x == "*" or x == y for x, y in zip(a, b))
-
-
-class Peer:
-    def __init__(self, name, session):
-        self.name, self.s = name, session
-        self.subs, self.watches = set(), set()
-        self.inbox: deque = deque()
-        self.finished: Finish | None = None
-        self.logs: list[str] = []
-        self.observed: list = []
-
-
-class Bus:
-    def __init__(self):
-        self.peers: list[Peer] = []
-        self.tokens: dict[str, Peer] = {}
-        self.served: dict[str, bytes] = {}
-        self.now = 0.0
-        self.drop = lambda peer, key: False  # a partition: drop this delivery
-
-    def add(self, name, session) -> Peer:
-        p = Peer(name, session)
-        self.peers.append(p)
-        self.perform(p, session.start(self.now))
-        return p
-
-    def remove(self, p: Peer) -> None:
-        self.peers.remove(p)
-        for k in [k for k, o in self.tokens.items() if o is p]:
-            del self.tokens[k]
-            for q in self.peers:
-                if any(match(w, k) for w in q.watches):
-                    q.inbox.append(("live", k, False))
-
-    def perform(self, p: Peer, actions) -> None:
-        for a in actions:
-            if isinstance(a, Subscribe):
-                p.subs.add(a.key)
-            elif isinstance(a, Unsubscribe):
-                p.subs.discard(a.key)
-            elif isinstance(a, Watch):
-                p.watches.add(a.key)
-                p.inbox.extend(("live", k, True) for k in self.tokens if match(a.key, k))
-            elif isinstance(a, Token):
-                self.tokens[a.key] = p
-                for q in self.peers:
-                    if any(match(w, a.key) for w in q.watches):
-                        q.inbox.append(("live", a.key, True))
-            elif isinstance(a, Serve):
-                self.served[a.key] = a.data
-            elif isinstance(a, Query):
-                pool = {k: b"" for k in self.tokens} if a.liveliness else self.served
-                replies = [(k, d) for k, d in pool.items() if match(a.selector, k)]
-                self.perform(p, p.s.receive_replies(replies, self.now))
-            elif isinstance(a, Publish):
-                for q in self.peers:
-                    if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
-                        q.inbox.append(("msg", a.key, a.data))
-            elif isinstance(a, Answer):
-                self.perform(p, commands_message([a], [a.command.agent_id]))
-            elif isinstance(a, Finish):
-                p.finished = p.finished or a
-            elif isinstance(a, Log):
-                p.logs.append(a.text)
-            elif isinstance(a, Observe):
-                p.observed.append(a)
-
-    held: list = []  # (job, solution, when it is delivered)
-
-    @staticmethod
-    def solve_delay(agent_id, step) -> float:
-        return 0.0
-
-    def inject(self, key: str, data: bytes) -> None:
-        self.perform(Peer("intruder", None), [Publish(key, data)])
-
-    def step(self) -> bool:
-        """Deliver everything, then let every session act once; False if nothing happened."""
-        moved = False
-        for p in list(self.peers):
-            while p.inbox and p.finished is None:
-                kind, key, value = p.inbox.popleft()
-                moved = True
-                f = p.s.receive_message if kind == "msg" else p.s.receive_liveliness
-                self.perform(p, f(key, value, self.now))
-            if p.finished is not None:
-                continue
-            if isinstance(p.s, AgentSession):
-                acts = p.s.respond(self.now) + p.s.advance(self.now)
-                for job, sol, due in [h for h in self.held if h[0].agent_id == p.name and h[2] <= self.now]:
-                    self.held.remove((job, sol, due))
-                    acts += p.s.finish_work(job, sol, self.now) + p.s.respond(self.now)
-                if p.s.can_work():
-                    delay = self.solve_delay(p.name, p.s.ctrl.next_step)
-                    if delay:  # a slow solve: its solution arrives `delay` s later, the feedback goes on
-                        job = p.s.begin_work(self.now)
-                        self.held.append((job, p.s.ctrl.ocp.solve_job(job), self.now + delay))
-                    else:
-                        acts += p.s.work(self.now) + p.s.respond(self.now)
-            else:
-                acts = p.s.advance(self.now)
-            moved = moved or bool(acts)
-            self.perform(p, acts)
-        return moved
-
-    def run(self, plant: Peer, dt: float = 0.001, limit: float = 300.0, each=None) -> None:
-        while plant.finished is None and self.now < limit:
-            if each:
-                each(self)
-            if not self.step():
-                self.now += dt
-        for _ in range(3):  # the agents hear the end
-            self.step()
+from harness.bus import RID, RUN, Bus, agent, cmds, on_bus, short, sim_rows
+from harness.cli import PAPER
+from harness.equal import assert_equals_sim
 
 
 @pytest.fixture(scope="module")
@@ -157,33 +26,6 @@ def scn():
 @pytest.fixture(scope="module")
 def des(scn):
     return design(scn)
-
-
-def cmds(*commands: Command) -> bytes:
-    return encode(Commands.pack(commands))
-
-
-def short(scn, steps=5, **kw):
-    return replace(scn, duration=steps * scn.delta, **kw)
-
-
-def agent(scn, des, i, run=RUN):
-    d = des.agents[i]
-    ctrl = AgentController(scn, d, {j: des.agents[j].z_tilde for j in d.neighbours})
-    return AgentSession(scn, d, ctrl, run, lambda z, rank: AgentController(scn, d, z, None, rank))
-
-
-def on_bus(s, des, **plant_kw):
-    """A bus with the plant and every agent of `s` on it."""
-    bus = Bus()
-    plant = bus.add("plant", PlantSession(s, des, RUN, **plant_kw))
-    return bus, plant, {i: bus.add(i, agent(s, des, i)) for i in s.ids}
-
-
-def sim_rows(scn, des):
-    rec = Recorder(scn, des)
-    sim.closed_loop(scn, des, in_process(scn, des), World(scn), rec)
-    return rec
 
 
 def test_lockstep_through_the_sessions_equals_sim_whatever_the_join_order(scn, des):
@@ -197,8 +39,7 @@ def test_lockstep_through_the_sessions_equals_sim_whatever_the_join_order(scn, d
         bus.run(peers["plant"])
         assert peers["plant"].finished.status == "completed", peers["plant"].logs
         rec = peers["plant"].s.rec
-        for i in s5.ids:
-            assert np.array_equal(rec.rows[i], ref.rows[i]), order
+        assert_equals_sim(rec, ref)
         assert sorted(s[:5] for s in rec.solves) == sorted(s[:5] for s in ref.solves)  # but the solve times
         assert all(peers[i].finished.status == "completed" for i in s5.ids)
 
@@ -214,7 +55,7 @@ def test_a_start_that_is_repeated_or_duplicated_changes_nothing(scn, des):
             b.inject(keys.control(RUN), start)
     bus.run(plant, each=dup)
     assert plant.finished.status == "completed"
-    assert np.array_equal(plant.s.rec.rows[2], ref.rows[2])
+    assert_equals_sim(plant.s.rec, ref)
 
 
 def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejected_and_harmless(scn, des):
@@ -248,8 +89,7 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
             sent.append(1)
     bus.run(plant, each=attack)
     assert plant.finished.status == "completed"
-    for i in s4.ids:
-        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert_equals_sim(plant.s.rec, ref)
     assert agents[2].s.counters["rejected"] == 4  # two States, two plans of agent 1
     assert plant.s.rejected == 7  # the same two plans (it hears every plan), five commands
     assert agents[1].s.counters["rejected"] == agents[3].s.counters["rejected"] == 2  # the two States
@@ -295,7 +135,6 @@ def test_a_rejoined_agent_whose_first_plan_is_late_is_not_dropped_again(scn, des
     plans of three instants)."""
     s10 = short(scn, 10)
     bus, plant, agents = on_bus(s10, des, clock="realtime")
-    bus.held = []
     c3 = agents[3].s
     bus.solve_delay = lambda i, step: 0.015 if i == 3 and c3.ctrl.plan is None and step > 0 else 0.0
     bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
@@ -358,7 +197,6 @@ def test_a_solve_that_ends_after_its_plan_was_replaced_is_dropped_and_feedback_n
     dropped and counted, never published over the plan its neighbours already use."""
     s5 = short(scn, 5)
     bus, plant, agents = on_bus(s5, des, clock="realtime")
-    bus.held = []
     bus.solve_delay = lambda i, step: 2 * s5.delta if (i, step) == (2, 2) else 0.0
     sent = []
     perform = bus.perform
@@ -396,8 +234,7 @@ def test_a_second_plant_on_the_same_name_is_refused_and_other_runs_messages_are_
     bus.run(plant, each=intrude)
     assert second[0].finished.status == "failed" and "another plant is already running" in second[0].finished.reason
     assert plant.finished.status == "completed"
-    for i in s4.ids:
-        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert_equals_sim(plant.s.rec, ref)
     assert agents[1].s.counters["rejected"] == 2  # the stop and the States
     assert agents[2].s.counters["rejected"] == 3  # the stop, the States and agent 1's plan
 
@@ -409,8 +246,7 @@ def test_lockstep_with_the_colour_priority_equals_sim_with_it(scn, des):
     bus, plant, _ = on_bus(s4, des)
     bus.run(plant)
     assert plant.finished.status == "completed"
-    for i in s4.ids:
-        assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+    assert_equals_sim(plant.s.rec, ref)
 
 
 def test_a_run_that_ends_before_its_first_tick_still_writes_a_summary(scn, des, tmp_path):

@@ -11,20 +11,17 @@ import msgpack
 import numpy as np
 import pytest
 
-from tubempc.agents.controller import AgentController, in_process
+from tubempc.agents.controller import in_process
 from tubempc.problem.tube import DesignError, design
-from tubempc.plant.recorder import Recorder
-from tubempc.plant.world import World
 from tubempc.problem import scenario
 from tubempc.problem.graph import coupling_limit
 from tubempc.protocol import keys
 from tubempc.protocol.codec import ProtocolError, decode, encode
 from tubempc.protocol.messages import Plan, SolveInfo, Unchanged, hold_shift
-from tubempc import sim
 
-from common import ENV, EXE, PAPER, ROOT, run_cli
-from test_runtime import read
-from test_sessions import RUN, RID, Bus, agent, on_bus, short
+from harness.bus import RID, RUN, on_bus, short, sim_rows
+from harness.cli import ENV, EXE, PAPER, ROOT, run_cli
+from harness.equal import assert_equals_sim
 
 INFO = SolveInfo(step=4, status="Solve_Succeeded", iterations=3, solve_time_s=0.001, fallback=False, late_plans=0,
                  rejected=0, solver="sqpmethod", attempt_times_s=(0.001,))
@@ -165,8 +162,7 @@ def test_a_notice_is_the_last_sent_plan_shifted_even_when_it_overtakes_that_plan
 def test_a_notice_unblocks_the_lower_priority_neighbour_on_the_bus():
     s5 = short(paper(0.3), 5)
     des = design(s5)
-    ref = Recorder(s5, des)
-    sim.closed_loop(s5, des, in_process(s5, des), World(s5), ref)
+    ref = sim_rows(s5, des)
     assert ref.exchange[1]["notices_sent"] == 5 and ref.exchange[1]["plans_sent"] == 1  # steps 1-5: notices
     bus, plant, agents = on_bus(s5, des)
     seen = []
@@ -186,8 +182,8 @@ def test_a_notice_unblocks_the_lower_priority_neighbour_on_the_bus():
     assert [k for k, *_ in seen] == [1, 2, 3, 4, 5]
     assert all(before == (1,) and after == () and go for _, before, after, go in seen)  # unblocked at once
     rec = plant.s.rec
+    assert_equals_sim(rec, ref)
     for i in s5.ids:
-        assert np.array_equal(rec.rows[i], ref.rows[i])
         assert {k: v for k, v in rec.exchange[i].items() if "sent" in k} == \
             {k: v for k, v in ref.exchange[i].items() if "sent" in k}
     assert sorted(s[:5] for s in rec.solves) == sorted(s[:5] for s in ref.solves)  # every solve recorded
@@ -219,8 +215,7 @@ def test_run_lockstep_equals_sim_with_triggered_exchange(tmp_path):
         r = subprocess.run(EXE + [mode, str(p), "--out", str(outs[mode]), "--rerun", "off"], cwd=ROOT, env=ENV,
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
-    a, b = read(outs["sim"]), read(outs["run"])
-    assert a.shape == b.shape and np.abs(a - b).max() == 0.0
+    assert_equals_sim(outs["run"], outs["sim"])
     import json
     sa, sb = (json.loads((outs[m] / "summary.json").read_text()) for m in ("sim", "run"))
     for i in sa["agents"]:

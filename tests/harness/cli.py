@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "scenarios" / "paper.toml"
 CERTIFIED = ROOT / "scenarios" / "paper-certified.toml"
 EXE = [sys.executable, "-m", "tubempc.cli"]

@@ -1,0 +1,104 @@
+"""Plant and agents as real processes, started by hand with real Zenoh sessions on loopback and ports of their own,
+and what the tests read of a run while it goes on."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tubempc.protocol.net import free_ports
+
+from harness.cli import ENV, EXE, PAPER, ROOT
+
+
+class Cluster:
+    """Plant and agents started by hand as separate commands, each with its own port."""
+
+    def __init__(self, tmp: Path, scenario: Path = PAPER, ids=(1, 2, 3), run: str | None = None, clock="lockstep"):
+        self.ids, self.scenario, self.clock = ids, scenario, clock
+        self.run = run or f"t{os.getpid()}-{time.monotonic_ns() % 10**9}"
+        ports = free_ports(len(ids) + 1)
+        self.eps = {name: f"tcp/127.0.0.1:{p}" for name, p in zip(["plant", *ids], ports)}
+        self.out = tmp / "out"
+        self.procs: dict = {}
+
+    def net(self, me) -> list[str]:
+        args = ["--run", self.run, "--listen", self.eps[me]]
+        for name, ep in self.eps.items():
+            if name != me:
+                args += ["--connect", ep]
+        return args
+
+    def start(self, who) -> None:
+        if who == "plant":
+            cmd = EXE + ["plant", "--scenario", str(self.scenario), "--out", str(self.out), "--clock", self.clock,
+                         "--rerun", "off", "--join-timeout", "60"] + self.net("plant")
+        else:
+            cmd = EXE + ["agent", "--scenario", str(self.scenario), "--id", str(who), "--join-timeout", "60"] \
+                + self.net(who)
+        self.procs[who] = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           start_new_session=True, text=True)
+
+    def wait(self, timeout=120) -> dict:
+        deadline = time.monotonic() + timeout
+        for who, p in self.procs.items():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 1))
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{who} did not finish: {p.stderr.read() if p.stderr else ''}")
+            if p.returncode != 0:
+                rest = {w: q.stderr.read() if q.poll() is not None else "(running)" for w, q in self.procs.items()
+                        if w != who}
+                pytest.fail(f"{who} exited {p.returncode}: {p.stderr.read()}; the others: {rest}")
+        return json.loads((self.out / "summary.json").read_text())
+
+    def kill(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            for s in (p.stdout, p.stderr):
+                if s:
+                    s.close()
+
+
+def rows(out: Path) -> np.ndarray:
+    """trajectory.csv as written so far (the last line may be incomplete)."""
+    try:
+        with open(out / "trajectory.csv") as fh:
+            lines = list(csv.reader(fh))[1:]
+    except FileNotFoundError:
+        return np.zeros((0, 2))
+    return np.array([r for r in lines if len(r) == len(lines[0])], dtype=float) if lines else np.zeros((0, 2))
+
+
+def stalled(s: dict) -> set[int]:
+    """Agents the plant dropped for a sampling period of silence (a machine stall under load, say) and that
+    had no time left to rejoin: lost at the end of a realtime run for a reason other than the test's."""
+    return {int(e["text"].split()[1]) for e in s["events"] if "sent no command for a whole sampling" in e["text"]}
+
+
+def wait_for_t(out: Path, t: float, timeout: float = 90) -> None:
+    """Wait until the run writing into `out` has recorded time t."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = rows(out)
+        if r.size and r[:, 0].max() >= t:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"the run never reached t = {t}")
+
+
+def scenario_file(tmp_path: Path, duration: float, extra: str = "") -> Path:
+    """The paper scenario lasting `duration` s, with the lines `extra` added to [problem], as tmp_path/s.toml."""
+    p = tmp_path / "s.toml"
+    p.write_text(PAPER.read_text().replace("duration = 10.0", f"duration = {duration}")
+                 .replace("[problem]", "[problem]\n" + extra))
+    return p
