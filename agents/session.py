@@ -33,7 +33,7 @@ from tubempc.protocol import keys
 from tubempc.problem import spatial
 from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe,
                                       Watch)
-from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.codec import ProtocolError, decode, encode, encode_trusted
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 
@@ -48,7 +48,8 @@ def commands_message(answers: list[Answer], ids) -> list[Publish]:
     by_tick: dict[int, list[Command]] = {}
     for a in answers:
         by_tick.setdefault(a.command.tick, []).append(a.command)
-    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode(Commands.pack(cmds)), droppable=answers[0].droppable,
+    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode_trusted(Commands.pack(cmds)),
+                    droppable=answers[0].droppable,
                     urgent=True)
             for _, cmds in sorted(by_tick.items())]
 

@@ -9,6 +9,8 @@
    (the size of `States`) and takes the answers, and as many bare responder processes as the run has agent
    processes, each answering in its Zenoh callback (peer mode, tcp on loopback, a full mesh like `run`'s).
 Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
+--rt P: both in SCHED_FIFO at P (the floor's processes through chrt, the run through `--rt-priority P`, its solvers
+SCHED_OTHER): on a machine loaded by others, the feedback path then runs when its message comes.
 """
 from __future__ import annotations
 
@@ -149,12 +151,13 @@ def floor_responder(k: int, endpoint: str, connect: list[str], size: int) -> Non
     s.close()
 
 
-def measure_floor(responders: int, h: float, window: float, state_size: int, answer_size: int) -> dict:
+def measure_floor(responders: int, h: float, window: float, state_size: int, answer_size: int,
+                  rt: int | None = None) -> dict:
     import psutil
     from tubempc.protocol.net import free_ports
     ports = free_ports(responders + 1)
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]
-    me = [sys.executable, __file__]
+    me = (["chrt", "-f", str(rt)] if rt else []) + [sys.executable, __file__]
     seconds = window + 3.0
     procs = {"plant": subprocess.Popen(me + ["--floor-plant", eps[0], str(responders), str(h), str(state_size),
                                              str(seconds)], stdout=subprocess.PIPE, text=True)}
@@ -194,7 +197,8 @@ def main() -> None:
     ap.add_argument("--agents-per-process", type=int, default=1)
     ap.add_argument("--window", type=float, default=3.0)
     ap.add_argument("--rounds", type=int, default=1)
-    ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`, e.g. '--rt-priority 10'")
+    ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`")
+    ap.add_argument("--rt", type=int, default=None, metavar="P", help="floor and run in SCHED_FIFO at P")
     args = ap.parse_args()
     from tubempc.launcher import groups
     from tubempc.problem.scenario import load
@@ -204,12 +208,14 @@ def main() -> None:
     n_total = sum(a.n for a in scn.agents)
     m_max = max(a.m for a in scn.agents)
     print(f"{args.scenario}: {len(scn.ids)} agents in {nproc} agent process(es), h = {1e3 * h:g} ms, "
-          f"window {args.window:g} s, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+          f"window {args.window:g} s, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}"
+          + (f", SCHED_FIFO {args.rt}" if args.rt else ""))
     print("round  what      plant us  agent proc us (median / max)  solver us  missed  cand.  |  floor plant us  "
           "floor responder us  |  plant/floor  agent/floor")
     for r in range(args.rounds):
-        fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40)
-        run = measure_run(args.scenario, args.agents_per_process, args.window, h, args.run_args.split())
+        fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40, args.rt)
+        run = measure_run(args.scenario, args.agents_per_process, args.window, h,
+                          args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else []))
         us = run["us"]
         ag = [v for k, v in us.items() if k.startswith("agent")]
         sv = [v for k, v in us.items() if k.startswith("solver")]

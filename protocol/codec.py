@@ -140,6 +140,30 @@ def _exact(base: type) -> Callable[[str, tuple[Any, ...]], Decoder]:
 
 
 def _array(w: str, ndim: int) -> Decoder:
+    exact = _array_exact(w, ndim)
+
+    def dec(v: Any) -> np.ndarray:
+        """The common case in a few checks; anything else (an error to name, a big-endian machine) by `exact`."""
+        if _F8_NATIVE and type(v) is dict and len(v) == 2:
+            shape, data = v.get("shape"), v.get("data")
+            if type(shape) is list and len(shape) == ndim and type(data) is bytes:
+                n = 8
+                for d in shape:
+                    if type(d) is not int or d < 1:
+                        return exact(v)
+                    n *= d
+                if len(data) == n:
+                    arr = np.frombuffer(data, _F8)
+                    if ndim != 1:
+                        arr = arr.reshape(shape)
+                    if _finite(arr):
+                        return arr
+        return exact(v)
+
+    return dec
+
+
+def _array_exact(w: str, ndim: int) -> Decoder:
     def dec(v: Any) -> np.ndarray:
         if type(v) is not dict or v.keys() != _ARRAY_KEYS:
             raise ProtocolError(f"{w}: expected array map {{'shape', 'data'}}, got {_tname(v)}", "type")
@@ -166,6 +190,13 @@ def _array(w: str, ndim: int) -> Decoder:
         return arr
 
     return dec
+
+
+_isfinite, _all = np.isfinite, np.logical_and.reduce
+
+
+def _finite(arr: np.ndarray) -> bool:
+    return bool(_all(_isfinite(arr), axis=None))
 
 
 def _tuple(w: str, tp: Any, marks: tuple[Any, ...]) -> Decoder:
@@ -396,6 +427,58 @@ def encode(msg: Message) -> bytes:
             f"encoded {cls.__name__} is {len(data)} bytes, exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size"
         )
     return data  # type: ignore[no-any-return]
+
+
+def encode_trusted(msg: Message) -> bytes:
+    """`encode(msg)`, the same bytes, for a flat message built from checked values (`Message.trusted` on the
+    feedback path): its types hold by construction, so only its floats are checked here (finite); anything
+    else, or a failed check, goes through `encode`, which names the error."""
+    cls = type(msg)
+    plan = _FLAT.get(cls)
+    if plan is None:
+        return encode(msg)
+    wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG}
+    for name, kind in plan:
+        v = getattr(msg, name)
+        if kind == "a":
+            if type(v) is not np.ndarray or v.dtype != _F8 or not _finite(v):
+                return encode(msg)
+            wire[name] = {"shape": list(v.shape), "data": v.tobytes()}
+        elif kind == "t":
+            wire[name] = list(v)
+        else:
+            if kind == "f" and not (type(v) is float and math.isfinite(v)):
+                return encode(msg)
+            wire[name] = v
+    try:
+        data = msgpack.packb(wire, use_bin_type=True, use_single_float=False)
+    except Exception:  # noqa: BLE001 - e.g. a NumPy integer: encode converts or names it
+        return encode(msg)
+    return data if len(data) <= MAX_PAYLOAD else encode(msg)  # type: ignore[no-any-return]
+
+
+def _flat_plan(cls: type) -> tuple[tuple[str, str], ...] | None:
+    """(field, kind) of a message of arrays ('a'), unbounded floats ('f'), tuples ('t') and ints ('i') only;
+    None for any other (nested, optional, str, bounded float): `encode_trusted` then is `encode`."""
+    out = []
+    for name, tp in cls.SCHEMA:
+        if optional_of(tp) is not None:
+            return None
+        base, marks = split(tp)
+        if any(isinstance(m, Shape) for m in marks):
+            out.append((name, "a"))
+        elif base is float and not any(isinstance(m, (Ge, Gt)) for m in marks):
+            out.append((name, "f"))
+        elif typing.get_origin(base) is tuple:
+            out.append((name, "t"))
+        elif base is int:
+            out.append((name, "i"))
+        else:
+            return None
+    return tuple(out)
+
+
+_FLAT = {cls: plan for cls in MESSAGE_TYPES.values() if (plan := _flat_plan(cls)) is not None}
 
 
 _last: tuple[Any, Any] = (None, None)  # the last payload parsed and its message (messages are never mutated)

@@ -331,9 +331,13 @@ class Commands(_Message):
     def pack(cls, commands: "Sequence[Command]") -> "Commands":
         """Commands of one tick (and run) in one message."""
         c0 = commands[0]
-        if any(c.tick != c0.tick or c.run_id != c0.run_id for c in commands):
-            raise ValueError("Commands.pack: commands of different ticks or runs")
-        u, x_bar, u_bar = (np.concatenate([getattr(c, f) for c in commands]) for f in ("u", "x_bar", "u_bar"))
+        if len(commands) == 1:  # one agent per process: its arrays as they are
+            u, x_bar, u_bar = c0.u, c0.x_bar, c0.u_bar
+        else:
+            if any(c.tick != c0.tick or c.run_id != c0.run_id for c in commands):
+                raise ValueError("Commands.pack: commands of different ticks or runs")
+            u, x_bar, u_bar = (np.concatenate([c.u for c in commands]), np.concatenate([c.x_bar for c in commands]),
+                               np.concatenate([c.u_bar for c in commands]))
         for a in (u, x_bar, u_bar):
             a.setflags(write=False)
         return cls.trusted(tick=c0.tick, ids=tuple(c.agent_id for c in commands), u=u, x_bar=x_bar, u_bar=u_bar,

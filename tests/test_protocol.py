@@ -727,3 +727,45 @@ def test_the_fast_unpack_agrees_with_the_strict_one(value, junk) -> None:
         except Exception as exc:  # noqa: BLE001
             got = ("err", type(exc))
         assert repr(got) == repr(want)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(commands_all(), states_all()), st.sampled_from([None, math.nan, math.inf, -math.inf]))
+def test_encode_trusted_gives_encodes_bytes_and_its_refusals(msg, bad) -> None:
+    """The feedback path's encoder is `encode`, faster: the same bytes, and a non-finite value refused alike."""
+    from tubempc.protocol.codec import encode_trusted
+    if bad is not None:
+        name = "u" if isinstance(msg, Commands) else "x"
+        arr = getattr(msg, name).copy()
+        arr[len(arr) // 2] = bad
+        msg = type(msg).trusted(**{f: getattr(msg, f) for f, _ in type(msg).SCHEMA} | {name: arr})
+        with pytest.raises(ProtocolError) as want:
+            encode(msg)
+        with pytest.raises(ProtocolError) as got:
+            encode_trusted(msg)
+        assert (got.value.reason, got.value.category) == (want.value.reason, want.value.category)
+    else:
+        assert encode_trusted(msg) == encode(msg)
+    assert encode_trusted(Control("start", (1,))) == encode(Control("start", (1,)))  # not flat: encode itself
+
+
+@settings(max_examples=200, deadline=None)
+@given(states_all(), st.integers(0, 3))
+def test_the_array_fast_path_decodes_as_the_exact_one(msg, how) -> None:
+    from tubempc.protocol.codec import _array, _array_exact
+    wire = _wire(msg)["x"]
+    if how == 1:
+        wire = {**wire, "shape": [wire["shape"][0], 1]}
+    elif how == 2:
+        wire = {**wire, "data": wire["data"][:-1]}
+    elif how == 3:
+        wire = {"data": wire["data"], "shape": [True]}
+    for ndim in (1, 2):
+        outs = []
+        for dec in (_array("x", ndim), _array_exact("x", ndim)):
+            try:
+                a = dec(wire)
+                outs.append(("ok", a.shape, a.tobytes(), a.flags.writeable))
+            except ProtocolError as exc:
+                outs.append(("err", exc.reason, exc.category))
+        assert outs[0] == outs[1]

@@ -1,0 +1,68 @@
+"""The Python of one feedback tick in an agent process, without Zenoh: a States payload in, a Commands payload out.
+
+    .venv/bin/python bench/bench_feedback_path.py [SCENARIO] [--agents-per-process K] [--repeat 7]
+
+The scenario runs on the in-memory bus of the tests (real sessions, controllers and solvers) until its agents are
+running; then, for each of `--repeat` rounds, every hosted session takes the same tick's States (what the host's
+`_route` does), answers it (`respond`), and the host encodes one Commands for them (`commands_message`), as in
+agents/process.py. Prints the minimum and median CPU µs (thread_time) per tick over the rounds: the part of a tick's CPU that is
+this project's Python, the rest being Zenoh's delivery (bench_tick_cpu.py's floor).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import numpy as np  # noqa: E402
+
+from harness.bus import RUN, on_bus, short  # noqa: E402
+from tubempc.agents.session import commands_message  # noqa: E402
+from tubempc.problem.scenario import load  # noqa: E402
+from tubempc.problem.tube import design  # noqa: E402
+from tubempc.protocol import keys  # noqa: E402
+from tubempc.protocol.codec import encode  # noqa: E402
+from tubempc.protocol.messages import States  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper.toml"))
+    ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--ticks", type=int, default=2000)
+    args = ap.parse_args()
+    scn = short(load(args.scenario), steps=3)
+    bus, plant, peers = on_bus(scn, design(scn))
+    while not all(p.s.phase == "running" and p.s.ctrl.has_plan(1) for p in peers.values()):
+        if not bus.step():
+            bus.now += 0.001
+    hosted = [peers[i].s for i in scn.ids[:args.agents_per_process]]
+    rate = scn.feedback_rate
+    x = np.concatenate([a.x0 for a in scn.agents])
+    key = keys.states(RUN)
+    payloads = [encode(States(tick=rate, t=scn.delta, x=x + 1e-9 * k, run_id=hosted[0].run_id))
+                for k in range(args.ticks)]
+    per_tick = []
+    for _ in range(args.repeat):
+        t0 = time.thread_time()  # CPU time: the machine may be shared
+        for data in payloads:
+            for s in hosted:
+                s.last_tick = rate - 1  # every payload is the first tick of step 1 again
+                s.receive_message(key, data, 0.0)
+            answers = [a for s in hosted for a in s.respond(0.0)]
+            commands_message(answers, [s.id for s in hosted])
+        per_tick.append((time.thread_time() - t0) / len(payloads))
+    print(f"{args.scenario}, {len(hosted)} agent(s) per process: the feedback path's Python per tick "
+          f"min {1e6 * min(per_tick):.1f} µs, median {1e6 * statistics.median(per_tick):.1f} µs "
+          f"({args.repeat} rounds of {args.ticks} ticks)")
+
+
+if __name__ == "__main__":
+    main()
