@@ -194,15 +194,17 @@ def main() -> None:
         return floor_responder(int(k), eps[-1], eps[:-1], int(size))
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario")
-    ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--agents-per-process", default="1", help="K, or auto (as `tubempc run` picks it)")
     ap.add_argument("--window", type=float, default=3.0)
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`")
     ap.add_argument("--rt", type=int, default=None, metavar="P", help="floor and run in SCHED_FIFO at P")
     args = ap.parse_args()
-    from tubempc.launcher import groups
+    from tubempc.launcher import auto_per_process, groups
     from tubempc.problem.scenario import load
     scn = load(args.scenario)
+    args.agents_per_process = auto_per_process(len(scn.ids), os.cpu_count()) if args.agents_per_process == "auto" \
+        else int(args.agents_per_process)
     h = scn.delta / scn.feedback_rate
     nproc = len(groups(scn.ids, args.agents_per_process))
     n_total = sum(a.n for a in scn.agents)
