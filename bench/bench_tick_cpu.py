@@ -70,12 +70,15 @@ def classify(launcher) -> dict[str, object]:
     return out
 
 
-def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str]) -> dict:
+def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str],
+                repo: Path = ROOT) -> dict:
+    """`repo`: the checkout whose `tubempc run` is measured (its own .venv), e.g. an earlier commit's."""
     import psutil
+    py = repo / ".venv" / "bin" / "python" if repo != ROOT else Path(sys.executable)
     with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "tubempc.cli", "run", scenario, "--out", out, "--rerun", "off", "--clock",
-               "realtime", "--agents-per-process", str(per_process), *extra]
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        cmd = [str(py), "-m", "tubempc.cli", "run", str(Path(scenario).resolve()), "--out", out, "--rerun", "off",
+               "--clock", "realtime", "--agents-per-process", str(per_process), *extra]
+        p = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             traj = Path(out) / "trajectory.csv"
             deadline = time.monotonic() + 300
@@ -199,6 +202,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`")
     ap.add_argument("--rt", type=int, default=None, metavar="P", help="floor and run in SCHED_FIFO at P")
+    ap.add_argument("--compare", type=Path, default=None, metavar="DIR",
+                    help="also measure DIR's `tubempc run` (a checkout with its own .venv) in each round")
     args = ap.parse_args()
     from tubempc.launcher import auto_per_process, groups
     from tubempc.problem.scenario import load
@@ -216,16 +221,22 @@ def main() -> None:
           "floor responder us  |  plant/floor  agent/floor")
     for r in range(args.rounds):
         fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40, args.rt)
-        run = measure_run(args.scenario, args.agents_per_process, args.window, h,
-                          args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else []))
-        us = run["us"]
-        ag = [v for k, v in us.items() if k.startswith("agent")]
-        sv = [v for k, v in us.items() if k.startswith("solver")]
-        print(f"{r:>5}  run     {us.get('plant', float('nan')):>9.0f}  {statistics.median(ag):>13.0f} / "
-              f"{max(ag):>6.0f}          {statistics.median(sv) if sv else 0:>8.0f}  {run['missed']:>6}  "
-              f"{run['candidates']:>5}  |  {fl['plant']:>14.0f}  {fl['responder']:>18.0f}  |  "
-              f"{us.get('plant', float('nan')) / fl['plant']:>11.2f}  {statistics.median(ag) / fl['responder']:>11.2f}"
-              f"   (floor {fl['answers']}, p99 {1e3 * run['p99']:.1f} ms)", flush=True)
+        extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])
+        for what, repo in [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else []):
+            try:
+                run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo)
+            except RuntimeError as exc:
+                print(f"{r:>5}  {what:<8}  {exc}", flush=True)
+                continue
+            us = run["us"]
+            ag = [v for k, v in us.items() if k.startswith("agent")]
+            sv = [v for k, v in us.items() if k.startswith("solver")]
+            print(f"{r:>5}  {what:<8}{us.get('plant', float('nan')):>9.0f}  {statistics.median(ag):>13.0f} / "
+                  f"{max(ag):>6.0f}          {statistics.median(sv) if sv else 0:>8.0f}  {run['missed']:>6}  "
+                  f"{run['candidates']:>5}  |  {fl['plant']:>14.0f}  {fl['responder']:>18.0f}  |  "
+                  f"{us.get('plant', float('nan')) / fl['plant']:>11.2f}  "
+                  f"{statistics.median(ag) / fl['responder']:>11.2f}   (floor {fl['answers']}, "
+                  f"p99 {1e3 * run['p99']:.1f} ms)", flush=True)
 
 
 if __name__ == "__main__":
