@@ -131,7 +131,7 @@ class AgentController:
         self.near_inbox: dict[int, dict[int, Plan]] = {}  # j -> step -> plan, every other agent
         self.own_positions: dict[int, np.ndarray] = {}  # step k -> p_i^k
 
-    # ------------------------------------------------------------ collision avoidance (README)
+    # ------------------------------------------------------------ collision avoidance (docs/collision.md)
     def set_bodies(self, bodies: dict[int, tuple]) -> None:
         """Every agent's (x0, radius, z_tilde, speed), announced (or from the full design in-process)."""
         self.reach = spatial.Reach({j: (float(r), float(z), float(v)) for j, (_, r, z, v) in bodies.items()},

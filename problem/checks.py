@@ -1,7 +1,7 @@
 """Validation helpers shared by the scenario, model and disturbance parsers, and the bounds they enforce.
 
 Every check raises `ScenarioError(where, what)`: `where` names the field, `what` says what is wrong in
-one line.  The bounds (README, "Scenario files") keep every run finite in memory and time.
+one line.  The bounds (docs/scenarios.md) keep every run finite in memory and time.
 """
 from __future__ import annotations
 

@@ -77,7 +77,7 @@ class Scenario:
     agent_timeout: float = 10.0  # s without a command from a live agent: it is lost
     exchange: str = "always"  # "always": every plan is sent; "triggered": a notice when within delta_j
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
-    collision_avoidance: bool = False  # ||x_i - y_j|| >= s_ij against every agent near (README)
+    collision_avoidance: bool = False  # ||x_i - y_j|| >= s_ij against every agent near (docs/collision.md)
     collision_slots: int = 0  # M, the OCP's collision slots (0: none, the option is off)
 
     @property

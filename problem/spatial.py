@@ -2,7 +2,7 @@
 
 Pure functions of numbers (no Zenoh, no CasADi): used by the controller, the sessions and `design`.
 
-Notation (README, "Collision avoidance"): p_i^k = the position part of x_bar_i(t_k) (stage 0 of plan k,
+Notation (docs/collision.md): p_i^k = the position part of x_bar_i(t_k) (stage 0 of plan k,
 stage 1 of plan k-1); v_i bounds the speed of agent i's nominal position over D x U; S and V are the
 largest safety distance and speed of the scenario; T the horizon, delta the sampling time.
 """
@@ -14,7 +14,7 @@ import numpy as np
 
 POSITION = (0, 1)  # the (x, y) state components, unless the model declares `position = (i, j)`
 MARGIN_STEPS = 2  # a cell is subscribed this many sampling steps before a plan in it can be needed
-LAG = 2  # E: whom to wait for at step k is decided from plans of step k-E-1 (README: why)
+LAG = 2  # E: whom to wait for at step k is decided from plans of step k-E-1 (docs/collision.md: why)
 
 
 def position_of(fn) -> tuple[int, int]:

@@ -414,7 +414,7 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
     warnings = checks + warnings
     certified = not warnings and terminal.decrease_verified and terminal.eta > 0
     speed = None
-    if scn.collision_avoidance:  # v_i of the spatial keys and the sampling term of s_ij (README)
+    if scn.collision_avoidance:  # v_i of the spatial keys and the sampling term of s_ij (docs/collision.md)
         pos = list(spatial.position_of(models.resolve(a.model)))
         speed, pv = _extremum(_batched(f, n, m, lambda F: np.linalg.norm(F[:, pos, 0], axis=1), "f(x, u)"),
                               lo, hi, +1, a.id + 3)
@@ -525,7 +525,7 @@ def terminal_radius(a: AgentSpec, d: AgentDesign) -> float:
 
 
 def terminal_separation(scn: Scenario, agents: dict[int, AgentDesign]) -> list[str]:
-    """The condition under which the Appendix B candidate stays collision-free at its last stage (README):
+    """The condition under which the Appendix B candidate stays collision-free at its last stage (docs/collision.md):
     the terminal sets of every two agents lie s_ij apart, ||x_des,i - x_des,j|| - rho_i - rho_j >= s_ij."""
     out = []
     specs = {a.id: a for a in scn.agents}

@@ -20,7 +20,7 @@ liveliness subscriptions R makes (a group: the union of its agents'). Every proc
 - egress, towards every member of the deployment: its own role's emissions (the router: every role's).
 
 Zenoh's ACL identifies a transport's *direct* remote, so this holds in peer mode only because every peer enforces
-it (peers do not forward for each other) and in client mode because the router enforces it; see README.
+it (peers do not forward for each other) and in client mode because the router enforces it; see docs/faults-and-security.md.
 """
 from __future__ import annotations
 
