@@ -111,3 +111,28 @@ def casadi_function(fn: ModelFn, params: dict, n: int, m: int, name: str = "f") 
     if xdot.shape != (n, 1):
         raise ModelError(f"model returns shape {xdot.shape}, expected ({n}, 1) for a state of dimension {n}")
     return ca.Function(name, [x, u], [xdot], ["x", "u"], ["xdot"])
+
+
+def name_of(fn: ModelFn) -> str:
+    """The scenario name of a model given as a Python callable: ``module:function`` when that imports back to
+    `fn` (as the agent processes of `tubempc.run` must), else a name registered in this process only."""
+    if not callable(fn):
+        raise ModelError(f"a model must be a name or a callable, got {type(fn).__name__}")
+    mod, qual = getattr(fn, "__module__", None) or "", getattr(fn, "__qualname__", "") or ""
+    name = f"{mod}:{qual}"
+    if "<" not in qual and "." not in qual and mod:
+        try:
+            if resolve(name) is fn:
+                return name
+        except ModelError:
+            pass
+    _REGISTRY[name] = fn  # a lambda, a nested function or an object: this process only (see importable)
+    return name
+
+
+def importable(name: str) -> bool:
+    """Whether another process can resolve `name`: a built-in, or ``module:function`` outside ``__main__``."""
+    if name in _REGISTRY and ":" not in name:
+        return True
+    mod, _, fn = name.partition(":")
+    return mod not in ("", "__main__") and fn.isidentifier() and name not in _REGISTRY

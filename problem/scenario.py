@@ -60,6 +60,9 @@ class AgentSpec:
 
 @dataclass(frozen=True)
 class Scenario:
+    """A checked multi-agent problem: the workspace D, sampling time delta, horizon T and the agents
+    (`load` reads a TOML file, `Scenario.from_dict` takes the same data built in Python)."""
+
     name: str
     path: str
     workspace: np.ndarray  # (n, 2)
@@ -79,6 +82,16 @@ class Scenario:
     agents: tuple[AgentSpec, ...] = field(default_factory=tuple)
     collision_avoidance: bool = False  # ||x_i - y_j|| >= s_ij against every agent near (README)
     collision_slots: int = 0  # M, the OCP's collision slots (0: none, the option is off)
+    source: dict | None = field(default=None, compare=False, repr=False)  # the document of from_dict, as TOML data
+
+    @classmethod
+    def from_dict(cls, doc: dict, name: str = "<dict>") -> "Scenario":
+        """A scenario from the data of a scenario file (a model may be a Python callable, an array a NumPy
+        array), checked like a file: a `ScenarioError` names the field."""
+        plain = _plain(doc, "")
+        scn = parse(plain, name)
+        object.__setattr__(scn, "source", plain)
+        return scn
 
     @property
     def N(self) -> int:
@@ -113,6 +126,7 @@ class Scenario:
         return pair_limit({a.id: a.sensing_range for a in self.agents}, self.graph, self.epsilon, i, j)
 
     def agent(self, i: int) -> AgentSpec:
+        """Agent i's specification."""
         return self._by_id[i]  # KeyError for an unknown id
 
 
@@ -125,6 +139,30 @@ PROBLEM_KEYS = {"workspace", "delta", "horizon", "duration", "epsilon", "constan
                 "feedback_rate", "world_substeps", "solver", "priority",
                 "on_agent_loss", "agent_timeout", "exchange", "collision_avoidance", "collision_slots"}
 MAX_SLOTS = 8  # default M = min(agents - 1, MAX_SLOTS): 2 rows per slot and stage in the OCP
+
+
+def _plain(v, where: str):
+    """`v` as TOML data: arrays as lists, NumPy scalars as numbers, a callable model as its name."""
+    if isinstance(v, dict):
+        out = {}
+        for k, x in v.items():
+            if not isinstance(k, str):
+                raise ScenarioError(f"{where}{k!r}", "keys must be strings")
+            w = f"{where}.{k}" if where else k
+            if (k == "model" or (k == "name" and where.endswith(".model"))) and callable(x) and not isinstance(x, type):
+                try:
+                    x = models.name_of(x)
+                except models.ModelError as exc:
+                    raise ScenarioError(w, str(exc)) from None
+            out[k] = _plain(x, w)
+        return out
+    if isinstance(v, (list, tuple)):
+        return [_plain(x, f"{where}[{k}]") for k, x in enumerate(v)]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 def _is_number(v) -> bool:

@@ -74,6 +74,9 @@ class AgentDesign:
 
 @dataclass
 class Design:
+    """The tube design of a scenario (Section 4): per agent `agents[i]` (z_tilde, the tightened boxes, the terminal
+    set), the coupling limits of eq. (19), and `certified` when every check of the paper holds."""
+
     scenario: Scenario
     agents: dict[int, AgentDesign]
     coupling: list[dict]
@@ -84,6 +87,9 @@ class Design:
     def certified(self) -> bool:
         return all(a.certified for a in self.agents.values()) and not self.warnings
 
+    def __repr__(self) -> str:
+        return self.text()
+
     def text(self) -> str:
         """The readable table of `tubempc design`, with its plain-words verdict."""
         out = io.StringIO()
@@ -91,6 +97,7 @@ class Design:
         return out.getvalue()
 
     def to_json(self) -> dict:
+        """The design as JSON data (`tubempc design --json`)."""
         return {"scenario": self.scenario.name, "constants": self.scenario.constants,
                 "certified": self.certified, "agents": [a.to_json() for a in self.agents.values()],
                 "coupling": self.coupling, "warnings": self.warnings,

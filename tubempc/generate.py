@@ -164,8 +164,10 @@ def _toml_value(v) -> str:
 
 def to_toml(doc: dict, header: str = "") -> str:
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    lines.append(f"name = {_toml_value(doc['name'])}")
-    lines += ["", "[problem]"] + [f"{k} = {_toml_value(v)}" for k, v in doc["problem"].items()]
-    for a in doc["agent"]:
+    lines += [f"{k} = {_toml_value(v)}" for k, v in doc.items() if k not in ("problem", "defaults", "agent")]
+    for table in ("problem", "defaults"):
+        if table in doc:
+            lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in doc[table].items()]
+    for a in doc.get("agent", []):
         lines += ["", "[[agent]]"] + [f"{k} = {_toml_value(v)}" for k, v in a.items()]
     return "\n".join(lines) + "\n"

@@ -70,7 +70,10 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
-           per_process: int = 1, secure: str | None = None, solve_in: str = "worker") -> dict:
+           per_process: int = 1, secure: str | None = None, solve_in: str = "worker",
+           pythonpath: list[str] = ()) -> dict:
+    """Run every process to the end; `pythonpath`: folders the children need besides the project's (the
+    modules of a scenario's models)."""
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
@@ -78,7 +81,7 @@ def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str 
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["PYTHONPATH"] = os.pathsep.join([root, *pythonpath]) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     try:
