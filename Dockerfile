@@ -1,12 +1,33 @@
-# One image for the plant and every agent; docker-compose.yml runs them as separate containers.
-FROM python:3.11-slim
+# One image for the plant, every agent and the `tubempc router` stand-in; docker-compose.yml runs them.
+#   docker build -t tubempc .                           (installs from the package index)
+#   make wheelhouse && docker build -t tubempc .        (offline: from the wheels in ./wheelhouse)
+# BASE: any Debian-like image with python3 (>= 3.11) and its venv module; `make test-containers` makes one with
+# debootstrap (docs/containers.md) because no image can be pulled on its machine.
+ARG BASE=python:3.11-slim
+
+FROM ${BASE} AS build
+RUN python3 -m venv /opt/tubempc
+COPY wheelhouse/ /tmp/wheelhouse/
+COPY pyproject.toml README.md /src/
+COPY problem /src/problem
+COPY agents /src/agents
+COPY plant /src/plant
+COPY protocol /src/protocol
+COPY tubempc /src/tubempc
+# the project's wheel and its dependencies from ./wheelhouse when it holds them (no network), else from the index
+RUN if ls /tmp/wheelhouse/tubempc-*.whl >/dev/null 2>&1; then \
+        /opt/tubempc/bin/pip install --no-cache-dir --no-index --find-links /tmp/wheelhouse tubempc; \
+    else \
+        /opt/tubempc/bin/pip install --no-cache-dir /src; \
+    fi
+
+FROM ${BASE}
+RUN useradd --create-home --uid 1000 --shell /usr/sbin/nologin tubempc
+COPY --from=build /opt/tubempc /opt/tubempc
+ENV PATH=/opt/tubempc/bin:$PATH PYTHONUNBUFFERED=1
 WORKDIR /app
-COPY pyproject.toml README.md ./
-COPY problem problem
-COPY agents agents
-COPY plant plant
-COPY protocol protocol
-COPY tubempc tubempc
 COPY scenarios scenarios
-RUN pip install --no-cache-dir .
+USER tubempc
+# the shipped paper scenarios' designs, computed once into the image's cache (~/.cache/tubempc)
+RUN tubempc design scenarios/paper.toml > /dev/null && tubempc design scenarios/paper-certified.toml > /dev/null
 ENTRYPOINT ["tubempc"]

@@ -28,7 +28,7 @@ LAYERS = [
     ("sessions", ["tubempc.agents.session", "tubempc.plant.session"]),
     ("shells", ["tubempc.protocol.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process",
                 "tubempc.plant.rerun_log", "tubempc.plant.rerun_child", "tubempc.plant.report", "tubempc.sim",
-                "tubempc.launcher", "tubempc.api", "tubempc.secure", "tubempc.generate", "tubempc.cli", "tubempc.agents",
+                "tubempc.launcher", "tubempc.status", "tubempc.api", "tubempc.secure", "tubempc.generate", "tubempc.cli", "tubempc.agents",
                 "tubempc.plant", "tubempc"]),
 ]
 

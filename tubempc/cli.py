@@ -204,7 +204,7 @@ def cmd_plant(args) -> int:
     from tubempc.plant.process import PlantFailure, PlantProcess
     from tubempc.plant.world import WorldError
     from tubempc.protocol.net import NetError, config, open_session
-    from tubempc.sim import Progress
+    from tubempc.status import Status, plant_fields
     _setup_process(args.verbose)
     scn = _load(args.scenario)
     run = _run_name(args)
@@ -215,7 +215,7 @@ def cmd_plant(args) -> int:
         session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
     except NetError as exc:
         raise UserError(str(exc)) from None
-    obs = plant = None
+    obs = plant = progress = None
     t_launch = time.monotonic()
 
     def record(status: str, reason: str = "", loop=None) -> dict:
@@ -229,9 +229,8 @@ def cmd_plant(args) -> int:
     try:
         obs = _observer(args, scn, d, args.out, recording_id=run)
         plant = PlantProcess(scn, d, run, session, args.clock, obs, args.join_timeout)
-        progress = Progress(plant.world.ticks, f"plant ({args.clock})")
+        progress = Status(plant.world.ticks, f"plant ({args.clock})", plant_fields(plant))
         loop = plant.run(progress, args.out)
-        progress.close()
         summary = record("completed", loop=loop)
     except (PlantFailure, WorldError) as exc:
         if plant:
@@ -246,6 +245,8 @@ def cmd_plant(args) -> int:
                 record("aborted", "the plant was interrupted")
         raise
     finally:
+        if progress:
+            progress.close()  # the status line goes before any message or summary
         if obs:
             obs.close()
         if plant:

@@ -5,7 +5,6 @@ each new plan is delivered to every other controller before the next one acts.
 """
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import replace
 
@@ -16,33 +15,11 @@ from tubempc.plant.world import World
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol.codec import encode
 from tubempc.protocol.messages import Plan
-
-
-class Progress:
-    """A percentage line on a terminal, for runs longer than a second."""
-
-    def __init__(self, total: int, label: str, stream=sys.stderr):
-        self.total, self.label, self.stream = total, label, stream
-        self.t0 = time.perf_counter()
-        self.shown = -1
-        self.tty = hasattr(stream, "isatty") and stream.isatty()
-
-    def update(self, done: int) -> None:
-        if not self.tty or time.perf_counter() - self.t0 < 1.0:
-            return
-        pct = int(100 * done / max(self.total, 1))
-        if pct != self.shown:
-            self.shown = pct
-            self.stream.write(f"\r{self.label} {pct:3d}%")
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.shown >= 0:
-            self.stream.write("\n")
+from tubempc.status import Status, sim_fields
 
 
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
-                recorder: Recorder, observer=None, progress: Progress | None = None) -> None:
+                recorder: Recorder, observer=None, progress: Status | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
     readers = {i: [j for j in order if controllers[j].reads(i)] for i in order}  # who uses i's plans
     while True:
@@ -82,9 +59,11 @@ def run(scn: Scenario, design: Design, out_dir, observer=None, solver: str | Non
     controllers = in_process(scn, design, solver)
     world = World(scn)
     rec = Recorder(scn, design)
-    progress = Progress(world.ticks, "sim")
+    progress = Status(world.ticks, "sim", sim_fields(world, rec))
     t0 = time.perf_counter()
-    closed_loop(scn, design, controllers, world, rec, observer, progress)
-    loop = time.perf_counter() - t0
-    progress.close()
+    try:
+        closed_loop(scn, design, controllers, world, rec, observer, progress)
+        loop = time.perf_counter() - t0
+    finally:
+        progress.close()
     return rec.write(out_dir, {"wall_time_s": loop, "mode": "sim"})
