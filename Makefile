@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 OUT ?= out/paper
 SCENARIO ?= scenarios/paper.toml
 
-.PHONY: run sim design test clean
+.PHONY: run sim design test test-containers wheelhouse clean
 
 $(BIN)/tubempc: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,6 +24,15 @@ design: $(BIN)/tubempc
 
 test: $(BIN)/tubempc
 	$(BIN)/python -m pytest tests
+
+# the image built offline, docker-compose.yml run plain and secured, each trajectory.csv equal to `sim`'s
+# (docs/containers.md; needs root or a running Docker engine; `make test` needs no Docker)
+test-containers: $(BIN)/tubempc
+	PY=$(BIN)/python bash docker/test-containers.sh
+
+# the wheels of the project and its dependencies, for an offline `docker build`
+wheelhouse: $(BIN)/tubempc
+	$(BIN)/python -m pip wheel -q -w wheelhouse .
 
 clean:
 	rm -rf out

@@ -42,7 +42,7 @@ def main(out: Path) -> tubempc.Result:
     for i, tr in res.trajectory.items():
         print(f"agent {i}: final state {tr.x[-1].round(3)}, max |x - x_bar| = "
               f"{abs(tr.x - tr.x_bar).max():.4f} <= z_tilde = {d.agents[i].z_tilde:.4f}")
-    for name, fig in res.plot().items():
+    for name, fig in res.plot("workspace", "agent_2_tube").items():  # res.plot(): all the report's figures
         fig.savefig(out / f"{name}.png", dpi=80)
     try:
         tubempc.Scenario.from_dict({**SCENARIO, "problem": {**SCENARIO["problem"], "delta": -1}})

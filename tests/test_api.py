@@ -108,8 +108,12 @@ def test_simulate_equals_the_cli_sim_and_reads_back(cli_sim, tmp_path):
     assert res.summary["run"]["mode"] == "sim"
     assert "sim: 10 steps" in res.text() and repr(res).startswith("Result(sim: 3 agents, 10 steps")
     figs = res.plot()
-    assert {"agent_1_tube", "workspace", "distances", "inputs"} <= set(figs)
+    assert set(figs) == {f"agent_{i}_{k}" for i in (1, 2, 3) for k in ("tube", "error")} | {
+        "workspace", "distances", "inputs"}
     assert all(type(f).__name__ == "Figure" and f.axes for f in figs.values())
+    assert list(res.plot("inputs")) == ["inputs"]
+    with pytest.raises(ValueError, match="no figure 'agent_9_tube'"):
+        res.plot("agent_9_tube")
 
 
 def test_to_pandas(cli_sim):

@@ -155,18 +155,22 @@ class Result:
         from tubempc.plant.recorder import summary_text
         return summary_text(self.summary, self.dir or "(a temporary directory)")
 
-    def plot(self) -> dict[str, "Figure"]:
-        """The figures of `tubempc report` (plant/report.py) as matplotlib Figures, by file stem:
-        agent_<i>_tube, agent_<i>_error, workspace, distances, inputs. A notebook shows them with `display`."""
+    def plot(self, *names: str) -> dict[str, "Figure"]:
+        """The figures of `tubempc report` (plant/report.py) as matplotlib Figures, by file stem: agent_<i>_tube,
+        agent_<i>_error, workspace, distances, inputs; all of them, or only `names`. A notebook shows one with
+        `display(fig)`."""
         from tubempc.plant import report
-        figs = {}
-        for i in self._data.agent_ids:
-            figs[f"agent_{i}_tube"] = report.fig_tube(self._data, i)
-            figs[f"agent_{i}_error"] = report.fig_error(self._data, i)
-        figs["workspace"] = report.fig_workspace(self._data)
-        figs["distances"] = report.fig_distances(self._data)
-        figs["inputs"] = report.fig_inputs(self._data)
-        return figs
+        data = self._data
+        makers = {}
+        for i in data.agent_ids:
+            makers[f"agent_{i}_tube"] = lambda i=i: report.fig_tube(data, i)
+            makers[f"agent_{i}_error"] = lambda i=i: report.fig_error(data, i)
+        makers.update(workspace=lambda: report.fig_workspace(data), distances=lambda: report.fig_distances(data),
+                      inputs=lambda: report.fig_inputs(data))
+        unknown = [n for n in names if n not in makers]
+        if unknown:
+            raise ValueError(f"no figure '{unknown[0]}' (figures: {', '.join(makers)})")
+        return {n: makers[n]() for n in (names or makers)}
 
     def to_pandas(self, table: str = "trajectory") -> "pandas.DataFrame":
         """`table` ("trajectory" or "solves") as a pandas DataFrame, a row per agent and tick (or solve), with
