@@ -30,9 +30,10 @@ test: $(BIN)/tubempc
 test-containers: $(BIN)/tubempc
 	PY=$(BIN)/python bash docker/test-containers.sh
 
-# the wheels of the project and its dependencies, for an offline `docker build`
+# the wheels of the dependencies and of the build backend, for an offline `docker build`
 wheelhouse: $(BIN)/tubempc
-	$(BIN)/python -m pip wheel -q -w wheelhouse .
+	$(BIN)/python -m pip wheel -q -w wheelhouse . "setuptools>=68"
+	rm -f wheelhouse/tubempc-*.whl
 
 clean:
 	rm -rf out

@@ -74,8 +74,8 @@ fi
 # --- the wheelhouse: the versions installed in the project's venv, so the image computes what `sim` does here
 say "filling wheelhouse/"
 "$PY" -m pip freeze --exclude-editable 2>/dev/null | grep -v '^-e ' >"$TMP/constraints.txt"
-rm -f wheelhouse/tubempc-*.whl
-"$PY" -m pip wheel -q -w wheelhouse -c "$TMP/constraints.txt" . 2>&1 | { grep -v '^WARNING: Location' || true; }
+"$PY" -m pip wheel -q -w wheelhouse -c "$TMP/constraints.txt" . "setuptools>=68" 2>&1 | { grep -v '^WARNING: Location' || true; }
+rm -f wheelhouse/tubempc-*.whl  # the project is built from its sources in the image
 
 say "building the image (offline: --network none)"
 docker build -q --network none --build-arg BASE="$BASE" -t tubempc . >/dev/null
