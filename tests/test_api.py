@@ -178,3 +178,14 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
         tubempc.simulate(scn, tmp_path / "file" / "sub")
     with pytest.raises(TypeError, match="expected a Scenario"):
         tubempc.design(42)
+
+
+def test_an_infeasible_start_is_the_cli_line(tmp_path):
+    doc = tomllib.loads(PAPER.read_text().replace("horizon = 2.0", "horizon = 0.5").replace("duration = 10.0",
+                                                                                           "duration = 1.0"))
+    with pytest.raises(tubempc.ScenarioError) as exc:
+        tubempc.simulate(doc)
+    path = tmp_path / "short.toml"
+    path.write_text(__import__("tubempc.generate").generate.to_toml(doc))
+    code, _, err = run_main("sim", path, "--out", tmp_path / "o", "--rerun", "off")
+    assert code == 2 and "terminal set" in err and err == f"tubempc sim: error: {exc.value}\n"

@@ -247,7 +247,7 @@ def simulate(scn: Scenario | str | os.PathLike | dict, out: str | os.PathLike | 
         try:
             sim.run(scn, d, od.path, observer=obs, solver=solver)
         except InfeasibleStart as exc:
-            raise ScenarioError(scn.path, str(exc)) from None
+            raise _user_error(exc) from None  # the CLI prints str(exc)
         except WorldError as exc:
             raise RunError(str(exc)) from None
         finally:
