@@ -74,8 +74,11 @@ fi
 # --- the wheelhouse: the versions installed in the project's venv, so the image computes what `sim` does here
 say "filling wheelhouse/"
 "$PY" -m pip freeze --exclude-editable 2>/dev/null | grep -v '^-e ' >"$TMP/constraints.txt"
-"$PY" -m pip wheel -q -w wheelhouse -c "$TMP/constraints.txt" . "setuptools>=68" 2>&1 | { grep -v '^WARNING: Location' || true; }
-rm -f wheelhouse/tubempc-*.whl  # the project is built from its sources in the image
+if ! "$PY" -m pip install -q --dry-run --ignore-installed --no-index --find-links wheelhouse \
+        -c "$TMP/constraints.txt" . "setuptools>=68" >/dev/null 2>&1; then  # else it holds them already
+    "$PY" -m pip wheel -q -w wheelhouse -c "$TMP/constraints.txt" . "setuptools>=68" 2>&1 | { grep -v '^WARNING: Location' || true; }
+    rm -f wheelhouse/tubempc-*.whl  # the project is built from its sources in the image
+fi
 
 say "building the image (offline: --network none)"
 docker build -q --network none --build-arg BASE="$BASE" -t tubempc . >/dev/null
