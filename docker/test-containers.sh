@@ -65,7 +65,7 @@ fi
 # --- the base image: Debian bookworm made by debootstrap (no registry can be reached), kept between runs
 if ! docker image inspect "$BASE" >/dev/null 2>&1; then
     say "making $BASE with debootstrap"
-    debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$TMP/rootfs" \
+    debootstrap --variant=minbase --include=python3,python3-venv,python3-pip,ca-certificates bookworm "$TMP/rootfs" \
         >"$TMP/debootstrap.log" 2>&1 || { tail "$TMP/debootstrap.log" >&2; exit 1; }
     tar -C "$TMP/rootfs" -c . | docker import - "$BASE" >/dev/null
     rm -rf "$TMP/rootfs"
