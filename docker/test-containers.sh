@@ -4,11 +4,12 @@
 # the containers, and the Docker engine when this script started it. Needs root (the engine) or a running engine.
 #   PY        the project's Python (default .venv/bin/python)
 #   KEEP=1    keep the temporary folder (the runs' outputs and logs)
+#   TUBEMPC_BASE  the base image's tag (default tubempc-base:bookworm)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 TUBEMPC=$(dirname "$PY")/tubempc
-BASE=tubempc-base:bookworm
+BASE=${TUBEMPC_BASE:-tubempc-base:bookworm}  # made by debootstrap when missing
 TMP=$(mktemp -d /tmp/tubempc-containers.XXXXXX)
 STARTED_DOCKERD=
 PROJECTS=()
