@@ -11,7 +11,7 @@ import pytest
 
 import tubempc
 import tubempc.api
-from common import ENV, PAPER, ROOT, run_cli, run_main
+from harness.cli import ENV, PAPER, ROOT, run_cli, run_main
 
 SHORT = tomllib.loads(PAPER.read_text().replace("duration = 10.0", "duration = 1.0"))
 

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from common import ENV, ROOT
+from harness.cli import ENV, ROOT
 
 
 def test_quickstart_script(tmp_path):

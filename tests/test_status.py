@@ -6,7 +6,7 @@ import sys
 import time
 
 from tubempc import status
-from common import PAPER, run_cli
+from harness.cli import PAPER, run_cli
 
 
 class Terminal(io.StringIO):
