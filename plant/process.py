@@ -29,9 +29,10 @@ class PlantProcess:
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
-        With out_dir, the CSV files are written as the run goes (flushed every tick)."""
+        With out_dir, the CSV files are written as the run goes: a block per sampling period, halfway
+        through it (away from the solves at the instants); what was recorded is at most delta old on disk."""
         ps, shell = self.session, self.shell
-        flushed = 0
+        flushed, rate = 0, ps.scn.feedback_rate
         shell.perform(ps.start(time.monotonic()), lambda replies: ps.receive_replies(replies, time.monotonic()))
         while shell.finished is None:
             dl = ps.next_deadline()
@@ -45,8 +46,9 @@ class PlantProcess:
             shell.perform(ps.advance(time.monotonic()))
             if out_dir is not None and self.started and self.rec._files is None:
                 self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
-            if self.world.tick > flushed:  # every tick: a little each time, not a burst at the sampling instants
-                flushed = self.world.tick
+            due = self.world.tick - (self.world.tick - rate // 2) % rate  # the last halfway tick reached
+            if due > flushed:
+                flushed = due
                 self.rec.flush()
             if progress:
                 progress.update(self.world.tick)

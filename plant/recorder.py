@@ -1,7 +1,8 @@
 """Run records: trajectory.csv, solves.csv and summary.json, shared by `sim` and the plant process.
 
-The CSV files are written as the run goes (`stream`, then `flush` after every sampling
-step), so a run that ends by failure or signal still leaves what it recorded; `write`
+The rows go into one preallocated array (tick, agent, column); the CSV files are written as the run
+goes, in blocks (`stream`, then `flush` at bounded intervals: the plant process flushes once per
+sampling period), so a run that ends by failure or signal still leaves what it recorded; `write`
 completes them and adds summary.json with the run's `status`.
 """
 from __future__ import annotations
@@ -43,7 +44,9 @@ class Recorder:
         a0 = scn.agents[0]
         self.n, self.m = a0.n, a0.m
         self.width = 2 * self.n + 2 * self.m + self.n  # x, xbar, ubar, u, w
-        self.rows = {i: np.full((ticks, self.width), np.nan) for i in self.ids}
+        self.data = np.full((ticks, len(self.ids), self.width), np.nan)  # (tick, agent in ids order, column)
+        self.rows = {i: self.data[:, k, :] for k, i in enumerate(self.ids)}  # views: one agent's rows
+        self._line = "%r,%d," + ",".join(["%r"] * self.width) + "\r\n"  # a trajectory.csv row, csv's dialect
         self.t = np.full(ticks, np.nan)
         self.count = 0
         self.solves: list[tuple] = []
@@ -71,22 +74,32 @@ class Recorder:
         if self._files is None:
             return
         tf, tw, sf, sw = self._files
-        for k in range(self._written, self.count):  # csv writes a float as its repr: exact
-            t = float(self.t[k])
-            tw.writerows([t, i, *self.rows[i][k].tolist()] for i in self.ids)
-        self._written = self.count
+        a, b = self._written, self.count
+        if b > a:  # one block, formatted as csv.writer would (a float as its repr: exact), a third faster
+            ids, A = self.ids, len(self.ids)
+            t = np.repeat(self.t[a:b], A).tolist()
+            line = self._line
+            tf.write("".join([line % (t[r], ids[r % A], *row)
+                              for r, row in enumerate(self.data[a:b].reshape(-1, self.width).tolist())]))
+        self._written = b
         for s in self.solves[self._solves_written:]:
             sw.writerow(_solve_row(s))
         self._solves_written = len(self.solves)
         tf.flush()
         sf.flush()
 
-    def record(self, tick: int, t: float, states: dict, outputs: dict, w: dict) -> None:
-        """One feedback tick: the state at its start and the command applied over it."""
+    def record(self, tick: int, t: float, states, outputs: dict, w) -> None:
+        """One feedback tick: the state at its start and the command applied over it.  states and w: per
+        agent (a dict) or every agent's stacked in the order of ids (World.X, World.W)."""
         self.t[tick] = t
-        for i in self.ids:
+        row, n, m = self.data[tick], self.n, self.m
+        A = len(self.ids)
+        row[:, :n] = states.reshape(A, n) if isinstance(states, np.ndarray) else [states[i] for i in self.ids]
+        row[:, -n:] = w.reshape(A, n) if isinstance(w, np.ndarray) else [w[i] for i in self.ids]
+        for k, i in enumerate(self.ids):
             o = outputs[i]
-            self.rows[i][tick] = np.concatenate([states[i], o.x_bar, o.u_bar, o.u, w[i]])
+            r = row[k]
+            r[n:2 * n], r[2 * n:2 * n + m], r[2 * n + m:2 * n + 2 * m] = o.x_bar, o.u_bar, o.u
         self.count = max(self.count, tick + 1)
 
     def solve(self, agent: int, info) -> None:

@@ -37,7 +37,8 @@ class PlantSession:
         self.scn, self.design, self.run, self.clock, self.run_id = scn, design, run, clock, run_id
         self._cmds_prefix = keys.cmds_all(run)[:-1]
         self._dims = {a.id: (a.n, a.m) for a in scn.agents}
-        self._boxes: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._cmd_keys: dict[str, tuple[int, ...]] = {}  # cmds/<ids> key -> ids
+        self._boxes: dict[tuple[int, ...], tuple] = {}
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
@@ -151,7 +152,13 @@ class PlantSession:
             return []
         try:
             if key.startswith(self._cmds_prefix):
-                return self._commands(keys.ids_of_cmds(key), decode(data, expect=Commands), key, now)
+                ids = self._cmd_keys.get(key)
+                if ids is None:  # parsed once per process's key (bounded: an adversary's keys do not pile up)
+                    ids = keys.ids_of_cmds(key)
+                    if len(self._cmd_keys) >= 4 * len(self.ids):
+                        self._cmd_keys.clear()
+                    self._cmd_keys[key] = ids
+                return self._commands(ids, decode(data, expect=Commands), key, now)
             i = keys.agent_id_of(key)
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
@@ -172,18 +179,13 @@ class PlantSession:
         """A process's commands of one tick: each judged alone, and only for the agents its key names."""
         if msg.run_id != self.run_id:
             raise ProtocolError(f"commands of run id {msg.run_id}, not this run's", "run_id")
-        unknown = [i for i in msg.ids if i not in self.ids]
-        if unknown:
-            raise ProtocolError(f"commands for agent {unknown[0]}, who is not in the scenario", "agent_id")
-        dims = [self._dims[i] for i in msg.ids]
-        n, m = sum(d[0] for d in dims), sum(d[1] for d in dims)
+        dims, n, m, lo, hi = self._shape(msg.ids)
         if msg.x_bar.shape != (n,) or msg.u.shape != (m,):
             raise ProtocolError(f"commands of {msg.u.size} inputs and {msg.x_bar.size} states for agents "
                                 f"{list(msg.ids)}, who have {m} and {n}", "shape")
         if msg.tick > self.world.tick:
             raise ProtocolError(f"commands for tick {msg.tick} during tick {self.world.tick}", "range")
-        lo, hi = self._box(msg.ids)
-        outside = bool(np.any(msg.u < lo) or np.any(msg.u > hi))
+        outside = bool((msg.u < lo).any() or (msg.u > hi).any())
         out = []
         for c in msg.unpack(dims):
             try:
@@ -201,13 +203,20 @@ class PlantSession:
                 out += self._reject(key, exc)
         return out
 
-    def _box(self, ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """The input boxes of agents `ids`, concatenated (kept per ids: a process sends the same ones)."""
-        box = self._boxes.get(ids)
-        if box is None:
+    def _shape(self, ids: tuple[int, ...]) -> tuple:
+        """(dims, n, m, lo, hi) of agents `ids`: each one's (n, m), their sums and their input boxes
+        concatenated (kept per ids, at most a few per process: a process sends the same ones)."""
+        shape = self._boxes.get(ids)
+        if shape is None:
+            unknown = [i for i in ids if i not in self.ids]
+            if unknown:
+                raise ProtocolError(f"commands for agent {unknown[0]}, who is not in the scenario", "agent_id")
+            dims = [self._dims[i] for i in ids]
             U = np.concatenate([self.scn.agent(i).input_box for i in ids])
-            box = self._boxes[ids] = (U[:, 0], U[:, 1])
-        return box
+            if len(self._boxes) >= 4 * len(self.ids):
+                self._boxes.clear()
+            shape = self._boxes[ids] = (dims, sum(d[0] for d in dims), sum(d[1] for d in dims), U[:, 0], U[:, 1])
+        return shape
 
     def _ready(self, r: Ready) -> list:
         out = []
@@ -336,10 +345,10 @@ class PlantSession:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
         else:
             self.deadline = self.t0 + (w.tick + 1) * w.h
-        bad = [i for i in self.scn.ids if not np.all(np.isfinite(w.x[i]))]
-        if bad:
-            return self._fail(f"agent {bad[0]}: the state became non-finite at t = {w.t:.2f} s")
-        x = np.concatenate([w.x[i] for i in self.scn.ids])
+        x = w.X  # every agent's state, in the order of scn.ids
+        if not np.isfinite(x).all():
+            bad = next(i for i in self.scn.ids if not np.isfinite(w.x[i]).all())
+            return self._fail(f"agent {bad}: the state became non-finite at t = {w.t:.2f} s")
         lost = tuple(sorted(self.lost - set(self.rejoining)))  # an agent that finds itself here starts over
         return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id,
                                                                    lost=lost)),
@@ -417,7 +426,7 @@ class PlantSession:
     def _record(self, now: float) -> list:
         w = self.world
         self.last.update(self.cmds)
-        self.rec.record(w.tick, w.t, w.x, self.cmds, {i: w.disturbance(i) for i in self.scn.ids})
+        self.rec.record(w.tick, w.t, w.X, self.cmds, w.W)
         self.tick_times.append(now - self.tick_start)
         return [Observe("tick", (w.tick, w.t, dict(w.x), dict(self.cmds)))]
 

@@ -4,12 +4,17 @@
 with `world_substeps` RK4 substeps; the disturbance is evaluated inside the
 integrator at every stage time.  A missing command holds the previous one.  A state that becomes
 NaN or infinite is a `WorldError`, never a value passed on.
+
+The hot path is arrays: the states of all agents are one vector `X` (in the scenario's order), the held
+inputs one vector, and a tick is one evaluation of one compiled CasADi function (every agent, and the
+disturbance at the next tick's start for the logs) on preallocated buffers, with no conversion.
 """
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 
+from tubempc.problem.disturbances import ball_draws
 from tubempc.problem.dynamics import agent_dynamics, rk4
 from tubempc.problem.scenario import Scenario
 
@@ -24,41 +29,74 @@ class World:
         self.h = scn.delta / scn.feedback_rate
         self.tick = 0
         self.ticks = scn.steps * scn.feedback_rate  # the last tick is observed, not integrated
-        self.x = {a.id: a.x0.astype(float).copy() for a in scn.agents}
-        self.u_held = {a.id: np.zeros(a.m) for a in scn.agents}
-        outs_x, outs_w, ins = [], [], []
-        t0 = ca.SX.sym("t0")
-        self._random = [a.id for a in scn.agents if a.disturbance.name == "uniform_ball"]
+        self.ids = tuple(a.id for a in scn.agents)
+        self._slices, self._uslices = {}, {}
+        o = q = 0
+        for a in scn.agents:
+            self._slices[a.id], self._uslices[a.id] = slice(o, o + a.n), slice(q, q + a.m)
+            o, q = o + a.n, q + a.m
+        self.X = np.concatenate([a.x0.astype(float) for a in scn.agents])  # a fresh array every tick
+        self.U = np.zeros(q)  # the held inputs
+        self._x: dict[int, np.ndarray] | None = None
+        t0, t1 = ca.SX.sym("t0"), ca.SX.sym("t1")
+        ins, outs_x, outs_w = [], [], []
         for a in scn.agents:
             f = agent_dynamics(a)
-            x, u, p = ca.SX.sym(f"x{a.id}", a.n), ca.SX.sym(f"u{a.id}", a.m), ca.SX.sym(f"p{a.id}", a.n)
+            x, u = ca.SX.sym(f"x{a.id}", a.n), ca.SX.sym(f"u{a.id}", a.m)
+            p, p1 = ca.SX.sym(f"p{a.id}", a.n), ca.SX.sym(f"q{a.id}", a.n)
             dist = a.disturbance
 
             def rhs(xx, tt, f=f, u=u, p=p, dist=dist):
                 return f(xx, u) + dist.expr(tt, p)  # eq. (1)
-            xk = rk4(rhs, x, t0, self.h, scn.world_substeps)
-            ins += [x, u, p]
-            outs_x.append(xk)
-            outs_w.append(dist.expr(t0, p))
-        X, Uin, Pin = (ca.vertcat(*ins[k::3]) for k in range(3))
-        # all agents in one compiled call: next states and w(t0)
-        self._fn = ca.Function("world", [X, Uin, t0, Pin], [ca.vertcat(*outs_x)])
-        self._wfn = ca.Function("w", [t0, Pin], [ca.vertcat(*outs_w)])
-        self._slices = {}
-        o = 0
-        for a in scn.agents:
-            self._slices[a.id] = slice(o, o + a.n)
-            o += a.n
-        self._p = np.zeros(o)
-        self._w_now = np.asarray(self._wfn(0.0, self._params())).ravel()
+            outs_x.append(rk4(rhs, x, t0, self.h, scn.world_substeps))
+            outs_w.append(dist.expr(t1, p1))
+            ins += [x, u, p, p1]
+        X, Uin, Pin, P1in = (ca.vertcat(*ins[k::4]) for k in range(4))
+        # all agents in one compiled call: x(t0 + h) from x(t0), and w(t1) with the next tick's parameters;
+        # cse: the terms every agent shares (a common w(t)) are evaluated once, to the same bits
+        fn = ca.Function("world", [X, Uin, t0, Pin, t1, P1in], [ca.vertcat(*outs_x), ca.vertcat(*outs_w)],
+                         {"cse": True})
+        self._wfn = ca.Function("w", [t1, P1in], [ca.vertcat(*outs_w)], {"cse": True})
+        # the random disturbances' draws, per state dimension: agents, seeds, bounds and where they go in p
+        random = [a for a in scn.agents if a.disturbance.name == "uniform_ball"]
+        self._draws = []
+        for n in sorted({a.n for a in random}):
+            grp = [a for a in random if a.n == n]
+            idx = np.concatenate([np.arange(self._slices[a.id].start, self._slices[a.id].stop) for a in grp])
+            self._draws.append((n, np.array([a.id for a in grp]),
+                                np.array([int(a.disturbance.params.get("seed", 0)) for a in grp]),
+                                np.array([float(a.disturbance.params["bound"]) for a in grp]), idx))
+        self._p_tick, self._p = -1, np.zeros(o)
+        self._p_next = self._params(0)
+        self.W = np.asarray(self._wfn(0.0, self._p_next)).ravel()  # w at the current tick's start (the logs)
+        # the buffers of the compiled call: inputs written in place, outputs read back
+        self._buf, self._eval = fn.buffer()
+        self._in_X, self._in_t0, self._in_P = np.zeros(o), np.zeros(1), np.zeros(o)
+        self._in_t1, self._in_P1 = np.zeros(1), np.zeros(o)
+        self._out_X, self._out_W = np.zeros(o), np.zeros(o)
+        for k, a in enumerate((self._in_X, self.U, self._in_t0, self._in_P, self._in_t1, self._in_P1)):
+            self._buf.set_arg(k, memoryview(a))
+        self._buf.set_res(0, memoryview(self._out_X))
+        self._buf.set_res(1, memoryview(self._out_W))
 
-    def _stack(self, d: dict) -> np.ndarray:
-        return np.concatenate([d[i] for i in self.x])
+    def _params(self, tick: int) -> np.ndarray:
+        """p of every agent at `tick` (the random disturbances' samples; zero for the others)."""
+        p = np.zeros(self._p.size)
+        for n, ids, seeds, bounds, idx in self._draws:
+            p[idx] = ball_draws(seeds, ids, bounds, n, tick).ravel()
+        return p
 
-    def _params(self) -> np.ndarray:
-        for i in self._random:
-            self._p[self._slices[i]] = self.scn.agent(i).disturbance.tick_params(i, self.tick)
-        return self._p
+    @property
+    def x(self) -> dict[int, np.ndarray]:
+        """Each agent's state: read-only views of this tick's X."""
+        if self._x is None:
+            X = self.X
+            self._x = {i: X[s] for i, s in self._slices.items()}
+        return self._x
+
+    @property
+    def u_held(self) -> dict[int, np.ndarray]:
+        return {i: self.U[s].copy() for i, s in self._uslices.items()}
 
     @property
     def t(self) -> float:
@@ -68,23 +106,39 @@ class World:
     def done(self) -> bool:
         return self.tick >= self.ticks
 
+    def state_slice(self, i: int) -> slice:
+        return self._slices[i]
+
     def disturbance(self, i: int) -> np.ndarray:
         """w_i at the current tick's start (for the logs)."""
-        return self._w_now[self._slices[i]].copy()
+        return self.W[self._slices[i]].copy()
 
     def step(self, commands: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Integrate all agents over [t, t + h] with the commands held; return the new states."""
+        U, us = self.U, self._uslices
         for i, u in commands.items():
-            self.u_held[i] = np.asarray(u, dtype=float)
-        # lists, not arrays, into CasADi: the conversion is cheaper than from numpy
-        xn = np.array(self._fn.call([self._stack(self.x).tolist(), self._stack(self.u_held).tolist(), self.t,
-                                     self._params().tolist()])[0].nonzeros())
-        for i in self.x:
-            if not np.isfinite(xn[self._slices[i]]).all():
-                raise WorldError(f"agent {i}: state became non-finite at t = {self.t + self.h:.6g} s "
-                                 f"(x = {self.x[i].tolist()} at t = {self.t:.6g} s, u = {self.u_held[i].tolist()})")
+            U[us[i]] = u
+        return self.step_held()
+
+    def step_held(self) -> dict[int, np.ndarray]:
+        """`step` with the inputs already in `U` (written in place by the caller)."""
+        self._in_X[:] = self.X
+        self._in_t0[0] = self.t
+        self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
+        self._in_t1[0] = (self.tick + 1) * self.h  # = the next tick's self.t
+        p1 = self._params(self.tick + 1)
+        self._in_P1[:] = p1
+        self._eval()
+        xn = self._out_X
+        if not np.isfinite(xn).all():
+            i = next(i for i, s in self._slices.items() if not np.isfinite(xn[s]).all())
+            s, u = self._slices[i], self.U[self._uslices[i]]
+            raise WorldError(f"agent {i}: state became non-finite at t = {self.t + self.h:.6g} s "
+                             f"(x = {self.X[s].tolist()} at t = {self.t:.6g} s, u = {u.tolist()})")
         self.tick += 1
-        self._w_now = np.array(self._wfn.call([self.t, self._params().tolist()])[0].nonzeros())
-        for i in self.x:
-            self.x[i] = xn[self._slices[i]]
-        return {i: x.copy() for i, x in self.x.items()}
+        self.X = xn.copy()
+        self.X.flags.writeable = False
+        self._x = None
+        self._p_next = p1
+        self.W = self._out_W.copy()
+        return self.x

@@ -37,14 +37,11 @@ class Disturbance:
         raise ValueError(f"unknown disturbance '{self.name}'")
 
     def tick_params(self, agent_id: int, tick: int) -> np.ndarray:
-        """Per-tick parameter: a uniform sample in the ball of radius `bound` (seeded)."""
+        """Per-tick parameter: a uniform sample in the ball of radius `bound` (seeded, see `ball_draws`)."""
         if self.name != "uniform_ball":
             return np.zeros(self.n)
-        rng = np.random.default_rng([int(self.params.get("seed", 0)), agent_id, tick])
-        d = rng.standard_normal(self.n)
-        d /= max(np.linalg.norm(d), 1e-300)
-        r = float(self.params["bound"]) * rng.random() ** (1.0 / self.n)
-        return r * d
+        return ball_draws(np.array([int(self.params.get("seed", 0))]), np.array([agent_id]),
+                          np.array([float(self.params["bound"])]), self.n, tick)[0]
 
     def sup_norm(self) -> tuple[float, float | None]:
         """(sup_t ||w(t)||, a time where it is attained or None)."""
@@ -90,6 +87,33 @@ class Disturbance:
 
     def _vec(self, key: str) -> np.ndarray:
         return np.asarray(self.params[key], dtype=float)
+
+
+_GOLDEN, _M1, _M2 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """SplitMix64's finaliser, elementwise on a uint64 array (arithmetic modulo 2^64)."""
+    z = (z ^ (z >> np.uint64(30))) * _M1
+    z = (z ^ (z >> np.uint64(27))) * _M2
+    return z ^ (z >> np.uint64(31))
+
+
+def ball_draws(seeds: np.ndarray, ids: np.ndarray, bounds: np.ndarray, n: int, tick: int) -> np.ndarray:
+    """One uniform sample in the n-ball of radius bounds[a] for every agent a at `tick`, as rows (A, n).
+
+    Counter-based: a sample depends on (seed, agent id, tick) only, through a SplitMix64 hash, so all agents
+    of a tick are drawn in a few array operations and a run is reproducible whatever its layout.  Direction:
+    a normalised Gaussian vector (Box-Muller); radius: bound * U^(1/n)."""
+    A = len(ids)
+    with np.errstate(over="ignore"):
+        z = _mix(seeds.astype(np.uint64) * _GOLDEN + ids.astype(np.uint64))
+        z = _mix(z ^ (np.full(A, tick, dtype=np.uint64) * _M2 + _GOLDEN))
+        z = _mix(z[:, None] + np.arange(1, 2 * n + 2, dtype=np.uint64)[None, :] * _GOLDEN)
+    u = ((z >> np.uint64(11)).astype(float) + 0.5) * 2.0 ** -53  # in (0, 1)
+    g = np.sqrt(-2.0 * np.log(u[:, :n])) * np.cos(2.0 * math.pi * u[:, n:2 * n])  # Box-Muller
+    g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    return g * (bounds * u[:, 2 * n] ** (1.0 / n))[:, None]
 
 
 # name -> (required parameters, optional parameters); any other parameter is an error

@@ -60,8 +60,7 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
                 recorder.sent(i, *sent)
                 if observer:
                     observer.plan(controllers[i].as_sent(msg), out.solve)
-        w = {i: world.disturbance(i) for i in order}
-        recorder.record(tick, t, world.x, outputs, w)
+        recorder.record(tick, t, world.X, outputs, world.W)
         if observer:
             observer.tick(tick, t, world.x, outputs)
         if progress:

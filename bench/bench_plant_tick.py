@@ -1,0 +1,209 @@
+"""The plant's own cost per feedback tick, and `tubempc sim`'s loop against its solves.
+
+    .venv/bin/python bench/bench_plant_tick.py session SCENARIO [--ticks 500] [--per-process K]
+    .venv/bin/python bench/bench_plant_tick.py realtime SCENARIO [--window 3]
+    .venv/bin/python bench/bench_plant_tick.py sim SCENARIO [--steps S]
+
+session   the PlantSession (world, recorder, bookkeeping) driven without Zenoh, on a virtual realtime clock: per
+          tick the States it publishes are encoded, each agent process's Commands (and, at every sampling
+          instant, each agent's Plan with its solve record) go in as the bytes the agents would send, and the
+          CSV files are streamed to a temporary directory as the plant process does.  Prints the median and p95
+          CPU time of a tick, and of its parts.  This is the Python a plant process adds to the Zenoh floor.
+realtime  `tubempc run SCENARIO --clock realtime --rerun off`, one process per agent: the plant's CPU time
+          (user + system, all threads, /proc/<pid>/stat) over `--window` s once its trajectory grows,
+          per tick = CPU / (window / h).  Missed commands from summary.json.
+sim       the in-process closed loop: ms per step of the loop and the sum of its solves' own times (solves.csv),
+          and their ratio (the target of issue 18: <= 1.5).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _pct(v: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(v), q))
+
+
+# ---------------------------------------------------------------- session: the plant's Python, no Zenoh
+def bench_session(path: str, ticks: int, per_process: int) -> None:
+    from tubempc.launcher import groups
+    from tubempc.plant.session import PlantSession
+    from tubempc.problem.scenario import load
+    from tubempc.problem.tube import design as make_design
+    from tubempc.protocol import keys
+    from tubempc.protocol.actions import Publish
+    from tubempc.protocol.codec import encode
+    from tubempc.protocol.messages import Commands, Plan, Ready, SolveInfo
+
+    scn = load(path)
+    d = make_design(scn)
+    ticks = min(ticks, scn.steps * scn.feedback_rate - 1)
+    run, rid = "bench", 7
+    ps = PlantSession(scn, d, run, clock="realtime", run_id=rid)
+    h = ps.world.h
+    now = 0.0
+    ps.start(now)
+    ps.receive_replies([], now)
+    for i in scn.ids:
+        ps.receive_liveliness(keys.agent_alive(run, i), True, now)
+        ps.receive_message(keys.ready(run, i), encode(Ready(agent_id=i, neighbours=d.agents[i].neighbours,
+                                                            run_id=rid)), now)
+    procs = groups(scn.ids, per_process)
+    spec = {a.id: a for a in scn.agents}
+    N = round(scn.horizon / scn.delta)
+    tmp = tempfile.TemporaryDirectory()
+    parts: dict[str, list[float]] = {"tick": [], "commands": [], "plans": [], "advance": [], "flush": []}
+    clock = time.process_time
+    out = ps.advance(now)  # every agent is ready: tick 0's states go out
+    ps.rec.stream(tmp.name)
+    for k in range(ticks):
+        if not any(isinstance(a, Publish) and a.key == keys.states(run) for a in out):
+            raise RuntimeError(f"tick {k}: the plant published no states ({ps.phase})")
+        plans, cmds = [], []  # what the agents send, encoded before the clock runs
+        if k % scn.feedback_rate == 0:  # every agent's plan of this instant, with its solve
+            step = k // scn.feedback_rate
+            for i in scn.ids:
+                a = spec[i]
+                p = Plan(agent_id=i, step=step, t=step * scn.delta, z_tilde=d.agents[i].z_tilde,
+                         x_bar=np.zeros((N + 1, a.n)), u_bar=np.zeros((N, a.m)), run_id=rid,
+                         solve=SolveInfo(step=step, status="Solve_Succeeded", iterations=3, solve_time_s=1e-3,
+                                         fallback=False, late_plans=0, rejected=0, solver="sqpmethod",
+                                         attempt_times_s=(1e-3,)))
+                plans.append((keys.plan(run, i), encode(p)))
+        for ids in procs:
+            n = sum(spec[i].n for i in ids)
+            m = sum(spec[i].m for i in ids)
+            cmds.append((keys.cmds(run, ids), encode(Commands(tick=k, ids=tuple(ids), u=np.zeros(m),
+                                                              x_bar=np.zeros(n), u_bar=np.zeros(m), run_id=rid))))
+        c1 = clock()
+        for key, data in plans:
+            ps.receive_message(key, data, now)
+        c2 = clock()
+        for key, data in cmds:
+            ps.receive_message(key, data, now)
+        c3 = clock()
+        if ps.t0 is not None:
+            now = ps.t0 + (k + 1) * h  # the next tick's wall time (tick 0 sets t0)
+        out = ps.advance(now)  # the tick completes: record, step the world, the next states out
+        c4 = clock()
+        if k % scn.feedback_rate == scn.feedback_rate // 2:
+            ps.rec.flush()  # as the plant process: a block per sampling period, halfway through it
+        c5 = clock()
+        c0 = c1
+        if k:  # tick 0 holds the first solves
+            for name, a, b in (("tick", c0, c5), ("plans", c1, c2), ("commands", c2, c3), ("advance", c3, c4),
+                               ("flush", c4, c5)):
+                parts[name].append(1e6 * (b - a))
+        if ps.phase == "done":
+            raise RuntimeError(f"the session ended at tick {k}: {out}")
+    if ps.rec.counters["missed_commands"]:
+        raise RuntimeError(f"{ps.rec.counters['missed_commands']} commands missed: the driver is wrong")
+    tmp.cleanup()
+    print(f"{path}: {len(scn.ids)} agents in {len(procs)} process(es), {ticks} ticks, clock realtime (virtual), "
+          f"load average {os.getloadavg()[0]:.2f}")
+    total = sum(parts["tick"])
+    for name, v in parts.items():
+        print(f"  {name:>9}: median {statistics.median(v):8.1f} us  p95 {_pct(v, 95):8.1f} us  "
+              f"mean {statistics.fmean(v):8.1f} us  ({100 * sum(v) / total:5.1f} %)")
+
+
+# ---------------------------------------------------------------- realtime: the plant process's CPU
+def _cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime (fields 14, 15)
+
+
+def bench_realtime(path: str, window: float) -> None:
+    import psutil
+    from tubempc.problem.scenario import load
+    scn = load(path)
+    h = scn.delta / scn.feedback_rate
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "tubempc.cli", "run", path, "--out", out, "--rerun", "off", "--clock",
+               "realtime"]
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            traj = Path(out) / "trajectory.csv"
+            t_end = time.monotonic() + 300
+            while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
+                if time.monotonic() > t_end:
+                    raise RuntimeError("the run did not start within 300 s")
+                time.sleep(0.05)
+            time.sleep(0.5)  # past the start's transient
+            plant = next(c for c in psutil.Process(p.pid).children() if "plant" in c.cmdline())
+            c0, t0 = _cpu_s(plant.pid), time.monotonic()
+            time.sleep(window)
+            c1, t1 = _cpu_s(plant.pid), time.monotonic()
+            _, err = p.communicate(timeout=600)
+            if p.returncode != 0:
+                raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
+            s = json.loads((Path(out) / "summary.json").read_text())["run"]
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    us = 1e6 * (c1 - c0) / ((t1 - t0) / h)
+    print(f"{path}: plant {us:.0f} us of CPU per tick over {t1 - t0:.1f} s; missed {s['missed_commands']}, "
+          f"candidates {s['candidates']}, latency p50 {1e3 * s['latency_p50_s']:.1f} ms; "
+          f"load average {os.getloadavg()[0]:.2f}")
+
+
+# ---------------------------------------------------------------- sim: loop against its solves
+def bench_sim(path: str, steps: int | None) -> None:
+    from tubempc.problem.scenario import load
+    src = Path(path).read_text()
+    with tempfile.TemporaryDirectory() as out:
+        if steps is not None:
+            scn = load(path)
+            dur = steps * scn.delta
+            lines = [f"duration = {dur!r}" if ln.strip().startswith("duration") else ln for ln in src.splitlines()]
+            path = str(Path(out) / Path(path).name)
+            Path(path).write_text("\n".join(lines) + "\n")
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", path, "--out", out, "--rerun", "off"],
+                           cwd=ROOT, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            raise RuntimeError(r.stderr.strip().splitlines()[-1] if r.stderr.strip() else str(r.returncode))
+        s = json.loads((Path(out) / "summary.json").read_text())["run"]
+        with open(Path(out) / "solves.csv") as fh:
+            solve = sum(float(row["solve_time_s"]) for row in csv.DictReader(fh))
+    loop = s["wall_time_s"]
+    n = s["steps"] + 1
+    print(f"{path}: sim {1e3 * loop / n:.1f} ms per step ({n} steps), solves {1e3 * solve / n:.1f} ms per step, "
+          f"loop / solves = {loop / solve:.2f}; process wall {wall:.1f} s; load average {os.getloadavg()[0]:.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["session", "realtime", "sim"])
+    ap.add_argument("scenario")
+    ap.add_argument("--ticks", type=int, default=500)
+    ap.add_argument("--per-process", type=int, default=1)
+    ap.add_argument("--window", type=float, default=3.0)
+    ap.add_argument("--steps", type=int, default=None, help="sim: shorten the run to this many steps")
+    a = ap.parse_args()
+    if a.what == "session":
+        bench_session(a.scenario, a.ticks, a.per_process)
+    elif a.what == "realtime":
+        bench_realtime(a.scenario, a.window)
+    else:
+        bench_sim(a.scenario, a.steps)
+
+
+if __name__ == "__main__":
+    main()
