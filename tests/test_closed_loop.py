@@ -229,14 +229,15 @@ def test_non_finite_state_is_a_world_error(paper):
 
 
 def test_diverging_sim_fails_in_one_line(tmp_path):
-    """A disturbance of 1e5 (within the bounds) drives the state to inf in the first tick: exit 1, one line."""
+    """A disturbance of 1e5 (within the bounds) drives the state to inf in the second tick (the draws of the
+    counter-based uniform_ball stream, issue 18): exit 1, one line."""
     p = tmp_path / "diverges.toml"
     p.write_text(PAPER.read_text().replace('disturbance = { name = "paper_sinusoid" }',
                                            'disturbance = { name = "uniform_ball", bound = 1e5 }'))
     code, out, err = run_main("sim", p, "--rerun", "off", "--out", tmp_path / "out")
     assert code == 1 and out == ""
     assert len(err.strip().splitlines()) == 1, err
-    assert err.startswith("tubempc sim: failed: agent 1: state became non-finite at t = 0.01 s"), err
+    assert err.startswith("tubempc sim: failed: agent 2: state became non-finite at t = 0.02 s"), err
 
 
 def test_summary_reports_a_nan_state_as_a_violation(paper):
