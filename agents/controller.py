@@ -80,6 +80,14 @@ def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict
     return ctrls
 
 
+def _dense(fn, *args: np.ndarray) -> np.ndarray:
+    """fn's (dense) first output at numpy arguments; a casadi Function gets lists (the numpy -> DM -> numpy
+    conversions cost more than these small evaluations: issue 18)."""
+    if isinstance(fn, ca.Function) and fn.sparsity_out(0).is_dense():
+        return np.array(fn.call([a.tolist() for a in args])[0].nonzeros()).reshape(fn.size_out(0), order="F")
+    return np.asarray(fn(*args))
+
+
 class AgentController:
     """Agent i's controller.  `neighbour_z` maps each j in N_i to its tube radius z_j
     (announced by j over the network, or taken from a full design in-process)."""
@@ -438,13 +446,13 @@ class AgentController:
         x, u = self._sol.x_bar, self._sol.u_bar
         xN = x[-1]
         u_loc = self.u_ss - self.d.terminal.K @ (xN - self.x_des)
-        xn = np.asarray(self._loc_step(xN)).ravel()
+        xn = _dense(self._loc_step, xN).ravel()
         return np.vstack([x[1:], xn]), np.vstack([u[1:], u_loc])
 
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)
         self._sol = sol
-        x_ticks = np.asarray(self._interval(sol.x_bar[0], sol.u_bar[0])).reshape(self.rate, self.n)
+        x_ticks = _dense(self._interval, sol.x_bar[0], sol.u_bar[0])
         self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
                          x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
         self.plans[step] = (self.plan, x_ticks)

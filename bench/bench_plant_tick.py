@@ -133,9 +133,10 @@ def bench_realtime(path: str, window: float) -> None:
     scn = load(path)
     h = scn.delta / scn.feedback_rate
     with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "tubempc.cli", "run", path, "--out", out, "--rerun", "off", "--clock",
+        cmd = [sys.executable, "-m", "tubempc.cli", "run", str(Path(path).resolve()), "--out", out, "--rerun", "off", "--clock",
                "realtime"]
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        # cwd: the temporary directory, so that PYTHONPATH may name another tree (a before/after comparison)
+        p = subprocess.Popen(cmd, cwd=out, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             traj = Path(out) / "trajectory.csv"
             t_end = time.monotonic() + 300
@@ -174,8 +175,8 @@ def bench_sim(path: str, steps: int | None) -> None:
             path = str(Path(out) / Path(path).name)
             Path(path).write_text("\n".join(lines) + "\n")
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", path, "--out", out, "--rerun", "off"],
-                           cwd=ROOT, capture_output=True, text=True)
+        r = subprocess.run([sys.executable, "-m", "tubempc.cli", "sim", str(Path(path).resolve()), "--out", out,
+                            "--rerun", "off"], cwd=out, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if r.returncode != 0:
             raise RuntimeError(r.stderr.strip().splitlines()[-1] if r.stderr.strip() else str(r.returncode))
