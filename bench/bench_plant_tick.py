@@ -127,14 +127,19 @@ def _cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime (fields 14, 15)
 
 
+def _rows(path: Path) -> int:
+    with open(path, "rb") as fh:
+        return sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
+
+
 def bench_realtime(path: str, window: float) -> None:
     import psutil
     from tubempc.problem.scenario import load
     scn = load(path)
     h = scn.delta / scn.feedback_rate
     with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "tubempc.cli", "run", str(Path(path).resolve()), "--out", out, "--rerun", "off", "--clock",
-               "realtime"]
+        cmd = [sys.executable, "-m", "tubempc.cli", "run", str(Path(path).resolve()), "--out", out, "--rerun", "off",
+               "--clock", "realtime"]
         # cwd: the temporary directory, so that PYTHONPATH may name another tree (a before/after comparison)
         p = subprocess.Popen(cmd, cwd=out, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
@@ -146,9 +151,9 @@ def bench_realtime(path: str, window: float) -> None:
                 time.sleep(0.05)
             time.sleep(0.5)  # past the start's transient
             plant = next(c for c in psutil.Process(p.pid).children() if "plant" in c.cmdline())
-            c0, t0 = _cpu_s(plant.pid), time.monotonic()
+            c0, t0, r0 = _cpu_s(plant.pid), time.monotonic(), _rows(traj)
             time.sleep(window)
-            c1, t1 = _cpu_s(plant.pid), time.monotonic()
+            c1, t1, r1 = _cpu_s(plant.pid), time.monotonic(), _rows(traj)
             _, err = p.communicate(timeout=600)
             if p.returncode != 0:
                 raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
@@ -158,9 +163,11 @@ def bench_realtime(path: str, window: float) -> None:
                 p.kill()
                 p.wait()
     us = 1e6 * (c1 - c0) / ((t1 - t0) / h)
-    print(f"{path}: plant {us:.0f} us of CPU per tick over {t1 - t0:.1f} s; missed {s['missed_commands']}, "
-          f"candidates {s['candidates']}, latency p50 {1e3 * s['latency_p50_s']:.1f} ms; "
-          f"load average {os.getloadavg()[0]:.2f}")
+    done = (r1 - r0) / len(scn.ids)  # ticks recorded meanwhile (to within a flush block)
+    print(f"{path}: plant {us:.0f} us of CPU per tick over {t1 - t0:.1f} s ({done:.0f} ticks recorded of "
+          f"{(t1 - t0) / h:.0f}: {1e6 * (c1 - c0) / max(done, 1):.0f} us per tick done); "
+          f"missed {s['missed_commands']}, candidates {s['candidates']}, "
+          f"latency p50 {1e3 * s['latency_p50_s']:.1f} ms; load average {os.getloadavg()[0]:.2f}")
 
 
 # ---------------------------------------------------------------- sim: loop against its solves

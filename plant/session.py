@@ -428,7 +428,7 @@ class PlantSession:
         self.last.update(self.cmds)
         self.rec.record(w.tick, w.t, w.X, self.cmds, w.W)
         self.tick_times.append(now - self.tick_start)
-        return [Observe("tick", (w.tick, w.t, dict(w.x), dict(self.cmds)))]
+        return [Observe("tick", (w.tick, w.t, w.x, dict(self.cmds)))]  # w.x: a fresh dict of read-only views
 
     def _draining(self, now: float, out: list) -> bool:
         """Wait (at most DRAIN s) for the plans of the last instant, which travel apart from the commands."""
