@@ -96,10 +96,10 @@ class Recorder:
         A = len(self.ids)
         row[:, :n] = states.reshape(A, n) if isinstance(states, np.ndarray) else [states[i] for i in self.ids]
         row[:, -n:] = w.reshape(A, n) if isinstance(w, np.ndarray) else [w[i] for i in self.ids]
-        for k, i in enumerate(self.ids):
-            o = outputs[i]
-            r = row[k]
-            r[n:2 * n], r[2 * n:2 * n + m], r[2 * n + m:2 * n + 2 * m] = o.x_bar, o.u_bar, o.u
+        outs = [outputs[i] for i in self.ids]  # gathered column by column: one copy each, not 3 per agent
+        row[:, n:2 * n] = np.concatenate([o.x_bar for o in outs]).reshape(A, n)
+        row[:, 2 * n:2 * n + m] = np.concatenate([o.u_bar for o in outs]).reshape(A, m)
+        row[:, 2 * n + m:2 * n + 2 * m] = np.concatenate([o.u for o in outs]).reshape(A, m)
         self.count = max(self.count, tick + 1)
 
     def solve(self, agent: int, info) -> None:

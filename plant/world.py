@@ -116,8 +116,11 @@ class World:
     def step(self, commands: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Integrate all agents over [t, t + h] with the commands held; return the new states."""
         U, us = self.U, self._uslices
-        for i, u in commands.items():
-            U[us[i]] = u
+        if len(commands) == len(us):  # every agent's: one gather
+            U[:] = np.concatenate([commands[i] for i in self.ids])
+        else:
+            for i, u in commands.items():
+                U[us[i]] = u
         return self.step_held()
 
     def step_held(self) -> dict[int, np.ndarray]:
