@@ -36,6 +36,7 @@ class PlantSession:
         messages of any other run are rejected."""
         self.scn, self.design, self.run, self.clock, self.run_id = scn, design, run, clock, run_id
         self._cmds_prefix = keys.cmds_all(run)[:-1]
+        self._states_key = keys.states(run)
         self._dims = {a.id: (a.n, a.m) for a in scn.agents}
         self._cmd_keys: dict[str, tuple[int, ...]] = {}  # cmds/<ids> key -> ids
         self._boxes: dict[tuple[int, ...], tuple] = {}
@@ -194,7 +195,7 @@ class PlantSession:
                     raise ProtocolError(f"command for agent {i} on the key of agents {list(ids)}", "agent_id")
                 if c.tick <= self.last_tick[i]:
                     raise ProtocolError(f"command for tick {c.tick}, not after {self.last_tick[i]}", "stale")
-                U = self.scn.agent(i).input_box
+                U = self.scn.agent(i).input_box if outside else None
                 if outside and (np.any(c.u < U[:, 0]) or np.any(c.u > U[:, 1])):
                     raise ProtocolError(f"command u = {np.round(c.u, 6).tolist()} outside the input box "
                                         f"{U.tolist()}", "range")
@@ -350,20 +351,20 @@ class PlantSession:
             bad = next(i for i in self.scn.ids if not np.isfinite(w.x[i]).all())
             return self._fail(f"agent {bad}: the state became non-finite at t = {w.t:.2f} s")
         lost = tuple(sorted(self.lost - set(self.rejoining)))  # an agent that finds itself here starts over
-        return out + [Publish(keys.states(self.run), encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id,
+        return out + [Publish(self._states_key, encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id,
                                                                    lost=lost)),
                               droppable=self.clock == "realtime", urgent=True)]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
-        for i in sorted(self.ids - self.lost - set(self.cmds)):
+        for i in sorted(self.ids - self.lost - self.cmds.keys()):
             if now - self.last_heard[i] > self.scn.agent_timeout and w.tick > 0:
                 out += self._lose(i, f"sent no command for {self.scn.agent_timeout:g} s")
         if self.phase == "done":
             return False
         for i in self.lost:
             self.cmds[i] = self._safe_command(i)
-        complete = self.ids <= set(self.cmds)
+        complete = self.cmds.keys() >= self.ids
         if self.clock == "lockstep" or w.tick == 0:
             if not complete:
                 if now >= self.deadline:
