@@ -42,8 +42,8 @@ class AgentSpec:
     Q: np.ndarray
     R: np.ndarray
     P: np.ndarray | None  # None = "auto" (LQR of the linearisation)
-    rho: float
-    k_under: float
+    rho: float | str  # a number, or "auto": chosen by the design (docs/tube.md)
+    k_under: float | str
     L: float | None = None
     J_lower: float | None = None
     w_bound: float | None = None
@@ -180,11 +180,20 @@ def _agent(raw: dict, k: int, n_ws: int) -> AgentSpec:
         radius=num(raw["radius"], f"{w}.radius", positive=True),
         sensing_range=num(raw["sensing_range"], f"{w}.sensing_range", positive=True),
         model=name, model_params=mparams, input_box=U, disturbance=dist, Q=Q, R=R, P=P,
-        rho=num(raw.get("rho", 1.0), f"{w}.rho", positive=True),
-        k_under=num(raw.get("k_under", 1.0), f"{w}.k_under", positive=True),
+        rho=_auto_or_num(raw.get("rho", 1.0), f"{w}.rho"),
+        k_under=_auto_or_num(raw.get("k_under", 1.0), f"{w}.k_under"),
         trigger=num(raw.get("trigger", 0.0), f"{w}.trigger", nonneg=True),
         **opt,
     )
+
+
+def _auto_or_num(v, where: str) -> float | str:
+    """rho / k_under of Lemma 2: a positive number, or "auto" (the design chooses it, docs/tube.md)."""
+    if isinstance(v, str):
+        if v != "auto":
+            raise ScenarioError(where, f"expected a positive number or \"auto\", got {v!r}")
+        return v
+    return num(v, where, positive=True)
 
 
 def _top(doc: dict) -> dict:

@@ -55,6 +55,16 @@ class AgentDesign:
     warnings: list[str] = field(default_factory=list)
     attained: dict = field(default_factory=dict)
     speed: float | None = None  # v_i = sup ||f_pos(x, u)|| over D x U (collision avoidance only)
+    rho: float = 1.0  # the rho and k_under of eqs. (16)-(17) used (chosen by the design when "auto")
+    k_under: float = 1.0
+    sampled: dict = field(default_factory=dict)  # the zero-order-hold feedback's tube (docs/tube.md)
+    margins: dict = field(default_factory=dict)  # normalised input / state / coupling margins of the tube
+    auto: dict | None = None  # rho / k_under = "auto": what was chosen, the margins before and after, what binds
+
+    @property
+    def z_sampled(self) -> float:
+        """z_s: the certified radius of the tube of the sampled feedback (docs/tube.md, (S4))."""
+        return self.sampled.get("z_tilde", math.nan)
 
     def to_json(self) -> dict:
         return {
@@ -69,6 +79,8 @@ class AgentDesign:
             "neighbours": list(self.neighbours), "with_computed": self.with_computed,
             "certified": self.certified, "warnings": self.warnings, "attained": self.attained,
             **({} if self.speed is None else {"speed": self.speed}),
+            "rho": self.rho, "k_under": self.k_under, "sampled": self.sampled, "margins": self.margins,
+            **({} if self.auto is None else {"auto": self.auto}),
         }
 
 
@@ -321,6 +333,177 @@ def _tube(L: float, J: float, w: float, rho: float, k_under: float) -> tuple[flo
     return k, z
 
 
+# ------------------------------------------------------------------ the sampled feedback (docs/tube.md)
+
+def _growth(L: float, h: float) -> float:
+    """(e^{L h} - 1) / L, which is h at L = 0."""
+    return math.expm1(L * h) / L if L > 0 else h
+
+
+def sampled_tube(L: float, w: float, beta: float, h: float) -> tuple[float, float]:
+    """(gamma, z_s) of the zero-order-hold feedback held over h (docs/tube.md, (S3)-(S4)):
+    gamma = beta + e^{Lh} - 1 contracts ||z|| from tick to tick, z_s = e^{Lh} q* + c, q* = c / (1 - gamma),
+    c = w (e^{Lh} - 1) / L; z_s is inf when gamma >= 1 (the sampled loop does not contract)."""
+    gamma = beta + math.expm1(L * h)
+    if not gamma < 1:
+        return gamma, math.inf
+    c = w * _growth(L, h)
+    return gamma, math.exp(L * h) * c / (1 - gamma) + c
+
+
+class _Beta:
+    """beta(k) = sup over D x U of ||I - h k df/du||_2 (docs/tube.md, (S2)): on a pruned set of samples for
+    the searches (`fast`), by samples plus pattern search for the certificate (`sup`)."""
+
+    def __init__(self, ju: ca.Function, n: int, m: int, lo: np.ndarray, hi: np.ndarray, h: float, j_lower: float,
+                 seed: int):
+        self.h, self.n, self.m, self.lo, self.hi, self.seed = h, n, m, lo, hi, seed
+        self.ju = ju
+        Js = _batched(ju, n, m, lambda J: J, "df/du")(_samples(lo, hi, seed))
+        self.k_top = 2.0 / (h * j_lower)  # beta >= h k J_lower - 1 > 1 beyond (docs/tube.md)
+        keep = set()
+        for s in np.linspace(0.0, 2.0 / j_lower, 33)[1:]:  # the samples that attain the sup somewhere
+            keep.update(np.argsort(-self._norms(Js, s))[:8].tolist())
+        self.Js = Js[sorted(keep)]
+
+    def _norms(self, Js: np.ndarray, s: float) -> np.ndarray:
+        return np.linalg.norm(np.eye(self.n)[None] - s * Js, 2, axis=(1, 2))
+
+    def fast(self, k: float) -> float:
+        return float(self._norms(self.Js, self.h * k).max())
+
+    def sup(self, k: float) -> tuple[float, np.ndarray]:
+        s = self.h * k
+        fn = _batched(self.ju, self.n, self.m, lambda J: np.linalg.norm(np.eye(self.n)[None] - s * J, 2, axis=(1, 2)),
+                      "df/du")
+        v, p = _extremum(fn, self.lo, self.hi, +1, self.seed + 4)
+        return max(v, self.fast(k)), p
+
+    def contracting(self, L: float) -> tuple[float, float] | None:
+        """The gains k_lo < k < k_hi for which the sampled loop contracts (gamma < 1; gamma is convex in k),
+        on the pruned samples; None if none does."""
+        g = lambda k: self.fast(k) + math.expm1(L * self.h)  # noqa: E731
+        a, b = 0.0, self.k_top
+        for _ in range(100):  # golden section for the smallest gamma
+            c, d = b - 0.618 * (b - a), a + 0.618 * (b - a)
+            a, b = (a, d) if g(c) < g(d) else (c, b)
+        k_mid = 0.5 * (a + b)
+        if not g(k_mid) < 1:
+            return None
+
+        def edge(inside: float, outside: float) -> float:
+            for _ in range(100):
+                mid = 0.5 * (inside + outside)
+                inside, outside = (mid, outside) if g(mid) < 1 else (inside, mid)
+            return inside
+        return edge(k_mid, 0.0), edge(k_mid, self.k_top)
+
+
+@dataclass
+class _Rooms:
+    """What the tube may use up, per term (docs/tube.md, 'rho = k_under = auto'): input room of u_ss in U
+    (k z), state room of x_des in D (z), half the coupling room d - eps - ||x_i,des - x_j,des|| (z)."""
+    u: np.ndarray
+    u_half: np.ndarray
+    e: np.ndarray
+    e_half: np.ndarray
+    c: np.ndarray
+
+    def margins(self, k: float, z: float) -> dict:
+        """The normalised margins: 1 with no tube, 0 when the tube uses up the room, negative beyond."""
+        out = {"input": float(np.min((self.u - k * z) / self.u_half)),
+               "state": float(np.min((self.e - z) / self.e_half))}
+        if self.c.size:
+            out["coupling"] = float(np.min(np.where(self.c > 0, 1 - z / np.where(self.c > 0, self.c, 1), -np.inf)))
+        return out
+
+    def tunable(self) -> list[str]:
+        """The terms that a choice of the tube can improve (the others are negative whatever it is)."""
+        return [name for name, room in (("input", self.u), ("state", self.e), ("coupling", self.c))
+                if room.size and np.all(room > 0)]
+
+    def objective(self, k: float, z: float) -> float:
+        m = self.margins(k, z)
+        names = self.tunable() or list(m)
+        return min(m[n] for n in names)
+
+
+def _rooms(scn: Scenario, a: AgentSpec, nb: tuple[int, ...], u_ss: np.ndarray) -> _Rooms:
+    D, U = scn.workspace, a.input_box
+    coupling = []
+    for j in nb:
+        b = scn.agent(j)
+        coupling.append(0.5 * (min(a.sensing_range, b.sensing_range) - scn.epsilon
+                               - float(np.linalg.norm(a.x_des - b.x_des))))
+    return _Rooms(u=np.minimum(U[:, 1] - u_ss, u_ss - U[:, 0]), u_half=0.5 * (U[:, 1] - U[:, 0]),
+                  e=np.minimum(D[:, 1] - a.x_des, a.x_des - D[:, 0]), e_half=0.5 * (D[:, 1] - D[:, 0]),
+                  c=np.array(coupling))
+
+
+def _choose(a: AgentSpec, used: dict, Ls: float, beta: _Beta, rooms: _Rooms,
+            k_range: tuple[float, float]) -> tuple[float, float, str]:
+    """rho and k_under (the "auto" ones) that maximise the smallest normalised margin, subject to the sampled
+    loop's certificate z_s(k) <= z_tilde(rho, k_under) (docs/tube.md); returns (rho, k_under, why)."""
+    L, J, w, h = used["L"], used["J"], used["w"], beta.h
+    k_lo, k_hi = k_range
+
+    def z_s(k: float) -> float:
+        return sampled_tube(Ls, w, beta.fast(k), h)[1]
+
+    if a.rho == "auto" and a.k_under == "auto":
+        # for a gain k, the smallest z_tilde over (rho, k_under) on eq. (16) is w / (J k - L) <= z_s(k): the best
+        # choice at k is z_tilde = z_s(k) (every margin falls with z at fixed k), a one-dimensional search in k
+        ks = np.geomspace(k_lo, k_hi, 401)[1:-1]
+        vals = [rooms.objective(k, z_s(k)) for k in ks]
+        b = int(np.argmax(vals))
+        lo, hi = ks[max(b - 1, 0)], ks[min(b + 1, ks.size - 1)]
+        for _ in range(60):
+            c, d = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
+            lo, hi = (lo, d) if rooms.objective(c, z_s(c)) > rooms.objective(d, z_s(d)) else (c, hi)
+        k = 0.5 * (lo + hi)
+        zt = sampled_tube(Ls, w, beta.sup(k)[0], h)[1] * (1 + 1e-6)
+        P = (w / (2 * zt)) ** 2  # k_under J (J k - L - J k_under) = P, eq. (17) at z_tilde = zt
+        disc = math.sqrt(max((J * k - L) ** 2 - 4 * P, 0.0))
+        ku = ((J * k - L) + disc) / (2 * J)  # the larger root; then J (k - k_under) - L = 2P / (J k - L + disc)
+        rho = ((J * k - L) + disc) / (8 * P)
+        at_edge = k > 0.99 * k_hi
+        zmin = min(ks, key=z_s)
+        if not at_edge and abs(k / zmin - 1) < 0.02:
+            return rho, ku, f"the smallest sampled tube z_s(k) (near k = {zmin:.4g}; higher gains sample worse)"
+    else:
+        free = "rho" if a.rho == "auto" else "k_under"
+        fixed = a.k_under if free == "rho" else a.rho
+        if free == "rho":  # k = k_under + (L + 1/(4 rho)) / J <= k_hi
+            top = J * (k_hi - fixed) - L
+            if not top > 0:
+                raise DesignError(f"agent {a.id}: k_under = {fixed:.4g} leaves no rho for which the sampled "
+                                  f"loop contracts (k < {k_hi:.4g}); lower agent[id={a.id}].k_under")
+            grid = np.geomspace(1.0 / (4.0 * top), 1e6 / top, 2001)[1:]
+            pair = lambda v: (v, fixed)  # noqa: E731
+        else:
+            top = k_hi - (L + 1.0 / (4.0 * fixed)) / J
+            if not top > 0:
+                raise DesignError(f"agent {a.id}: rho = {fixed:.4g} leaves no k_under for which the sampled "
+                                  f"loop contracts (k < {k_hi:.4g}); raise agent[id={a.id}].rho")
+            grid = np.geomspace(top * 1e-6, top, 2001)[:-1]
+            pair = lambda v: (fixed, v)  # noqa: E731
+        best, choice = -math.inf, None
+        for v in grid:
+            rho, ku = pair(v)
+            k, z = _tube(L, J, w, rho, ku)
+            if not (k_lo < k < k_hi and z_s(k) <= z):
+                continue
+            o = rooms.objective(k, z)
+            if o > best:
+                best, choice = o, (rho, ku, k)
+        if choice is None:
+            raise DesignError(f"agent {a.id}: no {free} makes the sampled tube z_s fit inside z_tilde of eq. (17) "
+                              f"with {'k_under' if free == 'rho' else 'rho'} = {fixed:.4g}; set both to \"auto\"")
+        rho, ku, k = choice
+        at_edge = k > 0.99 * k_hi
+    return rho, ku, ("the sampled-feedback limit k < %.4g" % k_hi) if at_edge else ""
+
+
 def design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesign:
     """One agent's design; numerics that break (NaN, inf, a singular matrix) are a one-line DesignError."""
     try:
@@ -365,23 +548,58 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
         used = dict(declared)
     else:
         used = {"w": w_c, "L": Los if scn.constants == "one_sided" else L2, "J": Jl}
-    k, z = _tube(used["L"], used["J"], used["w"], a.rho, a.k_under)
-    figures = {"L": L2, "the one-sided L": Los, "J_lower": Jl, "sup ||w(t)||": w_c, "k": k, "z_tilde": z}
-    for name, v in figures.items():
+    for name, v in {"L": L2, "the one-sided L": Los, "J_lower": Jl, "sup ||w(t)||": w_c}.items():
         if not math.isfinite(v):
             raise NonFinite(f"{name} = {v} is not finite over D x U")
-    E = D - a.x_des[:, None]
-    E_bar = E + np.array([z, -z])  # E_i (-) Z_i, box shrunk by z in every coordinate
-    U_bar = U + np.array([k * z, -k * z])  # U_i (-) k_i Z_i
     u_ss = steady_input(f, a.x_des, U)
     if u_ss is None:
         raise DesignError(f"agent {a.id}: no steady-state input u_ss with f(x_des, u_ss) = 0 exists in U = "
                           f"{U.tolist()}: x_des = {a.x_des.tolist()} cannot be held "
                           f"(agent[id={a.id}].x_des, input_box)")
+    # the feedback as it runs: u held over h = delta / feedback_rate (docs/tube.md); its bound needs the
+    # 2-norm Lipschitz constant (the one-sided one bounds z'Lambda only, not ||Lambda||)
+    h = scn.delta / scn.feedback_rate
+    L_s = L2 if scn.constants == "one_sided" else used["L"]
+    beta = _Beta(ju, n, m, lo, hi, h, Jl, a.id)
+    k_range = beta.contracting(L_s)
+    rooms = _rooms(scn, a, nb, u_ss)
+    rho, k_under, auto = a.rho, a.k_under, None
+    if "auto" in (rho, k_under):
+        if k_range is None:
+            raise DesignError(f"agent {a.id}: no gain k makes the sampled feedback contract at h = {h:.4g} s "
+                              f"(sup ||I - h k df/du|| + e^(L h) - 1 >= 1 for every k, L = {L_s:.4g}): "
+                              f"raise problem.feedback_rate")
+        rho, k_under, edge = _choose(a, used, L_s, beta, rooms, k_range)
+        before = tuple(1.0 if v == "auto" else v for v in (a.rho, a.k_under))
+        kb, zb = _tube(used["L"], used["J"], used["w"], *before)
+        auto = {"rho": a.rho, "k_under": a.k_under, "before": {"rho": before[0], "k_under": before[1], "k": kb,
+                "z_tilde": zb, "margins": rooms.margins(kb, zb)}, "limit": edge}
+    k, z = _tube(used["L"], used["J"], used["w"], rho, k_under)
+    for name, v in {"k": k, "z_tilde": z}.items():
+        if not math.isfinite(v):
+            raise NonFinite(f"{name} = {v} is not finite over D x U")
+    b_sup, pb = beta.sup(k)
+    gamma, z_s = sampled_tube(L_s, used["w"], b_sup, h)
+    if not gamma < 1:
+        span = "no k" if k_range is None else f"only {k_range[0]:.4g} < k < {k_range[1]:.4g}"
+        raise DesignError(f"agent {a.id}: the sampled tube feedback does not contract: k = {k:.4g} held over "
+                          f"h = {h:.4g} s gives sup ||I - h k df/du|| + e^(L h) - 1 = {gamma:.4g} >= 1 "
+                          f"({span} contracts; agent[id={a.id}].rho, k_under or problem.feedback_rate)")
+    sampled = {"h": h, "L": L_s, "beta": b_sup, "beta_at": {"x": pb[:n].tolist(), "u": pb[n:].tolist()},
+               "gamma": gamma, "z_tilde": z_s, "z_limit": used["w"] / (used["J"] * k - used["L"]),
+               "k_range": None if k_range is None else list(k_range)}
+    margins = rooms.margins(k, z)
+    if auto is not None:
+        names = rooms.tunable() or list(margins)
+        auto.update({"chosen": {"rho": rho, "k_under": k_under}, "margins": margins,
+                     "binds": min(names, key=margins.__getitem__)})
+    E = D - a.x_des[:, None]
+    E_bar = E + np.array([z, -z])  # E_i (-) Z_i, box shrunk by z in every coordinate
+    U_bar = U + np.array([k * z, -k * z])  # U_i (-) k_i Z_i
 
     def inside(v, box):
         return bool(np.all(v >= box[:, 0]) and np.all(v <= box[:, 1]))
-    kc, zc = _tube(L2, Jl, w_c, a.rho, a.k_under)
+    kc, zc = _tube(L2, Jl, w_c, rho, k_under)
     Uc = U + np.array([kc * zc, -kc * zc])
     with_computed = {"k": kc, "z_tilde": zc, "input_box_tightened": Uc.tolist(),
                      "u_ss_in_input_box_tightened": inside(u_ss, Uc) and bool(np.all(Uc[:, 0] < Uc[:, 1]))}
@@ -392,6 +610,10 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
                         "x_des cannot be held with the tightened inputs")
     if not inside(np.zeros(n), E_bar):
         warnings.append("x_des lies outside the workspace shrunk by the tube radius")
+    if z_s > z:
+        warnings.append(f"the sampled feedback's tube z_s = {z_s:.4g} (u held over h = {h:.4g} s) exceeds z_tilde = "
+                        f"{z:.4g} of eq. (17) by {z_s - z:.4g}: Lemma 2's tube does not contain the loop as it runs "
+                        "(docs/tube.md)")
     try:
         terminal, tw = terminal_ingredients(f, a, u_ss, E_bar, U_bar, scn.cost)
     except DesignError as exc:
@@ -431,7 +653,7 @@ def _design_agent(scn: Scenario, a: AgentSpec, nb: tuple[int, ...]) -> AgentDesi
                   "one_sided": {"x": pO[:n].tolist(), "u": pO[n:].tolist()},
                   "j_lower": {"x": pJ[:n].tolist(), "u": pJ[n:].tolist()}, "w_bound": {"t": t_w},
                   **({} if speed is None else {"speed": attained_speed})},
-        speed=speed,
+        speed=speed, rho=rho, k_under=k_under, sampled=sampled, margins=margins, auto=auto,
     )
 
 
@@ -555,21 +777,37 @@ def _fmt(v, digits=4) -> str:
     return "-" if v is None else f"{v:.{digits}g}"
 
 
+def _fmt_margins(m: dict) -> str:
+    return ", ".join(f"{k} {v:.3g}" for k, v in m.items())
+
+
 def _write_design(d, out) -> None:
     scn = d.scenario
     w = out.write
     w(f"Tube design for '{scn.name}' ({scn.path}); constants = {scn.constants}, cost = {scn.cost}\n\n")
     w(f"{'agent':>5} {'w decl':>7} {'w comp':>7} {'L decl':>7} {'L comp':>7} {'L 1-sd':>7} {'J decl':>7} "
-      f"{'J comp':>7} {'k':>7} {'z_tilde':>8} {'eta':>9}  certified\n")
+      f"{'J comp':>7} {'k':>7} {'z_tilde':>8} {'z_s':>8} {'eta':>9}  certified\n")
     for a in d.agents.values():
         w(f"{a.id:>5} {_fmt(a.w_bound['declared']):>7} {_fmt(a.w_bound['computed']):>7} "
           f"{_fmt(a.lipschitz['declared']):>7} {_fmt(a.lipschitz['computed']):>7} {_fmt(a.lipschitz['one_sided']):>7} "
           f"{_fmt(a.j_lower['declared']):>7} {_fmt(a.j_lower['computed']):>7} {a.k:>7.4g} {a.z_tilde:>8.4g} "
-          f"{a.terminal.eta:>9.4g}  {'yes' if a.certified else 'NO'}\n")
+          f"{a.z_sampled:>8.4g} {a.terminal.eta:>9.4g}  {'yes' if a.certified else 'NO'}\n")
     w("\n")
     for a in d.agents.values():
         w(f"agent {a.id}: neighbours {list(a.neighbours)}; u_ss = {[round(float(v), 4) for v in a.u_ss]}\n")
         w(f"  E_bar = {_fmt_box(a.error_box_tightened)}   U_bar = {_fmt_box(a.input_box_tightened)}\n")
+        sp = a.sampled
+        rng = "none" if sp["k_range"] is None else f"{sp['k_range'][0]:.4g} < k < {sp['k_range'][1]:.4g}"
+        w(f"  sampled feedback (u held over h = {sp['h']:.4g} s): beta = sup||I - h k df/du|| = {sp['beta']:.4g}, "
+          f"gamma = {sp['gamma']:.4g}, z_s = {sp['z_tilde']:.4g} vs z_tilde = {a.z_tilde:.4g} "
+          f"(h -> 0: {sp['z_limit']:.4g}); contracts for {rng}\n")
+        w("  margins (normalised): " + _fmt_margins(a.margins) + "\n")
+        if a.auto is not None:
+            au, b = a.auto, a.auto["before"]
+            w(f"  auto: rho = {a.rho:.6g}, k_under = {a.k_under:.6g} (k = {a.k:.4g}, z_tilde = {a.z_tilde:.4g}, "
+              f"k z_tilde = {a.k * a.z_tilde:.4g}); before, at rho = {b['rho']:.4g}, k_under = {b['k_under']:.4g} "
+              f"(k z_tilde = {b['k'] * b['z_tilde']:.4g}): {_fmt_margins(b['margins'])}; binds: {au['binds']} margin"
+              + (f", at {au['limit']}" if au["limit"] else "") + "\n")
         at = a.attained
         w(f"  L attained at x = {[round(v, 4) for v in at['lipschitz']['x']]}; J_lower at x = "
           f"{[round(v, 4) for v in at['j_lower']['x']]}, u = {[round(v, 4) for v in at['j_lower']['u']]}; "
@@ -591,8 +829,8 @@ def _write_design(d, out) -> None:
         _write_collision(d, w)
     if d.certified:
         w("\nCERTIFIED: every constant used bounds the computed one (L: at least the one-sided constant, "
-          "which the proof of Lemma 2 admits), u_ss lies in U_bar and the terminal conditions hold, so "
-          "Lemma 2 and Theorem 1 apply.\n")
+          "which the proof of Lemma 2 admits), u_ss lies in U_bar, the sampled feedback's tube z_s lies inside "
+          "z_tilde (docs/tube.md) and the terminal conditions hold, so Lemma 2 and Theorem 1 apply.\n")
     else:
         w("\nNOT CERTIFIED: the guarantee of Lemma 2 / Theorem 1 does not hold for this scenario as written "
           "(see the '!' lines above). A run may still behave well, but nothing proves it.\n")
