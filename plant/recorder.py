@@ -35,6 +35,11 @@ def _violation(v: np.ndarray, box: np.ndarray) -> float:
     return float(max((box[:, 0] - v).max(initial=0.0), (v - box[:, 1]).max(initial=0.0)))
 
 
+def _ratio(dev: np.ndarray, radius: float) -> float | None:
+    """max ||x - x_bar|| / radius (None: nothing recorded)."""
+    return float(np.nanmax(dev)) / radius if np.isfinite(dev).any() and radius > 0 else None
+
+
 class Recorder:
     def __init__(self, scn, design: Design):
         self.scn, self.design = scn, design
@@ -128,6 +133,9 @@ class Recorder:
                 "tube_violated": bool(out_of_tube.size),  # ||x - x_bar|| > z_tilde: Lemma 2 does not hold
                 "tube_violated_at": float(self.t[out_of_tube[0]]) if out_of_tube.size else None,
                 "tube_radius": d.z_tilde,
+                # conservatism: max ||x - x_bar|| over the tube's radius, eq. (17) and sampled (docs/tube.md)
+                "tube_ratio": _ratio(dev, d.z_tilde), "tube_radius_sampled": d.z_sampled,
+                "tube_ratio_sampled": _ratio(dev, d.z_sampled),
                 "min_neighbour_distance": float(np.min([v.min() for v in dists])) if dists else None,
                 "max_neighbour_distance": float(np.max([v.max() for v in dists])) if dists else None,
                 "distance_limit": coupling_limit(a.sensing_range, scn.epsilon),
@@ -206,10 +214,11 @@ def summary_text(s: dict, out_dir) -> str:
     print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
           f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
           f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
-    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'min dist':>9} {'max dist':>9} "
-          f"{'limit':>6} {'solve p50':>10} {'p95':>9}")
+    print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'/z_tilde':>8} {'/z_s':>6} "
+          f"{'min dist':>9} {'max dist':>9} {'limit':>6} {'solve p50':>10} {'p95':>9}")
     for i, a in s["agents"].items():
         print(f"{i:>5} {_fmt_num(a['final_error']):>10} {_fmt_num(a['max_tube_deviation']):>13} {a['tube_radius']:>8.4f} "
+              f"{_fmt_num(a.get('tube_ratio'), 3):>8} {_fmt_num(a.get('tube_ratio_sampled'), 3):>6} "
               f"{_fmt_num(a['min_neighbour_distance']):>9} {_fmt_num(a['max_neighbour_distance']):>9} "
               f"{a['distance_limit']:>6.3g} {1e3 * (a['solve_time_median_s'] or 0):>8.3f}ms "
               f"{1e3 * (a['solve_time_p95_s'] or 0):>7.3f}ms")

@@ -394,7 +394,7 @@ class PlantSession:
             self.phase, self.deadline = "draining", now + DRAIN
             return True
         try:
-            w.step({i: c.u for i, c in self.cmds.items()})
+            w.step({i: c.u for i, c in self.cmds.items()}, {i: c.x_bar for i, c in self.cmds.items()})
         except WorldError as exc:
             out += self._fail(str(exc))
             return False

@@ -29,6 +29,7 @@ class World:
         outs_x, outs_w, ins = [], [], []
         t0 = ca.SX.sym("t0")
         self._random = [a.id for a in scn.agents if a.disturbance.name == "uniform_ball"]
+        self._outward = [a.id for a in scn.agents if a.disturbance.name == "worst_case"]
         for a in scn.agents:
             f = agent_dynamics(a)
             x, u, p = ca.SX.sym(f"x{a.id}", a.n), ca.SX.sym(f"u{a.id}", a.m), ca.SX.sym(f"p{a.id}", a.n)
@@ -72,8 +73,12 @@ class World:
         """w_i at the current tick's start (for the logs)."""
         return self._w_now[self._slices[i]].copy()
 
-    def step(self, commands: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-        """Integrate all agents over [t, t + h] with the commands held; return the new states."""
+    def step(self, commands: dict[int, np.ndarray], x_bar: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Integrate all agents over [t, t + h] with the commands held; return the new states. x_bar (the
+        commands' nominal states) steers the worst_case disturbance outward from the tube's centre."""
+        for i in self._outward:
+            z = self.x[i] - x_bar[i] if x_bar is not None and i in x_bar else np.zeros(self.scn.agent(i).n)
+            self._p[self._slices[i]] = self.scn.agent(i).disturbance.outward(z)
         for i, u in commands.items():
             self.u_held[i] = np.asarray(u, dtype=float)
         # lists, not arrays, into CasADi: the conversion is cheaper than from numpy

@@ -30,7 +30,7 @@ class Disturbance:
             return ca.vertcat(*[a[k] * ca.cos(om[k] * t + ph[k]) for k in range(self.n)])
         if self.name == "constant":
             return ca.DM(self._vec("value"))
-        if self.name == "uniform_ball":
+        if self.name in ("uniform_ball", "worst_case"):  # worst_case: p = outward(x - x_bar), set by the world
             return p
         if self.name == "zero":
             return ca.DM.zeros(self.n)
@@ -46,11 +46,20 @@ class Disturbance:
         r = float(self.params["bound"]) * rng.random() ** (1.0 / self.n)
         return r * d
 
+    def outward(self, z: np.ndarray) -> np.ndarray:
+        """worst_case: w at the bound along z = x - x_bar, pushing the tube error outward (held over a tick;
+        its sign switches with z's); along the first axis while z is 0 or unknown."""
+        b = float(self.params["bound"])
+        nz = float(np.linalg.norm(z)) if np.isfinite(z).all() else 0.0
+        if nz > 0:
+            return b * np.asarray(z, dtype=float) / nz
+        return b * np.eye(self.n)[0]
+
     def sup_norm(self) -> tuple[float, float | None]:
         """(sup_t ||w(t)||, a time where it is attained or None)."""
         if self.name in ("constant", "zero"):
             return float(np.linalg.norm(self._vec("value") if self.name == "constant" else 0.0)), 0.0
-        if self.name == "uniform_ball":
+        if self.name in ("uniform_ball", "worst_case"):
             return float(self.params["bound"]), None
         t = ca.SX.sym("t")
         f = ca.Function("w", [t], [ca.norm_2(self.expr(t, None))])
@@ -98,6 +107,7 @@ KNOWN = {
     "sinusoid": (("amplitude", "frequency"), ("phase",)),
     "constant": (("value",), ()),
     "uniform_ball": (("bound",), ("seed",)),
+    "worst_case": (("bound",), ()),  # for tests: ||w|| = bound along x - x_bar (docs/tube.md)
     "zero": ((), ()),
 }
 

@@ -342,13 +342,12 @@ def _growth(L: float, h: float) -> float:
 
 def sampled_tube(L: float, w: float, beta: float, h: float) -> tuple[float, float]:
     """(gamma, z_s) of the zero-order-hold feedback held over h (docs/tube.md, (S3)-(S4)):
-    gamma = beta + e^{Lh} - 1 contracts ||z|| from tick to tick, z_s = e^{Lh} q* + c, q* = c / (1 - gamma),
-    c = w (e^{Lh} - 1) / L; z_s is inf when gamma >= 1 (the sampled loop does not contract)."""
+    gamma = beta + e^{Lh} - 1 contracts ||z|| from tick to tick, z_s = c / (1 - gamma) with
+    c = w (e^{Lh} - 1) / L bounds ||z|| at and between the ticks; z_s is inf when gamma >= 1."""
     gamma = beta + math.expm1(L * h)
     if not gamma < 1:
         return gamma, math.inf
-    c = w * _growth(L, h)
-    return gamma, math.exp(L * h) * c / (1 - gamma) + c
+    return gamma, w * _growth(L, h) / (1 - gamma)
 
 
 class _Beta:
@@ -478,14 +477,14 @@ def _choose(a: AgentSpec, used: dict, Ls: float, beta: _Beta, rooms: _Rooms,
             if not top > 0:
                 raise DesignError(f"agent {a.id}: k_under = {fixed:.4g} leaves no rho for which the sampled "
                                   f"loop contracts (k < {k_hi:.4g}); lower agent[id={a.id}].k_under")
-            grid = np.geomspace(1.0 / (4.0 * top), 1e6 / top, 2001)[1:]
+            grid = np.geomspace(1.0 / (4.0 * top), 1e6 / top, 501)[1:]
             pair = lambda v: (v, fixed)  # noqa: E731
         else:
             top = k_hi - (L + 1.0 / (4.0 * fixed)) / J
             if not top > 0:
                 raise DesignError(f"agent {a.id}: rho = {fixed:.4g} leaves no k_under for which the sampled "
                                   f"loop contracts (k < {k_hi:.4g}); raise agent[id={a.id}].rho")
-            grid = np.geomspace(top * 1e-6, top, 2001)[:-1]
+            grid = np.geomspace(top * 1e-6, top, 501)[:-1]
             pair = lambda v: (fixed, v)  # noqa: E731
         best, choice = -math.inf, None
         for v in grid:

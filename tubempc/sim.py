@@ -68,7 +68,7 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
             progress.update(tick)
         if world.done:
             break
-        world.step({i: outputs[i].u for i in order})
+        world.step({i: outputs[i].u for i in order}, {i: outputs[i].x_bar for i in order})
 
 
 def send_size(msg, solve) -> tuple[str, int]:
