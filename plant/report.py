@@ -39,6 +39,7 @@ __all__ = [
     "fig_workspace",
     "fig_distances",
     "fig_inputs",
+    "fig_tube_ratio",
     "write_report",
 ]
 
@@ -580,6 +581,25 @@ def fig_inputs(data: RunData) -> Figure:
     return fig
 
 
+def fig_tube_ratio(data: RunData) -> Figure:
+    """Conservatism: max ||x - x_bar|| over z_tilde of eq. (17) and over the sampled tube z_s (docs/tube.md)."""
+    ids = data.agent_ids
+    fig = Figure(figsize=(max(4.0, 0.5 * len(ids) + 2.5), 3.2))
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(len(ids))
+    for off, key, label in ((-0.2, "tube_ratio", "/ $\\tilde z$ (eq. 17)"), (0.2, "tube_ratio_sampled", "/ $z_s$ (sampled)")):
+        vals = [_num(data.summary_agent(i).get(key)) for i in ids]
+        ax.bar(x + off, [np.nan if v is None else v for v in vals], width=0.4, label=label)
+    ax.axhline(1.0, color="k", linestyle=":", linewidth=1.0)
+    ax.set_xticks(x, [str(i) for i in ids])
+    ax.set_xlabel("agent")
+    ax.set_ylabel("max $\\|x - \\bar x\\|$ / radius")
+    ax.set_title("How much of the tube the run used")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def _draw_bounds(ax, box: np.ndarray | None, style: str, label: str, m: int) -> None:
     """Horizontal lines at the box bounds; one black pair if all components share them."""
     if box is None:
@@ -605,6 +625,8 @@ _AGENT_COLUMNS = (
     ("final_error", "final error"),
     ("max_tube_deviation", "max ‖x−x̄‖"),
     ("tube_radius", "tube radius z̃"),
+    ("tube_ratio", "max‖x−x̄‖/z̃"),
+    ("tube_ratio_sampled", "max‖x−x̄‖/z_s"),
     ("min_neighbour_distance", "min nbr dist"),
     ("max_neighbour_distance", "max nbr dist"),
     ("distance_limit", "dist limit d−ε"),
@@ -735,6 +757,8 @@ def write_report(run_dir: str | Path) -> list[Path]:
     emit(fig_workspace(data), "workspace.png", "Workspace D and trajectories of all agents")
     emit(fig_distances(data), "distances.png", "Distance between neighbouring agents")
     emit(fig_inputs(data), "inputs.png", "Control inputs u and nominal inputs u_bar with bounds")
+    if any(_num(data.summary_agent(i).get("tube_ratio")) is not None for i in data.agent_ids):
+        emit(fig_tube_ratio(data), "tube_ratio.png", "Conservatism: max ||x - x_bar|| / z_tilde and / z_s per agent")
 
     md = out_dir / "report.md"
     md.write_text(_markdown(data, figures), encoding="utf-8")

@@ -285,7 +285,8 @@ class RerunObserver:
         right = rrb.Vertical(
             rrb.TimeSeriesView(name="error |x - x_des|, nominal |x_bar - x_des|",
                                contents=per_agent("error_norm", "nominal_error_norm")),
-            rrb.TimeSeriesView(name="tube |x - x_bar| vs z_tilde", contents=per_agent("tube_deviation", "tube_radius")),
+            rrb.TimeSeriesView(name="tube |x - x_bar| vs z_tilde", contents=per_agent("tube_deviation", "tube_radius",
+                                                                                   "tube_radius_sampled")),
             rrb.TimeSeriesView(name="inputs u vs U", contents=per_agent("u/**", "u_max/**", "u_min/**")),
             rrb.TimeSeriesView(name="solve time [s]", contents=per_agent("solve_time")),
             rrb.TimeSeriesView(name="neighbour distance vs d - epsilon", contents=["+ metrics/distance/**"]),
@@ -336,6 +337,7 @@ class RerunObserver:
                       "nominal_error_norm": ((*c, 150), f"|x_bar{i} - x_des|", 1.0),
                       "tube_deviation": (c, f"|x{i} - x_bar{i}|", 2.0),
                       "tube_radius": (BOUND_COLOUR, f"z_tilde{i}", 1.0),
+                      "tube_radius_sampled": ((*BOUND_COLOUR[:3], 140), f"z_s{i} (sampled, docs/tube.md)", 1.0),
                       "solve_time": (c, f"agent {i}", 1.5)}
             for k in range(a.m):
                 series[f"u/{k}"] = (c, f"u{i}[{k}]", 1.5)
@@ -364,6 +366,7 @@ class RerunObserver:
         for i in self.ids:
             a, d = self._spec[i], self.design.agents[i]
             const(f"metrics/agent/{i}/tube_radius", d.z_tilde)
+            const(f"metrics/agent/{i}/tube_radius_sampled", d.z_sampled)
             for k in range(a.m):
                 const(f"metrics/agent/{i}/u_max/{k}", a.input_box[k, 1])
                 const(f"metrics/agent/{i}/u_min/{k}", a.input_box[k, 0])

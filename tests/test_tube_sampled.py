@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tubempc import sim
+from tubempc.plant.report import write_report
 from tubempc.problem.checks import ScenarioError
 from tubempc.problem.disturbances import Disturbance
 from tubempc.problem.scenario import load, parse
@@ -21,11 +22,13 @@ from tubempc.problem.tube import DesignError, design, sampled_tube
 
 from common import CERTIFIED, ROOT
 
-SHIPPED = sorted((ROOT / "scenarios").glob("*.toml"))
+# the swarms (chain12, grid30, grid100) take minutes to design and simulate: bench/tube_worst_case.py checks them
+# the same way (figures in docs/tube.md)
+SWARMS = {"chain12", "grid30", "grid100"}
+SHIPPED = sorted(p for p in (ROOT / "scenarios").glob("*.toml") if p.stem not in SWARMS)
 AUTO = ROOT / "scenarios" / "paper-auto.toml"
-# simulated seconds: long enough for ||z|| to settle near its bound (time constant 1 / (k J - L) < 1 s),
-# shorter for the large swarms whose solves dominate
-DURATION = {"grid100": 0.5, "grid30": 1.0, "chain12": 1.5}
+# simulated seconds: long enough for ||z|| to settle near its bound (time constant 1 / (k J - L) < 1 s)
+DURATION = 3.0
 
 
 def worst_case(scn, d, duration: float):
@@ -40,7 +43,7 @@ def worst_case(scn, d, duration: float):
 def test_sampled_bound_holds_under_the_worst_case(path, tmp_path):
     scn = load(path)
     d = design(scn)
-    ws = worst_case(scn, d, DURATION.get(path.stem, 3.0))
+    ws = worst_case(scn, d, DURATION)
     s = sim.run(ws, d, tmp_path)
     assert s["run"]["status"] == "completed"
     for i, a in s["agents"].items():
@@ -95,6 +98,9 @@ def test_single_integrator_attains_the_sampled_bound(tmp_path):
     for i in ("1", "2"):
         dev = s["agents"][i]["max_tube_deviation"]
         assert 0.999 * a.z_sampled <= dev <= a.z_sampled * (1 + 1e-9)
+    paths = {p.name for p in write_report(tmp_path)}  # a bar per agent: the tube the run used
+    assert "tube_ratio.png" in paths
+    assert "max‖x−x̄‖/z_s" in (tmp_path / "report" / "report.md").read_text()
 
 
 def test_sampled_tube_reduces_to_the_norm_form_of_lemma_2():
