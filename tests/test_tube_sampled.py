@@ -28,7 +28,7 @@ SWARMS = {"chain12", "grid30", "grid100"}
 SHIPPED = sorted(p for p in (ROOT / "scenarios").glob("*.toml") if p.stem not in SWARMS)
 AUTO = ROOT / "scenarios" / "paper-auto.toml"
 # simulated seconds: long enough for ||z|| to settle near its bound (time constant 1 / (k J - L) < 1 s)
-DURATION = 3.0
+DURATION = 2.0
 
 
 def worst_case(scn, d, duration: float):
@@ -159,3 +159,14 @@ def test_one_auto_keeps_the_other_fixed():
 def test_rho_must_be_positive_or_auto(value):
     with pytest.raises(ScenarioError, match=r"agent\[id=1\]\.rho"):
         _variant(CERTIFIED, ("rho = 1.0", f"rho = {value}"))
+
+
+@pytest.mark.parametrize("seed,family", [(2, "damped_integrator"), (4, "single_integrator"), (6, "mixed")])
+def test_sampled_bound_holds_on_generated_scenarios(seed, family, tmp_path):
+    """The same property over the generator's certified scenarios (tubempc/generate.py), short runs."""
+    from tubempc.generate import generate
+    _, scn, d = generate(seed, 3, family, duration=2.0)
+    s = sim.run(worst_case(scn, d, 2.0), d, tmp_path)
+    assert s["run"]["status"] == "completed"
+    for i, a in s["agents"].items():
+        assert 0.1 * d.agents[int(i)].z_sampled < a["max_tube_deviation"] <= d.agents[int(i)].z_sampled
