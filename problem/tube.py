@@ -361,20 +361,20 @@ class _Beta:
         Js = _batched(ju, n, m, lambda J: J, "df/du")(_samples(lo, hi, seed))
         self.k_top = 2.0 / (h * j_lower)  # beta >= h k J_lower - 1 > 1 beyond (docs/tube.md)
         keep = set()
-        for s in np.linspace(0.0, 2.0 / j_lower, 33)[1:]:  # the samples that attain the sup somewhere
-            keep.update(np.argsort(-self._norms(Js, s))[:8].tolist())
+        for s in np.linspace(0.0, 2.0 / j_lower, 13)[1:]:  # the samples that attain the sup somewhere
+            keep.update(np.argpartition(-self._norms(Js, s), 8)[:8].tolist())
         self.Js = Js[sorted(keep)]
 
     def _norms(self, Js: np.ndarray, s: float) -> np.ndarray:
-        return np.linalg.norm(np.eye(self.n)[None] - s * Js, 2, axis=(1, 2))
+        M = np.eye(self.n)[None] - s * Js  # ||M||_2 = sqrt(lambda_max(M'M))
+        return np.sqrt(np.maximum(np.linalg.eigvalsh(np.einsum("bki,bkj->bij", M, M))[:, -1], 0.0))
 
     def fast(self, k: float) -> float:
         return float(self._norms(self.Js, self.h * k).max())
 
     def sup(self, k: float) -> tuple[float, np.ndarray]:
         s = self.h * k
-        fn = _batched(self.ju, self.n, self.m, lambda J: np.linalg.norm(np.eye(self.n)[None] - s * J, 2, axis=(1, 2)),
-                      "df/du")
+        fn = _batched(self.ju, self.n, self.m, lambda J: self._norms(J, s), "df/du")
         v, p = _extremum(fn, self.lo, self.hi, +1, self.seed + 4)
         return max(v, self.fast(k)), p
 
