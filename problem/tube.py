@@ -461,6 +461,9 @@ def _choose(a: AgentSpec, used: dict, Ls: float, beta: _Beta, rooms: _Rooms,
             lo, hi = (lo, d) if rooms.objective(c, z_s(c)) > rooms.objective(d, z_s(d)) else (c, hi)
         k = 0.5 * (lo + hi)
         zt = sampled_tube(Ls, w, beta.sup(k)[0], h)[1] * (1 + 1e-6)
+        if not math.isfinite(zt):
+            raise DesignError(f"agent {a.id}: the sampled loop at the chosen k = {k:.4g} does not contract once "
+                              f"beta is searched further (h = {h:.4g} s); raise problem.feedback_rate")
         P = (w / (2 * zt)) ** 2  # k_under J (J k - L - J k_under) = P, eq. (17) at z_tilde = zt
         disc = math.sqrt(max((J * k - L) ** 2 - 4 * P, 0.0))
         ku = ((J * k - L) + disc) / (2 * J)  # the larger root; then J (k - k_under) - L = 2P / (J k - L + disc)
