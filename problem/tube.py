@@ -123,11 +123,13 @@ def _samples(lo: np.ndarray, hi: np.ndarray, seed: int) -> np.ndarray:
     return lo + np.vstack([corners, rng.random((N_SAMPLES, dim))]) * (hi - lo)
 
 
-def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int) -> tuple[float, np.ndarray]:
-    """sup (sense=+1) or inf (sense=-1) of fn over the box [lo, hi]: samples + pattern search."""
+def _extremum(fn, lo: np.ndarray, hi: np.ndarray, sense: float, seed: int,
+              sampled: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, np.ndarray]:
+    """sup (sense=+1) or inf (sense=-1) of fn over the box [lo, hi]: samples + pattern search
+    (`sampled`: the samples and fn's values there, when the caller has them)."""
     dim = lo.size
-    pts = _samples(lo, hi, seed)
-    vals = sense * fn(pts)
+    pts, vals = sampled if sampled is not None else (_samples(lo, hi, seed), None)
+    vals = sense * (fn(pts) if vals is None else vals)
     best_v, best_p = -np.inf, pts[0]
     moves = np.vstack([np.eye(dim), -np.eye(dim)])  # +-1 along each coordinate
     for idx in np.argsort(-vals)[:N_STARTS]:
@@ -357,13 +359,15 @@ class _Beta:
     def __init__(self, ju: ca.Function, n: int, m: int, lo: np.ndarray, hi: np.ndarray, h: float, j_lower: float,
                  seed: int):
         self.h, self.n, self.m, self.lo, self.hi, self.seed = h, n, m, lo, hi, seed
-        self.ju = ju
-        Js = _batched(ju, n, m, lambda J: J, "df/du")(_samples(lo, hi, seed))
+        self.pts = _samples(lo, hi, seed)
+        self.Js_all = Js = _batched(ju, n, m, lambda J: J, "df/du")(self.pts)
         self.k_top = 2.0 / (h * j_lower)  # beta >= h k J_lower - 1 > 1 beyond (docs/tube.md)
         keep = set()
         for s in np.linspace(0.0, 2.0 / j_lower, 13)[1:]:  # the samples that attain the sup somewhere
             keep.update(np.argpartition(-self._norms(Js, s), 8)[:8].tolist())
         self.Js = Js[sorted(keep)]
+        self._s = 0.0
+        self._fn = _batched(ju, n, m, lambda J: self._norms(J, self._s), "df/du")
 
     def _norms(self, Js: np.ndarray, s: float) -> np.ndarray:
         M = np.eye(self.n)[None] - s * Js  # ||M||_2 = sqrt(lambda_max(M'M))
@@ -373,29 +377,34 @@ class _Beta:
         return float(self._norms(self.Js, self.h * k).max())
 
     def sup(self, k: float) -> tuple[float, np.ndarray]:
-        s = self.h * k
-        fn = _batched(self.ju, self.n, self.m, lambda J: self._norms(J, s), "df/du")
-        v, p = _extremum(fn, self.lo, self.hi, +1, self.seed + 4)
+        self._s = self.h * k
+        v, p = _extremum(self._fn, self.lo, self.hi, +1, self.seed,
+                         (self.pts, self._norms(self.Js_all, self._s)))
         return max(v, self.fast(k)), p
 
+    def fast_many(self, ks: np.ndarray) -> np.ndarray:
+        """fast(k) for an array of gains at once."""
+        M = np.eye(self.n)[None, None] - (self.h * np.asarray(ks, dtype=float))[:, None, None, None] * self.Js[None]
+        lam = np.linalg.eigvalsh(np.einsum("abki,abkj->abij", M, M))[..., -1]
+        return np.sqrt(np.maximum(lam, 0.0)).max(axis=1)
+
     def contracting(self, L: float) -> tuple[float, float] | None:
-        """The gains k_lo < k < k_hi for which the sampled loop contracts (gamma < 1; gamma is convex in k),
-        on the pruned samples; None if none does."""
-        g = lambda k: self.fast(k) + math.expm1(L * self.h)  # noqa: E731
-        a, b = 0.0, self.k_top
-        for _ in range(100):  # golden section for the smallest gamma
-            c, d = b - 0.618 * (b - a), a + 0.618 * (b - a)
-            a, b = (a, d) if g(c) < g(d) else (c, b)
-        k_mid = 0.5 * (a + b)
-        if not g(k_mid) < 1:
+        """The gains k_lo < k < k_hi for which the sampled loop contracts (gamma < 1; gamma is convex in k, so
+        they form an interval), on the pruned samples; None if none does."""
+        a = math.expm1(L * self.h)
+        ks = np.linspace(0.0, self.k_top, 401)
+        inside = np.flatnonzero(self.fast_many(ks) + a < 1)
+        if not inside.size:
             return None
 
-        def edge(inside: float, outside: float) -> float:
-            for _ in range(100):
-                mid = 0.5 * (inside + outside)
-                inside, outside = (mid, outside) if g(mid) < 1 else (inside, mid)
-            return inside
-        return edge(k_mid, 0.0), edge(k_mid, self.k_top)
+        def edge(k_in: float, k_out: float) -> float:  # the last contracting gain from k_in towards k_out
+            for _ in range(4):
+                grid = np.linspace(k_in, k_out, 65)
+                ok = self.fast_many(grid) + a < 1
+                last = int(np.argmin(ok)) - 1 if not ok.all() else 64
+                k_in, k_out = grid[last], grid[min(last + 1, 64)]
+            return float(k_in)
+        return edge(ks[inside[0]], ks[inside[0] - 1]), edge(ks[inside[-1]], ks[min(inside[-1] + 1, 400)])
 
 
 @dataclass
@@ -453,7 +462,8 @@ def _choose(a: AgentSpec, used: dict, Ls: float, beta: _Beta, rooms: _Rooms,
         # for a gain k, the smallest z_tilde over (rho, k_under) on eq. (16) is w / (J k - L) <= z_s(k): the best
         # choice at k is z_tilde = z_s(k) (every margin falls with z at fixed k), a one-dimensional search in k
         ks = np.geomspace(k_lo, k_hi, 401)[1:-1]
-        vals = [rooms.objective(k, z_s(k)) for k in ks]
+        zs = [sampled_tube(Ls, w, b, h)[1] for b in beta.fast_many(ks)]
+        vals = [rooms.objective(k, z) for k, z in zip(ks, zs)]
         b = int(np.argmax(vals))
         lo, hi = ks[max(b - 1, 0)], ks[min(b + 1, ks.size - 1)]
         for _ in range(60):
@@ -469,7 +479,7 @@ def _choose(a: AgentSpec, used: dict, Ls: float, beta: _Beta, rooms: _Rooms,
         ku = ((J * k - L) + disc) / (2 * J)  # the larger root; then J (k - k_under) - L = 2P / (J k - L + disc)
         rho = ((J * k - L) + disc) / (8 * P)
         at_edge = k > 0.99 * k_hi
-        zmin = min(ks, key=z_s)
+        zmin = ks[int(np.argmin(zs))]
         if not at_edge and abs(k / zmin - 1) < 0.02:
             return rho, ku, f"the smallest sampled tube z_s(k) (near k = {zmin:.4g}; higher gains sample worse)"
     else:
