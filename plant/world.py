@@ -38,6 +38,8 @@ class World:
         self.X = np.concatenate([a.x0.astype(float) for a in scn.agents])  # a fresh array every tick
         self.U = np.zeros(q)  # the held inputs
         self._x: dict[int, np.ndarray] | None = None
+        self._outward = [a.id for a in scn.agents if a.disturbance.name == "worst_case"]
+        self.steers = bool(self._outward)  # step() needs the commands' x_bar
         t0, t1 = ca.SX.sym("t0"), ca.SX.sym("t1")
         ins, outs_x, outs_w = [], [], []
         for a in scn.agents:
@@ -113,8 +115,13 @@ class World:
         """w_i at the current tick's start (for the logs)."""
         return self.W[self._slices[i]].copy()
 
-    def step(self, commands: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-        """Integrate all agents over [t, t + h] with the commands held; return the new states."""
+    def step(self, commands: dict[int, np.ndarray], x_bar: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Integrate all agents over [t, t + h] with the commands held; return the new states. x_bar (the
+        commands' nominal states) steers the worst_case disturbance outward from the tube's centre."""
+        for i in self._outward:
+            s = self._slices[i]
+            z = self.X[s] - x_bar[i] if x_bar is not None and i in x_bar else np.zeros(s.stop - s.start)
+            self._p_next[s] = self.scn.agent(i).disturbance.outward(z)
         U, us = self.U, self._uslices
         if len(commands) == len(us):  # every agent's: one gather
             U[:] = np.concatenate([commands[i] for i in self.ids])
@@ -130,6 +137,8 @@ class World:
         self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
         self._in_t1[0] = (self.tick + 1) * self.h  # = the next tick's self.t
         p1 = self._params(self.tick + 1)
+        for i in self._outward:  # held until the next tick's x_bar sets it: the logged w of the next tick
+            p1[self._slices[i]] = self._p_next[self._slices[i]]
         self._in_P1[:] = p1
         self._eval()
         xn = self._out_X
