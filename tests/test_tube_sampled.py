@@ -20,7 +20,7 @@ from tubempc.problem.disturbances import Disturbance
 from tubempc.problem.scenario import load, parse
 from tubempc.problem.tube import DesignError, design, sampled_tube
 
-from common import CERTIFIED, ROOT
+from harness.cli import CERTIFIED, ROOT
 
 # the swarms (chain12, grid30, grid100) take minutes to design and simulate: bench/tube_worst_case.py checks them
 # the same way (figures in docs/tube.md)
