@@ -6,9 +6,13 @@ to the generated SQP loop, and the ctypes bindings; agents/ocp.py holds the OCP 
 """
 from __future__ import annotations
 
+import logging
 import os
+import shutil
 import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import casadi as ca
@@ -16,6 +20,10 @@ import numpy as np
 
 from tubempc.problem import cache
 
+log = logging.getLogger("tubempc.solver")
+BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
+NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
+STALE_S = 900.0  # a lock older than this is a compiler that died: taken over
 CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
 
 
@@ -29,37 +37,25 @@ def _lib_dir() -> Path:
     return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
 
 
-def _compile(code: str, lib: Path):
-    """Start the system compiler on `code` in the background; returns the function that waits for
-    it and moves the library into place (atomically: concurrent builds of the same problem agree).
-    The compilers of several OCPs built one after the other thus run in parallel."""
-    if lib in _COMPILING:  # the same function of another OCP of this process: one compiler run
-        return _COMPILING[lib]
+def _compile(code: str, lib: Path) -> None:
+    """Run the system compiler on `code` into a private name, then move the library into place
+    (atomically: a reader sees no library or a whole one, and concurrent builds agree)."""
     cc = os.environ.get("CC", "gcc")
-    tag = f"{os.getpid()}-{len(_COMPILING)}"
+    tag = f"{os.getpid()}"
     src = lib.with_name(f"{lib.stem}.{tag}.c")
     part = lib.with_name(f"{lib.stem}.{tag}.so")
     src.write_text(code)
     try:
-        proc = subprocess.Popen([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
+        r = subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
     except OSError as exc:
-        src.unlink(missing_ok=True)
         raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
-
-    def finish() -> None:
-        if proc.returncode is not None and lib.exists():
-            return
-        _, err = proc.communicate()
+    finally:
         src.unlink(missing_ok=True)
-        if proc.returncode:
-            raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
-        part.replace(lib)
-    _COMPILING[lib] = finish
-    return finish
-
-
-_COMPILING: dict[Path, object] = {}  # library -> its compiler's finish(), this process
+    if r.returncode:
+        part.unlink(missing_ok=True)
+        raise RuntimeError(f"'{cc}' failed on {src.name}: {r.stderr.decode(errors='replace')[:500]}")
+    part.replace(lib)
 
 # The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
 # them into two exported globals (the only change to casadi's code).  Each pattern must match.
@@ -84,29 +80,130 @@ def _instrument(code: str) -> str:
     return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
 
 
-def _generate(lib_path: Path, make, edit=None):
-    """None if the library is cached, else start compiling casadi's code of make() (see _compile)."""
-    if lib_path.exists():
-        return None
-    lib_path.parent.mkdir(parents=True, exist_ok=True)
-    fn = make()
+def _code(fn: ca.Function, instrument: bool) -> str:
     cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     cg.add(fn)
     code = cg.dump()
-    return _compile(edit(code) if edit else code, lib_path)
+    return _instrument(code) if instrument else code
+
+
+_SAID: set[str] = set()
+
+
+def say_once(msg: str) -> None:
+    """A warning in the log, once per process."""
+    if msg not in _SAID:
+        _SAID.add(msg)
+        log.warning(msg)
+
+
+def compiler() -> str | None:
+    """The C compiler ($CC, default gcc) if it can be found."""
+    cc = os.environ.get("CC", "gcc")
+    return cc if shutil.which(cc) else None
+
+
+def _low_priority() -> None:
+    os.nice(NICE)
+
+
+class Library:
+    """One shared library of the cache, compiled from a casadi Function by a child process
+    (`python -m tubempc.agents.codegen`) at low priority, so that the caller goes on solving.
+
+    One compiler per library across processes and hosts sharing the cache: the first creates
+    `LIB.lock` (O_EXCL) and compiles; the others wait for the file, which appears whole (the
+    compiler writes a private name, then renames it).  `ready()` costs a stat until then."""
+
+    def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True):
+        self.path, self.name, self.str = path, fn.name(), str(path)
+        self.proc: subprocess.Popen | None = None
+        self.owner, self.error, self.started = os.getpid(), None, False
+        if path.exists() or not start:  # not started: picked up when another process (`tubempc build`) makes it
+            return
+        cc = compiler()
+        if cc is None:
+            self.error = f"no C compiler ('{os.environ.get('CC', 'gcc')}' not found)"
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = path.with_name(path.name + ".lock")
+        for _ in range(2):
+            try:
+                os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                break
+            except FileExistsError:
+                try:
+                    if time.time() - lock.stat().st_mtime < STALE_S:
+                        return  # another process compiles it
+                    lock.unlink()
+                except OSError:
+                    pass
+        else:
+            return
+        src = path.with_name(f"{path.stem}.{os.getpid()}.casadi")
+        src.write_text(fn.serialize())
+        err = path.with_name(f"{path.stem}.{os.getpid()}.err")
+        with open(err, "wb") as e:
+            self.proc = subprocess.Popen([sys.executable, "-m", "tubempc.agents.codegen", str(src), self.str,
+                                          "1" if instrument else "0", str(lock)], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=e, start_new_session=True,
+                                         preexec_fn=_low_priority if nice else None)
+        self._err, self.started = err, True
+
+    def ready(self) -> bool:
+        if os.path.exists(self.str):
+            if self.proc is not None and os.getpid() == self.owner:
+                self.proc.wait()
+                self._err.unlink(missing_ok=True)
+                self.proc = None
+            return True
+        if self.error is None and self.proc is not None and os.getpid() == self.owner:
+            rc = self.proc.poll()
+            if rc is not None and not os.path.exists(self.str):
+                text = self._err.read_bytes().decode(errors="replace").strip().splitlines()
+                self.error = f"compiler failed ({text[-1] if text else f'exit {rc}'})"
+                self._err.unlink(missing_ok=True)
+        return False
+
+    def wait(self, poll_s: float = 0.05) -> None:
+        """Until the library is in place (or raise RuntimeError with why it is not)."""
+        while not self.ready():
+            if self.error is not None:
+                raise RuntimeError(f"{self.path.name}: {self.error}")
+            if self.proc is not None and os.getpid() == self.owner:
+                try:
+                    self.proc.wait(poll_s)
+                except subprocess.TimeoutExpired:
+                    pass
+            else:
+                time.sleep(poll_s)
+
+
+_LIBRARIES: dict[Path, Library] = {}  # this process's libraries, shared by the OCPs that have the same one
+
+
+def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True) -> Library:
+    """The Library at `path`, being compiled from fn if it is not cached and `start`."""
+    lib = _LIBRARIES.get(path)
+    if lib is None or (start and lib.proc is None and lib.error is None and not lib.ready()):
+        lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice)
+    return lib
+
+
+def pending() -> list[Library]:
+    """The libraries this process started compiling that are not ready yet (for `tubempc build`)."""
+    return [lib for lib in _LIBRARIES.values() if not lib.ready()]
+
+
+def compile_now(src: Path, lib: Path, instrument: bool) -> None:
+    """The child process: generate the C code of the serialized Function in `src`, compile it into `lib`."""
+    fn = ca.Function.deserialize(src.read_text())
+    _compile(_code(fn, instrument), lib)
+
 
 
 class _Compiled:
     """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
-
-    _pending = None
-
-    def _prepare(self, lib_path: Path, name: str, outs: list[np.ndarray], finish=None) -> None:
-        """Bind the library now, or, while its compiler still runs, at the first call."""
-        if finish is None:
-            self._bind(lib_path, name, outs)
-        else:
-            self._pending = (lib_path, name, outs, finish)
 
     def _after_bind(self, lib) -> None:
         pass
@@ -131,11 +228,6 @@ class _Compiled:
         self._after_bind(lib)
 
     def _run(self, args: list[np.ndarray]) -> int:
-        if self._pending is not None:
-            lib_path, name, outs, finish = self._pending
-            finish()
-            self._pending = None
-            self._bind(lib_path, name, outs)
         argv = self._argv
         for i, a in enumerate(args):
             argv[i] = a.ctypes.data if a.size else None
@@ -144,18 +236,13 @@ class _Compiled:
 
 class CompiledSolver(_Compiled):
     """The whole SQP method (sqpmethod + qrqp: the loop, the QP solver, every function) as C code
-    generated by casadi, compiled once by the system compiler and cached on disk under the hash of
-    the NLP (its serialized expression graph), the options, the flags and the casadi version; called
+    generated by casadi from a built nlpsol, compiled by the system compiler (see Library); called
     through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
-    interface as _CasadiSolver."""
+    interface as ocp._CasadiSolver."""
 
-    def __init__(self, name: str, plugin: str, nlp: dict, opts: dict):
-        lib_path = _lib_dir() / f"sqp-{nlp_key(nlp, plugin, opts)}.so"
-        finish = _generate(lib_path, lambda: ca.nlpsol(name, plugin, nlp, opts), _instrument)
-        nx, ng, npar = nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel()
+    def __init__(self, lib: Library, fn: ca.Function):
         self._ret = 0
-        self._prepare(lib_path, name, [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng),
-                                       np.zeros(max(npar, 1))], finish)
+        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -179,11 +266,8 @@ class CompiledFunction(_Compiled):
     through ctypes: a few microseconds instead of casadi's Python call overhead (~17 us on the
     benchmark machine).  Called with numpy arrays, returns numpy arrays shaped like np.asarray(DM)."""
 
-    def __init__(self, fn: ca.Function):
-        name = fn.name()
-        lib_path = _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
-        finish = _generate(lib_path, lambda: fn)
-        self._prepare(lib_path, name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())], finish)
+    def __init__(self, lib: Library, fn: ca.Function):
+        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
         self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
 
     @staticmethod
@@ -196,3 +280,81 @@ class CompiledFunction(_Compiled):
             raise RuntimeError("compiled function failed")
         out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
         return out[0] if len(out) == 1 else out
+
+
+def _fn_path(fn: ca.Function) -> Path:
+    return _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}-{fn.name()}.so"
+
+
+class Switching:
+    """`vm` (a casadi solver or Function) until its compiled library is ready, then the library: the
+    same operations in the same order, so the same bits (tests/test_compile.py).  wait=True: the
+    library before the first call (solver 'sqpmethod-c'); else the switch happens at the first call
+    after the background compiler is done.  A library that cannot be built leaves vm in place, said
+    once in the log (or, with wait=True, raises)."""
+
+    def __init__(self, vm, lib: Library | None, make, wait: bool):
+        self.active, self._lib, self._make, self._wait = vm, lib, make, wait
+        if lib is not None and lib.ready():
+            self._switch()
+
+    @property
+    def compiled(self) -> bool:
+        return self._lib is None and self._make is None
+
+    def _switch(self) -> None:
+        self.active = self._make(self._lib)
+        self._lib = self._make = None
+
+    def _check(self) -> None:
+        lib = self._lib
+        if self._wait:
+            lib.wait()
+            self._switch()
+        elif lib.ready():
+            self._switch()
+        elif lib.error is not None:
+            say_once(f"solver: staying on the uncompiled sqpmethod: {lib.error}")
+            self._lib = None
+
+    def call(self, args):
+        if self._lib is not None:
+            self._check()
+        return self.active.call(args)
+
+    def status(self):
+        return self.active.status()
+
+    def __call__(self, *args):
+        if self._lib is not None:
+            self._check()
+        return self.active(*args)
+
+
+def _start() -> bool:
+    return os.environ.get(BACKGROUND, "on") != "off"
+
+
+def switching_solver(vm, fn: ca.Function, key: str, wait: bool) -> Switching:
+    """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching)."""
+    lib = library(_lib_dir() / f"sqp-{key}-{fn.name()}.so", fn, True, start=wait or _start(), nice=not wait)
+    if wait and lib.error is not None:
+        raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
+    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn), wait)
+
+
+def switching_function(fn: ca.Function, wait: bool):
+    """fn, switching to its compiled library like switching_solver (dense functions only; others stay fn)."""
+    if not CompiledFunction.dense(fn):
+        return fn
+    lib = library(_fn_path(fn), fn, False, start=wait or _start(), nice=not wait)
+    return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
+
+
+if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK
+    src, lib, lock = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4])
+    try:
+        compile_now(src, lib, sys.argv[3] == "1")
+    finally:
+        src.unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tubempc.agents.codegen import CompiledFunction, CompiledSolver, nlp_key
+from tubempc.agents import codegen
+from tubempc.agents.codegen import nlp_key
 from tubempc.problem import cache
 from tubempc.problem import scenario
 from tubempc.problem.dynamics import rk4_fixed_u
@@ -45,7 +46,8 @@ SOLVERS = {
                         "print_time": False, "error_on_fail": False}),
 }
 SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see agents/codegen.py)
-COMPILED = {"sqpmethod-c"}
+SOLVERS["sqpmethod-auto"] = SOLVERS["sqpmethod"]  # the default: sqpmethod until the compiled library is ready
+COMPILED = {"sqpmethod-c", "sqpmethod-auto"}
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
@@ -184,11 +186,11 @@ class NominalOCP:
         plugin, opts = SOLVERS[solver]
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
-        name = f"ocp_{solver.replace('-', '_')}"
-        if solver in COMPILED:
-            self.solver = CompiledSolver(name, plugin, self._nlp, opts)
-        else:
-            self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
+        name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
+        self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
+        if solver in COMPILED:  # the same solver, compiled (sqpmethod-c: before its first solve; auto: when ready)
+            self.solver = codegen.switching_solver(self.solver, self.solver.fn, nlp_key(self._nlp, plugin, opts),
+                                                   wait=solver == "sqpmethod-c")
         self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
@@ -238,9 +240,9 @@ class NominalOCP:
         return fn
 
     def fast(self, fn: ca.Function):
-        """fn itself, or fn compiled (CompiledFunction) when this OCP's solver is a compiled one:
-        for the controller's small per-step functions, so that the whole step stays out of Python."""
-        return CompiledFunction(fn) if self.solver_name in COMPILED and CompiledFunction.dense(fn) else fn
+        """fn itself, or fn compiled (codegen.CompiledFunction, switched to like the solver) when this OCP's
+        solver is a compiled one: for the controller's small per-step functions."""
+        return codegen.switching_function(fn, self.solver_name == "sqpmethod-c") if self.solver_name in COMPILED else fn
 
     def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
         """The t=0 initial guess w0 (see _cold_start_fn)."""

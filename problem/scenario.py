@@ -23,7 +23,7 @@ from tubempc.problem.graph import PRIORITIES, neighbour_graph, neighbours, pair_
 __all__ = ["AgentSpec", "Scenario", "ScenarioError", "load", "neighbours", "parse"]
 
 CONSTANTS = ("declared", "computed", "one_sided")
-SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt", "sqpmethod-c")  # built by agents/ocp.py
+SOLVERS = ("sqpmethod", "sqpmethod-osqp", "ipopt", "sqpmethod-c", "sqpmethod-auto")  # built by agents/ocp.py
 COSTS = ("tracking", "paper")
 EXCHANGES = ("always", "triggered")  # plan exchange: every plan, or only plans that leave the trigger band
 
@@ -283,7 +283,7 @@ def parse(doc: dict, path: str = "<scenario>") -> Scenario:
         constants=choice(prob.get("constants", "computed"), "problem.constants", CONSTANTS),
         cost=choice(prob.get("cost", "tracking"), "problem.cost", COSTS),
         feedback_rate=feedback_rate, world_substeps=world_substeps,
-        solver=choice(prob.get("solver", "sqpmethod"), "problem.solver", SOLVERS),
+        solver=choice(prob.get("solver", "sqpmethod-auto"), "problem.solver", SOLVERS),
         priority=choice(prob.get("priority", "id"), "problem.priority", PRIORITIES),
         on_agent_loss=choice(prob.get("on_agent_loss", "continue"), "problem.on_agent_loss", ("continue", "stop")),
         agent_timeout=num(prob.get("agent_timeout", 10.0), "problem.agent_timeout", positive=True),

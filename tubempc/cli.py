@@ -199,6 +199,53 @@ def cmd_agent(args) -> int:
     return 0
 
 
+def cmd_build(args) -> int:
+    """Design, build and compile everything the named agents need into the cache, then return."""
+    import time
+    from tubempc.agents import codegen
+    from tubempc.agents.controller import AgentController
+    from tubempc.agents.ocp import COMPILED
+    from tubempc.agents.process import parse_ids
+    from tubempc.problem.tube import DesignError, design_agent_cached
+    t0 = time.perf_counter()
+    scn = _load(args.scenario)
+    try:
+        ids = parse_ids(args.id) if args.id else list(scn.ids)
+    except ValueError as exc:
+        raise UserError(f"--id: {exc}") from None
+    unknown = sorted(set(ids) - set(scn.ids))
+    if unknown:
+        raise UserError(f"--id: agent(s) {unknown} not in {scn.path} (ids: {list(scn.ids)})")
+    solver = args.solver or scn.solver
+    compiled = solver in COMPILED
+    for k, i in enumerate(ids, 1):  # the agent process's own path (agents/process.py build_session)
+        try:
+            d = design_agent_cached(scn, scn.agent(i), scn.graph[i])
+        except DesignError as exc:
+            raise UserError(f"{scn.path}: {exc}") from None
+        try:
+            AgentController(scn, d, {j: d.z_tilde for j in d.neighbours}, "sqpmethod-c" if compiled else solver)
+        except RuntimeError as exc:  # no C compiler
+            raise UserError(str(exc)) from None
+        print(f"[{k}/{len(ids)}] agent {i}: designed and built ({time.perf_counter() - t0:.1f} s)", flush=True)
+    libs = codegen.pending()
+    if not compiled:
+        print(f"solver {solver}: nothing to compile")
+    elif libs:
+        print(f"compiling {len(libs)} libraries in {codegen._lib_dir()}", flush=True)
+        done: set = set()
+        while len(done) < len(libs):
+            for lib in libs:
+                if lib.path not in done and (lib.ready() or lib.error):
+                    if lib.error:
+                        raise UserError(f"{lib.path.name}: {lib.error}")
+                    done.add(lib.path)
+                    print(f"  [{len(done)}/{len(libs)}] {lib.path.name} ({time.perf_counter() - t0:.1f} s)", flush=True)
+            time.sleep(0.05)
+    print(f"ready: {len(ids)} agent(s) of {scn.path} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_plant(args) -> int:
     import time
     from tubempc.plant.process import PlantFailure, PlantProcess
@@ -395,6 +442,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
+    p = sub.add_parser("build", help="design, build and compile what the named agents need into the cache")
+    p.add_argument("scenario")
+    p.add_argument("--id", default=None, help="agent ids: 3, 1-25 or 1,4,7-9 (default: all)")
+    p.add_argument("--solver", default=None, choices=SOLVERS, help="override the scenario's solver")
+    p.set_defaults(fn=cmd_build)
     p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
     p.add_argument("--scenario", required=True)
     p.add_argument("--out", default="out/run")

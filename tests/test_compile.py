@@ -1,0 +1,140 @@
+"""The default solver (sqpmethod-auto): sqpmethod at once, the compiled library when the background
+compiler is done, bit-identical either way; the cache shared safely by concurrent compilers."""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from tubempc import sim
+from tubempc.agents import codegen
+from tubempc.problem import scenario
+from tubempc.problem.tube import design
+
+from common import PAPER, ROOT, run_main
+
+
+def _short(tmp_path, duration: float = 2.0):
+    p = tmp_path / "short.toml"
+    p.write_text(PAPER.read_text().replace("duration = 10.0", f"duration = {duration}"))
+    return p
+
+
+def _tiny(name: str = "tiny") -> ca.Function:
+    x = ca.SX.sym("x", 3)
+    return ca.Function(name, [x], [ca.vertcat(ca.sin(x[0]) * x[1], ca.exp(x[2]) - x[0] ** 3)])
+
+
+class SwitchMidway:
+    """An observer that puts the compiled libraries in place at tick `at`, as a background compiler
+    finishing during the run would, and records which agents solved compiled at each tick."""
+
+    def __init__(self, controllers, hidden: dict, at: int):
+        self.controllers, self.hidden, self.at, self.compiled = controllers, hidden, at, []
+
+    def plan(self, msg, solve) -> None:
+        pass
+
+    def tick(self, tick, t, x, outputs) -> None:
+        self.compiled.append(sorted(i for i, c in self.controllers.items() if c.ocp.solver.compiled))
+        if tick == self.at:
+            for src, dst in self.hidden.items():
+                shutil.move(src, dst)
+
+
+def test_a_switch_midway_changes_no_bit(tmp_path, monkeypatch):
+    """sqpmethod throughout, sqpmethod-c from the start, and sqpmethod-auto switching to the
+    compiled libraries midway: the same trajectory and the same solves, to the last bit."""
+    scn = scenario.load(_short(tmp_path))
+    d = design(scn)
+    outs = {}
+    for solver in ("sqpmethod", "sqpmethod-c"):  # sqpmethod-c compiles (or finds) every library first
+        outs[solver] = tmp_path / solver
+        sim.run(scn, d, outs[solver], solver=solver)
+    libs = {lib.path for lib in codegen._LIBRARIES.values()}
+    assert libs and all(p.exists() for p in libs)
+    side = tmp_path / "side"
+    side.mkdir()
+    hidden = {}
+    for p in libs:  # as if never compiled: the auto run starts on sqpmethod
+        shutil.move(p, side / p.name)
+        hidden[side / p.name] = p
+    codegen._LIBRARIES.clear()
+    monkeypatch.setenv(codegen.BACKGROUND, "off")  # no compiler of its own: the libraries appear at tick 40
+    from tubempc.agents.controller import in_process
+    made = {}
+
+    def controllers(scn_, d_, solver):
+        made.update(in_process(scn_, d_, solver))
+        return made
+    monkeypatch.setattr(sim, "in_process", controllers)
+    obs = SwitchMidway(made, hidden, at=40)
+    outs["auto"] = tmp_path / "auto"
+    sim.run(scn, d, outs["auto"], observer=obs, solver="sqpmethod-auto")
+    assert obs.compiled[0] == [] and obs.compiled[-1] == sorted(made)  # it did switch, every agent
+    traj = {k: (o / "trajectory.csv").read_bytes() for k, o in outs.items()}
+    assert traj["sqpmethod"] == traj["sqpmethod-c"] == traj["auto"]
+    import csv
+    solves = {k: [(s["agent"], s["step"], s["status"], s["iterations"]) for s in csv.DictReader(open(o / "solves.csv"))]
+              for k, o in outs.items()}
+    assert solves["sqpmethod"] == solves["sqpmethod-c"] == solves["auto"]
+
+
+def test_no_compiler_stays_on_sqpmethod_and_says_so_once(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv(codegen.BACKGROUND, "on")
+    codegen._SAID.clear()
+    fns = [_tiny("tiny_a"), _tiny("tiny_b")]
+    with caplog.at_level(logging.WARNING, logger="tubempc.solver"):
+        wrapped = [codegen.switching_function(fn, wait=False) for fn in fns]
+        for w, fn in zip(wrapped, fns):
+            for _ in range(3):
+                assert np.array_equal(np.asarray(w(np.array([0.1, 0.2, 0.3]))), np.asarray(fn([0.1, 0.2, 0.3])))
+            assert not w.compiled
+    said = [r.getMessage() for r in caplog.records if r.name == "tubempc.solver"]
+    assert said == ["solver: staying on the uncompiled sqpmethod: no C compiler "
+                    f"('{tmp_path / 'no-such-cc'}' not found)"]
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        codegen.library(tmp_path / "x.so", fns[0], False).wait()
+
+
+def test_concurrent_compiles_make_one_library(tmp_path):
+    """Three processes that want the same library: one compiler runs, each gets the whole file."""
+    code = ("import sys, casadi as ca, numpy as np\n"
+            "sys.path.insert(0, 'tests')\n"
+            "from test_compile import _tiny\n"
+            "from tubempc.agents import codegen\n"
+            "fn = _tiny()\n"
+            "w = codegen.switching_function(fn, wait=True)\n"
+            "same = float(np.asarray(w(np.array([0.1, 0.2, 0.3])))[1, 0]) == float(fn([0.1, 0.2, 0.3])[1])\n"
+            "print(w.compiled, codegen._LIBRARIES[codegen._fn_path(fn)].started, same)\n")
+    env = {**os.environ, "TUBEMPC_CACHE": str(tmp_path), codegen.BACKGROUND: "on", "PYTHONPATH": str(ROOT)}
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    res = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e for _, e in res]
+    lines = [o.split() for o, _ in res]
+    assert all(ln[0] == "True" and ln[2] == "True" for ln in lines), lines
+    assert sum(ln[1] == "True" for ln in lines) == 1  # one of them compiled, the others waited for its file
+    assert [p.name for p in tmp_path.iterdir()] == [codegen._fn_path(_tiny()).name]  # no lock, source or part left
+
+
+def test_build_compiles_what_the_agents_need(tmp_path, monkeypatch):
+    """`tubempc build` leaves every library of the named agents in the cache: their OCPs then start compiled."""
+    p = _short(tmp_path)
+    code, out, err = run_main("build", p, "--id", "2")
+    assert code == 0, err
+    assert "agent 2" in out
+    scn = scenario.load(p)
+    from tubempc.agents.controller import in_process
+    codegen._LIBRARIES.clear()
+    ctrls = in_process(scn, design(scn), "sqpmethod-auto")
+    assert ctrls[2].ocp.solver.compiled
