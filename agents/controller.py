@@ -366,10 +366,10 @@ class AgentController:
             w0 = self.ocp.cold_start(x_init, COLD_START)
             lam = (None, None)
         else:
-            xc, uc = self._candidate()
-            x_init = xc[0]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
-            w0 = NominalOCP.pack(xc, uc)
-            lam = self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g)
+            sol = self._sol  # w0: Appendix B's candidate, packed: the tail of the last w, then u_loc and x_N+
+            w0 = np.concatenate([sol.w[self.n + self.m:], *self._terminal_step(sol.x_bar[-1])])  # = pack(*_candidate())
+            x_init = w0[:self.n].copy()  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            lam = self.ocp.shift_duals(sol.lam_x, sol.lam_g)
         Y, active, late = self._neighbour_trajectories(step)
         collide = self._collision_trajectories(step) if self.collide else None
         return PlanJob(self.id, step, self.epoch, x_init, Y, active, w0, *lam, self.ocp.limits.copy(), late, collide)
@@ -436,10 +436,12 @@ class AgentController:
     def _candidate(self) -> tuple[np.ndarray, np.ndarray]:
         """Appendix B: tail of the previous plan followed by u_loc on the terminal set."""
         x, u = self._sol.x_bar, self._sol.u_bar
-        xN = x[-1]
-        u_loc = self.u_ss - self.d.terminal.K @ (xN - self.x_des)
-        xn = np.asarray(self._loc_step(xN)).ravel()
+        u_loc, xn = self._terminal_step(x[-1])
         return np.vstack([x[1:], xn]), np.vstack([u[1:], u_loc])
+
+    def _terminal_step(self, xN: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """u_loc = u_ss - K (x_N - x_des) on the terminal set, and the state it leads to."""
+        return self.u_ss - self.d.terminal.K @ (xN - self.x_des), np.asarray(self._loc_step(xN)).ravel()
 
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)

@@ -178,6 +178,7 @@ class NominalOCP:
         lbw += list(x_box[:, 0])
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
+        self._lbw_x, self._ubw_x = self._lbw.copy(), self._ubw.copy()  # with x_0 fixed, per solve (see solve)
         self.nw, self.ng = len(lbw), len(lbg)
         self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
         self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
@@ -185,6 +186,8 @@ class NominalOCP:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
+        self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
+        self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
         self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
@@ -292,11 +295,13 @@ class NominalOCP:
 
     def _params(self, Y: np.ndarray, C: np.ndarray | None) -> np.ndarray:
         """The NLP's parameters: the neighbour predictions, the collision slots' trajectories (if any), then
-        x_des and the input reference."""
-        parts = [np.asarray(Y, dtype=float).reshape(-1)] if self.n_nb else []
+        x_des and the input reference (written into one preallocated buffer)."""
+        p, a, b = self._p, self._p_split[0], self._p_split[1]
+        if self.n_nb:
+            p[:a] = np.asarray(Y, dtype=float).reshape(-1)
         if self.slots:
-            parts.append(np.asarray(C, dtype=float).reshape(-1))
-        return np.concatenate(parts + [self._ref])
+            p[a:b] = np.asarray(C, dtype=float).reshape(-1)
+        return p
 
     def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None, collide=None) -> Solution:
@@ -307,8 +312,9 @@ class NominalOCP:
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
         primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
-        lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
+        lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
+        lbw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
+        ubw[:self.n] = x_init
         key = active.tobytes()
         ubg = self._ubg_active.get(key)
         if ubg is None:
@@ -322,7 +328,8 @@ class NominalOCP:
             lbg = self.collision_bounds(lower)
         p = self._params(Y, C if self.slots else None)
         zeros_x, zeros_g = self._zeros
-        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, lbg, ubg,
+        args = [w0 if w0.dtype == float and w0.flags.c_contiguous else np.ascontiguousarray(w0, dtype=float),
+                p, lbw, ubw, lbg, ubg,
                 zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
                 zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
         sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg, lbg)
@@ -339,7 +346,7 @@ class NominalOCP:
 
     def solve_job(self, job) -> Solution:
         """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
-        if not np.array_equal(job.limits, self.limits):
+        if np.asarray(job.limits, dtype=float).tobytes() != self.limits.tobytes():
             self.set_limits(job.limits)
         collide = {"collide": job.collide} if job.collide is not None else {}
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
