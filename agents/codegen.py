@@ -21,6 +21,7 @@ import numpy as np
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.solver")
+GENERATION = 2  # of the edits to the generated SQP code (in the library's name): 2 = with tubempc_violation
 BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
 NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
 STALE_S = 900.0  # a lock older than this is a compiler that died: taken over
@@ -77,7 +78,30 @@ def _instrument(code: str) -> str:
         if not k:
             raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
                                f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
-    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
+    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code + _VIOLATION
+
+
+# The acceptance test of NominalOCP._attempt in C, on the solve's own argument and result arrays:
+# max(lbx - x, x - ubx, lbg - g, g - ubg, 0), NaN if x or g is not finite (what ocp.violation computes).
+_VIOLATION = """
+CASADI_SYMBOL_EXPORT double tubempc_violation(const casadi_real** arg, casadi_real** res, long long int nx,
+                                              long long int ng) {
+  const casadi_real *x = res[0], *g = res[2], *lbx = arg[2], *ubx = arg[3], *lbg = arg[4], *ubg = arg[5];
+  double v = 0.0, d;
+  long long int i;
+  for (i = 0; i < nx; ++i) {
+    if (!isfinite(x[i])) return NAN;
+    d = lbx[i] - x[i]; if (d > v) v = d;
+    d = x[i] - ubx[i]; if (d > v) v = d;
+  }
+  for (i = 0; i < ng; ++i) {
+    if (!isfinite(g[i])) return NAN;
+    d = lbg[i] - g[i]; if (d > v) v = d;
+    d = g[i] - ubg[i]; if (d > v) v = d;
+  }
+  return v;
+}
+"""
 
 
 def _code(fn: ca.Function, instrument: bool) -> str:
@@ -248,6 +272,15 @@ class CompiledSolver(_Compiled):
         import ctypes
         self._iter = ctypes.c_longlong.in_dll(lib, "tubempc_iter_count")
         self._status = ctypes.c_int.in_dll(lib, "tubempc_status")
+        viol = lib.tubempc_violation
+        viol.restype = ctypes.c_double
+        viol.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_longlong]
+        argv, resv, nx, ng = self._argv, self._resv, self._out[0].size, self._out[2].size
+        self._violation = lambda: viol(argv, resv, nx, ng)
+
+    def violation(self, args, w, g) -> float:
+        """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
+        return self._violation()
 
     def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
         """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
@@ -325,6 +358,9 @@ class Switching:
     def status(self):
         return self.active.status()
 
+    def violation(self, args, w, g) -> float:
+        return self.active.violation(args, w, g)
+
     def __call__(self, *args):
         if self._lib is not None:
             self._check()
@@ -337,7 +373,7 @@ def _start() -> bool:
 
 def switching_solver(vm, fn: ca.Function, key: str, wait: bool) -> Switching:
     """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching)."""
-    lib = library(_lib_dir() / f"sqp-{key}-{fn.name()}.so", fn, True, start=wait or _start(), nice=not wait)
+    lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(), nice=not wait)
     if wait and lib.error is not None:
         raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
     return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn), wait)

@@ -77,6 +77,16 @@ class _CasadiSolver:
         return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
                 np.array(r[4].nonzeros())]
 
+    @staticmethod
+    def violation(args, w: np.ndarray, g: np.ndarray) -> float:
+        """max(lbx - x, x - ubx, lbg - g, g - ubg, 0), NaN if x or g is not finite (codegen does it in C)."""
+        if not (np.isfinite(w).all() and np.isfinite(g).all()):
+            return float("nan")
+        lbw, ubw, lbg, ubg = args[2:6]
+        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
+        return max(float((lbw - w).max()), float((w - ubw).max()), float((lbg - g).max()),
+                   float((g - ubg).max()), 0.0)
+
     def status(self) -> tuple[str, int]:
         st = self.fn.stats()
         return str(st.get("return_status", "")), int(st.get("iter_count", -1))
@@ -356,12 +366,9 @@ class NominalOCP:
         w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
         status, iters = solver.status()
-        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
-        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((lbg - g).max()),
-                   float((g - ubg).max()), 0.0)
+        viol = solver.violation(args, w, g)  # NaN when not finite
         x, u = self.unpack(w)
-        finite = bool(np.isfinite(w).all() and np.isfinite(g).all())  # (Python's max skips a later NaN)
-        accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
+        accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),))
 

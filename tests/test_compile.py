@@ -90,7 +90,8 @@ def test_no_compiler_stays_on_sqpmethod_and_says_so_once(tmp_path, monkeypatch, 
     monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv(codegen.BACKGROUND, "on")
-    codegen._SAID.clear()
+    monkeypatch.setattr(codegen, "_LIBRARIES", {})  # this test's libraries only
+    monkeypatch.setattr(codegen, "_SAID", set())
     fns = [_tiny("tiny_a"), _tiny("tiny_b")]
     with caplog.at_level(logging.WARNING, logger="tubempc.solver"):
         wrapped = [codegen.switching_function(fn, wait=False) for fn in fns]
