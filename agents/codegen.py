@@ -128,7 +128,15 @@ def compiler() -> str | None:
 
 
 def _low_priority() -> None:
+    """Niceness 19; and, as the child has a session (an autogroup) of its own, whose share would otherwise
+    equal the parent's whatever its niceness, the autogroup's niceness too (best effort).  Not SCHED_IDLE:
+    on a machine kept busy it never ran (measured: no CPU second in 2 minutes)."""
     os.nice(NICE)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(NICE))
+    except OSError:
+        pass
 
 
 class Library:
@@ -139,7 +147,8 @@ class Library:
     `LIB.lock` (O_EXCL) and compiles; the others wait for the file, which appears whole (the
     compiler writes a private name, then renames it).  `ready()` costs a stat until then."""
 
-    def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True):
+    def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
+                 source: Path | None = None):
         self.path, self.name, self.str = path, fn.name(), str(path)
         self.proc: subprocess.Popen | None = None
         self.owner, self.error, self.started = os.getpid(), None, False
@@ -164,12 +173,15 @@ class Library:
                     pass
         else:
             return
-        src = path.with_name(f"{path.stem}.{os.getpid()}.casadi")
-        src.write_text(fn.serialize())
+        if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again here
+            src, kept = source, "z"
+        else:
+            src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
+            src.write_text(fn.serialize())
         err = path.with_name(f"{path.stem}.{os.getpid()}.err")
         with open(err, "wb") as e:
             self.proc = subprocess.Popen([sys.executable, "-m", "tubempc.agents.codegen", str(src), self.str,
-                                          "1" if instrument else "0", str(lock)], stdin=subprocess.DEVNULL,
+                                          "1" if instrument else "0", str(lock), kept], stdin=subprocess.DEVNULL,
                                          stdout=subprocess.DEVNULL, stderr=e, start_new_session=True,
                                          preexec_fn=_low_priority if nice else None)
         self._err, self.started = err, True
@@ -206,11 +218,12 @@ class Library:
 _LIBRARIES: dict[Path, Library] = {}  # this process's libraries, shared by the OCPs that have the same one
 
 
-def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True) -> Library:
+def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
+            source: Path | None = None) -> Library:
     """The Library at `path`, being compiled from fn if it is not cached and `start`."""
     lib = _LIBRARIES.get(path)
     if lib is None or (start and lib.proc is None and lib.error is None and not lib.ready()):
-        lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice)
+        lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice, source)
     return lib
 
 
@@ -219,9 +232,11 @@ def pending() -> list[Library]:
     return [lib for lib in _LIBRARIES.values() if not lib.ready()]
 
 
-def compile_now(src: Path, lib: Path, instrument: bool) -> None:
-    """The child process: generate the C code of the serialized Function in `src`, compile it into `lib`."""
-    fn = ca.Function.deserialize(src.read_text())
+def compile_now(src: Path, lib: Path, instrument: bool, compressed: bool = False) -> None:
+    """The child process: generate the C code of the serialized Function in `src` (a zlib cache entry
+    if `compressed`), compile it into `lib`."""
+    import zlib
+    fn = ca.Function.deserialize(zlib.decompress(src.read_bytes()).decode() if compressed else src.read_text())
     _compile(_code(fn, instrument), lib)
 
 
@@ -371,9 +386,11 @@ def _start() -> bool:
     return os.environ.get(BACKGROUND, "on") != "off"
 
 
-def switching_solver(vm, fn: ca.Function, key: str, wait: bool) -> Switching:
-    """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching)."""
-    lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(), nice=not wait)
+def switching_solver(vm, fn: ca.Function, key: str, wait: bool, source: Path | None = None) -> Switching:
+    """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching);
+    source: fn serialized in the cache, if it is there."""
+    lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(),
+                  nice=not wait, source=source)
     if wait and lib.error is not None:
         raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
     return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn), wait)
@@ -387,10 +404,11 @@ def switching_function(fn: ca.Function, wait: bool):
     return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
 
 
-if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK
-    src, lib, lock = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4])
+if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
+    src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
     try:
-        compile_now(src, lib, sys.argv[3] == "1")
+        compile_now(src, lib, sys.argv[3] == "1", entry)
     finally:
-        src.unlink(missing_ok=True)
+        if not entry:
+            src.unlink(missing_ok=True)
         lock.unlink(missing_ok=True)

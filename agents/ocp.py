@@ -51,10 +51,14 @@ COMPILED = {"sqpmethod-c", "sqpmethod-auto"}
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
-def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
+def solver_entry(key: str) -> str:
+    return f"solver-{key}.casadi"
+
+
+def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict, key: str | None = None) -> ca.Function:
     """ca.nlpsol, or the same solver deserialized from the disk cache (built once per problem:
-    its derivatives and sparsity patterns are not computed again)."""
-    entry = f"solver-{nlp_key(nlp, plugin, opts)}.casadi"
+    its derivatives and sparsity patterns are not computed again).  key: nlp_key(nlp, plugin, opts)."""
+    entry = solver_entry(key or nlp_key(nlp, plugin, opts))
     blob = cache.load(entry)
     if blob is not None:
         try:
@@ -200,10 +204,11 @@ class NominalOCP:
         self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
-        self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
+        key = nlp_key(self._nlp, plugin, opts)
+        self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts, key))
         if solver in COMPILED:  # the same solver, compiled (sqpmethod-c: before its first solve; auto: when ready)
-            self.solver = codegen.switching_solver(self.solver, self.solver.fn, nlp_key(self._nlp, plugin, opts),
-                                                   wait=solver == "sqpmethod-c")
+            self.solver = codegen.switching_solver(self.solver, self.solver.fn, key, wait=solver == "sqpmethod-c",
+                                                   source=cache.path(solver_entry(key)))
         self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
