@@ -128,15 +128,22 @@ def compiler() -> str | None:
 
 
 def _low_priority() -> None:
-    """Niceness 19; and, as the child has a session (an autogroup) of its own, whose share would otherwise
-    equal the parent's whatever its niceness, the autogroup's niceness too (best effort).  Not SCHED_IDLE:
-    on a machine kept busy it never ran (measured: no CPU second in 2 minutes)."""
-    os.nice(NICE)
+    """In the child: niceness 19 for its autogroup too (it has a session, so an autogroup, of its own, whose
+    share of the CPU would otherwise equal its parent's whatever its niceness); best effort."""
     try:
         with open("/proc/self/autogroup", "w") as f:
             f.write(str(NICE))
     except OSError:
         pass
+
+
+def _nice_prefix() -> list[str]:
+    """`nice -n 19` before the child's command: low priority from its first instruction, without a
+    preexec_fn (with one, Popen forks and waits for the child, starved by its own niceness, to exec:
+    measured 0.5 s per compiler started on a loaded machine).  Not SCHED_IDLE: on a machine kept busy
+    that never ran (no CPU second in 2 minutes)."""
+    nice = shutil.which("nice")
+    return [nice, "-n", str(NICE)] if nice else []
 
 
 class Library:
@@ -180,10 +187,10 @@ class Library:
             src.write_text(fn.serialize())
         err = path.with_name(f"{path.stem}.{os.getpid()}.err")
         with open(err, "wb") as e:
-            self.proc = subprocess.Popen([sys.executable, "-m", "tubempc.agents.codegen", str(src), self.str,
+            self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
+                                          "tubempc.agents.codegen", str(src), self.str,
                                           "1" if instrument else "0", str(lock), kept], stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=e, start_new_session=True,
-                                         preexec_fn=_low_priority if nice else None)
+                                         stdout=subprocess.DEVNULL, stderr=e, start_new_session=True)
         self._err, self.started = err, True
 
     def ready(self) -> bool:
@@ -406,6 +413,8 @@ def switching_function(fn: ca.Function, wait: bool):
 
 if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
     src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
+    if os.getpriority(os.PRIO_PROCESS, 0) >= NICE:
+        _low_priority()
     try:
         compile_now(src, lib, sys.argv[3] == "1", entry)
     finally:
