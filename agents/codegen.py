@@ -127,21 +127,15 @@ def compiler() -> str | None:
     return cc if shutil.which(cc) else None
 
 
-def _low_priority() -> None:
-    """In the child: niceness 19 for its autogroup too (it has a session, so an autogroup, of its own, whose
-    share of the CPU would otherwise equal its parent's whatever its niceness); best effort."""
-    try:
-        with open("/proc/self/autogroup", "w") as f:
-            f.write(str(NICE))
-    except OSError:
-        pass
-
-
 def _nice_prefix() -> list[str]:
     """`nice -n 19` before the child's command: low priority from its first instruction, without a
     preexec_fn (with one, Popen forks and waits for the child, starved by its own niceness, to exec:
-    measured 0.5 s per compiler started on a loaded machine).  Not SCHED_IDLE: on a machine kept busy
-    that never ran (no CPU second in 2 minutes)."""
+    measured 0.5 s per compiler started on a loaded machine).  The child stays in its parent's session,
+    hence in its autogroup: niceness is relative within an autogroup, so the compiler yields to the run
+    that started it, and gets the run's idle time.  (In a session of its own, at autogroup niceness 19 or
+    SCHED_IDLE, it got no CPU second in 9 minutes on a machine kept busy by others; at autogroup niceness
+    0 it would take as large a share as the whole run.)  Its own process group keeps a Ctrl-C of the run
+    from killing it, so that the next run finds the library."""
     nice = shutil.which("nice")
     return [nice, "-n", str(NICE)] if nice else []
 
@@ -190,7 +184,7 @@ class Library:
             self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
                                           "tubempc.agents.codegen", str(src), self.str,
                                           "1" if instrument else "0", str(lock), kept], stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=e, start_new_session=True)
+                                         stdout=subprocess.DEVNULL, stderr=e, process_group=0)
         self._err, self.started = err, True
 
     def ready(self) -> bool:
@@ -413,8 +407,6 @@ def switching_function(fn: ca.Function, wait: bool):
 
 if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
     src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
-    if os.getpriority(os.PRIO_PROCESS, 0) >= NICE:
-        _low_priority()
     try:
         compile_now(src, lib, sys.argv[3] == "1", entry)
     finally:
