@@ -153,6 +153,7 @@ class Library:
         self.path, self.name, self.str = path, fn.name(), str(path)
         self.proc: subprocess.Popen | None = None
         self.owner, self.error, self.started = os.getpid(), None, False
+        self.lock = path.with_name(path.name + ".lock")
         if path.exists() or not start:  # not started: picked up when another process (`tubempc build`) makes it
             return
         cc = compiler()
@@ -160,7 +161,7 @@ class Library:
             self.error = f"no C compiler ('{os.environ.get('CC', 'gcc')}' not found)"
             return
         path.parent.mkdir(parents=True, exist_ok=True)
-        lock = path.with_name(path.name + ".lock")
+        lock = self.lock
         for _ in range(2):
             try:
                 os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
@@ -174,17 +175,23 @@ class Library:
                     pass
         else:
             return
-        if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again here
-            src, kept = source, "z"
-        else:
-            src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
-            src.write_text(fn.serialize())
         err = path.with_name(f"{path.stem}.{os.getpid()}.err")
-        with open(err, "wb") as e:
-            self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
-                                          "tubempc.agents.codegen", str(src), self.str,
-                                          "1" if instrument else "0", str(lock), kept], stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=e, process_group=0)
+        try:
+            if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again
+                src, kept = source, "z"
+            else:
+                src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
+                src.write_text(fn.serialize())
+            with open(err, "wb") as e:
+                self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
+                                              "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
+                                              str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                             stderr=e, process_group=0)
+        except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
+            lock.unlink(missing_ok=True)
+            err.unlink(missing_ok=True)
+            self.error = f"cannot start the compiler: {exc}"
+            return
         self._err, self.started = err, True
 
     def ready(self) -> bool:
@@ -214,6 +221,8 @@ class Library:
                     pass
             else:
                 time.sleep(poll_s)
+                if not self.lock.exists() and not self.ready():  # the other process's compiler gave up
+                    self.error = "the compiler of another process failed"
 
 
 _LIBRARIES: dict[Path, Library] = {}  # this process's libraries, shared by the OCPs that have the same one
