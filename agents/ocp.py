@@ -12,17 +12,15 @@ through its bound (-inf), like an inactive coupling row.
 """
 from __future__ import annotations
 
-import os
-import subprocess
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from tubempc.agents import codegen
+from tubempc.agents.codegen import nlp_key
 from tubempc.problem import cache
 from tubempc.problem import scenario
 from tubempc.problem.dynamics import rk4_fixed_u
@@ -47,21 +45,20 @@ SOLVERS = {
                                   "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-4},
                         "print_time": False, "error_on_fail": False}),
 }
-SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see compiled_nlpsol)
-COMPILED = {"sqpmethod-c"}
-CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+SOLVERS["sqpmethod-c"] = SOLVERS["sqpmethod"]  # the same method, its functions compiled (see agents/codegen.py)
+SOLVERS["sqpmethod-auto"] = SOLVERS["sqpmethod"]  # the default: sqpmethod until the compiled library is ready
+COMPILED = {"sqpmethod-c", "sqpmethod-auto"}
 assert tuple(SOLVERS) == scenario.SOLVERS
 
 
-def _nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
-    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+def solver_entry(key: str) -> str:
+    return f"solver-{key}.casadi"
 
 
-def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
+def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict, key: str | None = None) -> ca.Function:
     """ca.nlpsol, or the same solver deserialized from the disk cache (built once per problem:
-    its derivatives and sparsity patterns are not computed again)."""
-    entry = f"solver-{_nlp_key(nlp, plugin, opts)}.casadi"
+    its derivatives and sparsity patterns are not computed again).  key: nlp_key(nlp, plugin, opts)."""
+    entry = solver_entry(key or nlp_key(nlp, plugin, opts))
     blob = cache.load(entry)
     if blob is not None:
         try:
@@ -71,179 +68,6 @@ def cached_nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
     solver = ca.nlpsol(name, plugin, nlp, opts)
     cache.store(entry, zlib.compress(solver.serialize().encode(), 1))  # 2.6 MB -> 0.35 MB for the paper's OCP
     return solver
-
-
-def _lib_dir() -> Path:
-    return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
-
-
-def _compile(code: str, lib: Path):
-    """Start the system compiler on `code` in the background; returns the function that waits for
-    it and moves the library into place (atomically: concurrent builds of the same problem agree).
-    The compilers of several OCPs built one after the other thus run in parallel."""
-    if lib in _COMPILING:  # the same function of another OCP of this process: one compiler run
-        return _COMPILING[lib]
-    cc = os.environ.get("CC", "gcc")
-    tag = f"{os.getpid()}-{len(_COMPILING)}"
-    src = lib.with_name(f"{lib.stem}.{tag}.c")
-    part = lib.with_name(f"{lib.stem}.{tag}.so")
-    src.write_text(code)
-    try:
-        proc = subprocess.Popen([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
-    except OSError as exc:
-        src.unlink(missing_ok=True)
-        raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
-
-    def finish() -> None:
-        if proc.returncode is not None and lib.exists():
-            return
-        _, err = proc.communicate()
-        src.unlink(missing_ok=True)
-        if proc.returncode:
-            raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
-        part.replace(lib)
-    _COMPILING[lib] = finish
-    return finish
-
-
-_COMPILING: dict[Path, object] = {}  # library -> its compiler's finish(), this process
-
-# The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
-# them into two exported globals (the only change to casadi's code).  Each pattern must match.
-_SQP_PATCHES = (
-    (r"(casadi_int iter_count=0, ls_iter=0;)", r"\1 tubempc_iter_count = 0; tubempc_status = 0;"),
-    (r"(iter_count\+\+;)", r"\1 tubempc_iter_count = iter_count;"),
-    (r"if \((iter_count >= 0 && pr_inf < [^)]*)\) break;", r"if (\1) { tubempc_status = 1; break; }"),
-    (r"if \((iter_count >= \d+)\) break;", r"if (\1) { tubempc_status = 2; break; }"),
-    (r"if \((iter_count >= 1 && [^)]*dx_norminf <= [^)]*)\) break;", r"if (\1) { tubempc_status = 3; break; }"),
-)
-_SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceeded",
-               3: "Search_Direction_Becomes_Too_Small"}
-
-
-def _instrument(code: str) -> str:
-    import re
-    for pat, rep in _SQP_PATCHES:
-        code, k = re.subn(pat, rep, code)
-        if not k:
-            raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
-                               f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
-    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code
-
-
-def _generate(lib_path: Path, make, edit=None):
-    """None if the library is cached, else start compiling casadi's code of make() (see _compile)."""
-    if lib_path.exists():
-        return None
-    lib_path.parent.mkdir(parents=True, exist_ok=True)
-    fn = make()
-    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    cg.add(fn)
-    code = cg.dump()
-    return _compile(edit(code) if edit else code, lib_path)
-
-
-class _Compiled:
-    """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
-
-    _pending = None
-
-    def _prepare(self, lib_path: Path, name: str, outs: list[np.ndarray], finish=None) -> None:
-        """Bind the library now, or, while its compiler still runs, at the first call."""
-        if finish is None:
-            self._bind(lib_path, name, outs)
-        else:
-            self._pending = (lib_path, name, outs, finish)
-
-    def _after_bind(self, lib) -> None:
-        pass
-
-    def _bind(self, lib_path: Path, name: str, outs: list[np.ndarray]) -> None:
-        import ctypes
-        lib = ctypes.CDLL(str(lib_path))
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        getattr(lib, f"{name}_work")(*[ctypes.byref(v) for v in sizes])
-        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
-        getattr(lib, f"{name}_incref")()
-        self._mem = getattr(lib, f"{name}_checkout")()
-        if self._mem < 0:
-            raise RuntimeError(f"{lib_path}: no free memory for '{name}' (more than 256 copies in one process)")
-        self._lib, self._fn, self._out = lib, getattr(lib, name), outs
-        self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
-        self._argv = (ctypes.c_void_p * max(n_arg, 8))()
-        self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
-        for i, o in enumerate(outs):
-            self._resv[i] = o.ctypes.data
-        self._iw_p, self._w_p = self._iw.ctypes.data_as(ctypes.c_void_p), self._w.ctypes.data_as(ctypes.c_void_p)
-        self._after_bind(lib)
-
-    def _run(self, args: list[np.ndarray]) -> int:
-        if self._pending is not None:
-            lib_path, name, outs, finish = self._pending
-            finish()
-            self._pending = None
-            self._bind(lib_path, name, outs)
-        argv = self._argv
-        for i, a in enumerate(args):
-            argv[i] = a.ctypes.data if a.size else None
-        return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
-
-
-class CompiledSolver(_Compiled):
-    """The whole SQP method (sqpmethod + qrqp: the loop, the QP solver, every function) as C code
-    generated by casadi, compiled once by the system compiler and cached on disk under the hash of
-    the NLP (its serialized expression graph), the options, the flags and the casadi version; called
-    through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
-    interface as _CasadiSolver."""
-
-    def __init__(self, name: str, plugin: str, nlp: dict, opts: dict):
-        lib_path = _lib_dir() / f"sqp-{_nlp_key(nlp, plugin, opts)}.so"
-        finish = _generate(lib_path, lambda: ca.nlpsol(name, plugin, nlp, opts), _instrument)
-        nx, ng, npar = nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel()
-        self._ret = 0
-        self._prepare(lib_path, name, [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng),
-                                       np.zeros(max(npar, 1))], finish)
-
-    def _after_bind(self, lib) -> None:
-        import ctypes
-        self._iter = ctypes.c_longlong.in_dll(lib, "tubempc_iter_count")
-        self._status = ctypes.c_int.in_dll(lib, "tubempc_status")
-
-    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
-        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
-        self._ret = self._run(args)
-        o = self._out
-        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
-
-    def status(self) -> tuple[str, int]:
-        if self._ret:
-            return "Function_Evaluation_Failed", int(self._iter.value)
-        return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
-
-
-class CompiledFunction(_Compiled):
-    """A small casadi Function (dense inputs and outputs) compiled like CompiledSolver and called
-    through ctypes: a few microseconds instead of casadi's Python call overhead (~17 us on the
-    benchmark machine).  Called with numpy arrays, returns numpy arrays shaped like np.asarray(DM)."""
-
-    def __init__(self, fn: ca.Function):
-        name = fn.name()
-        lib_path = _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}.so"
-        finish = _generate(lib_path, lambda: fn)
-        self._prepare(lib_path, name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())], finish)
-        self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
-
-    @staticmethod
-    def dense(fn: ca.Function) -> bool:
-        return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
-            all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
-
-    def __call__(self, *args):
-        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
-            raise RuntimeError("compiled function failed")
-        out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
-        return out[0] if len(out) == 1 else out
 
 
 class _CasadiSolver:
@@ -256,6 +80,16 @@ class _CasadiSolver:
         r = self.fn.call([a.tolist() for a in args])
         return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
                 np.array(r[4].nonzeros())]
+
+    @staticmethod
+    def violation(args, w: np.ndarray, g: np.ndarray) -> float:
+        """max(lbx - x, x - ubx, lbg - g, g - ubg, 0), NaN if x or g is not finite (codegen does it in C)."""
+        if not (np.isfinite(w).all() and np.isfinite(g).all()):
+            return float("nan")
+        lbw, ubw, lbg, ubg = args[2:6]
+        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
+        return max(float((lbw - w).max()), float((w - ubw).max()), float((lbg - g).max()),
+                   float((g - ubg).max()), 0.0)
 
     def status(self) -> tuple[str, int]:
         st = self.fn.stats()
@@ -358,6 +192,7 @@ class NominalOCP:
         lbw += list(x_box[:, 0])
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
+        self._lbw_x, self._ubw_x = self._lbw.copy(), self._ubw.copy()  # with x_0 fixed, per solve (see solve)
         self.nw, self.ng = len(lbw), len(lbg)
         self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
         self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
@@ -365,12 +200,15 @@ class NominalOCP:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
+        self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
+        self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
-        name = f"ocp_{solver.replace('-', '_')}"
-        if solver in COMPILED:
-            self.solver = CompiledSolver(name, plugin, self._nlp, opts)
-        else:
-            self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts))
+        name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
+        key = nlp_key(self._nlp, plugin, opts)
+        self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts, key))
+        if solver in COMPILED:  # the same solver, compiled (sqpmethod-c: before its first solve; auto: when ready)
+            self.solver = codegen.switching_solver(self.solver, self.solver.fn, key, wait=solver == "sqpmethod-c",
+                                                   source=cache.path(solver_entry(key)))
         self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
         self.solver_name = solver
         self.ladder = ladder
@@ -420,9 +258,9 @@ class NominalOCP:
         return fn
 
     def fast(self, fn: ca.Function):
-        """fn itself, or fn compiled (CompiledFunction) when this OCP's solver is a compiled one:
-        for the controller's small per-step functions, so that the whole step stays out of Python."""
-        return CompiledFunction(fn) if self.solver_name in COMPILED and CompiledFunction.dense(fn) else fn
+        """fn itself, or fn compiled (codegen.CompiledFunction, switched to like the solver) when this OCP's
+        solver is a compiled one: for the controller's small per-step functions."""
+        return codegen.switching_function(fn, self.solver_name == "sqpmethod-c") if self.solver_name in COMPILED else fn
 
     def cold_start(self, x0: np.ndarray, kind: str = "rollout") -> np.ndarray:
         """The t=0 initial guess w0 (see _cold_start_fn)."""
@@ -472,11 +310,13 @@ class NominalOCP:
 
     def _params(self, Y: np.ndarray, C: np.ndarray | None) -> np.ndarray:
         """The NLP's parameters: the neighbour predictions, the collision slots' trajectories (if any), then
-        x_des and the input reference."""
-        parts = [np.asarray(Y, dtype=float).reshape(-1)] if self.n_nb else []
+        x_des and the input reference (written into one preallocated buffer)."""
+        p, a, b = self._p, self._p_split[0], self._p_split[1]
+        if self.n_nb:
+            p[:a] = np.asarray(Y, dtype=float).reshape(-1)
         if self.slots:
-            parts.append(np.asarray(C, dtype=float).reshape(-1))
-        return np.concatenate(parts + [self._ref])
+            p[a:b] = np.asarray(C, dtype=float).reshape(-1)
+        return p
 
     def solve(self, x_init: np.ndarray, Y: np.ndarray, active: np.ndarray, w0: np.ndarray,
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None, collide=None) -> Solution:
@@ -487,8 +327,9 @@ class NominalOCP:
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
         primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
-        lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        lbw[:self.n] = ubw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
+        lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
+        lbw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
+        ubw[:self.n] = x_init
         key = active.tobytes()
         ubg = self._ubg_active.get(key)
         if ubg is None:
@@ -502,7 +343,8 @@ class NominalOCP:
             lbg = self.collision_bounds(lower)
         p = self._params(Y, C if self.slots else None)
         zeros_x, zeros_g = self._zeros
-        args = [np.ascontiguousarray(w0, dtype=float), p, lbw, ubw, lbg, ubg,
+        args = [w0 if w0.dtype == float and w0.flags.c_contiguous else np.ascontiguousarray(w0, dtype=float),
+                p, lbw, ubw, lbg, ubg,
                 zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
                 zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
         sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg, lbg)
@@ -519,7 +361,7 @@ class NominalOCP:
 
     def solve_job(self, job) -> Solution:
         """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
-        if not np.array_equal(job.limits, self.limits):
+        if np.asarray(job.limits, dtype=float).tobytes() != self.limits.tobytes():
             self.set_limits(job.limits)
         collide = {"collide": job.collide} if job.collide is not None else {}
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
@@ -529,12 +371,9 @@ class NominalOCP:
         w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0
         status, iters = solver.status()
-        # ndarray.max, not np.max: the wrapper costs more than the reduction on these sizes
-        viol = max(float((lbw - w).max()), float((w - ubw).max()), float((lbg - g).max()),
-                   float((g - ubg).max()), 0.0)
+        viol = solver.violation(args, w, g)  # NaN when not finite
         x, u = self.unpack(w)
-        finite = bool(np.isfinite(w).all() and np.isfinite(g).all())  # (Python's max skips a later NaN)
-        accepted = finite and viol <= FEAS_TOL  # judge by feasibility, not the status string
+        accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),))
 

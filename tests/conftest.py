@@ -18,6 +18,11 @@ from harness.cluster import Cluster  # noqa: E402
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_CACHE, ignore_errors=True)
 
+# The default solver (sqpmethod-auto) starts no background compiler in the tests: each generated
+# scenario would compile its own libraries, hundreds of gcc runs on an empty CI cache, for runs that
+# are bit-identical without them.  Tests that use the compiled path ask for it (sqpmethod-c, or
+# TUBEMPC_COMPILE=on in test_compile.py).
+os.environ["TUBEMPC_COMPILE"] = "off"
 
 @pytest.fixture(scope="session")
 def sim_out(tmp_path_factory):

@@ -1,0 +1,424 @@
+"""The compiled path: casadi's generated C code of a solver or function, compiled by the system
+compiler into a cached shared library and called through ctypes on preallocated buffers.
+
+The C generation, the compiler runs (in the background, atomically moved into place), the edits
+to the generated SQP loop, and the ctypes bindings; agents/ocp.py holds the OCP formulation.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from tubempc.problem import cache
+
+log = logging.getLogger("tubempc.solver")
+GENERATION = 2  # of the edits to the generated SQP code (in the library's name): 2 = with tubempc_violation
+BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
+NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
+STALE_S = 900.0  # a lock older than this is a compiler that died: taken over
+CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+
+
+def nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
+    """The cache key of a solver of `nlp`: its serialized expression graph, the method, the flags, casadi."""
+    fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+
+
+def _lib_dir() -> Path:
+    return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
+
+
+def _compile(code: str, lib: Path) -> None:
+    """Run the system compiler on `code` into a private name, then move the library into place
+    (atomically: a reader sees no library or a whole one, and concurrent builds agree)."""
+    cc = os.environ.get("CC", "gcc")
+    tag = f"{os.getpid()}"
+    src = lib.with_name(f"{lib.stem}.{tag}.c")
+    part = lib.with_name(f"{lib.stem}.{tag}.so")
+    src.write_text(code)
+    try:
+        r = subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
+    except OSError as exc:
+        raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
+    finally:
+        src.unlink(missing_ok=True)
+    if r.returncode:
+        part.unlink(missing_ok=True)
+        raise RuntimeError(f"'{cc}' failed on {src.name}: {r.stderr.decode(errors='replace')[:500]}")
+    part.replace(lib)
+
+# The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
+# them into two exported globals (the only change to casadi's code).  Each pattern must match.
+_SQP_PATCHES = (
+    (r"(casadi_int iter_count=0, ls_iter=0;)", r"\1 tubempc_iter_count = 0; tubempc_status = 0;"),
+    (r"(iter_count\+\+;)", r"\1 tubempc_iter_count = iter_count;"),
+    (r"if \((iter_count >= 0 && pr_inf < [^)]*)\) break;", r"if (\1) { tubempc_status = 1; break; }"),
+    (r"if \((iter_count >= \d+)\) break;", r"if (\1) { tubempc_status = 2; break; }"),
+    (r"if \((iter_count >= 1 && [^)]*dx_norminf <= [^)]*)\) break;", r"if (\1) { tubempc_status = 3; break; }"),
+)
+_SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceeded",
+               3: "Search_Direction_Becomes_Too_Small"}
+
+
+def _instrument(code: str) -> str:
+    import re
+    for pat, rep in _SQP_PATCHES:
+        code, k = re.subn(pat, rep, code)
+        if not k:
+            raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
+                               f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
+    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code + _VIOLATION
+
+
+# The acceptance test of NominalOCP._attempt in C, on the solve's own argument and result arrays:
+# max(lbx - x, x - ubx, lbg - g, g - ubg, 0), NaN if x or g is not finite (what ocp.violation computes).
+_VIOLATION = """
+CASADI_SYMBOL_EXPORT double tubempc_violation(const casadi_real** arg, casadi_real** res, long long int nx,
+                                              long long int ng) {
+  const casadi_real *x = res[0], *g = res[2], *lbx = arg[2], *ubx = arg[3], *lbg = arg[4], *ubg = arg[5];
+  double v = 0.0, d;
+  long long int i;
+  for (i = 0; i < nx; ++i) {
+    if (!isfinite(x[i])) return NAN;
+    d = lbx[i] - x[i]; if (d > v) v = d;
+    d = x[i] - ubx[i]; if (d > v) v = d;
+  }
+  for (i = 0; i < ng; ++i) {
+    if (!isfinite(g[i])) return NAN;
+    d = lbg[i] - g[i]; if (d > v) v = d;
+    d = g[i] - ubg[i]; if (d > v) v = d;
+  }
+  return v;
+}
+"""
+
+
+def _code(fn: ca.Function, instrument: bool) -> str:
+    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    cg.add(fn)
+    code = cg.dump()
+    return _instrument(code) if instrument else code
+
+
+_SAID: set[str] = set()
+
+
+def say_once(msg: str) -> None:
+    """A warning in the log, once per process."""
+    if msg not in _SAID:
+        _SAID.add(msg)
+        log.warning(msg)
+
+
+def compiler() -> str | None:
+    """The C compiler ($CC, default gcc) if it can be found."""
+    cc = os.environ.get("CC", "gcc")
+    return cc if shutil.which(cc) else None
+
+
+def _nice_prefix() -> list[str]:
+    """`nice -n 19` before the child's command: low priority from its first instruction, without a
+    preexec_fn (with one, Popen forks and waits for the child, starved by its own niceness, to exec:
+    measured 0.5 s per compiler started on a loaded machine).  The child stays in its parent's session,
+    hence in its autogroup: niceness is relative within an autogroup, so the compiler yields to the run
+    that started it, and gets the run's idle time.  (In a session of its own, at autogroup niceness 19 or
+    SCHED_IDLE, it got no CPU second in 9 minutes on a machine kept busy by others; at autogroup niceness
+    0 it would take as large a share as the whole run.)  Its own process group keeps a Ctrl-C of the run
+    from killing it, so that the next run finds the library."""
+    nice = shutil.which("nice")
+    return [nice, "-n", str(NICE)] if nice else []
+
+
+class Library:
+    """One shared library of the cache, compiled from a casadi Function by a child process
+    (`python -m tubempc.agents.codegen`) at low priority, so that the caller goes on solving.
+
+    One compiler per library across processes and hosts sharing the cache: the first creates
+    `LIB.lock` (O_EXCL) and compiles; the others wait for the file, which appears whole (the
+    compiler writes a private name, then renames it).  `ready()` costs a stat until then."""
+
+    def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
+                 source: Path | None = None):
+        self.path, self.name, self.str = path, fn.name(), str(path)
+        self.proc: subprocess.Popen | None = None
+        self.owner, self.error, self.started = os.getpid(), None, False
+        self.lock = path.with_name(path.name + ".lock")
+        if path.exists() or not start:  # not started: picked up when another process (`tubempc build`) makes it
+            return
+        cc = compiler()
+        if cc is None:
+            self.error = f"no C compiler ('{os.environ.get('CC', 'gcc')}' not found)"
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = self.lock
+        for _ in range(2):
+            try:
+                os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                break
+            except FileExistsError:
+                try:
+                    if time.time() - lock.stat().st_mtime < STALE_S:
+                        return  # another process compiles it
+                    lock.unlink()
+                except OSError:
+                    pass
+        else:
+            return
+        err = path.with_name(f"{path.stem}.{os.getpid()}.err")
+        try:
+            if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again
+                src, kept = source, "z"
+            else:
+                src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
+                src.write_text(fn.serialize())
+            with open(err, "wb") as e:
+                self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
+                                              "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
+                                              str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                             stderr=e, process_group=0)
+        except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
+            lock.unlink(missing_ok=True)
+            err.unlink(missing_ok=True)
+            self.error = f"cannot start the compiler: {exc}"
+            return
+        self._err, self.started = err, True
+
+    def ready(self) -> bool:
+        if os.path.exists(self.str):
+            if self.proc is not None and os.getpid() == self.owner:
+                self.proc.wait()
+                self._err.unlink(missing_ok=True)
+                self.proc = None
+            return True
+        if self.error is None and self.proc is not None and os.getpid() == self.owner:
+            rc = self.proc.poll()
+            if rc is not None and not os.path.exists(self.str):
+                text = self._err.read_bytes().decode(errors="replace").strip().splitlines()
+                self.error = f"compiler failed ({text[-1] if text else f'exit {rc}'})"
+                self._err.unlink(missing_ok=True)
+        return False
+
+    def wait(self, poll_s: float = 0.05) -> None:
+        """Until the library is in place (or raise RuntimeError with why it is not)."""
+        while not self.ready():
+            if self.error is not None:
+                raise RuntimeError(f"{self.path.name}: {self.error}")
+            if self.proc is not None and os.getpid() == self.owner:
+                try:
+                    self.proc.wait(poll_s)
+                except subprocess.TimeoutExpired:
+                    pass
+            else:
+                time.sleep(poll_s)
+                if not self.lock.exists() and not self.ready():  # the other process's compiler gave up
+                    self.error = "the compiler of another process failed"
+
+
+_LIBRARIES: dict[Path, Library] = {}  # this process's libraries, shared by the OCPs that have the same one
+
+
+def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
+            source: Path | None = None) -> Library:
+    """The Library at `path`, being compiled from fn if it is not cached and `start`."""
+    lib = _LIBRARIES.get(path)
+    if lib is None or (start and lib.proc is None and lib.error is None and not lib.ready()):
+        lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice, source)
+    return lib
+
+
+def pending() -> list[Library]:
+    """The libraries this process started compiling that are not ready yet (for `tubempc build`)."""
+    return [lib for lib in _LIBRARIES.values() if not lib.ready()]
+
+
+def compile_now(src: Path, lib: Path, instrument: bool, compressed: bool = False) -> None:
+    """The child process: generate the C code of the serialized Function in `src` (a zlib cache entry
+    if `compressed`), compile it into `lib`."""
+    import zlib
+    fn = ca.Function.deserialize(zlib.decompress(src.read_bytes()).decode() if compressed else src.read_text())
+    _compile(_code(fn, instrument), lib)
+
+
+
+class _Compiled:
+    """A library compiled from casadi's generated code, called through ctypes on preallocated buffers."""
+
+    def _after_bind(self, lib) -> None:
+        pass
+
+    def _bind(self, lib_path: Path, name: str, outs: list[np.ndarray]) -> None:
+        import ctypes
+        lib = ctypes.CDLL(str(lib_path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(lib, f"{name}_work")(*[ctypes.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        getattr(lib, f"{name}_incref")()
+        self._mem = getattr(lib, f"{name}_checkout")()
+        if self._mem < 0:
+            raise RuntimeError(f"{lib_path}: no free memory for '{name}' (more than 256 copies in one process)")
+        self._lib, self._fn, self._out = lib, getattr(lib, name), outs
+        self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
+        self._argv = (ctypes.c_void_p * max(n_arg, 8))()
+        self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
+        for i, o in enumerate(outs):
+            self._resv[i] = o.ctypes.data
+        self._iw_p, self._w_p = self._iw.ctypes.data_as(ctypes.c_void_p), self._w.ctypes.data_as(ctypes.c_void_p)
+        self._after_bind(lib)
+
+    def _run(self, args: list[np.ndarray]) -> int:
+        argv = self._argv
+        for i, a in enumerate(args):
+            argv[i] = a.ctypes.data if a.size else None
+        return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
+
+
+class CompiledSolver(_Compiled):
+    """The whole SQP method (sqpmethod + qrqp: the loop, the QP solver, every function) as C code
+    generated by casadi from a built nlpsol, compiled by the system compiler (see Library); called
+    through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
+    interface as ocp._CasadiSolver."""
+
+    def __init__(self, lib: Library, fn: ca.Function):
+        self._ret = 0
+        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
+
+    def _after_bind(self, lib) -> None:
+        import ctypes
+        self._iter = ctypes.c_longlong.in_dll(lib, "tubempc_iter_count")
+        self._status = ctypes.c_int.in_dll(lib, "tubempc_status")
+        viol = lib.tubempc_violation
+        viol.restype = ctypes.c_double
+        viol.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_longlong]
+        argv, resv, nx, ng = self._argv, self._resv, self._out[0].size, self._out[2].size
+        self._violation = lambda: viol(argv, resv, nx, ng)
+
+    def violation(self, args, w, g) -> float:
+        """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
+        return self._violation()
+
+    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
+        self._ret = self._run(args)
+        o = self._out
+        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
+
+    def status(self) -> tuple[str, int]:
+        if self._ret:
+            return "Function_Evaluation_Failed", int(self._iter.value)
+        return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
+
+
+class CompiledFunction(_Compiled):
+    """A small casadi Function (dense inputs and outputs) compiled like CompiledSolver and called
+    through ctypes: a few microseconds instead of casadi's Python call overhead (~17 us on the
+    benchmark machine).  Called with numpy arrays, returns numpy arrays shaped like np.asarray(DM)."""
+
+    def __init__(self, lib: Library, fn: ca.Function):
+        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
+        self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+
+    @staticmethod
+    def dense(fn: ca.Function) -> bool:
+        return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
+            all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+
+    def __call__(self, *args):
+        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
+            raise RuntimeError("compiled function failed")
+        out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
+        return out[0] if len(out) == 1 else out
+
+
+def _fn_path(fn: ca.Function) -> Path:
+    return _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}-{fn.name()}.so"
+
+
+class Switching:
+    """`vm` (a casadi solver or Function) until its compiled library is ready, then the library: the
+    same operations in the same order, so the same bits (tests/test_compile.py).  wait=True: the
+    library before the first call (solver 'sqpmethod-c'); else the switch happens at the first call
+    after the background compiler is done.  A library that cannot be built leaves vm in place, said
+    once in the log (or, with wait=True, raises)."""
+
+    def __init__(self, vm, lib: Library | None, make, wait: bool):
+        self.active, self._lib, self._make, self._wait = vm, lib, make, wait
+        if lib is not None and lib.ready():
+            self._switch()
+
+    @property
+    def compiled(self) -> bool:
+        return self._lib is None and self._make is None
+
+    def _switch(self) -> None:
+        self.active = self._make(self._lib)
+        self._lib = self._make = None
+
+    def _check(self) -> None:
+        lib = self._lib
+        if self._wait:
+            lib.wait()
+            self._switch()
+        elif lib.ready():
+            self._switch()
+        elif lib.error is not None:
+            say_once(f"solver: staying on the uncompiled sqpmethod: {lib.error}")
+            self._lib = None
+
+    def call(self, args):
+        if self._lib is not None:
+            self._check()
+        return self.active.call(args)
+
+    def status(self):
+        return self.active.status()
+
+    def violation(self, args, w, g) -> float:
+        return self.active.violation(args, w, g)
+
+    def __call__(self, *args):
+        if self._lib is not None:
+            self._check()
+        return self.active(*args)
+
+
+def _start() -> bool:
+    return os.environ.get(BACKGROUND, "on") != "off"
+
+
+def switching_solver(vm, fn: ca.Function, key: str, wait: bool, source: Path | None = None) -> Switching:
+    """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching);
+    source: fn serialized in the cache, if it is there."""
+    lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(),
+                  nice=not wait, source=source)
+    if wait and lib.error is not None:
+        raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
+    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn), wait)
+
+
+def switching_function(fn: ca.Function, wait: bool):
+    """fn, switching to its compiled library like switching_solver (dense functions only; others stay fn)."""
+    if not CompiledFunction.dense(fn):
+        return fn
+    lib = library(_fn_path(fn), fn, False, start=wait or _start(), nice=not wait)
+    return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
+
+
+if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
+    src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
+    try:
+        compile_now(src, lib, sys.argv[3] == "1", entry)
+    finally:
+        if not entry:
+            src.unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)
