@@ -40,6 +40,8 @@ from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
 PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
+REQUERY_INTERVAL = 0.5  # s between two queries for the roster's announcements while one is missing (a token
+# without its agent, e.g. an impostor's, or an agent still starting): a bounded rate, never a tight loop
 
 
 def commands_message(answers: list[Answer], ids) -> list[Publish]:
@@ -90,6 +92,8 @@ class AgentSession:
         self.lost: set[int] = set()
         self.plant_alive = False
         self.querying = False
+        self.query_again_at: float | None = None  # an announcement was missing: ask again then (REQUERY_INTERVAL)
+        self.missing: set[int] = set()  # roster agents alive whose announcement the last query did not return
         self.pending_query = ""  # "plant": the last Query asked for the plant's token
         self.plant_gone_at: float | None = None
         self.sent_plans: dict[int, bytes] = {}  # the two newest plans published, for a neighbour joining late
@@ -171,7 +175,8 @@ class AgentSession:
                             from_step=self.ctrl.first_step))
 
     def _maybe_query(self) -> list:
-        if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
+        if self.phase == "discovering" and not self.querying and self.query_again_at is None \
+                and set(self.roster) <= self.alive:
             self.querying = True
             return [Query(keys.announce_all(self.run))]
         return []
@@ -326,6 +331,7 @@ class AgentSession:
             return []
         self.querying = False
         out, found = [], {}
+        replies = replies[:4 * len(self.roster) + 4]  # anyone may declare a queryable here: bounded work
         for key, data in replies:
             try:
                 a = decode(data, expect=Announce, key_agent_id=keys.agent_id_of(key))
@@ -335,8 +341,13 @@ class AgentSession:
             if a.agent_id in self.roster:
                 found[a.agent_id] = a
         missing = set(self.roster) - set(found)
-        if missing or self.phase != "discovering":
-            return out + self._maybe_query()
+        if self.phase != "discovering":
+            return out
+        if missing:  # asked again in REQUERY_INTERVAL s, from `advance`: never from here (B11: that recursed)
+            self.missing = missing
+            self.query_again_at = now + REQUERY_INTERVAL
+            return out
+        self.query_again_at = None
         return out + self._join(found)
 
     def _join(self, anns: dict[int, Announce]) -> list:
@@ -480,6 +491,8 @@ class AgentSession:
     def next_deadline(self) -> float | None:
         if self.plant_gone_at is not None and self.phase != "done":
             return self.plant_gone_at + PLANT_GRACE
+        if self.phase == "discovering" and self.query_again_at is not None:
+            return min(self.query_again_at, self.deadline)
         if self.phase in ("joining", "discovering", "ready"):
             return self.deadline
         if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
@@ -493,12 +506,16 @@ class AgentSession:
             return []
         if self.plant_gone_at is not None:
             return self._fail("the plant left the run")
+        if self.phase == "discovering" and self.query_again_at is not None and now < self.deadline:
+            self.query_again_at = None
+            return self._maybe_query()
         if self.phase == "joining":
             return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
         if self.phase == "discovering":
             missing = sorted(set(self.roster) - self.alive)
             return self._fail(f"agents {missing} never appeared" if missing else
-                              f"no announcement from every roster agent within {self.join_timeout:.0f} s")
+                              f"no announcement from agents {sorted(self.missing)} within {self.join_timeout:.0f} s "
+                              "although their liveliness tokens are up (a token without its agent?)")
         if self.phase == "ready":
             return self._fail("the plant sent no state within the join timeout")
         step = self.ctrl.next_step

@@ -151,7 +151,7 @@ class PlantSession:
             return []
         try:
             if key.startswith(self._cmds_prefix):
-                return self._commands(keys.ids_of_cmds(key), decode(data, expect=Commands), key, now)
+                return self._commands(keys.ids_of_cmds(key, self.ids), decode(data, expect=Commands), key, now)
             i = keys.agent_id_of(key)
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")

@@ -156,22 +156,39 @@ def cmds_all(run: str) -> str:
     return f"{_root(run)}/cmds/*"
 
 
-def ids_of_cmds(key: str) -> tuple[int, ...]:
-    """The agent ids a ``cmds/<ids>`` key speaks for; ProtocolError unless it is one, in canonical form."""
+MAX_KEY_LENGTH = 512  # characters: longer than any key this protocol makes (64-char run, 19-digit ids)
+MAX_CMDS_IDS = 4096  # agents one commands key may speak for (with a roster, at most its size)
+
+
+def ids_of_cmds(key: str, roster=None) -> tuple[int, ...]:
+    """The agent ids a ``cmds/<ids>`` key speaks for; ProtocolError unless it is one, in canonical form.
+
+    Bounded work before trust (B12): the key's length is checked first, the ranges are checked as
+    numbers (ascending, canonical, their total at most MAX_CMDS_IDS or the roster's size) before any
+    id is listed, and with ``roster`` every id must be in it."""
     text = key if isinstance(key, str) else str(key)
-    if not _CMDS_RE.fullmatch(text):
+    if len(text) > MAX_KEY_LENGTH or not _CMDS_RE.fullmatch(text):
         raise ProtocolError(f"not a commands key: {text[:120]!r}", "malformed")
     spec = text.rpartition("/")[2]
-    ids: list[int] = []
+    limit = MAX_CMDS_IDS if roster is None else len(roster)
+    lo_ok, hi_ok = (1, MAX_AGENT_ID) if not roster else (min(roster), max(roster))
+    bounds, total, prev = [], 0, -1
     for part in spec.split("_"):
-        lo, _, hi = part.partition("-")
+        lo, dash, hi = part.partition("-")
         a, b = int(lo), int(hi or lo)
-        if not 0 <= b - a <= 100000 or b > MAX_AGENT_ID:
-            raise ProtocolError(f"commands key {text[:120]!r}: bad range {part}", "malformed")
-        ids += range(a, b + 1)
-    if ids_spec(ids) != spec:
-        raise ProtocolError(f"commands key {text[:120]!r} is not in canonical form", "malformed")
-    return tuple(ids)
+        if dash and b <= a or a <= prev + 1 and prev >= 0:  # "3-3", "5-2", "1_2", "1-3_2": not canonical
+            raise ProtocolError(f"commands key {text[:120]!r} is not in canonical form", "malformed")
+        if a < lo_ok or b > hi_ok:
+            raise ProtocolError(f"commands key {text[:120]!r}: range {part} outside the roster's ids", "agent_id")
+        total += b - a + 1
+        if total > limit:
+            raise ProtocolError(f"commands key {text[:120]!r} speaks for more than {limit} agents", "malformed")
+        bounds.append((a, b))
+        prev = b
+    ids = tuple(i for a, b in bounds for i in range(a, b + 1))
+    if roster is not None and not all(i in roster for i in ids):
+        raise ProtocolError(f"commands key {text[:120]!r} names agents outside the roster", "agent_id")
+    return ids
 
 
 def ready(run: str, i: int) -> str:
@@ -207,7 +224,8 @@ def near_cell(run: str, cx: int, cy: int) -> str:
 
 def cell_of_key(key: str) -> tuple[int, int] | None:
     """(cx, cy) of a concrete near key, None for any other key."""
-    m = _NEAR_RE.fullmatch(key if isinstance(key, str) else str(key))
+    text = key if isinstance(key, str) else str(key)
+    m = _NEAR_RE.fullmatch(text) if len(text) <= MAX_KEY_LENGTH else None
     return None if m is None else (int(m.group("x")), int(m.group("y")))
 
 
@@ -218,7 +236,7 @@ def agent_id_of(key: str) -> int:
     Raises ProtocolError if the key carries no agent id.
     """
     text = key if isinstance(key, str) else str(key)
-    m = _AGENT_KEY_RE.fullmatch(text)
+    m = _AGENT_KEY_RE.fullmatch(text) if len(text) <= MAX_KEY_LENGTH else None
     if m is None:
         raise ProtocolError(f"no agent id in key {text[:120]!r}", "agent_id")
     value = int(m.group("a") or m.group("s") or m.group("i") or m.group("n"))

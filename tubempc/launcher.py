@@ -23,6 +23,49 @@ class LaunchFailure(RuntimeError):
     pass
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP reached the launcher; every child was stopped (exit code 128 + signum)."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class _Signals:
+    """While a run lasts, SIGTERM and SIGHUP do what SIGINT does: raise once (the children are then stopped
+    in `finally`); a second signal during the stop is ignored, so that the stop itself is never cut short."""
+
+    def __enter__(self):
+        self.fired = False
+        self.old = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+        for s in STOP_SIGNALS:
+            signal.signal(s, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if not self.fired:
+            self.fired = True
+            raise Interrupted(signum)
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+        return False
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the launcher dies, however it dies (Linux's PR_SET_PDEATHSIG),
+    so that not even a SIGKILL of the launcher leaves a child behind."""
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # not Linux: the handlers above still cover every catchable signal
+        pass
+
+
 def groups(ids, per_process: int) -> list[list[int]]:
     """The agents of each agent process: consecutive runs of `per_process` ids."""
     ids = list(ids)
@@ -68,6 +111,25 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
             print(f"tubempc run: {name} did not stop within {grace:.0f} s and was killed", file=sys.stderr)
 
 
+def _watch(procs: dict[str, subprocess.Popen], t0: float, timeout: float | None) -> None:
+    """Until the plant ends; a failing plant is blamed on the first agent process that exited before it."""
+    exited: list[str] = []  # agent processes in the order they exited with an error
+    while True:
+        codes = {name: p.poll() for name, p in procs.items()}
+        for name in [n for n, c in codes.items() if c not in (None, 0) and n != "plant" and n not in exited]:
+            exited.append(name)
+            print(f"tubempc run: {name} exited with code {codes[name]}; the plant goes on without it",
+                  file=sys.stderr)
+        if codes["plant"] not in (None, 0):  # the plant decides whether a lost agent ends the run
+            who = (exited or ["plant"])[0]
+            raise LaunchFailure(f"{who} exited with code {codes[who]}; the run was stopped")
+        if codes["plant"] == 0 and all(c is not None for c in codes.values()):
+            return
+        if timeout is not None and time.monotonic() - t0 > timeout:
+            raise LaunchFailure(f"the run did not finish within {timeout:.0f} s")
+        time.sleep(0.05)
+
+
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
            per_process: int = 1, secure: str | None = None, solve_in: str = "worker") -> dict:
@@ -81,29 +143,14 @@ def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str 
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
-    try:
-        for name, cmd in cmds.items():
-            procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True)
-        reported: set[str] = set()
-        while True:
-            codes = {name: p.poll() for name, p in procs.items()}
-            if codes["plant"] not in (None, 0):  # the plant decides whether a lost agent ends the run
-                lost = sorted(n for n, c in codes.items() if c not in (None, 0) and n != "plant")
-                raise LaunchFailure(f"{(lost or ['plant'])[0]} exited with code {codes[(lost or ['plant'])[0]]}; "
-                                    "the run was stopped")
-            for name in sorted(n for n, c in codes.items() if c not in (None, 0) and n not in reported):
-                reported.add(name)
-                print(f"tubempc run: {name} exited with code {codes[name]}; the plant goes on without it",
-                      file=sys.stderr)
-            if codes["plant"] == 0 and all(c is not None for c in codes.values()):
-                break
-            if timeout is not None and time.monotonic() - t0 > timeout:
-                raise LaunchFailure(f"the run did not finish within {timeout:.0f} s")
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        raise LaunchFailure("interrupted; every process was stopped") from None
-    finally:
-        stop_all(procs)
+    with _Signals():
+        try:
+            for name, cmd in cmds.items():
+                procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_die_with_parent,
+                                               pass_fds=pass_fds)
+            _watch(procs, t0, timeout)
+        finally:
+            stop_all(procs)
     try:
         return json.loads((out / "summary.json").read_text())
     except (OSError, ValueError) as exc:
