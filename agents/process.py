@@ -160,20 +160,28 @@ class AgentHost:
             raise AgentFailure(failed[0].reason)
 
 
+MAX_IDS = 100000  # agents one process may host: a bound checked before any range is listed (B3)
+
+
 def parse_ids(text: str) -> list[int]:
-    """'3', '1-25' or '1,4,7-9' -> ids."""
-    out: list[int] = []
+    """'3', '1-25' or '1,4,7-9' -> ids; the ranges are checked as numbers before they are listed."""
+    bounds: list[tuple[int, int]] = []
     try:
+        if len(text) > 4096:
+            raise ValueError
         for part in text.split(","):
             lo, _, hi = part.strip().partition("-")
             a, b = int(lo), int(hi or lo)
-            if a < 1 or b < a:
+            if a < 1 or b < a or b > keys.MAX_AGENT_ID:
                 raise ValueError
-            out += range(a, b + 1)
+            bounds.append((a, b))
     except ValueError:
-        raise ValueError(f"invalid agent ids {text!r}: expected e.g. 3, 1-25 or 1,4,7-9") from None
+        raise ValueError(f"invalid agent ids {text[:100]!r}: expected e.g. 3, 1-25 or 1,4,7-9") from None
+    if sum(b - a + 1 for a, b in bounds) > MAX_IDS:
+        raise ValueError(f"invalid agent ids {text[:100]!r}: more than {MAX_IDS} agents in one process")
+    out = [i for a, b in bounds for i in range(a, b + 1)]
     if len(set(out)) != len(out):
-        raise ValueError(f"invalid agent ids {text!r}: an id appears twice")
+        raise ValueError(f"invalid agent ids {text[:100]!r}: an id appears twice")
     return out
 
 

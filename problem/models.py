@@ -13,6 +13,7 @@ import importlib
 from typing import Callable
 
 import casadi as ca
+import numpy as np
 
 ModelFn = Callable[..., object]
 _REGISTRY: dict[str, ModelFn] = {}
@@ -100,14 +101,28 @@ def resolve(name: str) -> ModelFn:
     raise ModelError(f"unknown model '{name}' (known: {', '.join(names())}; or use 'module:function')")
 
 
+def _first_line(exc: Exception) -> str:
+    """CasADi's messages run over many lines: the first that says something."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return (lines[0] if lines else type(exc).__name__)[:200]
+
+
 def casadi_function(fn: ModelFn, params: dict, n: int, m: int, name: str = "f") -> ca.Function:
     """Wrap f as a CasADi Function f(x, u) -> xdot (declared defaults filled in), checking its output shape."""
     x = ca.SX.sym("x", n)
     u = ca.SX.sym("u", m)
     try:
-        xdot = ca.vertcat(fn(x, u, {**(declared_params(fn) or {}), **params}))
+        out = fn(x, u, {**(declared_params(fn) or {}), **params})
     except Exception as exc:  # noqa: BLE001
-        raise ModelError(f"model raised {type(exc).__name__}: {exc}") from None
+        raise ModelError(f"model raised {type(exc).__name__}: {_first_line(exc)}") from None
+    if not isinstance(out, (ca.SX, ca.MX, ca.DM, list, tuple, np.ndarray, int, float)) or isinstance(out, bool):
+        raise ModelError(f"model returns {type(out).__name__}, not an expression of x and u (return e.g. "
+                         "ca.vertcat(...) of its n derivatives)")
+    try:
+        xdot = ca.vertcat(out)
+    except Exception as exc:  # noqa: BLE001
+        raise ModelError(f"model returns {type(out).__name__} that is not an expression of x and u: "
+                         f"{_first_line(exc)}") from None
     if xdot.shape != (n, 1):
         raise ModelError(f"model returns shape {xdot.shape}, expected ({n}, 1) for a state of dimension {n}")
     return ca.Function(name, [x, u], [xdot], ["x", "u"], ["xdot"])

@@ -311,16 +311,42 @@ def _collision(prob: dict, agents: list[AgentSpec], n: int) -> tuple[bool, int]:
     return True, slots
 
 
+MAX_FILE_BYTES = 4 * 2**20  # a scenario is a few KiB; a bigger file is refused before it is read
+MAX_NESTING = 32  # arrays and inline tables: a scenario needs 3; tomllib recurses per level (B2)
+
+
+def _nesting(text: str) -> int:
+    """An upper bound of the nesting of arrays and inline tables, found without parsing (brackets in
+    strings and comments count too, so it may overstate, never understate)."""
+    depth = deepest = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+    return deepest
+
+
 def load(path: str | Path) -> Scenario:
     p = Path(path)
     try:
-        text = p.read_text()
+        if p.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(str(p), f"larger than {MAX_FILE_BYTES // 2**20} MiB: not a scenario")
+        text = p.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ScenarioError(str(p), f"cannot read file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(str(p), f"not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    depth = _nesting(text)
+    if depth > MAX_NESTING:
+        raise ScenarioError(str(p), f"arrays or tables nested {depth} deep (at most {MAX_NESTING})")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(p), f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(str(p), "nested too deep to parse") from None
     try:
         return parse(doc, str(p))
     except ScenarioError as exc:

@@ -11,24 +11,12 @@ import pytest
 from tubempc.agents.controller import AgentController
 from tubempc.agents.session import REQUERY_INTERVAL, AgentSession
 from tubempc.plant.session import PlantSession
-from tubempc.problem import scenario
-from tubempc.problem.tube import design
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Token
 from tubempc.protocol.codec import ProtocolError
 
 from common import PAPER
-from test_sessions import RUN, Bus, Peer, short, sim_rows
-
-
-@pytest.fixture(scope="module")
-def scn():
-    return scenario.load(PAPER)
-
-
-@pytest.fixture(scope="module")
-def des(scn):
-    return design(scn)
+from test_sessions import RUN, Bus, Peer, des, scn, short, sim_rows  # noqa: F401 - des, scn: fixtures
 
 
 def agent(scn, des, i, join_timeout=120.0):

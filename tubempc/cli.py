@@ -75,8 +75,13 @@ def _observer(args, scn, d, out_dir, recording_id=None):
     return RerunObserver(scn, d, mode, out_dir, url=url, recording_id=recording_id)
 
 
+OUT_LOCK_FD_ENV = "TUBEMPC_OUT_LOCK_FD"  # `run` hands its lock of --out to its plant (the same open file)
+_out_lock: list[int] = []  # the lock of --out, held until the process ends
+
+
 def _out_dir(path):
-    """Create the output directory now, so a bad --out fails before the run, in one line."""
+    """Create the output directory now, so a bad --out fails before the run, in one line; and lock it (B7):
+    a second run into the same directory is refused by name before it writes anything."""
     from pathlib import Path
     try:
         Path(path).mkdir(parents=True, exist_ok=True)
@@ -85,7 +90,44 @@ def _out_dir(path):
         probe.unlink()
     except OSError as exc:
         raise UserError(f"--out: cannot write to '{path}': {exc.strerror}") from None
+    _lock_out(Path(path))
     return path
+
+
+def _lock_out(path) -> int:
+    """An exclusive flock on <out>/.tubempc.lock for the life of this process (or the one inherited from the
+    `tubempc run` that started this plant: the same open file, checked by its inode)."""
+    import fcntl
+    import os
+    lock = path / ".tubempc.lock"
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise UserError(f"--out: cannot create '{lock}': {exc.strerror}") from None
+    inherited = os.environ.get(OUT_LOCK_FD_ENV, "")
+    if inherited.isdigit():
+        try:
+            mine, theirs = os.fstat(fd), os.fstat(int(inherited))
+            if (mine.st_dev, mine.st_ino) == (theirs.st_dev, theirs.st_ino):
+                os.close(fd)
+                fd = int(inherited)
+        except OSError:
+            pass
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise UserError(f"--out: '{path}' is in use by another run (it holds {lock}); wait for it or choose "
+                        "another --out") from None
+    _out_lock.append(fd)
+    return fd
+
+
+def _check_rerun(mode: str) -> None:
+    """--rerun refused up front, in one line (the children would fail later, in several)."""
+    import re  # the mode's name only: parse_mode (plant.rerun_log) imports Rerun, 2 s; the plant checks the URL
+    if not re.fullmatch(r"(auto|spawn|serve|save|off|connect)|connect\s*=\s*\S+", (mode or "").strip(), re.I):
+        raise UserError(f"--rerun: invalid mode {mode!r}: expected auto|spawn|connect[=URL]|serve|save|off")
 
 
 def cmd_sim(args) -> int:
@@ -132,6 +174,14 @@ class RunFailure(Exception):
 
 
 SWITCH_INTERVAL_S = 0.0005
+_stop_signal: list[int] = []  # the signal that stopped this process (its exit code is 128 + it)
+
+
+def _interrupted_code(exc: KeyboardInterrupt) -> tuple[int, str]:
+    """128 + the signal (130 SIGINT, 143 SIGTERM, 129 SIGHUP) and its name."""
+    import signal
+    signum = getattr(exc, "signum", None) or (_stop_signal[0] if _stop_signal else signal.SIGINT)
+    return 128 + int(signum), signal.Signals(signum).name
 
 
 def _setup_process(verbose: bool) -> None:
@@ -146,9 +196,10 @@ def _setup_process(verbose: bool) -> None:
     def stop(signum, frame):
         if STOP.is_set():
             raise KeyboardInterrupt
+        _stop_signal[:] = [signum]
         STOP.set()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGTERM and SIGHUP act like SIGINT (B8)
+        signal.signal(sig, stop)
     # a Zenoh callback thread waits for the GIL up to this long while the main thread computes: 5 ms by default,
     # half a 10 ms feedback tick
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -188,6 +239,9 @@ def cmd_agent(args) -> int:
         ids = parse_ids(args.id)
     except ValueError as exc:
         raise UserError(f"--id: {exc}") from None
+    unknown = [i for i in ids if i not in scn.ids]
+    if unknown:
+        raise UserError(f"--id: agent {unknown[0]} is not in {scn.path} (ids: {list(scn.ids)})")
     zenoh_config = _zenoh_config(args, process_name(ids))
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
@@ -258,6 +312,9 @@ def cmd_plant(args) -> int:
 
 def cmd_run(args) -> int:
     from tubempc.launcher import LaunchFailure, launch
+    if args.run is not None:
+        _run_name(args)  # as `sim` and the children check it, but up front
+    _check_rerun(args.rerun)
     scn = _load(args.scenario)
     runnable_design(scn)  # fail here, once, rather than in every child
     if args.secure:
@@ -272,7 +329,7 @@ def cmd_run(args) -> int:
     try:
         summary = launch(args.scenario, scn, args.out, clock=args.clock, rerun=args.rerun, solver=args.solver,
                          run=args.run, verbose=args.verbose, per_process=args.agents_per_process,
-                         secure=args.secure, solve_in=args.solve_in)
+                         secure=args.secure, solve_in=args.solve_in, out_lock=_out_lock[-1])
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
     sys.stdout.write(summary_text(summary, args.out))
@@ -359,6 +416,29 @@ def _net_args(p, run: bool = True) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an int >= 1 (argparse then exits 2 with one line)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= v <= 10**6:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 1000000, got {v}")
+    return v
+
+
+def positive_seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (nan, inf and -5 refused)."""
+    import math
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v) or v <= 0 or v > 10**6:
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0 (at most 1e6), got {text}")
+    return v
+
+
 def parser() -> argparse.ArgumentParser:
     from tubempc.problem.scenario import SOLVERS
     from tubempc.protocol.rules import JOIN_TIMEOUT
@@ -370,11 +450,11 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_design)
     p = sub.add_parser("generate", help="a random certified scenario of the shipped model families")
     p.add_argument("--seed", type=int, required=True)
-    p.add_argument("--agents", type=int, default=3)
+    p.add_argument("--agents", type=positive_int, default=3)
     p.add_argument("--family", default=None,
                    help="paper_family|damped_integrator|single_integrator|mixed (default: drawn)")
     p.add_argument("--graph", default="random", choices=("random", "cycle"))
-    p.add_argument("--duration", type=float, default=5.0)
+    p.add_argument("--duration", type=positive_seconds, default=5.0)
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_generate)
     p = sub.add_parser("sim", help="closed loop in one process")
@@ -392,7 +472,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
                    help="where the solves run: a forked solver process per agent process (default), or inline in it")
-    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for the plant and peers")
+    p.add_argument("--join-timeout", type=positive_seconds, default=JOIN_TIMEOUT,
+                   help="seconds to wait for the plant and peers")
     _net_args(p)
     p.set_defaults(fn=cmd_agent)
     p = sub.add_parser("plant", help="the world: time, disturbances, records and Rerun logs")
@@ -400,7 +481,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/run")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
-    p.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT, help="seconds to wait for every agent")
+    p.add_argument("--join-timeout", type=positive_seconds, default=JOIN_TIMEOUT,
+                   help="seconds to wait for every agent")
     _net_args(p)
     p.set_defaults(fn=cmd_plant)
     p = sub.add_parser("run", help="the plant and one process per agent on this machine (localhost peers)")
@@ -410,7 +492,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default="auto", help="auto|spawn|connect[=URL]|serve|save|off")
     p.add_argument("--solver", default=None, choices=SOLVERS)
     p.add_argument("--run", default=None, help="run name (default: a fresh unique one)")
-    p.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="host K agents per process")
+    p.add_argument("--agents-per-process", type=positive_int, default=1, metavar="K",
+                   help="host K agents per process")
     p.add_argument("--solve-in", default="worker", choices=("worker", "inline"),
                    help="where the solves run: a forked solver process per agent process (default), or inline in it")
     p.add_argument("--secure", metavar="DIR", help="TLS + mTLS + ACL from `tubempc secure` (tls/ on loopback)")
@@ -422,10 +505,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="a host name or address the processes are reached at (besides localhost); repeatable")
     p.add_argument("--run", default=None, help="allow only this run name in the ACL (default: any)")
-    p.add_argument("--days", type=int, default=365, help="certificate validity (default: %(default)s)")
+    p.add_argument("--days", type=positive_int, default=365, help="certificate validity (default: %(default)s)")
     p.add_argument("--group", action="append", default=[], metavar="IDS",
                    help="agents hosted by one process (`agent --id IDS`, e.g. 1-25 or 1,4,7-9); repeatable")
-    p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
+    p.add_argument("--agents-per-process", type=positive_int, default=None, metavar="K",
                    help="the groups of `tubempc run --agents-per-process K`")
     p.set_defaults(fn=cmd_secure)
     p = sub.add_parser("router", help="a Zenoh router (a stand-in for zenohd) until interrupted")
@@ -445,9 +528,11 @@ def main(argv: list[str] | None = None) -> int:
     except RunFailure as exc:
         print(f"tubempc {args.cmd}: failed: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"tubempc {args.cmd}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        code, name = _interrupted_code(exc)
+        print(f"tubempc {args.cmd}: interrupted by {name}" + ("; every process was stopped" if args.cmd == "run"
+                                                              else ""), file=sys.stderr)
+        return code
     except BrokenPipeError:  # e.g. `tubempc design --json | head`
         sys.stderr.close()
         return 0

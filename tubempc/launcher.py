@@ -132,7 +132,10 @@ def _watch(procs: dict[str, subprocess.Popen], t0: float, timeout: float | None)
 
 def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str = "auto", solver: str | None = None,
            run: str | None = None, verbose: bool = False, timeout: float | None = None,
-           per_process: int = 1, secure: str | None = None, solve_in: str = "worker") -> dict:
+           per_process: int = 1, secure: str | None = None, solve_in: str = "worker",
+           out_lock: int | None = None) -> dict:
+    """Every process of the run, watched until the plant ends; stopped however the launcher ends.
+    out_lock: the fd of the caller's lock of `out` (tubempc.cli), handed to the plant."""
     run = run or f"run-{uuid.uuid4().hex[:12]}"
     out = Path(out)
     (out / "summary.json").unlink(missing_ok=True)
@@ -141,6 +144,9 @@ def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str 
     env.setdefault("PYTHONUNBUFFERED", "1")
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    pass_fds: tuple[int, ...] = ()
+    if out_lock is not None:
+        env["TUBEMPC_OUT_LOCK_FD"], pass_fds = str(out_lock), (out_lock,)
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     with _Signals():
