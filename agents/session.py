@@ -155,6 +155,8 @@ class AgentSession:
         if self.phase != "joining" and ctl.run_id != self.run_id:
             raise ProtocolError(f"control '{ctl.kind}' of run id {ctl.run_id}, not of the plant this agent joined",
                                 "run_id")
+        if self.phase == "joining" and ctl.kind != "start":  # no plant joined yet: no `stop` can be its
+            raise ProtocolError(f"control '{ctl.kind}' before any start", "run_id")
         if ctl.kind == "start":
             if self.phase == "joining":
                 if self.id not in ctl.roster:

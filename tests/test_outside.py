@@ -5,6 +5,11 @@ liveliness token (B11), crafted commands keys (B12), a token that goes before th
 """
 from __future__ import annotations
 
+import json
+import signal
+import subprocess
+import time
+
 import numpy as np
 import pytest
 
@@ -15,7 +20,7 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Token
 from tubempc.protocol.codec import ProtocolError
 
-from common import PAPER
+from common import ENV, EXE, PAPER, ROOT, run_cli, run_main
 from test_sessions import RUN, Bus, Peer, des, scn, short, sim_rows  # noqa: F401 - des, scn: fixtures
 
 
@@ -116,3 +121,104 @@ def test_crafted_commands_keys_during_a_lockstep_run_are_rejected_and_the_run_eq
     assert plant.s.rejected == 3
     for i in s3.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
+
+
+# ------------------------------------------------------------ the command line and files (B1-B5)
+BAD_VALUES = [
+    ("agent", "--scenario", PAPER, "--id", "1-99999999999"),  # B3: MemoryError
+    ("agent", "--scenario", PAPER, "--id", "1-" + "9" * 30),
+    ("agent", "--scenario", PAPER, "--id", "7"),  # not in the scenario: exit 1 from the child before
+    ("agent", "--scenario", PAPER, "--id", "1", "--join-timeout", "nan"),  # B5
+    ("agent", "--scenario", PAPER, "--id", "1", "--join-timeout", "-5"),
+    ("plant", "--scenario", PAPER, "--join-timeout", "nan"),
+    ("plant", "--scenario", PAPER, "--join-timeout", "inf"),
+    ("run", PAPER, "--agents-per-process", "0"),  # B4
+    ("run", PAPER, "--agents-per-process", "-1"),
+    ("run", PAPER, "--run", ""),
+    ("run", PAPER, "--run", "a/b"),
+    ("run", PAPER, "--run", "*"),
+    ("run", PAPER, "--rerun", "bogus"),
+    ("generate", "--seed", "1", "--agents", "0", "--out", "/nonexistent/x.toml"),
+    ("generate", "--seed", "1", "--duration", "nan", "--out", "/nonexistent/x.toml"),
+    ("secure", PAPER, "--out", "/nonexistent", "--days", "0"),
+]
+
+
+@pytest.mark.parametrize("args", BAD_VALUES, ids=lambda a: " ".join(map(str, a[:1] + a[-2:])))
+def test_every_bad_command_line_value_is_one_line_and_exit_2(args):
+    code, out, err = run_main(*args)
+    assert code == 2, (code, err)
+    lines = [ln for ln in err.splitlines() if ln and not ln.startswith(("usage:", " "))]
+    assert len(lines) == 1 and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("content", [b"\xff\xfe[x]\n", ("a = " + "[" * 500 + "]" * 500 + "\n").encode(),
+                                     ("a = " + "{b = " * 200 + "1" + "}" * 200 + "\n").encode()],
+                         ids=["not-utf8", "array-500-deep", "table-200-deep"])
+def test_a_binary_or_too_deep_scenario_file_is_one_line(tmp_path, content):
+    f = tmp_path / "s.toml"
+    f.write_bytes(content)
+    code, _, err = run_main("design", f)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and str(f) in err, err
+
+
+def test_a_model_that_returns_no_expression_is_named():
+    from tubempc.problem import models
+    for bad in (None, "x", {"a": 1}):
+        with pytest.raises(models.ModelError, match=f"model returns {type(bad).__name__}, not an expression"):
+            models.casadi_function(lambda x, u, p, r=bad: r, {}, 2, 2)
+    with pytest.raises(models.ModelError) as exc:
+        models.casadi_function(lambda x, u, p: [object()], {}, 2, 2)
+    assert "\n" not in str(exc.value)
+
+
+# ------------------------------------------------------------ one run per output directory (B7)
+def test_a_second_run_into_a_locked_out_directory_is_refused_by_name_before_it_writes(tmp_path):
+    import fcntl
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".tubempc.lock", "w") as held:  # a run in progress holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        for cmd in (["sim", PAPER, "--out", out, "--rerun", "off"], ["run", PAPER, "--out", out, "--rerun", "off"],
+                    ["plant", "--scenario", PAPER, "--out", out, "--rerun", "off"]):
+            r = run_cli(*cmd, timeout=60)
+            assert r.returncode == 2, r.stderr
+            assert f"'{out}' is in use by another run" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+            assert sorted(p.name for p in out.iterdir()) == [".tubempc.lock"]
+
+
+# ------------------------------------------------------------ signals and process lifetime (B8)
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129), (signal.SIGKILL, -9)],
+                         ids=["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_a_signal_to_a_realtime_run_leaves_no_process_behind(tmp_path, sig, code):
+    """SIGTERM and SIGHUP to `tubempc run` act like SIGINT: every descendant stopped, an aborted summary,
+    128 + signum; even a SIGKILL of the launcher leaves none behind (they died with it)."""
+    import psutil
+    out = tmp_path / "out"
+    launcher = subprocess.Popen([*EXE, "run", str(PAPER), "--clock", "realtime", "--rerun", "off", "--out", str(out)],
+                                cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not (out / "trajectory.csv").exists() and launcher.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)  # the plant writes it once the run is its own: every agent ready, tick 0 out
+        assert launcher.poll() is None, launcher.stderr.read()
+        time.sleep(1.0)
+        family = psutil.Process(launcher.pid).children(recursive=True)
+        assert len(family) >= 7  # the plant, three agents, their three solvers
+        t0 = time.monotonic()
+        launcher.send_signal(sig)
+        assert launcher.wait(timeout=15) == code
+        gone, alive = psutil.wait_procs(family, timeout=10)
+        assert not alive, [(p.pid, p.name()) for p in alive]
+        stopped_in = time.monotonic() - t0
+        err = launcher.stderr.read()
+        if sig != signal.SIGKILL:
+            assert f"interrupted by {signal.Signals(sig).name}" in err and "Traceback" not in err, err
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["run"]["status"] == "aborted", summary["run"]
+        print(f"{signal.Signals(sig).name}: {len(family)} descendants gone {stopped_in:.2f} s after the signal")
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+        launcher.stderr.close()
