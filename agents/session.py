@@ -94,7 +94,7 @@ class AgentSession:
         self.querying = False
         self.query_again_at: float | None = None  # an announcement was missing: ask again then (REQUERY_INTERVAL)
         self.missing: set[int] = set()  # roster agents alive whose announcement the last query did not return
-        self.pending_query = ""  # "plant": the last Query asked for the plant's token
+        self.pending_query = ""  # what the last liveliness Query asked: "self" (a twin of this id?) or "plant"
         self.plant_gone_at: float | None = None
         self.sent_plans: dict[int, bytes] = {}  # the two newest plans published, for a neighbour joining late
         self.deadline: float | None = None
@@ -111,16 +111,25 @@ class AgentSession:
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
-        """Declarations, in an order where whoever sees the token can already reach the rest."""
+        """Subscriptions, and a query for another process answering for this id; then `_declare`."""
         run, i = self.run, self.id
         self.deadline = now + self.join_timeout
+        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)),
+                self._ask("self", Query(keys.announce(run, i)))]  # a twin of this id? (then _declare)
+
+    def _declare(self) -> list:
+        """Declarations, in an order where whoever sees the token can already reach the rest."""
+        run, i = self.run, self.id
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
                               sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger,
                               speed=self.d.speed or 0.0))
-        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)),
-                Serve(keys.announce(run, i), ann),
+        return [Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
+
+    def _ask(self, what: str, query: Query) -> Query:
+        self.pending_query = what
+        return query
 
     def _reject(self, key: str, exc: ProtocolError) -> list:
         self.counters["rejected"] += 1
@@ -326,6 +335,16 @@ class AgentSession:
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
         """The replies of the last Query: announcements of the roster, or the plant's liveliness token."""
+        if self.pending_query == "self":  # is another process already agent i of this run? (its announcement:
+            self.pending_query = ""       # a token alone may be anyone's, and must not keep the real agent out)
+            for key, data in replies[:8]:
+                try:
+                    decode(data, expect=Announce, key_agent_id=keys.agent_id_of(key))
+                except ProtocolError:
+                    continue
+                return self._fail(f"another process is already agent {self.id} of run '{self.run}' (it answers "
+                                  "for that id): two processes may not share an id")
+            return self._declare()
         if self.pending_query == "plant":
             self.pending_query = ""
             if not replies:  # gone; its `stop` may still be on its way (another path than the token's)

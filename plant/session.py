@@ -139,7 +139,10 @@ class PlantSession:
             if i in self.lost and self.phase in ("running", "waiting"):  # a restart: let it join the run
                 out.append(Publish(keys.control(self.run), self._control("start")))
             return out
+        was_alive = i in self.alive
         self.alive.discard(i)
+        if i in self.ids and was_alive and self.phase == "joining":  # B10: do not wait the join out for it
+            return self._fail(f"agent {i} left before the run started (its process ended while the others joined)")
         if i in self.ids and (self.phase == "starting" or (self.phase == "running" and self.world.tick == 0)):
             return self._fail(f"agent {i} left before the run started")  # the others' t = 0 plans need it
         if i in self.ids and i not in self.lost and self.phase in ("running", "waiting"):

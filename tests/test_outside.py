@@ -222,3 +222,33 @@ def test_a_signal_to_a_realtime_run_leaves_no_process_behind(tmp_path, sig, code
             launcher.kill()
             launcher.wait()
         launcher.stderr.close()
+
+
+# ------------------------------------------------------------ deaths and twins before the start (B10, item 8)
+def test_an_agent_that_dies_before_the_start_fails_the_run_at_once_naming_it(scn, des):
+    """B10: the plant waited out its join timeout (120 s) and the launcher then blamed another agent."""
+    s3 = short(scn, 3)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s3, des, RUN, join_timeout=120.0))
+    a1 = bus.add(1, agent(s3, des, 1))
+    bus.add(3, agent(s3, des, 3))
+    bus.step()
+    bus.now = 1.0
+    bus.remove(a1)  # killed before agent 2 came: the start never went out
+    bus.run(plant, limit=130.0)
+    assert plant.finished.status == "failed" and "agent 1 left before the run started" in plant.finished.reason
+    assert bus.now < 2.0, bus.now  # at once, not at the join timeout
+
+
+def test_a_second_process_with_the_same_id_is_refused_by_name(scn, des):
+    s3 = short(scn, 3)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s3, des, RUN))
+    first = bus.add(2, agent(s3, des, 2))
+    twin = bus.add("twin", agent(s3, des, 2))
+    assert twin.finished is not None and twin.finished.status == "failed"
+    assert "already agent 2" in twin.finished.reason
+    for i in (1, 3):
+        bus.add(i, agent(s3, des, i))
+    bus.run(plant)
+    assert plant.finished.status == "completed" and first.finished.status == "completed"
