@@ -252,3 +252,32 @@ def test_a_second_process_with_the_same_id_is_refused_by_name(scn, des):
         bus.add(i, agent(s3, des, i))
     bus.run(plant)
     assert plant.finished.status == "completed" and first.finished.status == "completed"
+
+
+# ------------------------------------------------------------ a full disk (B6)
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 KiB tmpfs (needs root and mount(2) in this container; else skipped)."""
+    import os
+    d = tmp_path / "disk"
+    d.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], capture_output=True)
+
+
+@pytest.mark.parametrize("cmd", ["sim", "run"])
+def test_a_full_disk_is_one_line_naming_the_path_and_keeps_what_was_written(small_disk, cmd):
+    out = small_disk / "o"
+    r = run_cli(cmd, PAPER, "--out", out, "--rerun", "off", timeout=120)
+    assert r.returncode == 1, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith(f"tubempc {cmd}:")]
+    assert "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert "no space left on the device" in r.stderr and str(small_disk) in r.stderr, r.stderr
+    assert (out / "trajectory.csv").stat().st_size > 0  # kept
+    summary = out / "summary.json"
+    assert not summary.exists() or json.loads(summary.read_text())["run"]["status"] == "failed"

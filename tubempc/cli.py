@@ -152,11 +152,32 @@ def cmd_sim(args) -> int:
         raise UserError(str(exc)) from None
     except WorldError as exc:
         raise RunFailure(str(exc)) from None
+    except OSError as exc:
+        raise RunFailure(_write_failed(exc, args.out)) from None
     finally:
         if obs:
             obs.close()
     sys.stdout.write(summary_text(summary, args.out))
     return 0
+
+
+def _write_failed(exc: OSError, out, summary: bool = True) -> str:
+    """One line for a write that failed (ENOSPC: a full disk, B6), naming the path; what was written is kept.
+    With `summary`, a short summary.json is tried (the run's own was not reached), and the line says if it fit."""
+    import errno
+    import json as _json
+    from pathlib import Path
+    where = exc.filename or out
+    what = "no space left on the device" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else exc.strerror or str(exc)
+    line = f"cannot write to '{where}': {what}; what was written to {out}/ is kept"
+    if summary:
+        try:
+            (Path(out) / "summary.json").write_text(_json.dumps({"run": {"status": "failed", "reason": line}}))
+            line += " (summary.json says so)"
+        except OSError:
+            (Path(out) / "summary.json").unlink(missing_ok=True)  # not an empty or cut summary
+            line += f"; {out}/summary.json could not be written either"
+    return line
 
 
 def cmd_report(args) -> int:
@@ -293,6 +314,16 @@ def cmd_plant(args) -> int:
             if plant.started:
                 record("failed", str(exc))
         raise RunFailure(str(exc)) from None
+    except OSError as exc:  # a full disk (B6), or --out gone: what was written is kept
+        reason = _write_failed(exc, args.out, summary=False)
+        if plant:
+            plant.abort(reason)
+            try:
+                record("failed", reason)
+                reason += "; summary.json written"
+            except OSError:
+                reason += f"; {args.out}/summary.json could not be written"
+        raise RunFailure(reason) from None
     except KeyboardInterrupt:  # also Stopped, from a signal
         if plant:
             plant.abort("the plant was interrupted")

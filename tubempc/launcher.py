@@ -111,21 +111,30 @@ def stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
             print(f"tubempc run: {name} did not stop within {grace:.0f} s and was killed", file=sys.stderr)
 
 
+BLAME_MARGIN = 1.0  # s: an agent that exited this long before a failing plant is blamed; closer, it followed the plant
+
+
 def _watch(procs: dict[str, subprocess.Popen], t0: float, timeout: float | None) -> None:
-    """Until the plant ends; a failing plant is blamed on the first agent process that exited before it."""
-    exited: list[str] = []  # agent processes in the order they exited with an error
+    """Until the plant ends.  A failing plant is blamed on the first agent process that exited well before it
+    (else the plant, whose own line names the cause); an agent's exit is reported once the plant outlived it."""
+    exited: dict[str, float] = {}  # agent processes that exited with an error -> when
+    reported: set[str] = set()
     while True:
+        now = time.monotonic()
         codes = {name: p.poll() for name, p in procs.items()}
         for name in [n for n, c in codes.items() if c not in (None, 0) and n != "plant" and n not in exited]:
-            exited.append(name)
+            exited[name] = now
+        if codes["plant"] not in (None, 0):  # the plant decides whether a lost agent ends the run
+            early = [n for n, t in sorted(exited.items(), key=lambda e: e[1]) if t < now - BLAME_MARGIN]
+            who = (early or ["plant"])[0]
+            raise LaunchFailure(f"{who} exited with code {codes[who]}; the run was stopped")
+        for name in [n for n, t in exited.items() if n not in reported and t < now - 0.5]:
+            reported.add(name)
             print(f"tubempc run: {name} exited with code {codes[name]}; the plant goes on without it",
                   file=sys.stderr)
-        if codes["plant"] not in (None, 0):  # the plant decides whether a lost agent ends the run
-            who = (exited or ["plant"])[0]
-            raise LaunchFailure(f"{who} exited with code {codes[who]}; the run was stopped")
         if codes["plant"] == 0 and all(c is not None for c in codes.values()):
             return
-        if timeout is not None and time.monotonic() - t0 > timeout:
+        if timeout is not None and now - t0 > timeout:
             raise LaunchFailure(f"the run did not finish within {timeout:.0f} s")
         time.sleep(0.05)
 
