@@ -1,0 +1,78 @@
+"""The same classes of noise as tests/test_wire_fuzz.py, over Zenoh, against real processes (issue 23).
+
+A peer that only declares a liveliness token for an agent that is not there yet (B11), puts on crafted
+commands keys (B12) and declares stray tokens during a realtime run; an agent killed before the start (B10).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+import zenoh
+
+from test_runtime import cluster  # noqa: F401 - the fixture
+from test_faults import scenario
+
+CRAFTED = "_".join(f"{200002 * k + 1}-{200002 * k + 100001}" for k in range(100))
+
+
+def intruder(c) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(c.eps.values())))
+    return zenoh.open(conf)
+
+
+def test_a_realtime_run_survives_a_faked_token_and_crafted_keys_with_no_agent_lost(cluster, tmp_path):
+    c = cluster(scenario=scenario(tmp_path, 4.0), clock="realtime")
+    s = intruder(c)
+    tokens = []
+    try:
+        tokens.append(s.liveliness().declare_token(f"tubempc/{c.run}/alive/agent/2"))  # B11: before agent 2 is up
+        for who in ("plant", 1, 3):
+            c.start(who)
+        time.sleep(3.0)
+        assert all(c.procs[i].poll() is None for i in (1, 3)), "an agent died of the faked token"
+        c.start(2)  # the real agent 2: the start goes on
+        deadline = time.monotonic() + 90
+        while not (c.out / "trajectory.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        for k in range(3):  # B12, during the run; and stray tokens
+            s.put(f"tubempc/{c.run}/cmds/{CRAFTED}", b"\x93\x01\x02\x03")
+            tokens.append(s.liveliness().declare_token(f"tubempc/{c.run}/alive/agent/{7 + k}"))
+            tokens.append(s.liveliness().declare_token(f"tubempc/{c.run}/alive/sub/{9 + k}/1"))
+            time.sleep(0.3)
+        summary = c.wait()
+    finally:
+        for t in tokens:
+            t.undeclare()
+        s.close()
+    assert summary["run"]["status"] == "completed"
+    assert summary["run"]["lost"] == [], summary["run"]
+    assert summary["run"]["rejected_messages"] >= 3
+
+
+def test_an_agent_killed_before_the_start_fails_the_run_at_once_naming_it(cluster):
+    c = cluster()
+    for who in ("plant", 1, 3):  # agent 2 never comes: the plant waits in its join
+        c.start(who)
+    s = intruder(c)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(s.liveliness().get(f"tubempc/{c.run}/alive/agent/1")):
+            time.sleep(0.2)  # agent 1 is up (its solver built, its token declared)
+    finally:
+        s.close()
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    os.killpg(c.procs[1].pid, signal.SIGKILL)
+    c.procs["plant"].wait(timeout=20)
+    took = time.monotonic() - t0
+    err = c.procs["plant"].stderr.read()
+    assert c.procs["plant"].returncode == 1 and "agent 1 left before the run started" in err, err
+    print(f"the plant failed {took:.2f} s after agent 1 was killed (join timeout 60 s)")
