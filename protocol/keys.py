@@ -42,6 +42,7 @@ concrete agent key.
 
 from __future__ import annotations
 
+import functools
 import numbers
 import re
 
@@ -167,13 +168,20 @@ def ids_of_cmds(key: str, roster=None) -> tuple[int, ...]:
     numbers (ascending, canonical, their total at most MAX_CMDS_IDS or the roster's size) before any
     id is listed, and with ``roster`` every id must be in it."""
     text = key if isinstance(key, str) else str(key)
+    if roster:
+        ids = _ids_of_cmds(text, min(roster), max(roster), len(roster))
+        if not all(i in roster for i in ids):
+            raise ProtocolError(f"commands key {text[:120]!r} names agents outside the roster", "agent_id")
+        return ids
+    return _ids_of_cmds(text, 1, MAX_AGENT_ID, MAX_CMDS_IDS)
+
+
+@functools.lru_cache(maxsize=256)  # a process sends on one key all run long: parsed once (a refused key is not kept)
+def _ids_of_cmds(text: str, lo_ok: int, hi_ok: int, limit: int) -> tuple[int, ...]:
     if len(text) > MAX_KEY_LENGTH or not _CMDS_RE.fullmatch(text):
         raise ProtocolError(f"not a commands key: {text[:120]!r}", "malformed")
-    spec = text.rpartition("/")[2]
-    limit = MAX_CMDS_IDS if roster is None else len(roster)
-    lo_ok, hi_ok = (1, MAX_AGENT_ID) if not roster else (min(roster), max(roster))
     bounds, total, prev = [], 0, -1
-    for part in spec.split("_"):
+    for part in text.rpartition("/")[2].split("_"):
         lo, dash, hi = part.partition("-")
         a, b = int(lo), int(hi or lo)
         if dash and b <= a or a <= prev + 1 and prev >= 0:  # "3-3", "5-2", "1_2", "1-3_2": not canonical
@@ -185,10 +193,7 @@ def ids_of_cmds(key: str, roster=None) -> tuple[int, ...]:
             raise ProtocolError(f"commands key {text[:120]!r} speaks for more than {limit} agents", "malformed")
         bounds.append((a, b))
         prev = b
-    ids = tuple(i for a, b in bounds for i in range(a, b + 1))
-    if roster is not None and not all(i in roster for i in ids):
-        raise ProtocolError(f"commands key {text[:120]!r} names agents outside the roster", "agent_id")
-    return ids
+    return tuple(i for a, b in bounds for i in range(a, b + 1))
 
 
 def ready(run: str, i: int) -> str:

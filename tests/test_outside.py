@@ -49,7 +49,7 @@ def test_a_faked_token_delays_the_start_until_the_real_agent_comes_and_the_run_e
     real = {}
 
     def each(b):
-        if b.now >= 3.0 and not real:  # the real agent comes 3 s later
+        if b.now >= 1.2 and not real:  # the real agent comes 1.2 s later (two re-queries)
             real[2] = b.add(2, agent(s3, des, 2))
     bus.run(plant, each=each, limit=60.0)
     assert plant.finished.status == "completed", plant.logs

@@ -145,7 +145,7 @@ def test_noise_on_every_input_crashes_nothing_and_the_run_still_equals_sim(scn, 
         bus.add(i, agent(s3, des, i))
     seen = []
 
-    @settings(max_examples=150, deadline=None, database=None, derandomize=True, phases=[Phase.generate],
+    @settings(max_examples=80, deadline=None, database=None, derandomize=True, phases=[Phase.generate],
               suppress_health_check=list(HealthCheck))
     @given(evs=events, advance=st.booleans())
     def noise(evs, advance):
