@@ -220,17 +220,21 @@ class AgentSession:
         # its first plan cannot start from it, so it asks for a later instant
         missed = self.ctrl.plan is None and self.first_state is None and self.last_tick >= 0 and \
             st.tick > self.ctrl.first_step * self.ctrl.rate
+        # realtime, restarting, and a whole sampling period past its first instant without a first plan: a
+        # neighbour plan it waits for was lost (sent while this process was frozen, say): it never comes (B9)
+        missed = missed or (self.clock == "realtime" and self.ctrl.plan is None and self.last_tick >= 0
+                            and st.tick >= (self.ctrl.first_step + 1) * self.ctrl.rate)
         if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
             # or without the state of its first instant: start over from the measurement three instants on, so that every neighbour plan it
             # needs is made after now
-            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
-            self.first_state = None
             why = f"no state for {st.tick - self.last_tick} ticks" if gap else \
                 "the plant drives its body with the safe input" if dropped else \
-                f"no solve from the state of its first instant {self.ctrl.first_step}" if missed else \
+                f"no first plan for its first instant {self.ctrl.first_step}" if missed else \
                 "joined a running run"
+            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            self.first_state = None
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
                                f"measurement at step {self.ctrl.first_step}")]

@@ -281,3 +281,27 @@ def test_a_full_disk_is_one_line_naming_the_path_and_keeps_what_was_written(smal
     assert (out / "trajectory.csv").stat().st_size > 0  # kept
     summary = out / "summary.json"
     assert not summary.exists() or json.loads(summary.read_text())["run"]["status"] == "failed"
+
+
+# ------------------------------------------------------------ a long freeze (B9)
+def test_a_realtime_agent_frozen_for_2_s_whose_neighbour_plans_were_lost_rejoins(scn, des):
+    """B9: frozen 2 s (SIGSTOP), agent 2 came back to a backlog of states and restarted from one of them;
+    agent 1's plan of that instant had been lost meanwhile, and it waited for it for ever (the rest of the run
+    on u_loc).  Now a restart whose first instant passes without a first plan starts over later."""
+    s = short(scn, 40)
+    bus = Bus()
+    plant = bus.add("plant", PlantSession(s, des, RUN, clock="realtime"))
+    peers = {i: bus.add(i, agent(s, des, i)) for i in s.ids}
+    frozen = [False]
+    bus.drop = lambda peer, key: frozen[0] and peer.name == 2 and key.endswith("/plan")  # its queue overflowed
+
+    def each(b):
+        if 1.0 <= b.now < 3.0 and not frozen[0] and plant.s.started:
+            frozen[0], peers[2].finished = True, "frozen"  # the bus steps no peer that has finished
+        elif b.now >= 3.0 and frozen[0]:
+            frozen[0], peers[2].finished = False, None  # SIGCONT: its inbox holds 2 s of states
+    bus.run(plant, each=each, limit=60.0)
+    assert plant.finished.status == "completed"
+    events = [e["text"] for e in plant.s.rec.events]
+    assert any("agent 2 rejoined" in t for t in events), events[-10:]
+    assert 2 not in plant.s.lost, events[-10:]
