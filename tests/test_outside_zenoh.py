@@ -76,3 +76,22 @@ def test_an_agent_killed_before_the_start_fails_the_run_at_once_naming_it(cluste
     err = c.procs["plant"].stderr.read()
     assert c.procs["plant"].returncode == 1 and "agent 1 left before the run started" in err, err
     print(f"the plant failed {took:.2f} s after agent 1 was killed (join timeout 60 s)")
+
+
+def test_a_realtime_agent_stopped_for_2_s_comes_back(cluster, tmp_path):
+    """B9 with SIGSTOP on a real process: it came back to 2 s of queued states and waited for ever for a
+    neighbour plan lost meanwhile (29-31 of 101 plans sent, the rest of the run on u_loc)."""
+    from test_faults import stalled, wait_for_t
+    c = cluster(scenario=scenario(tmp_path, 8.0), clock="realtime")
+    for who in ("plant", 1, 2, 3):
+        c.start(who)
+    wait_for_t(c.out, 2.5)
+    os.kill(c.procs[2].pid, signal.SIGSTOP)
+    try:
+        time.sleep(2.0)
+    finally:
+        os.kill(c.procs[2].pid, signal.SIGCONT)
+    summary = c.wait()
+    events = [e["text"] for e in summary["events"]]
+    assert any("agent 2 rejoined" in t for t in events), events[-8:]
+    assert set(summary["run"]["lost"]) <= stalled(summary), (summary["run"]["lost"], events[-8:])
