@@ -253,7 +253,7 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
         assert sorted(len(c.children()) for c in direct) == [0, 1, 1, 1] and len(children) == 7
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
-        assert p.returncode == 1 and "interrupted; every process was stopped" in err
+        assert p.returncode == 130 and "interrupted by SIGINT; every process was stopped" in err, err
         assert "Traceback" not in err, err
         gone, alive = psutil.wait_procs(children, timeout=10)
         assert not alive
