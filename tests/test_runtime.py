@@ -246,7 +246,10 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     p = subprocess.Popen(EXE + ["run", str(long), "--out", str(tmp_path / "o"), "--rerun", "off"], cwd=ROOT,
                          env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        time.sleep(5.0)  # in the middle of the run
+        deadline = time.monotonic() + 60  # in the middle of the run: every process up (slow on a loaded machine)
+        while len(psutil.Process(p.pid).children(recursive=True)) < 7 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
         children = psutil.Process(p.pid).children(recursive=True)
         direct = psutil.Process(p.pid).children()
         assert len(direct) == 4  # the plant and three agents, each agent with its solver process
