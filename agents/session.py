@@ -220,10 +220,12 @@ class AgentSession:
         # its first plan cannot start from it, so it asks for a later instant
         missed = self.ctrl.plan is None and self.first_state is None and self.last_tick >= 0 and \
             st.tick > self.ctrl.first_step * self.ctrl.rate
-        # realtime, restarting, and a whole sampling period past its first instant without a first plan: a
-        # neighbour plan it waits for was lost (sent while this process was frozen, say): it never comes (B9)
-        missed = missed or (self.clock == "realtime" and self.ctrl.plan is None and self.last_tick >= 0
-                            and st.tick >= (self.ctrl.first_step + 1) * self.ctrl.rate)
+        # realtime, restarting, a whole sampling period past its first instant, and its first solve cannot
+        # start: a neighbour plan it waits for was lost (sent while this process was frozen, say) and never
+        # comes (B9). A solve that is merely slow is waited for: its plan is late, not missing.
+        missed = missed or (self.ctrl.plan is None and self.clock == "realtime" and self.last_tick >= 0
+                            and not self.solving and st.tick >= (self.ctrl.first_step + 1) * self.ctrl.rate
+                            and bool(self.ctrl.waiting_for(self.ctrl.first_step)))
         if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
