@@ -148,8 +148,7 @@ BAD_VALUES = [
 def test_every_bad_command_line_value_is_one_line_and_exit_2(args):
     code, out, err = run_main(*args)
     assert code == 2, (code, err)
-    lines = [ln for ln in err.splitlines() if ln and not ln.startswith(("usage:", " "))]
-    assert len(lines) == 1 and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
 @pytest.mark.parametrize("content", [b"\xff\xfe[x]\n", ("a = " + "[" * 500 + "]" * 500 + "\n").encode(),

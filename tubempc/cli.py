@@ -260,10 +260,10 @@ def cmd_agent(args) -> int:
         ids = parse_ids(args.id)
     except ValueError as exc:
         raise UserError(f"--id: {exc}") from None
+    zenoh_config = _zenoh_config(args, process_name(ids))
     unknown = [i for i in ids if i not in scn.ids]
     if unknown:
         raise UserError(f"--id: agent {unknown[0]} is not in {scn.path} (ids: {list(scn.ids)})")
-    zenoh_config = _zenoh_config(args, process_name(ids))
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
                    args.solver, args.join_timeout, args.solve_in)
@@ -470,10 +470,17 @@ def positive_seconds(text: str) -> float:
     return v
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (the usage is one --help away), exit 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def parser() -> argparse.ArgumentParser:
     from tubempc.problem.scenario import SOLVERS
     from tubempc.protocol.rules import JOIN_TIMEOUT
-    ap = argparse.ArgumentParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
+    ap = OneLineParser(prog="tubempc", description="Decentralized tube-based MPC (Nikou & Dimarogonas)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("design", help="certified tube design of a scenario")
     p.add_argument("scenario")
