@@ -40,6 +40,8 @@ from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
 PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
+REQUERY_INTERVAL = 0.5  # s between two queries for the roster's announcements while one is missing (a token
+# without its agent, e.g. an impostor's, or an agent still starting): a bounded rate, never a tight loop
 
 
 def commands_message(answers: list[Answer], ids) -> list[Publish]:
@@ -91,7 +93,9 @@ class AgentSession:
         self.lost: set[int] = set()
         self.plant_alive = False
         self.querying = False
-        self.pending_query = ""  # "plant": the last Query asked for the plant's token
+        self.query_again_at: float | None = None  # an announcement was missing: ask again then (REQUERY_INTERVAL)
+        self.missing: set[int] = set()  # roster agents alive whose announcement the last query did not return
+        self.pending_query = ""  # what the last liveliness Query asked: "self" (a twin of this id?) or "plant"
         self.plant_gone_at: float | None = None
         self.sent_plans: dict[int, bytes] = {}  # the two newest plans published, for a neighbour joining late
         self.deadline: float | None = None
@@ -109,16 +113,25 @@ class AgentSession:
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
-        """Declarations, in an order where whoever sees the token can already reach the rest."""
+        """Subscriptions, and a query for another process answering for this id; then `_declare`."""
         run, i = self.run, self.id
         self.deadline = now + self.join_timeout
+        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)),
+                self._ask("self", Query(keys.announce(run, i)))]  # a twin of this id? (then _declare)
+
+    def _declare(self) -> list:
+        """Declarations, in an order where whoever sees the token can already reach the rest."""
+        run, i = self.run, self.id
         ann = encode(Announce(agent_id=i, x0=self.spec.x0, radius=self.spec.radius,
                               sensing_range=self.spec.sensing_range, z_tilde=self.d.z_tilde, trigger=self.spec.trigger,
                               speed=self.d.speed or 0.0))
-        return [Subscribe(keys.states(run), urgent=True), Subscribe(keys.control(run)),
-                Serve(keys.announce(run, i), ann),
+        return [Serve(keys.announce(run, i), ann),
                 Watch(keys.subscribed_to(run, i)), Watch(keys.plant_alive(run)), Watch(keys.agent_alive_all(run)),
                 Token(keys.agent_alive(run, i))]
+
+    def _ask(self, what: str, query: Query) -> Query:
+        self.pending_query = what
+        return query
 
     def _reject(self, key: str, exc: ProtocolError) -> list:
         self.counters["rejected"] += 1
@@ -153,6 +166,8 @@ class AgentSession:
         if self.phase != "joining" and ctl.run_id != self.run_id:
             raise ProtocolError(f"control '{ctl.kind}' of run id {ctl.run_id}, not of the plant this agent joined",
                                 "run_id")
+        if self.phase == "joining" and ctl.kind != "start":  # no plant joined yet: no `stop` can be its
+            raise ProtocolError(f"control '{ctl.kind}' before any start", "run_id")
         if ctl.kind == "start":
             if self.phase == "joining":
                 if self.id not in ctl.roster:
@@ -173,7 +188,8 @@ class AgentSession:
                             from_step=self.ctrl.first_step))
 
     def _maybe_query(self) -> list:
-        if self.phase == "discovering" and not self.querying and set(self.roster) <= self.alive:
+        if self.phase == "discovering" and not self.querying and self.query_again_at is None \
+                and set(self.roster) <= self.alive:
             self.querying = True
             return [Query(keys.announce_all(self.run))]
         return []
@@ -206,17 +222,23 @@ class AgentSession:
         # its first plan cannot start from it, so it asks for a later instant
         missed = self.ctrl.plan is None and self.first_state is None and self.last_tick >= 0 and \
             st.tick > self.ctrl.first_step * self.ctrl.rate
+        # realtime, restarting, a whole sampling period past its first instant, and its first solve cannot
+        # start: a neighbour plan it waits for was lost (sent while this process was frozen, say) and never
+        # comes (B9). A solve that is merely slow is waited for: its plan is late, not missing.
+        missed = missed or (self.ctrl.plan is None and self.clock == "realtime" and self.last_tick >= 0
+                            and not self.solving and st.tick >= (self.ctrl.first_step + 1) * self.ctrl.rate
+                            and bool(self.ctrl.waiting_for(self.ctrl.first_step)))
         if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
             # or without the state of its first instant: start over from the measurement three instants on, so that every neighbour plan it
             # needs is made after now
-            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
-            self.first_state = None
             why = f"no state for {st.tick - self.last_tick} ticks" if gap else \
                 "the plant drives its body with the safe input" if dropped else \
-                f"no solve from the state of its first instant {self.ctrl.first_step}" if missed else \
+                f"no first plan for its first instant {self.ctrl.first_step}" if missed else \
                 "joined a running run"
+            self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            self.first_state = None
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
                                f"measurement at step {self.ctrl.first_step}")]
@@ -321,6 +343,16 @@ class AgentSession:
 
     def receive_replies(self, replies: list[tuple[str, bytes]], now: float) -> list:
         """The replies of the last Query: announcements of the roster, or the plant's liveliness token."""
+        if self.pending_query == "self":  # is another process already agent i of this run? (its announcement:
+            self.pending_query = ""       # a token alone may be anyone's, and must not keep the real agent out)
+            for key, data in replies[:8]:
+                try:
+                    decode(data, expect=Announce, key_agent_id=keys.agent_id_of(key))
+                except ProtocolError:
+                    continue
+                return self._fail(f"another process is already agent {self.id} of run '{self.run}' (it answers "
+                                  "for that id): two processes may not share an id")
+            return self._declare()
         if self.pending_query == "plant":
             self.pending_query = ""
             if not replies:  # gone; its `stop` may still be on its way (another path than the token's)
@@ -328,6 +360,7 @@ class AgentSession:
             return []
         self.querying = False
         out, found = [], {}
+        replies = replies[:4 * len(self.roster) + 4]  # anyone may declare a queryable here: bounded work
         for key, data in replies:
             try:
                 a = decode(data, expect=Announce, key_agent_id=keys.agent_id_of(key))
@@ -337,8 +370,13 @@ class AgentSession:
             if a.agent_id in self.roster:
                 found[a.agent_id] = a
         missing = set(self.roster) - set(found)
-        if missing or self.phase != "discovering":
-            return out + self._maybe_query()
+        if self.phase != "discovering":
+            return out
+        if missing:  # asked again in REQUERY_INTERVAL s, from `advance`: never from here (B11: that recursed)
+            self.missing = missing
+            self.query_again_at = now + REQUERY_INTERVAL
+            return out
+        self.query_again_at = None
         return out + self._join(found)
 
     def _join(self, anns: dict[int, Announce]) -> list:
@@ -483,6 +521,8 @@ class AgentSession:
     def next_deadline(self) -> float | None:
         if self.plant_gone_at is not None and self.phase != "done":
             return self.plant_gone_at + PLANT_GRACE
+        if self.phase == "discovering" and self.query_again_at is not None:
+            return min(self.query_again_at, self.deadline)
         if self.phase in ("joining", "discovering", "ready"):
             return self.deadline
         if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
@@ -496,12 +536,16 @@ class AgentSession:
             return []
         if self.plant_gone_at is not None:
             return self._fail("the plant left the run")
+        if self.phase == "discovering" and self.query_again_at is not None and now < self.deadline:
+            self.query_again_at = None
+            return self._maybe_query()
         if self.phase == "joining":
             return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
         if self.phase == "discovering":
             missing = sorted(set(self.roster) - self.alive)
             return self._fail(f"agents {missing} never appeared" if missing else
-                              f"no announcement from every roster agent within {self.join_timeout:.0f} s")
+                              f"no announcement from agents {sorted(self.missing)} within {self.join_timeout:.0f} s "
+                              "although their liveliness tokens are up (a token without its agent?)")
         if self.phase == "ready":
             return self._fail("the plant sent no state within the join timeout")
         step = self.ctrl.next_step

@@ -45,3 +45,17 @@ def cluster(tmp_path):
     yield make
     for c in made:
         c.kill()
+
+
+@pytest.fixture(scope="module")
+def scn():
+    """The paper scenario, loaded."""
+    from tubempc.problem import scenario
+    return scenario.load(PAPER)
+
+
+@pytest.fixture(scope="module")
+def des(scn):
+    """Its design."""
+    from tubempc.problem.tube import design
+    return design(scn)

@@ -17,7 +17,7 @@ from tubempc.agents import codegen
 from tubempc.problem import scenario
 from tubempc.problem.tube import design
 
-from common import PAPER, ROOT, run_main
+from harness.cli import PAPER, ROOT, run_main
 
 
 def _short(tmp_path, duration: float = 2.0):

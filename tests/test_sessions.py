@@ -18,16 +18,6 @@ from harness.cli import PAPER
 from harness.equal import assert_equals_sim
 
 
-@pytest.fixture(scope="module")
-def scn():
-    return scenario.load(PAPER)
-
-
-@pytest.fixture(scope="module")
-def des(scn):
-    return design(scn)
-
-
 def test_lockstep_through_the_sessions_equals_sim_whatever_the_join_order(scn, des):
     s5 = short(scn)
     ref = sim_rows(s5, des)
