@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -186,7 +187,8 @@ class Library:
                 self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
                                               "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
                                               str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                             stderr=e, process_group=0)
+                                             stderr=e, process_group=0,
+                                             env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
         except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
             lock.unlink(missing_ok=True)
             err.unlink(missing_ok=True)
@@ -414,8 +416,29 @@ def switching_function(fn: ca.Function, wait: bool):
     return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
 
 
+def _die_with_parent(parent: int) -> None:
+    """SIGTERM to this process when the process that started it ends (Linux): a run leaves no compiler behind;
+    `tubempc build` compiles ahead of a run instead."""
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it ended before the call
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
     src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
+    def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally below removes the lock
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            os.killpg(0, signal.SIGTERM)
+        except OSError:
+            pass
+        sys.exit(143)
+    signal.signal(signal.SIGTERM, _stop)
+    _die_with_parent(int(os.environ.get("TUBEMPC_COMPILE_PARENT", os.getppid())))
     try:
         compile_now(src, lib, sys.argv[3] == "1", entry)
     finally:

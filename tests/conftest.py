@@ -10,6 +10,11 @@ import pytest
 
 _CACHE = tempfile.mkdtemp(prefix="tubempc-test-cache-")
 os.environ["TUBEMPC_CACHE"] = _CACHE  # before harness.cli copies the environment for the processes it starts
+# The default solver (sqpmethod-auto) starts no background compiler in the tests: each generated
+# scenario would compile its own libraries, hundreds of gcc runs on an empty CI cache, for runs that
+# are bit-identical without them.  Tests that use the compiled path ask for it (sqpmethod-c, or
+# TUBEMPC_COMPILE=on in test_compile.py).
+os.environ["TUBEMPC_COMPILE"] = "off"
 
 from harness.cli import ENV, EXE, PAPER, ROOT  # noqa: E402
 from harness.cluster import Cluster  # noqa: E402
@@ -18,11 +23,6 @@ from harness.cluster import Cluster  # noqa: E402
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_CACHE, ignore_errors=True)
 
-# The default solver (sqpmethod-auto) starts no background compiler in the tests: each generated
-# scenario would compile its own libraries, hundreds of gcc runs on an empty CI cache, for runs that
-# are bit-identical without them.  Tests that use the compiled path ask for it (sqpmethod-c, or
-# TUBEMPC_COMPILE=on in test_compile.py).
-os.environ["TUBEMPC_COMPILE"] = "off"
 
 @pytest.fixture(scope="session")
 def sim_out(tmp_path_factory):

@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import casadi as ca
 import numpy as np
@@ -139,3 +140,33 @@ def test_build_compiles_what_the_agents_need(tmp_path, monkeypatch):
     codegen._LIBRARIES.clear()
     ctrls = in_process(scn, design(scn), "sqpmethod-auto")
     assert ctrls[2].ocp.solver.compiled
+
+
+def test_a_background_compiler_and_its_gcc_end_with_the_process_that_started_it(tmp_path):
+    """A run leaves no compiler behind (`tubempc build` compiles ahead of a run instead)."""
+    import psutil
+    code = ("import os, sys, time\n"
+            "from tubempc.problem.scenario import load\n"
+            "from tubempc.problem.tube import design_agent_cached\n"
+            "from tubempc.agents.controller import AgentController\n"
+            "scn = load(sys.argv[1])\n"
+            "d = design_agent_cached(scn, scn.agent(1), scn.graph[1])\n"
+            "AgentController(scn, d, {j: d.z_tilde for j in d.neighbours}, 'sqpmethod-auto')\n"
+            "print('started', flush=True)\n"
+            "time.sleep(60)\n")
+    env = {**os.environ, "TUBEMPC_CACHE": str(tmp_path), codegen.BACKGROUND: "on"}
+    p = subprocess.Popen([sys.executable, "-c", code, str(PAPER)], stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                         env=env)
+    try:
+        assert p.stdout.readline().strip() == "started"
+        deadline = time.monotonic() + 30
+        kids = []
+        while time.monotonic() < deadline and not any(k.name() in ("gcc", "cc1") for k in kids):
+            kids = psutil.Process(p.pid).children(recursive=True)
+            time.sleep(0.05)
+        assert kids, "no background compiler started"
+    finally:
+        p.kill()
+        p.wait()
+    gone, alive = psutil.wait_procs(kids, timeout=10)
+    assert not alive, alive

@@ -80,7 +80,7 @@ def test_an_agent_killed_before_the_start_fails_the_run_at_once_naming_it(cluste
 def test_a_realtime_agent_stopped_for_2_s_comes_back(cluster, tmp_path):
     """B9 with SIGSTOP on a real process: it came back to 2 s of queued states and waited for ever for a
     neighbour plan lost meanwhile (29-31 of 101 plans sent, the rest of the run on u_loc)."""
-    from test_faults import stalled, wait_for_t
+    from harness.cluster import stalled, wait_for_t
     c = cluster(scenario=scenario_file(tmp_path, 8.0), clock="realtime")
     for who in ("plant", 1, 2, 3):
         c.start(who)
