@@ -189,3 +189,20 @@ def test_an_infeasible_start_is_the_cli_line(tmp_path):
     path.write_text(__import__("tubempc.generate").generate.to_toml(doc))
     code, _, err = run_main("sim", path, "--out", tmp_path / "o", "--rerun", "off")
     assert code == 2 and "terminal set" in err and err == f"tubempc sim: error: {exc.value}\n"
+
+
+def test_one_directory_takes_one_run_at_a_time_and_the_next_after_it(tmp_path):
+    """The CLI's lock of --out (one run per directory) is the API's too, but only for the length of a run."""
+    import fcntl
+    import os
+    scn = tubempc.Scenario.from_dict(SHORT)
+    out = tmp_path / "o"
+    first = tubempc.simulate(scn, out)
+    assert np.array_equal(tubempc.simulate(scn, out).trajectory[1].x, first.trajectory[1].x)  # released
+    fd = os.open(out / ".tubempc.lock", os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another run holds it
+        with pytest.raises(tubempc.ScenarioError, match="in use by another run"):
+            tubempc.simulate(scn, out)
+    finally:
+        os.close(fd)

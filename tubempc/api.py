@@ -199,12 +199,14 @@ class _OutDir:
     def __init__(self, out):
         self.temp = out is None
         self.path = Path(tempfile.mkdtemp(prefix="tubempc-")) if self.temp else Path(out)
+        self.lock: int | None = None  # the CLI's lock of `out` (one run per directory), held until __exit__
         if not self.temp:
-            from tubempc.cli import UserError, _out_dir
+            from tubempc.cli import UserError, _out_dir, _out_lock
             try:
                 _out_dir(self.path)
             except UserError as exc:
                 raise ScenarioError("out", str(exc).partition(": ")[2] or str(exc)) from None
+            self.lock = _out_lock.pop()  # not for the life of this process, as the CLI's: until the run's end
 
     def result(self) -> Result:
         res = Result.load(self.path)
@@ -216,6 +218,9 @@ class _OutDir:
         return self
 
     def __exit__(self, *exc):
+        if self.lock is not None:
+            os.close(self.lock)
+            self.lock = None
         if self.temp:
             shutil.rmtree(self.path, ignore_errors=True)
 
@@ -315,7 +320,7 @@ def run(scn: Scenario | str | os.PathLike | dict, out: str | os.PathLike | None 
         try:
             launch(str(path), scn, od.path, clock=clock, rerun=rerun, solver=solver, verbose=verbose,
                    timeout=timeout, per_process=agents_per_process, secure=str(secure) if secure else None,
-                   pythonpath=paths)
+                   pythonpath=paths, out_lock=od.lock)
         except LaunchFailure as exc:
             raise RunError(str(exc)) from None
         return od.result()
