@@ -240,8 +240,9 @@ def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, n
 
 
 def pending() -> list[Library]:
-    """The libraries this process started compiling that are not ready yet (for `tubempc build`)."""
-    return [lib for lib in _LIBRARIES.values() if not lib.ready()]
+    """The libraries this process started compiling, or that another process compiles (its lock is there),
+    that are not ready yet (for `tubempc build`); not those left uncompiled (TUBEMPC_COMPILE=off)."""
+    return [lib for lib in _LIBRARIES.values() if not lib.ready() and (lib.started or lib.lock.exists())]
 
 
 def compile_now(src: Path, lib: Path, instrument: bool, compressed: bool = False) -> None:

@@ -52,6 +52,7 @@ class SwitchMidway:
 def test_a_switch_midway_changes_no_bit(tmp_path, monkeypatch):
     """sqpmethod throughout, sqpmethod-c from the start, and sqpmethod-auto switching to the
     compiled libraries midway: the same trajectory and the same solves, to the last bit."""
+    monkeypatch.setattr(codegen, "_LIBRARIES", {})  # this test's libraries only, whatever ran before in this process
     scn = scenario.load(_short(tmp_path))
     d = design(scn)
     outs = {}

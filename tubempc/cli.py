@@ -311,7 +311,11 @@ def cmd_build(args) -> int:
         done: set = set()
         while len(done) < len(libs):
             for lib in libs:
-                if lib.path not in done and (lib.ready() or lib.error):
+                if lib.path in done:
+                    continue
+                if not lib.ready() and not lib.error and not lib.started and not lib.lock.exists():
+                    lib.error = "the compiler of another process gave up"
+                if lib.ready() or lib.error:
                     if lib.error:
                         raise UserError(f"{lib.path.name}: {lib.error}")
                     done.add(lib.path)
