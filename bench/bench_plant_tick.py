@@ -134,6 +134,7 @@ def _rows(path: Path) -> int:
 
 def bench_realtime(path: str, window: float) -> None:
     import psutil
+    from bench_tick_cpu import realtime_run
     from tubempc.problem.scenario import load
     scn = load(path)
     h = scn.delta / scn.feedback_rate
@@ -141,27 +142,13 @@ def bench_realtime(path: str, window: float) -> None:
         cmd = [sys.executable, "-m", "tubempc.cli", "run", str(Path(path).resolve()), "--out", out, "--rerun", "off",
                "--clock", "realtime"]
         # cwd: the temporary directory, so that PYTHONPATH may name another tree (a before/after comparison)
-        p = subprocess.Popen(cmd, cwd=out, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            traj = Path(out) / "trajectory.csv"
-            t_end = time.monotonic() + 300
-            while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
-                if time.monotonic() > t_end:
-                    raise RuntimeError("the run did not start within 300 s")
-                time.sleep(0.05)
-            time.sleep(0.5)  # past the start's transient
+        with realtime_run(cmd, out, out) as (p, result):
             plant = next(c for c in psutil.Process(p.pid).children() if "plant" in c.cmdline())
+            traj = Path(out) / "trajectory.csv"
             c0, t0, r0 = _cpu_s(plant.pid), time.monotonic(), _rows(traj)
             time.sleep(window)
             c1, t1, r1 = _cpu_s(plant.pid), time.monotonic(), _rows(traj)
-            _, err = p.communicate(timeout=600)
-            if p.returncode != 0:
-                raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
-            s = json.loads((Path(out) / "summary.json").read_text())["run"]
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    s = result["run"]
     us = 1e6 * (c1 - c0) / ((t1 - t0) / h)
     done = (r1 - r0) / len(scn.ids)  # ticks recorded meanwhile (to within a flush block)
     print(f"{path}: plant {us:.0f} us of CPU per tick over {t1 - t0:.1f} s ({done:.0f} ticks recorded of "

@@ -15,6 +15,7 @@ SCHED_OTHER): on a machine loaded by others, the feedback path then runs when it
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -70,6 +71,32 @@ def classify(launcher) -> dict[str, object]:
     return out
 
 
+@contextlib.contextmanager
+def realtime_run(cmd: list[str], cwd, out: str):
+    """`tubempc run` (cmd) started and yielded as (process, result) once its trajectory grows, past the start's
+    transient; after the block it runs to its end and result["run"] is its summary's run section. Killed if it
+    still runs however the block ends."""
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    result: dict = {}
+    try:
+        traj = Path(out) / "trajectory.csv"
+        deadline = time.monotonic() + 300
+        while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the run did not start within 300 s")
+            time.sleep(0.05)
+        time.sleep(0.5)  # past the start's transient
+        yield p, result
+        _, err = p.communicate(timeout=600)
+        if p.returncode != 0:
+            raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
+        result["run"] = json.loads((Path(out) / "summary.json").read_text())["run"]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str],
                 repo: Path = ROOT) -> dict:
     """`repo`: the checkout whose `tubempc run` is measured (its own .venv), e.g. an earlier commit's."""
@@ -78,25 +105,9 @@ def measure_run(scenario: str, per_process: int, window: float, h: float, extra:
     with tempfile.TemporaryDirectory() as out:
         cmd = [str(py), "-m", "tubempc.cli", "run", str(Path(scenario).resolve()), "--out", out, "--rerun", "off",
                "--clock", "realtime", "--agents-per-process", str(per_process), *extra]
-        p = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            traj = Path(out) / "trajectory.csv"
-            deadline = time.monotonic() + 300
-            while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the run did not start within 300 s")
-                time.sleep(0.05)
-            time.sleep(0.5)  # past the start's transient
-            procs = classify(psutil.Process(p.pid))
-            cpu = sample(procs, window)
-            _, err = p.communicate(timeout=600)
-            if p.returncode != 0:
-                raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
-            s = json.loads((Path(out) / "summary.json").read_text())["run"]
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        with realtime_run(cmd, repo, out) as (p, result):
+            cpu = sample(classify(psutil.Process(p.pid)), window)
+    s = result["run"]
     ticks = window / h
     return {"us": {k: 1e6 * v / ticks for k, v in cpu.items()}, "missed": s["missed_commands"],
             "candidates": s["candidates"], "p99": s["latency_p99_s"]}
