@@ -417,18 +417,6 @@ def switching_function(fn: ca.Function, wait: bool):
     return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
 
 
-def _die_with_parent(parent: int) -> None:
-    """SIGTERM to this process when the process that started it ends (Linux): a run leaves no compiler behind;
-    `tubempc build` compiles ahead of a run instead."""
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # it ended before the call
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
 if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
     src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
     def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally below removes the lock
@@ -439,7 +427,8 @@ if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUM
             pass
         sys.exit(143)
     signal.signal(signal.SIGTERM, _stop)
-    _die_with_parent(int(os.environ.get("TUBEMPC_COMPILE_PARENT", os.getppid())))
+    from tubempc.protocol.rules import die_with_parent
+    die_with_parent(int(os.environ.get("TUBEMPC_COMPILE_PARENT", os.getppid())))  # gcc goes with it: _stop
     try:
         compile_now(src, lib, sys.argv[3] == "1", entry)
     finally:

@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 
 from tubempc.protocol.net import free_ports
+from tubempc.protocol.rules import die_with_parent
 
 
 class LaunchFailure(RuntimeError):
@@ -54,16 +55,6 @@ class _Signals:
         for s, h in self.old.items():
             signal.signal(s, h)
         return False
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGTERM when the launcher dies, however it dies (Linux's PR_SET_PDEATHSIG),
-    so that not even a SIGKILL of the launcher leaves a child behind."""
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):  # not Linux: the handlers above still cover every catchable signal
-        pass
 
 
 def groups(ids, per_process: int) -> list[list[int]]:
@@ -173,7 +164,7 @@ def launch(scenario_path: str, scn, out, *, clock: str = "lockstep", rerun: str 
     with _Signals():
         try:
             for name, cmd in cmds.items():
-                procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_die_with_parent,
+                procs[name] = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=die_with_parent,
                                                pass_fds=pass_fds)
             _watch(procs, t0, timeout)
         finally:
