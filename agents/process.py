@@ -9,6 +9,7 @@ a forked process by default), round robin over the hosted agents.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import zenoh
@@ -47,10 +48,19 @@ def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, jo
     return AgentSession(scn, d, ctrl, run, make, join_timeout)
 
 
-SUBMIT_BURST = 4  # jobs prepared per pass of the loop: the states that arrive meanwhile wait for at most these
+SUBMIT_BURST = 4  # jobs handed to the solver per pass of the loop
+SIMPLE = frozenset({"Publish", "Answer", "Log"})  # what the feedback handler may carry out on Zenoh's thread
 
 
 class AgentHost:
+    """The sessions of one process between its two threads of control.
+
+    The states are answered where they arrive (`_on_states`, on Zenoh's receive thread: one wake-up per tick,
+    none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions, time-outs) and hands the
+    solves to the solver.  `lock` guards the sessions; `sending` keeps their actions in order, and is taken
+    before `lock`, never after it.  A Query (which waits for replies from Zenoh's threads) is carried out by
+    the loop only."""
+
     def __init__(self, sessions: list[AgentSession], shell: Shell, solver):
         self.sessions, self.shell = sessions, shell
         self.by_id = {s.id: s for s in sessions}
@@ -60,6 +70,19 @@ class AgentHost:
         self.solver.attach(shell.inbox.put)
         self._next = 0
         self.states_key = keys.states(sessions[0].run)
+        self.lock, self.sending = threading.Lock(), threading.Lock()
+        self.out: list[tuple[AgentSession, list]] = []  # actions not carried out yet, in order
+
+    # ------------------------------------------------------------ the sessions (under lock)
+    def _take(self, s: AgentSession, acts: list) -> None:
+        if acts:
+            self._finished(s, acts)
+            self.out.append((s, acts))
+
+    def _finished(self, s: AgentSession, acts: list) -> None:
+        for a in acts:
+            if type(a).__name__ == "Finish" and s.id not in self.done:
+                self.done[s.id] = a
 
     def _route(self, ev, now: float) -> None:
         kind, key, value = ev
@@ -67,15 +90,14 @@ class AgentHost:
             s = self.by_id[key]
             job = self.jobs.pop(key)
             if s.id not in self.done:
-                self._perform(s, s.finish_work(job, value, now))
+                self._take(s, s.finish_work(job, value, now))
             return
         if kind == "solver_failed":
             raise AgentFailure(f"agent {key}: solve failed: {value}" if key else value)
         for s in self._targets(key):
             if s.id in self.done:
                 continue
-            acts = s.receive_message(key, value, now) if kind == "msg" else s.receive_liveliness(key, value, now)
-            self._perform(s, acts)
+            self._take(s, s.receive_message(key, value, now) if kind == "msg" else s.receive_liveliness(key, value, now))
 
     def _targets(self, key: str) -> list[AgentSession]:
         """The hosted sessions an event is for: plans to the agents that subscribed to them, near-key plans
@@ -99,69 +121,114 @@ class AgentHost:
             return self.sessions[:1]
         return self.sessions
 
-    def _perform(self, s: AgentSession, acts) -> None:
-        if not acts:
-            return
-        self.shell.finished = None
-        self.shell.perform(acts, lambda replies: s.receive_replies(replies, time.monotonic()))
-        if self.shell.finished is not None:
-            self.done[s.id] = self.shell.finished
+    def _answer(self, now: float) -> None:
+        """The newest states answered (microseconds each), plus the time-outs."""
+        for s in self.sessions:
+            if s.id not in self.done:
+                self._take(s, s.respond(now) + s.advance(now))
 
-    def _send_answers(self) -> None:
-        """This pass's commands of every hosted agent as one message (one per process and pass, not per agent)."""
+    def _wanted(self) -> bool:
+        """The loop has work: a solve that can start, or actions only it may carry out."""
+        return any(a for _, acts in self.out for a in acts if type(a).__name__ not in SIMPLE) or \
+            any(s.id not in self.jobs and s.id not in self.done and s.can_work() for s in self.sessions)
+
+    # ------------------------------------------------------------ carrying out
+    def _flush(self, simple_only: bool = False) -> bool:
+        """Carry out the actions taken so far, in order, then this pass's commands as one message (one per
+        process and pass, not per agent); call with `sending` held, `lock` not.  simple_only (Zenoh's thread):
+        leave them to the loop, and return False, when one of them is not SIMPLE."""
+        with self.lock:
+            if simple_only and any(type(a).__name__ not in SIMPLE for _, acts in self.out for a in acts):
+                return False
+            batch, self.out = self.out, []
+        for s, acts in batch:
+            self.shell.perform(acts, lambda replies, s=s: self._replies(s, replies))
         if self.shell.answers:
             answers, self.shell.answers = self.shell.answers, []
             self.shell.perform(commands_message(answers, self.by_id))
+        return True
+
+    def _replies(self, s: AgentSession, replies) -> list:
+        with self.lock:
+            acts = s.receive_replies(replies, time.monotonic())
+            self._finished(s, acts)
+        return acts
+
+    def _on_states(self, key: str, data: bytes) -> None:
+        """Zenoh's receive thread: a States answered at once by every hosted session whose plan is there;
+        the loop is woken only when it has work."""
+        if key != self.states_key:  # another urgent key (none today): the loop's
+            self.shell.inbox.put(("msg", key, data))
+            return
+        now = time.monotonic()
+        with self.lock:
+            for s in self.sessions:
+                if s.id not in self.done:
+                    self._take(s, s.receive_message(key, data, now) + s.respond(now))
+            wake = self._wanted()
+        sent = False
+        if self.sending.acquire(timeout=0.002):  # else the loop is carrying out a query, and sends after it
+            try:
+                sent = self._flush(simple_only=True)
+            finally:
+                self.sending.release()
+        if wake or not sent:
+            self.shell.inbox.put(("wake", key, None))
 
     def _submit(self, limit: int = SUBMIT_BURST) -> bool:
-        """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents, and
-        none once a state is waiting (an inline solve holds the loop); True if more could start (the loop
-        comes back at once, after the states that arrived meanwhile)."""
+        """Hand up to `limit` solves that can start to the solver, round robin over the hosted agents;
+        True if more could start (the loop comes back at once)."""
         live = [s for s in self.sessions if s.id not in self.done]
         n = len(live)
         for k in range(n):
             s = live[(self._next + k) % n]
-            if s.id in self.jobs or not s.can_work():
-                continue
-            if limit == 0 or self.shell.inbox.urgent_waiting():
-                self._next = (self._next + k) % n
-                return True
-            job = s.begin_work(time.monotonic())
-            self.jobs[s.id] = job
-            self.solver.submit(s.id, job)
+            with self.lock:
+                if s.id in self.jobs or not s.can_work():
+                    continue
+                if limit == 0:
+                    self._next = (self._next + k) % n
+                    return True
+                job = self.jobs[s.id] = s.begin_work(time.monotonic())
+            self.solver.submit(s.id, job)  # outside the lock: the states are answered meanwhile
             limit -= 1
         self._next = (self._next + 1) % max(n, 1)
         return False
 
-    def _answer(self, live: list[AgentSession]) -> None:
-        """The newest states answered (microseconds each), all in one Commands message, plus the time-outs."""
-        now = time.monotonic()
-        for s in live:
-            if s.id not in self.done:
-                self._perform(s, s.respond(now) + s.advance(now))
-        self._send_answers()
+    def _step(self, ev) -> None:
+        kind, key, value = ev
+        if kind == "error":
+            if isinstance(value, InfeasibleStart):
+                raise AgentFailure(str(value)) from None
+            raise value
+        if kind == "wake":
+            return
+        try:
+            with self.lock:
+                self._route(ev, time.monotonic())
+        except InfeasibleStart as exc:
+            raise AgentFailure(str(exc)) from None
 
     def run(self) -> None:
-        for s in self.sessions:
-            self._perform(s, s.start(time.monotonic()))
+        with self.sending:
+            with self.lock:
+                for s in self.sessions:
+                    self._take(s, s.start(time.monotonic()))
+            self.shell.inbox.on_urgent = self._on_states
+            self._flush()
         more = False
         while len(self.done) < len(self.sessions):
-            live = [s for s in self.sessions if s.id not in self.done]
-            deadlines = [d for d in (s.next_deadline() for s in live) if d is not None]
+            with self.lock:
+                deadlines = [d for d in (s.next_deadline() for s in self.sessions if s.id not in self.done)
+                             if d is not None]
             wait = 0.0 if more else (min(deadlines) - time.monotonic()) if deadlines else 0.5
             ev = self.shell.inbox.get(max(wait, 0.0))
-            answered = False  # the last event was a state, answered at once
-            while ev is not None:  # drain: newest state wins
-                try:
-                    self._route(ev, time.monotonic())
-                except InfeasibleStart as exc:
-                    raise AgentFailure(str(exc)) from None
-                answered = ev[1] == self.states_key
-                if answered:  # the feedback first, before the plans and solutions queued behind
-                    self._answer(live)
+            while ev is not None:  # drain
+                self._step(ev)
                 ev = self.shell.inbox.get(None)
-            if not answered:  # a plan or solution may have made a waiting state answerable; time-outs
-                self._answer(live)
+            with self.sending:
+                with self.lock:  # a plan or solution may have made a waiting state answerable; time-outs
+                    self._answer(time.monotonic())
+                self._flush()
             more = self._submit()
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:

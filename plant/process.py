@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+import threading
 import time
 
 import zenoh
@@ -26,30 +27,46 @@ class PlantProcess:
         self.session = PlantSession(scn, design, run, clock, join_timeout, run_id=1 + secrets.randbits(62))
         self.shell = Shell(session, log, observer)
         self.world, self.rec = self.session.world, self.session.rec
+        self.lock = threading.Lock()  # the session, between the loop and the commands' handler
+        self.taken: list[list] = []  # actions of commands taken on Zenoh's thread, for the loop to carry out
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
         With out_dir, the CSV files are written as the run goes: a block per sampling period, halfway
-        through it (away from the solves at the instants); what was recorded is at most delta old on disk."""
+        through it (away from the solves at the instants); what was recorded is at most delta old on disk.
+        The commands are taken where they arrive (`_on_commands`, on Zenoh's receive thread); the loop wakes
+        when a tick has all of them, at its deadline, or for anything else."""
         ps, shell = self.session, self.shell
         flushed, rate = 0, ps.scn.feedback_rate
-        shell.perform(ps.start(time.monotonic()), lambda replies: ps.receive_replies(replies, time.monotonic()))
+        with self.lock:
+            acts = ps.start(time.monotonic())
+        shell.perform(acts, self._replies)
+        shell.inbox.on_urgent = self._on_commands
         while shell.finished is None:
-            dl = ps.next_deadline()
+            with self.lock:
+                dl = ps.next_deadline()
             ev = shell.inbox.get(max(dl - time.monotonic(), 0.0) if dl is not None else 0.5)
             while ev is not None:
                 kind, key, value = ev
-                now = time.monotonic()
-                shell.perform(ps.receive_message(key, value, now) if kind == "msg"
-                              else ps.receive_liveliness(key, value, now))
+                if kind == "error":
+                    raise value
+                with self.lock:
+                    now = time.monotonic()
+                    acts = [] if kind == "wake" else ps.receive_message(key, value, now) if kind == "msg" \
+                        else ps.receive_liveliness(key, value, now)
+                    taken, self.taken = self.taken, []
+                for a in taken + [acts]:
+                    shell.perform(a)
                 ev = shell.inbox.get(None)
-            shell.perform(ps.advance(time.monotonic()))
+            with self.lock:
+                acts = ps.advance(time.monotonic())
+            shell.perform(acts)
             if out_dir is not None and self.started and self.rec._files is None:
                 self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
             due = self.world.tick - (self.world.tick - rate // 2) % rate  # the last halfway tick reached
             if due > flushed:
                 flushed = due
-                self.rec.flush()
+                self.rec.flush()  # the recorder is the loop's alone
             if progress:
                 progress.update(self.world.tick)
             if STOP.is_set() and ps.phase == "running" and not ps.ids <= ps.alive:
@@ -57,6 +74,21 @@ class PlantProcess:
         if shell.finished.status != "completed":
             raise PlantFailure(shell.finished.reason)
         return ps.loop_time
+
+    def _on_commands(self, key: str, data: bytes) -> None:
+        """Zenoh's receive thread: a process's Commands taken into the tick; the loop is woken when the tick
+        has every command, or to carry out what they returned (a log, a rejection)."""
+        with self.lock:
+            acts = self.session.receive_message(key, data, time.monotonic())
+            if acts:
+                self.taken.append(acts)
+            wake = bool(acts) or self.session.tick_complete()
+        if wake:
+            self.shell.inbox.put(("wake", key, None))
+
+    def _replies(self, replies) -> list:
+        with self.lock:
+            return self.session.receive_replies(replies, time.monotonic())
 
     @property
     def started(self) -> bool:
@@ -68,7 +100,12 @@ class PlantProcess:
 
     def abort(self, reason: str) -> None:
         try:
-            self.shell.perform(self.session.abort(reason))
+            if self.lock.acquire(timeout=1.0):
+                try:
+                    acts = self.session.abort(reason)
+                finally:
+                    self.lock.release()
+                self.shell.perform(acts)
         except Exception:  # noqa: BLE001 - best effort on the way out
             pass
 

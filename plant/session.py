@@ -299,6 +299,10 @@ class PlantSession:
         return {"latency_p50_s": pct(lat, 50), "latency_p99_s": pct(lat, 99), "tick_time_median_s": pct(tt, 50),
                 "tick_time_p95_s": pct(tt, 95), "lost": sorted(self.lost)}
 
+    def tick_complete(self) -> bool:
+        """The running tick has every command it waits for (the lost agents' are the safe input)."""
+        return self.phase == "running" and self.cmds.keys() | self.lost >= self.ids
+
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:
         return None if self.phase == "done" else self.deadline

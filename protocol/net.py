@@ -122,6 +122,12 @@ class normal_priority:
             os.sched_setscheduler(0, self._policy, self._param)
 
 
+def direct(sink):
+    """A Zenoh handler that calls `sink` on the thread that received the sample (the sinks only append
+    and wake the loop): no Python thread per subscriber, no hop through it."""
+    return zenoh.handlers.Callback(sink, indirect=False)
+
+
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
@@ -148,6 +154,7 @@ class Inbox:
         self._tokens: queue.SimpleQueue = queue.SimpleQueue()
         self._urgent: collections.deque = collections.deque()
         self._normal: collections.deque = collections.deque()
+        self.on_urgent = None  # handler(key, data) run on Zenoh's receive thread instead of the urgent lane
 
     def put(self, event, urgent: bool = False) -> None:
         (self._urgent if urgent else self._normal).append(event)  # before its token: a token always finds one
@@ -160,7 +167,18 @@ class Inbox:
             pass
 
     def urgent_sink(self, sample) -> None:
-        self.message_sink(sample, True)
+        """The feedback path: handed to `on_urgent` where it arrives (no wake-up of the loop, no thread hop),
+        else queued first.  An exception of the handler goes to the loop as ("error", key, exc)."""
+        handler = self.on_urgent
+        if handler is None:
+            self.message_sink(sample, True)
+            return
+        key = ""
+        try:
+            key = str(sample.key_expr)
+            handler(key, sample.payload.to_bytes())
+        except BaseException as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
+            self.put(("error", key, exc))
 
     def liveliness_sink(self, sample) -> None:
         try:
@@ -198,6 +216,7 @@ class Shell:
         self.subscribed: set[str] = set()
         self.refs: dict[str, int] = {}  # key -> Subscribes not yet undone (the sessions of a process share one)
         self.subscribers: dict[str, object] = {}
+        self._declaring = threading.Lock()  # publishers are declared by the loop and by the feedback handler
         self.finished = None  # the first Finish action
         self.answers: list = []  # Answer actions, sent together by the host (agents.session.commands_message)
 
@@ -209,8 +228,7 @@ class Shell:
             if kind == "Publish":
                 pub = self.pubs.get((a.key, a.droppable, a.urgent))
                 if pub is None:
-                    pub = self.pubs[(a.key, a.droppable, a.urgent)] = publisher(self.s, a.key, a.droppable, a.urgent)
-                    self.decls.append(pub)
+                    pub = self._publisher(a)
                 pub.put(a.data)
             elif kind == "Answer":
                 self.answers.append(a)
@@ -219,7 +237,7 @@ class Shell:
                 if a.key not in self.subscribed:
                     self.subscribed.add(a.key)
                     sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
-                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, sink)
+                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, direct(sink))
                     self.decls.append(sub)
             elif kind == "Unsubscribe":
                 self.refs[a.key] = self.refs.get(a.key, 0) - 1
@@ -230,7 +248,7 @@ class Shell:
                     self.decls.remove(sub)
                     sub.undeclare()
             elif kind == "Watch":
-                self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
+                self.decls.append(self.s.liveliness().declare_subscriber(a.key, direct(self.inbox.liveliness_sink),
                                                                          history=True))
             elif kind == "Token":
                 self.decls.append(self.s.liveliness().declare_token(a.key))
@@ -254,6 +272,14 @@ class Shell:
                     self.finished = a
             else:
                 raise TypeError(f"unknown action {a!r}")
+
+    def _publisher(self, a):
+        with self._declaring:
+            k = (a.key, a.droppable, a.urgent)
+            if k not in self.pubs:
+                self.pubs[k] = publisher(self.s, a.key, a.droppable, a.urgent)
+                self.decls.append(self.pubs[k])
+            return self.pubs[k]
 
     def close(self) -> None:
         for d in reversed(self.decls):

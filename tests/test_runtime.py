@@ -243,6 +243,39 @@ def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
     assert box.get(0.01) is None  # an empty inbox waits, then says so
 
 
+def test_the_feedback_handler_runs_where_zenoh_delivers_and_its_errors_reach_the_loop():
+    """An urgent key with a handler: called on Zenoh's receive thread, nothing queued for the loop; an
+    exception of the handler comes out of the loop's inbox as ("error", key, exc), never into Zenoh."""
+    from tubempc.protocol.actions import Subscribe
+    from tubempc.protocol.net import Shell, config, open_session
+    port, = free_ports(1)
+    rx = open_session(config([f"tcp/127.0.0.1:{port}"], []))
+    tx = open_session(config([], [f"tcp/127.0.0.1:{port}"]))
+    shell = Shell(rx, None)
+    seen: list = []
+
+    def handler(key, data):
+        seen.append((threading.current_thread() is threading.main_thread(), key, data))
+        if data == b"bad":
+            raise ValueError("a handler's bug")
+    try:
+        shell.inbox.on_urgent = handler
+        shell.perform([Subscribe("t/states", urgent=True)])
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:  # the subscription propagates
+            tx.put("t/states", b"ok")
+            time.sleep(0.05)
+        assert seen and seen[0] == (False, "t/states", b"ok")
+        assert shell.inbox.get(None) is None  # handled, not queued
+        tx.put("t/states", b"bad")
+        ev = shell.inbox.get(5.0)
+        assert ev is not None and ev[:2] == ("error", "t/states") and str(ev[2]) == "a handler's bug"
+    finally:
+        shell.close()
+        tx.close()
+        rx.close()
+
+
 def test_the_data_queue_is_deepened_only_where_the_user_left_zenohs_default(tmp_path):
     from tubempc.protocol.net import DATA_QUEUE_BATCHES, config
     assert config([], []).get_json("transport/link/tx/queue/size/data") == str(DATA_QUEUE_BATCHES)
