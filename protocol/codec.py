@@ -267,6 +267,7 @@ class _Schema:
         self.keys = frozenset(name for name, _ in declared)
         self.decoders = tuple((name, _field(f"{where}.{name}", tp)) for name, tp in declared)
         self.checks = tuple(_shape_checks(where, declared)) + tuple(_cross_checks(where, declared))
+        self.fast = _compile_fast(self)
 
     def key_error(self, d: dict[Any, Any], reserved: frozenset[str] = frozenset()) -> ProtocolError:
         """The error for a map whose keys are not the declared fields (plus ``reserved``)."""
@@ -297,6 +298,53 @@ class _Schema:
         if v.keys() != self.keys:
             raise self.key_error(v)
         return self.decode_fields(v)
+
+
+def _compile_fast(schema: "_Schema") -> Callable[[dict[str, Any]], Any]:
+    """The schema's common case as one generated function of a map whose keys are checked: ints, floats and
+    arrays checked inline, the other fields by their decoders; None at the first doubt (a value to convert or
+    an error to name), and `decode_fields` decides.  So it accepts exactly what `decode_fields` accepts
+    unchanged, with far fewer Python calls (the feedback path decodes a message per tick and agent)."""
+    env: dict[str, Any] = {"new": object.__new__, "cls": schema.cls, "put": _set, "frombuffer": np.frombuffer,
+                           "F8": _F8, "isfinite": math.isfinite, "allfinite": np.isfinite,
+                           "checks": schema.checks}
+    body, arrays = [], []
+    for k, ((name, tp), (_, dec)) in enumerate(zip(schema.cls.SCHEMA, schema.decoders)):  # type: ignore[attr-defined]
+        base, marks = split(tp)
+        shape = next((m for m in marks if isinstance(m, Shape)), None)
+        v = f"f{k}"
+        body.append(f"{v} = o[{name!r}]")
+        if optional_of(tp) is None and base is int and shape is None:
+            lo = 0
+            for m in marks:
+                lo = m.bound if isinstance(m, Ge) else m.bound + 1 if isinstance(m, Gt) else lo
+            body.append(f"if type({v}) is not int or not {lo} <= {v} <= {_INT_MAX}: return None")
+        elif optional_of(tp) is None and base is float and shape is None:
+            cond = " and ".join([f"{v} {'>' if isinstance(m, Gt) else '>='} {m.bound!r}" for m in marks
+                                 if isinstance(m, (Ge, Gt))] + [f"isfinite({v})"])
+            body.append(f"if type({v}) is not float or not ({cond}): return None")
+        elif shape is not None and _F8_NATIVE:
+            nd = len(shape.dims)
+            dims = ", ".join(f"{v}s[{i}]" for i in range(nd))
+            body += [f"if type({v}) is not dict or len({v}) != 2: return None",
+                     f"{v}s = {v}.get('shape'); {v}d = {v}.get('data')",
+                     f"if type({v}s) is not list or len({v}s) != {nd} or type({v}d) is not bytes: return None"]
+            body += [f"if type({v}s[{i}]) is not int or {v}s[{i}] < 1: return None" for i in range(nd)]
+            body += [f"if len({v}d) != 8 * {' * '.join(f'{v}s[{i}]' for i in range(nd))}: return None",
+                     f"{v} = frombuffer({v}d, F8)" + (f".reshape(({dims},))" if nd > 1 else "")]
+            arrays.append(v)
+        else:
+            env[f"dec{k}"] = dec
+            body.append(f"{v} = dec{k}({v})")
+    if arrays:  # all arrays' values checked as one
+        flat = f"{arrays[0]}d" if len(arrays) == 1 else " + ".join(f"{a}d" for a in arrays)
+        body.append(f"if not allfinite(frombuffer({flat}, F8)).all(): return None")
+    body.append("m = new(cls)")
+    body += [f"put(m, {name!r}, f{k})" for k, (name, _) in enumerate(schema.cls.SCHEMA)]  # type: ignore[attr-defined]
+    body += ["for c in checks:", "    c(m)", "return m"]
+    src = "def fast(o):\n" + "".join(f"    {line}\n" for line in body)
+    exec(compile(src, f"<fast decoder of {schema.where}>", "exec"), env)  # noqa: S102 - our own declarations
+    return env["fast"]
 
 
 def _shape_checks(where: str, declared: Any) -> Iterator[Callable[[Any], None]]:
@@ -381,7 +429,8 @@ def _parse_top(obj: Any) -> Message:
     schema = _SCHEMAS[cls]
     if obj.keys() != _TOP_KEYS[cls]:
         raise schema.key_error(obj, _RESERVED)
-    return schema.decode_fields(obj)  # type: ignore[no-any-return]
+    msg = schema.fast(obj)
+    return msg if msg is not None else schema.decode_fields(obj)
 
 
 def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:

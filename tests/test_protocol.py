@@ -383,6 +383,39 @@ def test_mutated_payloads(msg: Any, ops: list[tuple[str, int, int]]) -> None:
     assert decode(encode(out)) == out
 
 
+@SETTINGS
+@given(messages, st.lists(mutation, min_size=0, max_size=4))
+def test_the_compiled_decoder_accepts_what_the_field_decoders_accept_and_nothing_else(msg: Any, ops) -> None:
+    """The generated fast path of each schema (codec._compile_fast) takes every message encode emits, and on
+    any map it either gives way (None) or returns what decode_fields returns, bit for bit."""
+    from tubempc.protocol.codec import _SCHEMAS
+    data = bytearray(encode(msg))
+    if not ops:
+        obj = msgpack.unpackb(bytes(data), raw=False)
+        fast = _SCHEMAS[type(msg)].fast(obj)
+        assert fast is not None and fast == msg  # the common case is the fast one
+        return
+    for op in ops:
+        data = _mutate(data, op)
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False)
+        schema = _SCHEMAS[MESSAGE_TYPES[obj["k"]]]
+    except Exception:  # noqa: BLE001 - not a map of a known tag: the fast path is never asked
+        return
+    if not isinstance(obj, dict) or obj.keys() != schema.keys | {"v", "k"}:
+        return
+    try:
+        slow = schema.decode_fields(obj)
+    except ProtocolError:
+        slow = None
+    try:
+        fast = schema.fast(obj)
+    except ProtocolError:  # a field decoder it delegates to: the same error as decode_fields'
+        assert slow is None
+        return
+    assert fast is None or (slow is not None and fast == slow)
+
+
 def test_pathological_inputs() -> None:
     cases = [
         b"", b"\xc1", b"\x91" * 60000, b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff",
