@@ -1,6 +1,6 @@
 """CPU per feedback tick of every process of a realtime run, as a ratio to the bare Zenoh floor measured alongside.
 
-    .venv/bin/python bench/bench_tick_cpu.py SCENARIO [--agents-per-process K] [--window 3] [--rounds 1]
+    .venv/bin/python bench/bench_tick_cpu.py SCENARIO [--agents-per-process K] [--window 3] [--rounds 1] [--threads]
 
 1. `tubempc run SCENARIO --clock realtime --rerun off`: once the plant's trajectory grows, the CPU time of every
    process (user + system, all threads, from /proc through psutil) is sampled over `--window` seconds of the
@@ -11,6 +11,7 @@
 Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
 --rt P: both in SCHED_FIFO at P (the floor's processes through chrt, the run through `--rt-priority P`, its solvers
 SCHED_OTHER): on a machine loaded by others, the feedback path then runs when its message comes.
+--threads: the plant's and the median agent process's figure split by kind of thread (main, Zenoh's rx, tx, net...).
 """
 from __future__ import annotations
 
@@ -34,13 +35,32 @@ def _cpu(p) -> float:
     return t.user + t.system
 
 
-def sample(procs: dict[str, object], window: float) -> dict[str, float]:
-    """CPU seconds each process spent over `window` s of wall time (processes gone meanwhile are left out)."""
+def _threads(p) -> dict[str, float]:
+    """CPU seconds of a process's threads by kind: main, and Zenoh's rx, tx, net, acc... (their names less
+    the number), other Python threads as 'py'."""
+    out: dict[str, float] = {}
+    for t in p.threads():
+        try:
+            comm = Path(f"/proc/{p.pid}/task/{t.id}/comm").read_text().strip()
+        except OSError:
+            continue
+        kind = "main" if t.id == p.pid else comm.rstrip("0123456789").rstrip("-") or "?"
+        kind = "py" if kind in ("python", "Thread", "tubempc-solver-reader") else kind
+        out[kind] = out.get(kind, 0.0) + t.user_time + t.system_time
+    return out
+
+
+def sample(procs: dict[str, object], window: float, threads: bool = False) -> dict[str, float]:
+    """CPU seconds each process spent over `window` s of wall time (processes gone meanwhile are left out);
+    threads: also "<name>/<thread kind>" for each of its kinds of thread."""
     import psutil
+
+    def read(p):
+        return {"": _cpu(p), **({f"/{k}": v for k, v in _threads(p).items()} if threads else {})}
     c0 = {}
     for name, p in procs.items():
         try:
-            c0[name] = _cpu(p)
+            c0[name] = read(p)
         except psutil.Error:
             pass
     t0 = time.monotonic()
@@ -50,7 +70,8 @@ def sample(procs: dict[str, object], window: float) -> dict[str, float]:
     for name, p in procs.items():
         try:
             if name in c0:
-                out[name] = (_cpu(p) - c0[name]) * window / wall
+                c1 = read(p)
+                out.update({name + k: (c1[k] - c0[name].get(k, 0.0)) * window / wall for k in c1})
         except psutil.Error:
             pass
     return out
@@ -98,7 +119,7 @@ def realtime_run(cmd: list[str], cwd, out: str):
 
 
 def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str],
-                repo: Path = ROOT) -> dict:
+                repo: Path = ROOT, threads: bool = False) -> dict:
     """`repo`: the checkout whose `tubempc run` is measured (its own .venv), e.g. an earlier commit's."""
     import psutil
     py = repo / ".venv" / "bin" / "python" if repo != ROOT else Path(sys.executable)
@@ -106,7 +127,7 @@ def measure_run(scenario: str, per_process: int, window: float, h: float, extra:
         cmd = [str(py), "-m", "tubempc.cli", "run", str(Path(scenario).resolve()), "--out", out, "--rerun", "off",
                "--clock", "realtime", "--agents-per-process", str(per_process), *extra]
         with realtime_run(cmd, repo, out) as (p, result):
-            cpu = sample(classify(psutil.Process(p.pid)), window)
+            cpu = sample(classify(psutil.Process(p.pid)), window, threads)
     s = result["run"]
     ticks = window / h
     return {"us": {k: 1e6 * v / ticks for k, v in cpu.items()}, "missed": s["missed_commands"],
@@ -213,6 +234,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--run-args", default="", help="extra arguments for `tubempc run`")
     ap.add_argument("--rt", type=int, default=None, metavar="P", help="floor and run in SCHED_FIFO at P")
+    ap.add_argument("--threads", action="store_true",
+                    help="also the plant's and the median agent process's CPU per tick by kind of thread")
     ap.add_argument("--compare", type=Path, default=None, metavar="DIR",
                     help="also measure DIR's `tubempc run` (a checkout with its own .venv) in each round")
     args = ap.parse_args()
@@ -235,11 +258,11 @@ def main() -> None:
         extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])
         for what, repo in [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else []):
             try:
-                run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo)
+                run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo, args.threads)
             except RuntimeError as exc:
                 print(f"{r:>5}  {what:<8}  {exc}", flush=True)
                 continue
-            us = run["us"]
+            us = {k: v for k, v in run["us"].items() if "/" not in k}
             ag = [v for k, v in us.items() if k.startswith("agent")]
             sv = [v for k, v in us.items() if k.startswith("solver")]
             print(f"{r:>5}  {what:<8}{us.get('plant', float('nan')):>9.0f}  {statistics.median(ag):>13.0f} / "
@@ -248,6 +271,12 @@ def main() -> None:
                   f"{us.get('plant', float('nan')) / fl['plant']:>11.2f}  "
                   f"{statistics.median(ag) / fl['responder']:>11.2f}   (floor {fl['answers']}, "
                   f"p99 {1e3 * run['p99']:.1f} ms)", flush=True)
+            if args.threads:
+                med = sorted((v, k) for k, v in us.items() if k.startswith("agent"))[len(ag) // 2][1]
+                for who in ("plant", med):
+                    kinds = sorted(((v, k.split("/")[1]) for k, v in run["us"].items() if k.startswith(who + "/")),
+                                   reverse=True)
+                    print(f"{'':>15}{who}: " + ", ".join(f"{k} {v:.0f}" for v, k in kinds), flush=True)
 
 
 if __name__ == "__main__":
