@@ -125,6 +125,18 @@ def test_to_pandas(cli_sim):
     assert len(res.to_pandas("solves")) == 33
 
 
+def test_show_puts_the_runs_recording_in_an_inline_viewer(cli_sim, tmp_path):
+    """Result.show: the recording written with rerun="save", bytes for bytes, queued for the notebook widget
+    (rerun-notebook, the notebook extra); a run without one says how to make it."""
+    with pytest.raises(ValueError, match='rerun="save"'):
+        tubempc.Result.load(cli_sim).show()
+    res = tubempc.simulate(tubempc.Scenario.from_dict(SHORT), rerun="save")  # a temporary directory, gone now
+    assert res.dir is None and res.recording[:4] == b"RRF2"
+    viewer = res.show(width=640, height=480)
+    sent = [bufs for _, bufs in viewer._viewer._event_queue if bufs]  # not displayed: queued until it is
+    assert [b for bufs in sent for b in bufs] == [res.recording]
+
+
 def test_result_load_names_what_is_missing(tmp_path):
     from tubempc.plant.report import ReportError
     with pytest.raises(ReportError, match="run directory not found"):

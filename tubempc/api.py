@@ -134,6 +134,8 @@ class Result:
     summary: dict[str, Any]
     dir: Path | None = None
     _data: Any = field(default=None, repr=False, compare=False)
+    recording: bytes | None = field(default=None, repr=False, compare=False)
+    """The run's Rerun recording (run.rrd, written with rerun="save"), read in: `show` displays it."""
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Result":
@@ -143,7 +145,8 @@ class Result:
         data = load_run(path)
         traj = {i: Trajectory(s.t, s.x, s.xbar, s.ubar, s.u, s.w) for i, s in data.series.items()}
         solves = _read_solves(Path(path) / "solves.csv") if (Path(path) / "solves.csv").exists() else {}
-        return cls(traj, solves, data.summary, Path(path), data)
+        rrd = Path(path) / "run.rrd"
+        return cls(traj, solves, data.summary, Path(path), data, rrd.read_bytes() if rrd.is_file() else None)
 
     def __repr__(self) -> str:
         r = self.summary.get("run", {})
@@ -171,6 +174,20 @@ class Result:
         if unknown:
             raise ValueError(f"no figure '{unknown[0]}' (figures: {', '.join(makers)})")
         return {n: makers[n]() for n in (names or makers)}
+
+    def show(self, width: int | None = None, height: int | None = None) -> Any:
+        """The run's Rerun recording in a viewer inline in a notebook (Jupyter, VS Code, marimo); the run
+        must have been made with rerun="save". Needs the `notebook` extra (rerun-notebook, pinned to the
+        rerun-sdk version): pip install 'tubempc[notebook]'."""
+        if self.recording is None:
+            raise ValueError("this run has no Rerun recording: simulate or run it with rerun=\"save\"")
+        try:
+            import rerun.notebook as rn
+        except ImportError:
+            raise ImportError("Result.show needs the notebook extra: pip install 'tubempc[notebook]'") from None
+        viewer = rn.Viewer(width=width, height=height, use_global_recording=False)
+        viewer._viewer.send_rrd(self.recording)  # the widget's own call for an .rrd's bytes (queued until shown)
+        return viewer
 
     def to_pandas(self, table: str = "trajectory") -> "pandas.DataFrame":
         """`table` ("trajectory" or "solves") as a pandas DataFrame, a row per agent and tick (or solve), with
