@@ -27,18 +27,23 @@ from tubempc.problem.dynamics import rk4_fixed_u
 
 FEAS_TOL = 1e-6
 
+# The Lagrangian's Hessian is convexified by clipping its negative eigenvalues (per block) to a margin; where it
+# is positive definite, as on the paper's transient, the step is the exact Newton step. "regularize" (the
+# earlier choice) shifts the whole Hessian by a multiple of I whenever a Gershgorin bound cannot exclude a
+# negative eigenvalue, which damps the steps: agent 2 of paper.toml took 230 QPs over the 100-step loop (11 at
+# step 0) against 150 (5) clipped, to the same plans (BENCHMARKS.md, "QPs of the transient").
 SOLVERS = {
     "sqpmethod": ("sqpmethod", {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
                                                                    "print_info": False, "error_on_fail": False},
                                 "print_header": False, "print_iteration": False, "print_status": False,
                                 "print_time": False, "max_iter": 50, "tol_pr": 1e-8, "tol_du": 1e-6,
-                                "min_step_size": 1e-12, "convexify_strategy": "regularize",
+                                "min_step_size": 1e-12, "convexify_strategy": "eigen-clip",
                                 "error_on_fail": False}),
     "sqpmethod-osqp": ("sqpmethod", {"qpsol": "osqp", "qpsol_options": {"osqp": {"verbose": False, "eps_abs": 1e-9,
                                                                                    "eps_rel": 1e-9, "polish": True},
                                                                           "error_on_fail": False},
                                      "print_header": False, "print_iteration": False, "print_status": False,
-                                     "print_time": False, "max_iter": 50, "convexify_strategy": "regularize",
+                                     "print_time": False, "max_iter": 50, "convexify_strategy": "eigen-clip",
                                      "error_on_fail": False}),
     "ipopt": ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 200,
                                   "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
