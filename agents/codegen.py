@@ -273,6 +273,7 @@ class _Compiled:
         self._lib, self._fn, self._out = lib, getattr(lib, name), outs
         self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
         self._argv = (ctypes.c_void_p * max(n_arg, 8))()
+        self._last: list = [None] * max(n_arg, 8)  # the arrays whose addresses are in _argv
         self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
         for i, o in enumerate(outs):
             self._resv[i] = o.ctypes.data
@@ -280,9 +281,11 @@ class _Compiled:
         self._after_bind(lib)
 
     def _run(self, args: list[np.ndarray]) -> int:
-        argv = self._argv
+        argv, last = self._argv, self._last
         for i, a in enumerate(args):
-            argv[i] = a.ctypes.data if a.size else None
+            if a is not last[i]:  # a new array: its address (the preallocated buffers keep theirs; held here)
+                argv[i] = a.ctypes.data if a.size else None
+                last[i] = a
         return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
 
 
@@ -294,7 +297,11 @@ class CompiledSolver(_Compiled):
 
     def __init__(self, lib: Library, fn: ca.Function):
         self._ret = 0
-        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
+        sizes = [fn.nnz_out(i) for i in range(fn.n_out())]
+        self._flat = np.zeros(sum(sizes))  # every output in one buffer: a solve's results are one copy of it
+        at = np.cumsum([0, *sizes])
+        self._slices = [slice(at[i], at[i + 1]) for i in (0, 2, 3, 4)]  # x, g, lam_x, lam_g
+        self._bind(lib.path, lib.name, [self._flat[at[i]:at[i + 1]] for i in range(len(sizes))])
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -313,8 +320,8 @@ class CompiledSolver(_Compiled):
     def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
         """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
         self._ret = self._run(args)
-        o = self._out
-        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
+        o = self._flat.copy()
+        return [o[k] for k in self._slices]
 
     def status(self) -> tuple[str, int]:
         if self._ret:
@@ -330,17 +337,29 @@ class CompiledFunction(_Compiled):
     def __init__(self, lib: Library, fn: ca.Function):
         self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
         self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]  # the arguments are copied here:
+        self._run(self._in)  # their addresses are set once (a numpy array's address costs more than the copy)
 
     @staticmethod
     def dense(fn: ca.Function) -> bool:
         return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
             all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
 
-    def __call__(self, *args):
-        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
+    def _eval(self, args) -> None:
+        for buf, a in zip(self._in, args):
+            buf[:] = np.ravel(a, order="F") if np.ndim(a) > 1 else a
+        if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
             raise RuntimeError("compiled function failed")
+
+    def __call__(self, *args):
+        self._eval(args)
         out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
         return out[0] if len(out) == 1 else out
+
+    def into(self, dst: np.ndarray, *args: np.ndarray) -> None:
+        """The (one, vector-shaped) output written into dst."""
+        self._eval(args)
+        dst[:] = self._out[0]
 
 
 def _fn_path(fn: ca.Function) -> Path:
@@ -393,6 +412,16 @@ class Switching:
         if self._lib is not None:
             self._check()
         return self.active(*args)
+
+    def into(self, dst: np.ndarray, *args: np.ndarray) -> None:
+        """A vector-valued function's output written into dst (CompiledFunction.into, or the VM's values)."""
+        if self._lib is not None:
+            self._check()
+        a = self.active
+        if isinstance(a, CompiledFunction):
+            a.into(dst, *args)
+        else:
+            dst[:] = a.call([x.tolist() for x in args])[0].nonzeros()
 
 
 def _start() -> bool:

@@ -57,6 +57,7 @@ class PlanJob:
     limits: np.ndarray  # the coupling limits the OCP must have
     late: int  # higher-priority neighbours whose step-k plan was missing
     collide: tuple | None = None  # collision avoidance: (slot trajectories, their rows' lower bounds)
+    buf: np.ndarray | None = None  # the OCP's job buffer (ocp.JobBuffer.flat) the arrays above are views of
 
 
 @dataclass
@@ -78,6 +79,14 @@ def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict
         for c in ctrls.values():
             c.set_bodies(bodies)
     return ctrls
+
+
+def _into(fn, dst: np.ndarray, *args: np.ndarray) -> None:
+    """A vector-valued fn's output written into dst (a compiled function writes it there itself)."""
+    if hasattr(fn, "into"):
+        fn.into(dst, *args)
+    else:
+        dst[:] = _dense(fn, *args).ravel()
 
 
 def _dense(fn, *args: np.ndarray) -> np.ndarray:
@@ -364,23 +373,36 @@ class AgentController:
         return self.complete(job, self.ocp.solve_job(job))
 
     def prepare(self, step: int, x0: np.ndarray | None = None) -> PlanJob:
-        """The solve of instant `step` as a job (x0: the measurement, used at the first step only)."""
+        """The solve of instant `step` as a job (x0: the measurement, used at the first step only), written
+        into the OCP's preallocated job buffer: valid until the next prepare (one job at a time)."""
         if step != self.next_step:
             raise ValueError(f"agent {self.id}: asked to plan step {step}, the next is {self.next_step}")
+        jb, n, sw = self.ocp.jb, self.n, self.n + self.m
         if self._sol is None:
             if x0 is None:
                 raise ValueError(f"agent {self.id}: the first plan needs the measured x(0)")
-            x_init = np.array(x0, dtype=float)  # Algorithm 2, step 0: e(0) = e_bar(0)
-            w0 = self.ocp.cold_start(x_init, COLD_START)
+            jb.x_init[:] = x0  # Algorithm 2, step 0: e(0) = e_bar(0)
+            jb.w0[:] = self.ocp.cold_start(np.array(x0, dtype=float), COLD_START)
+            jb.lam_x[:] = 0.0
+            jb.lam_g[:] = 0.0
             lam = (None, None)
         else:
-            sol = self._sol  # w0: Appendix B's candidate, packed: the tail of the last w, then u_loc and x_N+
-            w0 = np.concatenate([sol.w[self.n + self.m:], *self._terminal_step(sol.x_bar[-1])])  # = pack(*_candidate())
-            x_init = w0[:self.n].copy()  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
-            lam = self.ocp.shift_duals(sol.lam_x, sol.lam_g)
-        Y, active, late = self._neighbour_trajectories(step)
-        collide = self._collision_trajectories(step) if self.collide else None
-        return PlanJob(self.id, step, self.epoch, x_init, Y, active, w0, *lam, self.ocp.limits.copy(), late, collide)
+            sol, w0 = self._sol, jb.w0  # w0: Appendix B's candidate, packed: the tail of the last w, then u_loc, x_N+
+            w0[:-sw] = sol.w[sw:]  # = pack(*_candidate())
+            xN = sol.w[-n:]
+            w0[-sw:-n] = self.u_ss - self.d.terminal.K @ (xN - self.x_des)  # u_loc, as _terminal_step
+            _into(self._loc_step, w0[-n:], xN)
+            jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            lam = self.ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
+        _, active, late = self._neighbour_trajectories(step, jb.Y)
+        jb.active[:] = active
+        collide = None
+        if self.collide:
+            jb.C[:], jb.lower[:] = self._collision_trajectories(step)
+            collide = (jb.C, jb.lower)
+        jb.limits[:] = self.ocp.limits
+        return PlanJob(self.id, step, self.epoch, jb.x_init, jb.Y, active, w0=jb.w0, lam_x=lam[0], lam_g=lam[1],
+                       limits=jb.limits, late=late, collide=collide, buf=jb.flat)
 
     def complete(self, job: PlanJob, sol: Solution) -> tuple[Plan, SolveInfo] | None:
         """Adopt the solution of `job` as the plan of its step; None if the job is stale (its step was
@@ -422,14 +444,16 @@ class AgentController:
         return Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
                         status, iterations, solve_time_s, violation, False, "candidate", attempts)
 
-    def _neighbour_trajectories(self, step: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones."""
+    def _neighbour_trajectories(self, step: int, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones (into Y)."""
         N, n = self.N, self.n
-        Y = np.zeros((len(self.neighbours), N + 1, n))
+        if Y is None:
+            Y = np.empty((len(self.neighbours), N + 1, n))
         active = np.zeros(len(self.neighbours), dtype=bool)
         late = 0
         for c, j in enumerate(self.neighbours):
             if j in self.lost:
+                Y[c] = 0.0
                 continue
             p = self._usable(j, step)
             if self._higher(j) and (p is None or p.step < step):
@@ -437,7 +461,15 @@ class AgentController:
             if p is None:
                 Y[c] = self.x_des
                 continue
-            Y[c] = hold_shift(p.x_bar, step - p.step)[:N + 1]  # shift, holding the last point
+            x, s = p.x_bar, step - p.step  # shift by s, holding the last point (hold_shift)
+            if len(x) != N + 1:
+                Y[c] = hold_shift(x, s)[:N + 1]
+            elif s == 0:
+                Y[c] = x
+            else:
+                s = min(s, N)
+                Y[c, :N + 1 - s] = x[s:]
+                Y[c, N + 1 - s:] = x[-1]
             active[c] = True
         return Y, active, late
 
@@ -455,8 +487,10 @@ class AgentController:
         self.fallbacks += int(fallback)
         self._sol = sol
         x_ticks = _dense(self._interval, sol.x_bar[0], sol.u_bar[0])
-        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
-                         x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
+        sol.x_bar.setflags(write=False)  # shared with the plan, read-only as a Plan's arrays are
+        sol.u_bar.setflags(write=False)
+        self.plan = Plan.trusted(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
+                                 x_bar=sol.x_bar, u_bar=sol.u_bar, run_id=0, solve=None)
         self.plans[step] = (self.plan, x_ticks)
         for old in [s for s in self.plans if s < step - 1]:
             del self.plans[old]
@@ -465,7 +499,7 @@ class AgentController:
             self.own_positions.update({step: sol.x_bar[0, pos], step + 1: sol.x_bar[1, pos]})
             for old in [s for s in self.own_positions if s < step - spatial.LAG - 1]:
                 del self.own_positions[old]
-        info = SolveInfo(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
-                         fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
-                         attempt_times_s=tuple(a.time_s for a in sol.attempts))
+        info = SolveInfo.trusted(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                                 fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
+                                 attempt_times_s=tuple(a.time_s for a in sol.attempts))
         return self.plan, info

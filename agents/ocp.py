@@ -127,6 +127,37 @@ class Solution:
     attempts: tuple[Attempt, ...] = ()
 
 
+@dataclass(frozen=True)
+class JobBuffer:
+    """One solve's inputs in one preallocated float64 array `flat` (its bytes are the job a solver process
+    receives), and views of it.  p = [Y, C, ref] is itself one view: the solver's parameter argument."""
+    flat: np.ndarray
+    w0: np.ndarray  # (nw,) the primal warm start
+    lam_x: np.ndarray  # (nw,) the multipliers' warm start (zeros: none)
+    lam_g: np.ndarray  # (ng,)
+    Y: np.ndarray  # (n_nb, N+1, n) the neighbours' predictions
+    C: np.ndarray  # (M, N+1, 2) the collision slots' trajectories
+    p: np.ndarray  # the NLP's parameter vector: Y, C, ref
+    x_init: np.ndarray  # (n,) x_bar(t_k), eq. (19b)
+    active: np.ndarray  # (n_nb,) 1.0 where the pair constrains the solve
+    limits: np.ndarray  # (n_nb,) the coupling limits
+    lower: np.ndarray  # (M,) the collision rows' lower bounds
+
+
+def job_buffer(nw: int, ng: int, n: int, m: int, N: int, n_nb: int, slots: int, ref: np.ndarray) -> JobBuffer:
+    sizes = (("w0", nw), ("lam_x", nw), ("lam_g", ng), ("Y", n_nb * (N + 1) * n), ("C", slots * (N + 1) * 2),
+             ("ref", n + m), ("x_init", n), ("active", n_nb), ("limits", n_nb), ("lower", slots))
+    flat = np.zeros(sum(k for _, k in sizes))
+    at, v = 0, {}
+    for name, k in sizes:
+        v[name] = flat[at:at + k]
+        at += k
+    v["ref"][:] = ref
+    p = flat[2 * nw + ng:2 * nw + ng + v["Y"].size + v["C"].size + n + m]
+    return JobBuffer(flat, v["w0"], v["lam_x"], v["lam_g"], v["Y"].reshape(n_nb, N + 1, n),
+                     v["C"].reshape(slots, N + 1, 2), p, v["x_init"], v["active"], v["limits"], v["lower"])
+
+
 _COLD_FNS: dict[tuple, tuple] = {}  # cold-start functions, one per model, horizon and input box
 
 
@@ -202,6 +233,11 @@ class NominalOCP:
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
         self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
         self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
+        self.jb = job_buffer(self.nw, self.ng, n, m, N, self.n_nb, slots, self._ref)  # prepare writes the job here
+        sw = n + m
+        self._x_idx = np.array([[k * sw + i for i in range(n)] for k in range(N + 1)], dtype=np.intp)
+        self._u_idx = np.array([[k * sw + n + i for i in range(m)] for k in range(N)], dtype=np.intp)
+        self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
         key = nlp_key(self._nlp, plugin, opts)
@@ -285,21 +321,25 @@ class NominalOCP:
         self._ubg_active = {}
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n, m, N = self.n, self.m, self.N
-        xu = w[:N * (n + m)].reshape(N, n + m)
-        x = np.vstack([xu[:, :n], w[N * (n + m):][None, :]])
-        return x, xu[:, n:].copy()
+        """(x_bar (N+1, n), u_bar (N, m)) of w, as new arrays (one gather each)."""
+        return w[self._x_idx], w[self._u_idx]
 
     @staticmethod
     def pack(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.concatenate([np.hstack([x[:-1], u]).ravel(), x[-1]])
 
-    def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start."""
-        sw, sg = self.n + self.m, self.n + self.n_nb + self.slots
-        lx = np.concatenate([lam_x[sw:self.N * sw], lam_x[(self.N - 1) * sw:self.N * sw], lam_x[self.N * sw:]])
+    def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start (into `out`)."""
+        sw, sg, N = self.n + self.m, self.n + self.n_nb + self.slots, self.N
+        lx, lg = out if out is not None else (np.empty(self.nw), np.empty(self.ng))
+        lx[:(N - 1) * sw] = lam_x[sw:N * sw]
+        lx[(N - 1) * sw:N * sw] = lam_x[(N - 1) * sw:N * sw]
+        lx[N * sw:] = lam_x[N * sw:]
         lx[:self.n] = 0.0  # x_0 is fixed by its bounds
-        lg = np.concatenate([lam_g[sg:self.N * sg], lam_g[(self.N - 1) * sg:self.N * sg], lam_g[self.N * sg:]])
+        lg[:(N - 1) * sg] = lam_g[sg:N * sg]
+        lg[(N - 1) * sg:N * sg] = lam_g[(N - 1) * sg:N * sg]
+        lg[N * sg:] = lam_g[N * sg:]
         return lx, lg
 
     def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
@@ -322,14 +362,30 @@ class NominalOCP:
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None, collide=None) -> Solution:
         """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve;
         collide: (C (M, N+1, 2) slot trajectories, (M,) lower bounds of their rows), when M > 0.
+        The inputs are copied into the job buffer `jb` (AgentController.prepare writes them there: solve_job)."""
+        jb = self.jb
+        jb.x_init[:] = x_init
+        if self.n_nb:
+            jb.Y[:] = Y
+        jb.active[:] = active
+        jb.w0[:] = w0
+        jb.lam_x[:] = 0.0 if lam_x0 is None else lam_x0
+        jb.lam_g[:] = 0.0 if lam_g0 is None else lam_g0
+        if self.slots:
+            jb.C[:], jb.lower[:] = collide
+        return self._solve(np.asarray(active, dtype=bool))
+
+    def _solve(self, active: np.ndarray) -> Solution:
+        """The solve of the job in `jb` (active: jb.active as booleans).
 
         The ladder: the configured solver; if its result is not accepted (not finite, or a
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
         primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
+        jb, n = self.jb, self.n
         lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
-        lbw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
-        ubw[:self.n] = x_init
+        lbw[:n] = jb.x_init  # eq. (19b): x_bar(t_k) given
+        ubw[:n] = jb.x_init
         key = active.tobytes()
         ubg = self._ubg_active.get(key)
         if ubg is None:
@@ -339,20 +395,17 @@ class NominalOCP:
             self._ubg_active[key] = ubg
         lbg = self._lbg
         if self.slots:
-            C, lower = collide
-            lbg = self.collision_bounds(lower)
-        p = self._params(Y, C if self.slots else None)
-        zeros_x, zeros_g = self._zeros
-        args = [w0 if w0.dtype == float and w0.flags.c_contiguous else np.ascontiguousarray(w0, dtype=float),
-                p, lbw, ubw, lbg, ubg,
-                zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
-                zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
-        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg, lbg)
+            lower = jb.lower.tobytes()
+            if self._lbg_lower is None or self._lbg_lower[0] != lower:
+                self._lbg_lower = (lower, self.collision_bounds(jb.lower))
+            lbg = self._lbg_lower[1]
+        args = [jb.w0, jb.p, lbw, ubw, lbg, ubg, jb.lam_x, jb.lam_g]  # the same arrays every solve
+        sol = self._attempt(self.solver, self.solver_name, args)
         if sol.accepted or not self.ladder:
             return sol
         first = sol
-        args[6:8] = zeros_x, zeros_g  # IPOPT starts from the primal guess; its multipliers start at zero
-        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg, lbg)
+        args[6:8] = self._zeros  # IPOPT starts from the primal guess; its multipliers start at zero
+        sol = self._attempt(self.rescue(), RESCUE, args)
         if not sol.accepted:
             sol, first = first, sol  # every rung failed: the first rung's point, as without the ladder
         sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
@@ -360,13 +413,16 @@ class NominalOCP:
         return sol
 
     def solve_job(self, job) -> Solution:
-        """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
-        if np.asarray(job.limits, dtype=float).tobytes() != self.limits.tobytes():
-            self.set_limits(job.limits)
+        """Solve an `AgentController.prepare` job (in any process holding this OCP): written into this OCP's
+        job buffer (prepare, or the solver process's decoding) or copied there."""
+        if job.limits.tobytes() != self.limits.tobytes():
+            self.set_limits(job.limits.copy())
+        if job.buf is self.jb.flat:
+            return self._solve(job.active)
         collide = {"collide": job.collide} if job.collide is not None else {}
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
 
-    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg, lbg) -> Solution:
+    def _attempt(self, solver, name: str, args: list) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
         w, g, lam_x, lam_g = solver.call(args)
         elapsed = time.perf_counter() - t0

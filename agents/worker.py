@@ -7,16 +7,24 @@ OCP and solves `PlanJob`s in order; the host's main thread keeps answering state
 meanwhile.  `InlineSolver` solves in the caller (the old behaviour: for comparison).
 Both deliver ("solved", agent_id, solution) events to the host's inbox, and both run
 `NominalOCP.solve_job`, so the plans are the same bit for bit.
+
+Over the pipe a job is one flat buffer, not pickled objects: a small header and the bytes of the OCP's
+job buffer (`ocp.JobBuffer.flat`, where `AgentController.prepare` wrote it), copied on arrival into the
+worker's own copy of that buffer; a solution comes back as a header, its strings and its float64 arrays.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 import signal
+import struct
 import threading
 
+import numpy as np
+
 from tubempc.agents.controller import PlanJob
-from tubempc.agents.ocp import NominalOCP
+from tubempc.agents.ocp import Attempt, NominalOCP, Solution
 
 SOLVERS = ("worker", "inline")
 NICE = 10  # the solver process's niceness: a solve has a sampling period of slack, a feedback tick has none
@@ -36,6 +44,62 @@ class InlineSolver:
         pass
 
 
+_JOB = struct.Struct("<c5q")  # b"J", agent_id, step, epoch, late, flags (1: collide, 2: lam_x/lam_g given)
+_SOL = struct.Struct("<cqqddqqq")  # b"S", agent_id, iterations, solve_time_s, violation, accepted, attempts, text
+_ATT = struct.Struct("<qdq")  # per attempt: iterations, time_s, accepted
+
+
+def encode_job(agent_id: int, job: PlanJob) -> bytes:
+    """A job as one buffer: its header, then the bytes of the OCP's job buffer (a job not written into one,
+    pickled)."""
+    if job.buf is None:
+        return b"P" + pickle.dumps((agent_id, job), pickle.HIGHEST_PROTOCOL)
+    flags = (job.collide is not None) | (job.lam_x is not None) << 1
+    return _JOB.pack(b"J", agent_id, job.step, job.epoch, job.late, flags) + job.buf.tobytes()
+
+
+def decode_job(data: bytes, ocps: dict[int, NominalOCP]) -> tuple[int, PlanJob]:
+    """(agent_id, job) of encode_job's bytes, the job's arrays views of that agent's OCP's job buffer."""
+    if data[:1] == b"P":
+        return pickle.loads(data[1:])
+    _, agent_id, step, epoch, late, flags = _JOB.unpack_from(data)
+    jb = ocps[agent_id].jb
+    if len(data) != _JOB.size + jb.flat.nbytes:
+        raise ValueError(f"agent {agent_id}: a job of {len(data)} bytes, its OCP's are {_JOB.size + jb.flat.nbytes}")
+    jb.flat[:] = np.frombuffer(data, dtype=np.float64, offset=_JOB.size)
+    lam = (jb.lam_x, jb.lam_g) if flags & 2 else (None, None)
+    return agent_id, PlanJob(agent_id, step, epoch, jb.x_init, jb.Y, jb.active != 0.0, jb.w0, *lam, jb.limits, late,
+                             (jb.C, jb.lower) if flags & 1 else None, jb.flat)
+
+
+def encode_solution(agent_id: int, sol: Solution) -> bytes:
+    """A Solution as one buffer: the numbers, the strings, then w, lam_x, lam_g (x_bar, u_bar: unpack(w))."""
+    text = "\0".join([sol.status, sol.solver, *(s for a in sol.attempts for s in (a.solver, a.status))]).encode()
+    head = _SOL.pack(b"S", agent_id, sol.iterations, sol.solve_time_s, sol.violation, sol.accepted,
+                     len(sol.attempts), len(text))
+    atts = b"".join(_ATT.pack(a.iterations, a.time_s, a.accepted) for a in sol.attempts)
+    return head + atts + text + np.concatenate([sol.w, sol.lam_x, sol.lam_g]).tobytes()
+
+
+def decode_solution(data: bytes, ocps: dict[int, NominalOCP]) -> tuple[int, Solution]:
+    _, agent_id, iterations, time_s, violation, accepted, n_att, n_text = _SOL.unpack_from(data)
+    at = _SOL.size + n_att * _ATT.size
+    atts = [_ATT.unpack_from(data, _SOL.size + k * _ATT.size) for k in range(n_att)]
+    status, solver, *names = data[at:at + n_text].decode().split("\0")
+    ocp = ocps[agent_id]
+    v = np.frombuffer(data, dtype=np.float64, offset=at + n_text).copy()
+    nw = ocp.nw
+    w = v[:nw]
+    x, u = ocp.unpack(w)
+    attempts = tuple(Attempt(names[2 * k], names[2 * k + 1], it, t, bool(ok)) for k, (it, t, ok) in enumerate(atts))
+    return agent_id, Solution(w, v[nw:2 * nw], v[2 * nw:], x, u, status, iterations, time_s, violation,
+                              bool(accepted), solver, attempts)
+
+
+def _failed(agent_id: int, msg: str) -> bytes:
+    return b"F" + struct.pack("<q", agent_id) + msg.encode()
+
+
 def _serve(conn, parent_end, ocps: dict[int, NominalOCP]) -> None:
     """The worker process: solve jobs until the host's end of the pipe closes."""
     parent_end.close()  # so that the host's exit, however it happens, is an EOF here
@@ -44,18 +108,19 @@ def _serve(conn, parent_end, ocps: dict[int, NominalOCP]) -> None:
     os.nice(NICE)  # the feedback path (this host's main thread, the plant) preempts the solves, which have slack
     while True:
         try:
-            msg = conn.recv()
+            data = conn.recv_bytes()
         except (EOFError, OSError):
             break
-        if msg is None:  # the host closes
+        if not data:  # the host closes
             break
-        agent_id, job = msg
+        agent_id = struct.unpack_from("<q", data, 1)[0] if data[:1] == b"J" else 0
         try:
-            out = ("solved", agent_id, ocps[agent_id].solve_job(job))
+            agent_id, job = decode_job(data, ocps)
+            out = encode_solution(agent_id, ocps[agent_id].solve_job(job))
         except Exception as exc:  # noqa: BLE001 - reported to the host, which fails with it
-            out = ("solver_failed", agent_id, f"{type(exc).__name__}: {exc}")
+            out = _failed(agent_id, f"{type(exc).__name__}: {exc}")
         try:
-            conn.send(out)
+            conn.send_bytes(out)
         except (BrokenPipeError, OSError):
             break
     os._exit(0)  # no atexit handlers or finalizers of the host's copied state
@@ -70,6 +135,7 @@ class SolverWorker:
         self.proc = ctx.Process(target=_serve, args=(child, self.conn, ocps), daemon=True, name="tubempc-solver")
         self.proc.start()
         child.close()
+        self.ocps = ocps  # their layouts decode the solutions
         self.sink = None
         self._send = threading.Lock()
 
@@ -81,7 +147,7 @@ class SolverWorker:
     def _read(self) -> None:
         while True:
             try:
-                ev = self.conn.recv()
+                data = self.conn.recv_bytes()
             except (EOFError, OSError):
                 if self.sink is not None:
                     self.proc.join(1.0)
@@ -89,17 +155,21 @@ class SolverWorker:
                     how = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
                     self.sink(("solver_failed", 0, f"the solver process exited ({how})"))
                 return
-            self.sink(ev)
+            if data[:1] == b"F":
+                self.sink(("solver_failed", struct.unpack_from("<q", data, 1)[0], data[9:].decode(errors="replace")))
+            else:
+                self.sink(("solved", *decode_solution(data, self.ocps)))
 
     def submit(self, agent_id: int, job: PlanJob) -> None:
+        data = encode_job(agent_id, job)
         with self._send:
-            self.conn.send((agent_id, job))
+            self.conn.send_bytes(data)
 
     def close(self) -> None:
         self.sink = None
         try:
             with self._send:
-                self.conn.send(None)  # the worker ends, and with its end of the pipe the reader thread
+                self.conn.send_bytes(b"")  # the worker ends, and with its end of the pipe the reader thread
         except OSError:
             pass
         self.proc.join(2.0)
