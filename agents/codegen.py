@@ -297,11 +297,13 @@ class CompiledSolver(_Compiled):
 
     def __init__(self, lib: Library, fn: ca.Function):
         self._ret = 0
-        sizes = [fn.nnz_out(i) for i in range(fn.n_out())]
-        self._flat = np.zeros(sum(sizes))  # every output in one buffer: a solve's results are one copy of it
-        at = np.cumsum([0, *sizes])
-        self._slices = [slice(at[i], at[i + 1]) for i in (0, 2, 3, 4)]  # x, g, lam_x, lam_g
-        self._bind(lib.path, lib.name, [self._flat[at[i]:at[i + 1]] for i in range(len(sizes))])
+        nx, ng, n_p = fn.nnz_out(0), fn.nnz_out(2), fn.nnz_out(5)
+        # every output in one buffer, in the result layout (see ocp.NominalOCP: x, g, lam_x, lam_g, a zero), then
+        # f and lam_p: a solve's results are one copy of its first 2 nx + 2 ng + 1 entries
+        self._flat = np.zeros(2 * nx + 2 * ng + 2 + n_p)
+        self._n = 2 * nx + 2 * ng + 1
+        at = {0: 0, 2: nx, 3: nx + ng, 4: 2 * nx + ng, 1: self._n, 5: self._n + 1}
+        self._bind(lib.path, lib.name, [self._flat[at[i]:at[i] + fn.nnz_out(i)] for i in range(6)])
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -317,11 +319,11 @@ class CompiledSolver(_Compiled):
         """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
         return self._violation()
 
-    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
-        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
+    def call(self, args: list[np.ndarray]) -> np.ndarray:
+        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays; the results in one
+        new array: x, g, lam_x, lam_g, 0.0."""
         self._ret = self._run(args)
-        o = self._flat.copy()
-        return [o[k] for k in self._slices]
+        return self._flat[:self._n].copy()
 
     def status(self) -> tuple[str, int]:
         if self._ret:

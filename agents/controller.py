@@ -126,6 +126,7 @@ class AgentController:
             sub.append(xk.T)
         self._interval = self.ocp.fast(ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)]))
         K = ca.DM(d.terminal.K)
+        self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
         self._loc_step = self.ocp.fast(ca.Function("loc_step", [x], [rk4_fixed_u(
             f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)), self.delta)]))
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
@@ -387,13 +388,17 @@ class AgentController:
             jb.lam_g[:] = 0.0
             lam = (None, None)
         else:
-            sol, w0 = self._sol, jb.w0  # w0: Appendix B's candidate, packed: the tail of the last w, then u_loc, x_N+
-            w0[:-sw] = sol.w[sw:]  # = pack(*_candidate())
+            # w0: Appendix B's candidate, packed (= pack(*_candidate())): the tail of the last w, then u_loc and
+            # x_N+; the shifted multipliers (shift_duals): one gather from the last result
+            sol, w0 = self._sol, jb.w0
+            if not self.ocp.warm_start(sol):
+                w0[:-sw] = sol.w[sw:]
+                self.ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
             xN = sol.w[-n:]
-            w0[-sw:-n] = self.u_ss - self.d.terminal.K @ (xN - self.x_des)  # u_loc, as _terminal_step
-            _into(self._loc_step, w0[-n:], xN)
+            np.subtract(self.u_ss, self.d.terminal.K @ (xN - self.x_des), out=self._w0_u)  # u_loc, as _terminal_step
+            _into(self._loc_step, self._w0_x, xN)
             jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
-            lam = self.ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
+            lam = (jb.lam_x, jb.lam_g)
         _, active, late = self._neighbour_trajectories(step, jb.Y)
         jb.active[:] = active
         collide = None

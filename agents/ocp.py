@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -76,10 +77,10 @@ class _CasadiSolver:
     def __init__(self, fn: ca.Function):
         self.fn = fn
 
-    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+    def call(self, args: list[np.ndarray]) -> np.ndarray:
+        """The results in one array: x, g, lam_x, lam_g, 0.0 (the layout NominalOCP reads)."""
         r = self.fn.call([a.tolist() for a in args])
-        return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
-                np.array(r[4].nonzeros())]
+        return np.array(r[0].nonzeros() + r[2].nonzeros() + r[3].nonzeros() + r[4].nonzeros() + [0.0])
 
     @staticmethod
     def violation(args, w: np.ndarray, g: np.ndarray) -> float:
@@ -102,8 +103,7 @@ RESCUE_OPTS = ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "
 COLD_STARTS = ("hold", "rollout", "line")
 
 
-@dataclass(frozen=True)
-class Attempt:
+class Attempt(NamedTuple):  # a NamedTuple: built once per solve, several times cheaper than a frozen dataclass
     solver: str
     status: str
     iterations: int
@@ -125,6 +125,7 @@ class Solution:
     accepted: bool
     solver: str = ""  # the rung whose solution this is
     attempts: tuple[Attempt, ...] = ()
+    flat: np.ndarray | None = None  # the solver's results, w, g, lam_x, lam_g, 0.0 (the arrays above are views)
 
 
 @dataclass(frozen=True)
@@ -237,6 +238,15 @@ class NominalOCP:
         sw = n + m
         self._x_idx = np.array([[k * sw + i for i in range(n)] for k in range(N + 1)], dtype=np.intp)
         self._u_idx = np.array([[k * sw + n + i for i in range(m)] for k in range(N)], dtype=np.intp)
+        # shift_duals: stage k+1's multipliers at stage k, the last stage's repeated
+        self._shift_x = np.r_[sw:N * sw, (N - 1) * sw:N * sw, N * sw:self.nw].astype(np.intp)
+        self._shift_g = np.r_[sg:N * sg, (N - 1) * sg:N * sg, N * sg:self.ng].astype(np.intp)
+        # warm_start: [w0 | lam_x | lam_g] of the job buffer gathered from a result [w, g, lam_x, lam_g, 0] at once:
+        # w shifted by a stage (its last stage left to the caller: u_loc, x_N+), the multipliers by shift_duals
+        nw, ng, zero = self.nw, self.ng, 2 * self.nw + 2 * self.ng
+        self._warm_idx = np.concatenate([np.arange(sw, nw), np.full(sw, zero),  # w0 (its last stage: the caller's)
+                                         np.full(n, zero), nw + ng + self._shift_x[n:],  # lam_x (x_0's: zero)
+                                         2 * nw + ng + self._shift_g]).astype(np.intp)
         self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
@@ -331,16 +341,19 @@ class NominalOCP:
     def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
         """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start (into `out`)."""
-        sw, sg, N = self.n + self.m, self.n + self.n_nb + self.slots, self.N
         lx, lg = out if out is not None else (np.empty(self.nw), np.empty(self.ng))
-        lx[:(N - 1) * sw] = lam_x[sw:N * sw]
-        lx[(N - 1) * sw:N * sw] = lam_x[(N - 1) * sw:N * sw]
-        lx[N * sw:] = lam_x[N * sw:]
+        np.take(lam_x, self._shift_x, out=lx)
         lx[:self.n] = 0.0  # x_0 is fixed by its bounds
-        lg[:(N - 1) * sg] = lam_g[sg:N * sg]
-        lg[(N - 1) * sg:N * sg] = lam_g[(N - 1) * sg:N * sg]
-        lg[N * sg:] = lam_g[N * sg:]
+        np.take(lam_g, self._shift_g, out=lg)
         return lx, lg
+
+    def warm_start(self, sol: "Solution") -> bool:
+        """jb's w0 (but its last stage), lam_x and lam_g from the last solution: the tail of its w and its
+        shifted multipliers (shift_duals), in one gather; False for a solution without its result array."""
+        if sol.flat is None:
+            return False
+        np.take(sol.flat, self._warm_idx, out=self.jb.flat[:self._warm_idx.size])
+        return True
 
     def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
         """lbg with the collision rows' lower bounds `lower` (M,): s_ij^2 of the agent in each slot, -inf when empty."""
@@ -424,14 +437,16 @@ class NominalOCP:
 
     def _attempt(self, solver, name: str, args: list) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        w, g, lam_x, lam_g = solver.call(args)
+        r = solver.call(args)  # w, g, lam_x, lam_g, 0.0
         elapsed = time.perf_counter() - t0
+        nw, ng = self.nw, self.ng
+        w, g, lam_x, lam_g = r[:nw], r[nw:nw + ng], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
         status, iters = solver.status()
         viol = solver.violation(args, w, g)  # NaN when not finite
         x, u = self.unpack(w)
         accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
-                        (Attempt(name, status, iters, elapsed, accepted),))
+                        (Attempt(name, status, iters, elapsed, accepted),), r)
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray,
                    collide=None) -> list[tuple[float, str]]:

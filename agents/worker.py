@@ -78,7 +78,8 @@ def encode_solution(agent_id: int, sol: Solution) -> bytes:
     head = _SOL.pack(b"S", agent_id, sol.iterations, sol.solve_time_s, sol.violation, sol.accepted,
                      len(sol.attempts), len(text))
     atts = b"".join(_ATT.pack(a.iterations, a.time_s, a.accepted) for a in sol.attempts)
-    return head + atts + text + np.concatenate([sol.w, sol.lam_x, sol.lam_g]).tobytes()
+    flat = sol.flat if sol.flat is not None else np.concatenate([sol.w, sol.lam_x, sol.lam_g])
+    return head + atts + text + struct.pack("<q", flat.size) + flat.tobytes()
 
 
 def decode_solution(data: bytes, ocps: dict[int, NominalOCP]) -> tuple[int, Solution]:
@@ -87,13 +88,17 @@ def decode_solution(data: bytes, ocps: dict[int, NominalOCP]) -> tuple[int, Solu
     atts = [_ATT.unpack_from(data, _SOL.size + k * _ATT.size) for k in range(n_att)]
     status, solver, *names = data[at:at + n_text].decode().split("\0")
     ocp = ocps[agent_id]
-    v = np.frombuffer(data, dtype=np.float64, offset=at + n_text).copy()
-    nw = ocp.nw
-    w = v[:nw]
+    size = struct.unpack_from("<q", data, at + n_text)[0]
+    v = np.frombuffer(data, dtype=np.float64, offset=at + n_text + 8).copy()
+    nw, ng = ocp.nw, ocp.ng
+    if size == 2 * nw + 2 * ng + 1:  # the solver's whole result: w, g, lam_x, lam_g, 0
+        w, lam_x, lam_g, flat = v[:nw], v[nw + ng:2 * nw + ng], v[2 * nw + ng:-1], v
+    else:  # w, lam_x, lam_g
+        w, lam_x, lam_g, flat = v[:nw], v[nw:2 * nw], v[2 * nw:], None
     x, u = ocp.unpack(w)
     attempts = tuple(Attempt(names[2 * k], names[2 * k + 1], it, t, bool(ok)) for k, (it, t, ok) in enumerate(atts))
-    return agent_id, Solution(w, v[nw:2 * nw], v[2 * nw:], x, u, status, iterations, time_s, violation,
-                              bool(accepted), solver, attempts)
+    return agent_id, Solution(w, lam_x, lam_g, x, u, status, iterations, time_s, violation, bool(accepted), solver,
+                              attempts, flat)
 
 
 def _failed(agent_id: int, msg: str) -> bytes:

@@ -1,15 +1,28 @@
-"""The Python around the compiled solve: per plan, the wall time of AgentController.make_plan (prepare
-the job, NominalOCP.solve, adopt the plan) minus the time inside the solver call itself.
+"""The Python around the compiled solve, in CPU time (time.thread_time: the machine is shared).
 
     .venv/bin/python bench/bench_wrapper.py [--scenario scenarios/paper.toml] [--solver sqpmethod-c] [--repeat 3]
+        [--before TREE] [--rounds 3]
 
-In-process closed loops (tubempc sim's loop), the libraries from the cache (run `tubempc build` first).
-Prints the median and p95 over every plan of every agent, of the wrapper and of the solver call.
+Per plan of every agent of in-process closed loops (tubempc sim's loop), two figures:
+- in process: the CPU of AgentController.make_plan (prepare the job, NominalOCP.solve_job, adopt the plan)
+  minus the CPU of the solver call itself;
+- with the solver process (agents/worker.py, as an agent host runs it): the host's CPU (process_time: the
+  main thread and the reader thread) of prepare + SolverWorker.submit + receiving the solution + complete.
+The libraries come from the cache (run `tubempc build` first).
+
+--before TREE: the same measurement of another tree, alternating round by round with this one (each round a
+child process of each), printed side by side.  TREE is a directory holding a `tubempc` package as the
+installed one is laid out (tubempc/ with agents, problem, protocol, plant inside), e.g. made from a commit:
+    git archive main | tar -x -C /tmp/src && mkdir -p /tmp/before/tubempc && cd /tmp/before/tubempc &&
+    ln -s /tmp/src/tubempc/* . && for d in problem protocol agents plant; do ln -s /tmp/src/$d; done
 """
 from __future__ import annotations
 
 import argparse
-import statistics
+import json
+import os
+import queue
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -17,49 +30,129 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from tubempc import sim  # noqa: E402
-from tubempc.agents.controller import in_process  # noqa: E402
-from tubempc.plant.recorder import Recorder  # noqa: E402
-from tubempc.plant.world import World  # noqa: E402
-from tubempc.problem import scenario  # noqa: E402
-from tubempc.problem.tube import design  # noqa: E402
 
 
-def one_run(scn, d, solver: str) -> tuple[list[float], list[float]]:
-    ctrls = in_process(scn, d, solver)
-    wrap, inside = [], []
+def _timed_solver(ocp, inside: list[float]) -> None:
+    """ocp's solver, its call's CPU time appended to `inside`."""
+    real = ocp.solver
+
+    class Timed:
+        def call(self, args):
+            t0 = time.thread_time()
+            out = real.call(args)
+            inside.append(time.thread_time() - t0)
+            return out
+
+        def status(self):
+            return real.status()
+
+        def violation(self, args, w, g):
+            return real.violation(args, w, g)
+    ocp.solver = Timed()
+
+
+def in_process(scn, d, solver: str) -> list[float]:
+    from tubempc import sim
+    from tubempc.agents.controller import in_process as controllers
+    from tubempc.plant.recorder import Recorder
+    from tubempc.plant.world import World
+    ctrls = controllers(scn, d, solver)
+    wrap = []
     for c in ctrls.values():
-        def timed(step, x0=None, _c=c, _make=c.make_plan):
-            t0 = time.perf_counter()
+        inside: list[float] = []
+        _timed_solver(c.ocp, inside)
+
+        def timed(step, x0=None, _make=c.make_plan, _inside=inside):
+            n0 = len(_inside)
+            t0 = time.thread_time()
             out = _make(step, x0)
-            total = time.perf_counter() - t0
-            s = _c._sol
-            wrap.append(total - s.solve_time_s)
-            inside.append(s.solve_time_s)
+            total = time.thread_time() - t0
+            wrap.append(total - sum(_inside[n0:]))
             return out
         c.make_plan = timed
     sim.closed_loop(scn, d, ctrls, World(scn), Recorder(scn, d))
-    return wrap, inside
+    return wrap
+
+
+def with_worker(scn, d, solver: str) -> list[float]:
+    from tubempc import sim
+    from tubempc.agents.controller import in_process as controllers
+    from tubempc.agents.worker import SolverWorker
+    from tubempc.plant.recorder import Recorder
+    from tubempc.plant.world import World
+    ctrls = controllers(scn, d, solver)
+    worker = SolverWorker({i: c.ocp for i, c in ctrls.items()})
+    inbox: queue.Queue = queue.Queue()
+    worker.attach(inbox.put)
+    host = []
+    try:
+        for c in ctrls.values():
+            def timed(step, x0=None, _c=c):
+                t0 = time.process_time()
+                job = _c.prepare(step, x0)
+                worker.submit(_c.id, job)
+                kind, _, sol = inbox.get()
+                assert kind == "solved", sol
+                out = _c.complete(job, sol)
+                host.append(time.process_time() - t0)
+                return out
+            c.make_plan = timed
+        sim.closed_loop(scn, d, ctrls, World(scn), Recorder(scn, d))
+    finally:
+        worker.close()
+    return host
+
+
+def child(a) -> None:
+    from tubempc.problem import scenario
+    from tubempc.problem.tube import design
+    scn = scenario.load(a.scenario)
+    d = design(scn)
+    in_process(scn, d, a.solver)  # warm-up: libraries bound, caches filled
+    out = {"in_process": [], "worker": []}
+    for _ in range(a.repeat):
+        out["in_process"] += in_process(scn, d, a.solver)
+        out["worker"] += with_worker(scn, d, a.solver)
+    print(json.dumps(out))
+
+
+def _run_child(a, tree: str | None) -> dict:
+    env = dict(os.environ)
+    if tree:
+        env["PYTHONPATH"] = tree  # ahead of the editable install's finder
+    else:
+        env.pop("PYTHONPATH", None)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--scenario", str(Path(a.scenario).resolve()),
+           "--solver", a.solver, "--repeat", str(a.repeat)]
+    r = subprocess.run(cmd, env=env, cwd="/", capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--solver", default="sqpmethod-c")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=2, help="closed loops per child process")
+    ap.add_argument("--rounds", type=int, default=3, help="child processes per side, alternating")
+    ap.add_argument("--before", help="another tree to compare with (see the docstring)")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    scn = scenario.load(a.scenario)
-    d = design(scn)
-    wrap, inside = [], []
-    for _ in range(a.repeat):
-        w, i = one_run(scn, d, a.solver)
-        wrap += w
-        inside += i
-    for name, v in (("python around the solve", wrap), ("solver call", inside)):
-        v = np.array(v) * 1e6
-        print(f"{name:24s} median {statistics.median(v):8.1f} us   p95 {np.percentile(v, 95):8.1f} us   ({len(v)} plans)")
+    if a.child:
+        return child(a)
+    sides = {"before": a.before, "after": None} if a.before else {"this tree": None}
+    got = {s: {"in_process": [], "worker": []} for s in sides}
+    for _ in range(a.rounds):
+        for s, tree in sides.items():
+            for k, v in _run_child(a, tree).items():
+                got[s][k] += v
+    print(f"{a.scenario}, solver {a.solver}, {a.rounds} rounds x {a.repeat} closed loops per side, "
+          f"load average {os.getloadavg()[0]:.2f}; CPU us per plan")
+    for k, what in (("in_process", "make_plan minus the solver call"),
+                    ("worker", "host: prepare+submit+receive+complete")):
+        print(f"  {what}:")
+        for s in sides:
+            v = np.array(got[s][k]) * 1e6
+            print(f"    {s:10s} median {np.median(v):7.1f}   p95 {np.percentile(v, 95):7.1f}   ({len(v)} plans)")
 
 
 if __name__ == "__main__":
