@@ -339,8 +339,10 @@ class CompiledFunction(_Compiled):
     def __init__(self, lib: Library, fn: ca.Function):
         self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
         self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
-        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]  # the arguments are copied here:
-        self._run(self._in)  # their addresses are set once (a numpy array's address costs more than the copy)
+        sizes = np.cumsum([0] + [fn.nnz_in(i) for i in range(fn.n_in())])
+        self._in_flat = np.zeros(sizes[-1])  # the arguments are copied here, one after the other: their addresses
+        self._in = [self._in_flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])]  # are set once (a numpy array's
+        self._run(self._in)  # address costs more than the copy)
 
     @staticmethod
     def dense(fn: ca.Function) -> bool:
@@ -358,9 +360,19 @@ class CompiledFunction(_Compiled):
         out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
         return out[0] if len(out) == 1 else out
 
-    def into(self, dst: np.ndarray, *args: np.ndarray) -> None:
-        """The (one, vector-shaped) output written into dst."""
-        self._eval(args)
+    def _eval_packed(self, v: np.ndarray) -> None:
+        self._in_flat[:] = v
+        if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
+            raise RuntimeError("compiled function failed")
+
+    def packed(self, v: np.ndarray) -> np.ndarray:
+        """The first output, shaped like np.asarray(DM), at the inputs given one after the other in v."""
+        self._eval_packed(v)
+        return self._out[0].reshape(self._shapes[0], order="F").copy()
+
+    def into(self, dst: np.ndarray, v: np.ndarray) -> None:
+        """The first output (a vector) written into dst, at the inputs given one after the other in v."""
+        self._eval_packed(v)
         dst[:] = self._out[0]
 
 
@@ -415,15 +427,29 @@ class Switching:
             self._check()
         return self.active(*args)
 
-    def into(self, dst: np.ndarray, *args: np.ndarray) -> None:
-        """A vector-valued function's output written into dst (CompiledFunction.into, or the VM's values)."""
+    def _vm_args(self, v: np.ndarray) -> list:
+        fn, at, args = self.active, 0, []
+        for i in range(fn.n_in()):
+            args.append(v[at:at + fn.nnz_in(i)].tolist())
+            at += fn.nnz_in(i)
+        return args
+
+    def packed(self, v: np.ndarray) -> np.ndarray:
+        """A function's first output (as np.asarray of its DM) at its inputs given one after the other in v."""
         if self._lib is not None:
             self._check()
-        a = self.active
-        if isinstance(a, CompiledFunction):
-            a.into(dst, *args)
+        if isinstance(self.active, CompiledFunction):
+            return self.active.packed(v)
+        return np.asarray(self.active.call(self._vm_args(v))[0])
+
+    def into(self, dst: np.ndarray, v: np.ndarray) -> None:
+        """A vector-valued function's output written into dst, its inputs given one after the other in v."""
+        if self._lib is not None:
+            self._check()
+        if isinstance(self.active, CompiledFunction):
+            self.active.into(dst, v)
         else:
-            dst[:] = a.call([x.tolist() for x in args])[0].nonzeros()
+            dst[:] = self.active.call(self._vm_args(v))[0].nonzeros()
 
 
 def _start() -> bool:

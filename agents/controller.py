@@ -81,12 +81,12 @@ def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict
     return ctrls
 
 
-def _into(fn, dst: np.ndarray, *args: np.ndarray) -> None:
-    """A vector-valued fn's output written into dst (a compiled function writes it there itself)."""
+def _into(fn, dst: np.ndarray, x: np.ndarray) -> None:
+    """A vector-valued fn of one vector x, its value written into dst (a compiled function writes it itself)."""
     if hasattr(fn, "into"):
-        fn.into(dst, *args)
+        fn.into(dst, x)
     else:
-        dst[:] = _dense(fn, *args).ravel()
+        dst[:] = _dense(fn, x).ravel()
 
 
 def _dense(fn, *args: np.ndarray) -> np.ndarray:
@@ -491,7 +491,8 @@ class AgentController:
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)
         self._sol = sol
-        x_ticks = _dense(self._interval, sol.x_bar[0], sol.u_bar[0])
+        f = self._interval  # at x_bar_0, u_bar_0, the first n + m entries of w
+        x_ticks = f.packed(sol.w[:self.n + self.m]) if hasattr(f, "packed") else _dense(f, sol.x_bar[0], sol.u_bar[0])
         sol.x_bar.setflags(write=False)  # shared with the plan, read-only as a Plan's arrays are
         sol.u_bar.setflags(write=False)
         self.plan = Plan.trusted(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
