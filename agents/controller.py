@@ -50,7 +50,7 @@ class PlanJob:
     epoch: int  # the controller's restart count: a job of an earlier epoch is stale
     x_init: np.ndarray  # x_bar(t_k), eq. (19b)
     Y: np.ndarray  # neighbour predictions (n_nb, N+1, n)
-    active: np.ndarray
+    active: np.ndarray  # 1.0 where the pair constrains the solve
     w0: np.ndarray
     lam_x: np.ndarray | None
     lam_g: np.ndarray | None
@@ -399,8 +399,7 @@ class AgentController:
             _into(self._loc_step, self._w0_x, xN)
             jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
             lam = (jb.lam_x, jb.lam_g)
-        _, active, late = self._neighbour_trajectories(step, jb.Y)
-        jb.active[:] = active
+        _, active, late = self._neighbour_trajectories(step, jb.Y, jb.active)
         collide = None
         if self.collide:
             jb.C[:], jb.lower[:] = self._collision_trajectories(step)
@@ -449,14 +448,16 @@ class AgentController:
         return Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
                         status, iterations, solve_time_s, violation, False, "candidate", attempts)
 
-    def _neighbour_trajectories(self, step: int, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
-        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones (into Y)."""
+    def _neighbour_trajectories(self, step: int, Y: np.ndarray | None = None, active: np.ndarray | None = None
+                                ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones (into Y), and
+        which of them constrain the solve (into active: 1.0 or 0.0)."""
         N, n = self.N, self.n
         if Y is None:
-            Y = np.empty((len(self.neighbours), N + 1, n))
-        active = np.zeros(len(self.neighbours), dtype=bool)
+            Y, active = np.empty((len(self.neighbours), N + 1, n)), np.empty(len(self.neighbours))
         late = 0
         for c, j in enumerate(self.neighbours):
+            active[c] = 0.0
             if j in self.lost:
                 Y[c] = 0.0
                 continue
@@ -475,7 +476,7 @@ class AgentController:
                 s = min(s, N)
                 Y[c, :N + 1 - s] = x[s:]
                 Y[c, N + 1 - s:] = x[-1]
-            active[c] = True
+            active[c] = 1.0
         return Y, active, late
 
     def _candidate(self) -> tuple[np.ndarray, np.ndarray]:

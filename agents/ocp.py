@@ -386,10 +386,10 @@ class NominalOCP:
         jb.lam_g[:] = 0.0 if lam_g0 is None else lam_g0
         if self.slots:
             jb.C[:], jb.lower[:] = collide
-        return self._solve(np.asarray(active, dtype=bool))
+        return self._solve()
 
-    def _solve(self, active: np.ndarray) -> Solution:
-        """The solve of the job in `jb` (active: jb.active as booleans).
+    def _solve(self) -> Solution:
+        """The solve of the job in `jb`.
 
         The ladder: the configured solver; if its result is not accepted (not finite, or a
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
@@ -399,12 +399,12 @@ class NominalOCP:
         lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
         lbw[:n] = jb.x_init  # eq. (19b): x_bar(t_k) given
         ubw[:n] = jb.x_init
-        key = active.tobytes()
+        key = jb.active.tobytes()
         ubg = self._ubg_active.get(key)
         if ubg is None:
             ubg = self._ubg.copy()
             if self.n_nb:
-                ubg[self._coupling_rows[:, ~active]] = np.inf
+                ubg[self._coupling_rows[:, jb.active == 0.0]] = np.inf
             self._ubg_active[key] = ubg
         lbg = self._lbg
         if self.slots:
@@ -431,7 +431,7 @@ class NominalOCP:
         if job.limits.tobytes() != self.limits.tobytes():
             self.set_limits(job.limits.copy())
         if job.buf is self.jb.flat:
-            return self._solve(job.active)
+            return self._solve()
         collide = {"collide": job.collide} if job.collide is not None else {}
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
 

@@ -68,7 +68,7 @@ def decode_job(data: bytes, ocps: dict[int, NominalOCP]) -> tuple[int, PlanJob]:
         raise ValueError(f"agent {agent_id}: a job of {len(data)} bytes, its OCP's are {_JOB.size + jb.flat.nbytes}")
     jb.flat[:] = np.frombuffer(data, dtype=np.float64, offset=_JOB.size)
     lam = (jb.lam_x, jb.lam_g) if flags & 2 else (None, None)
-    return agent_id, PlanJob(agent_id, step, epoch, jb.x_init, jb.Y, jb.active != 0.0, jb.w0, *lam, jb.limits, late,
+    return agent_id, PlanJob(agent_id, step, epoch, jb.x_init, jb.Y, jb.active, jb.w0, *lam, jb.limits, late,
                              (jb.C, jb.lower) if flags & 1 else None, jb.flat)
 
 
