@@ -7,7 +7,8 @@ Per plan of every agent of in-process closed loops (tubempc sim's loop), two fig
 - in process: the CPU of AgentController.make_plan (prepare the job, NominalOCP.solve_job, adopt the plan)
   minus the CPU of the solver call itself;
 - with the solver process (agents/worker.py, as an agent host runs it): the host's CPU (process_time: the
-  main thread and the reader thread) of prepare + SolverWorker.submit + receiving the solution + complete.
+  main thread and the reader thread) of prepare + SolverWorker.submit + receiving the solution + complete,
+  and of prepare + submit alone (thread_time: what AgentHost._submit spends on a job).
 The libraries come from the cache (run `tubempc build` first).
 
 --before TREE: the same measurement of another tree, alternating round by round with this one (each round a
@@ -84,13 +85,14 @@ def with_worker(scn, d, solver: str) -> list[float]:
     worker = SolverWorker({i: c.ocp for i, c in ctrls.items()})
     inbox: queue.Queue = queue.Queue()
     worker.attach(inbox.put)
-    host = []
+    host, submit = [], []
     try:
         for c in ctrls.values():
             def timed(step, x0=None, _c=c):
-                t0 = time.process_time()
+                t0, s0 = time.process_time(), time.thread_time()
                 job = _c.prepare(step, x0)
                 worker.submit(_c.id, job)
+                submit.append(time.thread_time() - s0)
                 kind, _, sol = inbox.get()
                 assert kind == "solved", sol
                 out = _c.complete(job, sol)
@@ -100,7 +102,7 @@ def with_worker(scn, d, solver: str) -> list[float]:
         sim.closed_loop(scn, d, ctrls, World(scn), Recorder(scn, d))
     finally:
         worker.close()
-    return host
+    return host, submit
 
 
 def child(a) -> None:
@@ -109,10 +111,12 @@ def child(a) -> None:
     scn = scenario.load(a.scenario)
     d = design(scn)
     in_process(scn, d, a.solver)  # warm-up: libraries bound, caches filled
-    out = {"in_process": [], "worker": []}
+    out = {"in_process": [], "worker": [], "submit": []}
     for _ in range(a.repeat):
         out["in_process"] += in_process(scn, d, a.solver)
-        out["worker"] += with_worker(scn, d, a.solver)
+        host, submit = with_worker(scn, d, a.solver)
+        out["worker"] += host
+        out["submit"] += submit
     print(json.dumps(out))
 
 
@@ -140,15 +144,16 @@ def main() -> None:
     if a.child:
         return child(a)
     sides = {"before": a.before, "after": None} if a.before else {"this tree": None}
-    got = {s: {"in_process": [], "worker": []} for s in sides}
+    got = {s: {"in_process": [], "worker": [], "submit": []} for s in sides}
     for _ in range(a.rounds):
         for s, tree in sides.items():
             for k, v in _run_child(a, tree).items():
                 got[s][k] += v
     print(f"{a.scenario}, solver {a.solver}, {a.rounds} rounds x {a.repeat} closed loops per side, "
           f"load average {os.getloadavg()[0]:.2f}; CPU us per plan")
-    for k, what in (("in_process", "make_plan minus the solver call"),
-                    ("worker", "host: prepare+submit+receive+complete")):
+    for k, what in (("in_process", "in process: make_plan minus the solver call (thread CPU)"),
+                    ("worker", "solver process: the host's prepare+submit+receive+complete (process CPU)"),
+                    ("submit", "solver process: prepare+SolverWorker.submit (thread CPU)")):
         print(f"  {what}:")
         for s in sides:
             v = np.array(got[s][k]) * 1e6
