@@ -304,6 +304,7 @@ class CompiledSolver(_Compiled):
         self._n = 2 * nx + 2 * ng + 1
         at = {0: 0, 2: nx, 3: nx + ng, 4: 2 * nx + ng, 1: self._n, 5: self._n + 1}
         self._bind(lib.path, lib.name, [self._flat[at[i]:at[i] + fn.nnz_out(i)] for i in range(6)])
+        self._head = self._flat[:self._n]
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -323,7 +324,7 @@ class CompiledSolver(_Compiled):
         """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays; the results in one
         new array: x, g, lam_x, lam_g, 0.0."""
         self._ret = self._run(args)
-        return self._flat[:self._n].copy()
+        return self._head.copy()
 
     def status(self) -> tuple[str, int]:
         if self._ret:

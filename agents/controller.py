@@ -127,6 +127,10 @@ class AgentController:
         self._interval = self.ocp.fast(ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)]))
         K = ca.DM(d.terminal.K)
         self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
+        # _neighbour_trajectories: row c of the job's Y (flat) and, per shift s, hold_shift's entries of a plan's x_bar
+        self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
+        self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
+                      for s in range(self.N + 1)]
         self._loc_step = self.ocp.fast(ca.Function("loc_step", [x], [rk4_fixed_u(
             f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)), self.delta)]))
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
@@ -468,14 +472,10 @@ class AgentController:
                 Y[c] = self.x_des
                 continue
             x, s = p.x_bar, step - p.step  # shift by s, holding the last point (hold_shift)
-            if len(x) != N + 1:
-                Y[c] = hold_shift(x, s)[:N + 1]
-            elif s == 0:
-                Y[c] = x
+            if len(x) == N + 1 and Y is self.ocp.jb.Y:  # one gather into the job buffer
+                x.take(self._hold[min(s, N)], out=self._Y_rows[c])
             else:
-                s = min(s, N)
-                Y[c, :N + 1 - s] = x[s:]
-                Y[c, N + 1 - s:] = x[-1]
+                Y[c] = hold_shift(x, s)[:N + 1]
             active[c] = 1.0
         return Y, active, late
 
