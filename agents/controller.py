@@ -457,8 +457,8 @@ class AgentController:
         """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones (into Y), and
         which of them constrain the solve (into active: 1.0 or 0.0)."""
         N, n = self.N, self.n
-        if Y is None:
-            Y, active = np.empty((len(self.neighbours), N + 1, n)), np.empty(len(self.neighbours))
+        Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
+        active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
         for c, j in enumerate(self.neighbours):
             active[c] = 0.0
