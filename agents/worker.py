@@ -118,8 +118,10 @@ def _serve(conn, parent_end, ocps: dict[int, NominalOCP]) -> None:
             break
         if not data:  # the host closes
             break
-        agent_id = struct.unpack_from("<q", data, 1)[0] if data[:1] == b"J" else 0
+        agent_id = 0
         try:
+            if data[:1] == b"J":
+                agent_id = struct.unpack_from("<q", data, 1)[0]
             agent_id, job = decode_job(data, ocps)
             out = encode_solution(agent_id, ocps[agent_id].solve_job(job))
         except Exception as exc:  # noqa: BLE001 - reported to the host, which fails with it
