@@ -343,7 +343,8 @@ class CompiledFunction(_Compiled):
         sizes = np.cumsum([0] + [fn.nnz_in(i) for i in range(fn.n_in())])
         self._in_flat = np.zeros(sizes[-1])  # the arguments are copied here, one after the other: their addresses
         self._in = [self._in_flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])]  # are set once (a numpy array's
-        self._run(self._in)  # address costs more than the copy)
+        for i, a in enumerate(self._in):  # address costs more than the copy)
+            self._argv[i] = a.ctypes.data if a.size else None
 
     @staticmethod
     def dense(fn: ca.Function) -> bool:
