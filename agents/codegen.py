@@ -273,6 +273,7 @@ class _Compiled:
         self._lib, self._fn, self._out = lib, getattr(lib, name), outs
         self._iw, self._w = np.zeros(max(n_iw, 1), dtype=np.int64), np.zeros(max(n_w, 1))
         self._argv = (ctypes.c_void_p * max(n_arg, 8))()
+        self._last: list = [None] * max(n_arg, 8)  # the arrays whose addresses are in _argv
         self._resv = (ctypes.c_void_p * max(n_res, len(outs)))()
         for i, o in enumerate(outs):
             self._resv[i] = o.ctypes.data
@@ -280,9 +281,11 @@ class _Compiled:
         self._after_bind(lib)
 
     def _run(self, args: list[np.ndarray]) -> int:
-        argv = self._argv
+        argv, last = self._argv, self._last
         for i, a in enumerate(args):
-            argv[i] = a.ctypes.data if a.size else None
+            if a is not last[i]:  # a new array: its address (the preallocated buffers keep theirs; held here)
+                argv[i] = a.ctypes.data if a.size else None
+                last[i] = a
         return self._fn(argv, self._resv, self._iw_p, self._w_p, self._mem)
 
 
@@ -294,7 +297,14 @@ class CompiledSolver(_Compiled):
 
     def __init__(self, lib: Library, fn: ca.Function):
         self._ret = 0
-        self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
+        nx, ng, n_p = fn.nnz_out(0), fn.nnz_out(2), fn.nnz_out(5)
+        # every output in one buffer, in the result layout (see ocp.NominalOCP: x, g, lam_x, lam_g, a zero), then
+        # f and lam_p: a solve's results are one copy of its first 2 nx + 2 ng + 1 entries
+        self._flat = np.zeros(2 * nx + 2 * ng + 2 + n_p)
+        self._n = 2 * nx + 2 * ng + 1
+        at = {0: 0, 2: nx, 3: nx + ng, 4: 2 * nx + ng, 1: self._n, 5: self._n + 1}
+        self._bind(lib.path, lib.name, [self._flat[at[i]:at[i] + fn.nnz_out(i)] for i in range(6)])
+        self._head = self._flat[:self._n]
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -310,11 +320,11 @@ class CompiledSolver(_Compiled):
         """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
         return self._violation()
 
-    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
-        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays."""
+    def call(self, args: list[np.ndarray]) -> np.ndarray:
+        """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays; the results in one
+        new array: x, g, lam_x, lam_g, 0.0."""
         self._ret = self._run(args)
-        o = self._out
-        return [o[0].copy(), o[2].copy(), o[3].copy(), o[4].copy()]
+        return self._head.copy()
 
     def status(self) -> tuple[str, int]:
         if self._ret:
@@ -330,17 +340,42 @@ class CompiledFunction(_Compiled):
     def __init__(self, lib: Library, fn: ca.Function):
         self._bind(lib.path, lib.name, [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())])
         self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        sizes = np.cumsum([0] + [fn.nnz_in(i) for i in range(fn.n_in())])
+        self._in_flat = np.zeros(sizes[-1])  # the arguments are copied here, one after the other: their addresses
+        self._in = [self._in_flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])]  # are set once (a numpy array's
+        for i, a in enumerate(self._in):  # address costs more than the copy)
+            self._argv[i] = a.ctypes.data if a.size else None
 
     @staticmethod
     def dense(fn: ca.Function) -> bool:
         return all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and \
             all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
 
-    def __call__(self, *args):
-        if self._run([np.ascontiguousarray(a, dtype=float) for a in args]):
+    def _eval(self, args) -> None:
+        for buf, a in zip(self._in, args):
+            buf[:] = np.ravel(a, order="F") if np.ndim(a) > 1 else a
+        if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
             raise RuntimeError("compiled function failed")
+
+    def __call__(self, *args):
+        self._eval(args)
         out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
         return out[0] if len(out) == 1 else out
+
+    def _eval_packed(self, v: np.ndarray) -> None:
+        self._in_flat[:] = v
+        if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
+            raise RuntimeError("compiled function failed")
+
+    def packed(self, v: np.ndarray) -> np.ndarray:
+        """The first output, shaped like np.asarray(DM), at the inputs given one after the other in v."""
+        self._eval_packed(v)
+        return self._out[0].reshape(self._shapes[0], order="F").copy()
+
+    def into(self, dst: np.ndarray, v: np.ndarray) -> None:
+        """The first output (a vector) written into dst, at the inputs given one after the other in v."""
+        self._eval_packed(v)
+        dst[:] = self._out[0]
 
 
 def _fn_path(fn: ca.Function) -> Path:
@@ -393,6 +428,30 @@ class Switching:
         if self._lib is not None:
             self._check()
         return self.active(*args)
+
+    def _vm_args(self, v: np.ndarray) -> list:
+        fn, at, args = self.active, 0, []
+        for i in range(fn.n_in()):
+            args.append(v[at:at + fn.nnz_in(i)].tolist())
+            at += fn.nnz_in(i)
+        return args
+
+    def packed(self, v: np.ndarray) -> np.ndarray:
+        """A function's first output (as np.asarray of its DM) at its inputs given one after the other in v."""
+        if self._lib is not None:
+            self._check()
+        if isinstance(self.active, CompiledFunction):
+            return self.active.packed(v)
+        return np.asarray(self.active.call(self._vm_args(v))[0])
+
+    def into(self, dst: np.ndarray, v: np.ndarray) -> None:
+        """A vector-valued function's output written into dst, its inputs given one after the other in v."""
+        if self._lib is not None:
+            self._check()
+        if isinstance(self.active, CompiledFunction):
+            self.active.into(dst, v)
+        else:
+            dst[:] = self.active.call(self._vm_args(v))[0].nonzeros()
 
 
 def _start() -> bool:

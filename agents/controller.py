@@ -50,13 +50,14 @@ class PlanJob:
     epoch: int  # the controller's restart count: a job of an earlier epoch is stale
     x_init: np.ndarray  # x_bar(t_k), eq. (19b)
     Y: np.ndarray  # neighbour predictions (n_nb, N+1, n)
-    active: np.ndarray
+    active: np.ndarray  # 1.0 where the pair constrains the solve
     w0: np.ndarray
     lam_x: np.ndarray | None
     lam_g: np.ndarray | None
     limits: np.ndarray  # the coupling limits the OCP must have
     late: int  # higher-priority neighbours whose step-k plan was missing
     collide: tuple | None = None  # collision avoidance: (slot trajectories, their rows' lower bounds)
+    buf: np.ndarray | None = None  # the OCP's job buffer (ocp.JobBuffer.flat) the arrays above are views of
 
 
 @dataclass
@@ -78,6 +79,14 @@ def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict
         for c in ctrls.values():
             c.set_bodies(bodies)
     return ctrls
+
+
+def _into(fn, dst: np.ndarray, x: np.ndarray) -> None:
+    """A vector-valued fn of one vector x, its value written into dst (a compiled function writes it itself)."""
+    if hasattr(fn, "into"):
+        fn.into(dst, x)
+    else:
+        dst[:] = _dense(fn, x).ravel()
 
 
 def _dense(fn, *args: np.ndarray) -> np.ndarray:
@@ -117,6 +126,11 @@ class AgentController:
             sub.append(xk.T)
         self._interval = self.ocp.fast(ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)]))
         K = ca.DM(d.terminal.K)
+        self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
+        # _neighbour_trajectories: row c of the job's Y (flat) and, per shift s, hold_shift's entries of a plan's x_bar
+        self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
+        self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
+                      for s in range(self.N + 1)]
         self._loc_step = self.ocp.fast(ca.Function("loc_step", [x], [rk4_fixed_u(
             f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)), self.delta)]))
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
@@ -364,23 +378,39 @@ class AgentController:
         return self.complete(job, self.ocp.solve_job(job))
 
     def prepare(self, step: int, x0: np.ndarray | None = None) -> PlanJob:
-        """The solve of instant `step` as a job (x0: the measurement, used at the first step only)."""
+        """The solve of instant `step` as a job (x0: the measurement, used at the first step only), written
+        into the OCP's preallocated job buffer: valid until the next prepare (one job at a time)."""
         if step != self.next_step:
             raise ValueError(f"agent {self.id}: asked to plan step {step}, the next is {self.next_step}")
+        jb, n, sw = self.ocp.jb, self.n, self.n + self.m
         if self._sol is None:
             if x0 is None:
                 raise ValueError(f"agent {self.id}: the first plan needs the measured x(0)")
-            x_init = np.array(x0, dtype=float)  # Algorithm 2, step 0: e(0) = e_bar(0)
-            w0 = self.ocp.cold_start(x_init, COLD_START)
+            jb.x_init[:] = x0  # Algorithm 2, step 0: e(0) = e_bar(0)
+            jb.w0[:] = self.ocp.cold_start(np.array(x0, dtype=float), COLD_START)
+            jb.lam_x[:] = 0.0
+            jb.lam_g[:] = 0.0
             lam = (None, None)
         else:
-            sol = self._sol  # w0: Appendix B's candidate, packed: the tail of the last w, then u_loc and x_N+
-            w0 = np.concatenate([sol.w[self.n + self.m:], *self._terminal_step(sol.x_bar[-1])])  # = pack(*_candidate())
-            x_init = w0[:self.n].copy()  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
-            lam = self.ocp.shift_duals(sol.lam_x, sol.lam_g)
-        Y, active, late = self._neighbour_trajectories(step)
-        collide = self._collision_trajectories(step) if self.collide else None
-        return PlanJob(self.id, step, self.epoch, x_init, Y, active, w0, *lam, self.ocp.limits.copy(), late, collide)
+            # w0: Appendix B's candidate, packed (= pack(*_candidate())): the tail of the last w, then u_loc and
+            # x_N+; the shifted multipliers (shift_duals): one gather from the last result
+            sol, w0 = self._sol, jb.w0
+            if not self.ocp.warm_start(sol):
+                w0[:-sw] = sol.w[sw:]
+                self.ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
+            xN = sol.w[-n:]
+            np.subtract(self.u_ss, self.d.terminal.K @ (xN - self.x_des), out=self._w0_u)  # u_loc, as _terminal_step
+            _into(self._loc_step, self._w0_x, xN)
+            jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
+            lam = (jb.lam_x, jb.lam_g)
+        _, active, late = self._neighbour_trajectories(step, jb.Y, jb.active)
+        collide = None
+        if self.collide:
+            jb.C[:], jb.lower[:] = self._collision_trajectories(step)
+            collide = (jb.C, jb.lower)
+        jb.limits[:] = self.ocp.limits
+        return PlanJob(self.id, step, self.epoch, jb.x_init, jb.Y, active, w0=jb.w0, lam_x=lam[0], lam_g=lam[1],
+                       limits=jb.limits, late=late, collide=collide, buf=jb.flat)
 
     def complete(self, job: PlanJob, sol: Solution) -> tuple[Plan, SolveInfo] | None:
         """Adopt the solution of `job` as the plan of its step; None if the job is stale (its step was
@@ -422,14 +452,18 @@ class AgentController:
         return Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
                         status, iterations, solve_time_s, violation, False, "candidate", attempts)
 
-    def _neighbour_trajectories(self, step: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones."""
+    def _neighbour_trajectories(self, step: int, Y: np.ndarray | None = None, active: np.ndarray | None = None
+                                ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Step-k plans of higher-priority neighbours, shifted step-(k-1) plans of lower ones (into Y), and
+        which of them constrain the solve (into active: 1.0 or 0.0)."""
         N, n = self.N, self.n
-        Y = np.zeros((len(self.neighbours), N + 1, n))
-        active = np.zeros(len(self.neighbours), dtype=bool)
+        Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
+        active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
         for c, j in enumerate(self.neighbours):
+            active[c] = 0.0
             if j in self.lost:
+                Y[c] = 0.0
                 continue
             p = self._usable(j, step)
             if self._higher(j) and (p is None or p.step < step):
@@ -437,8 +471,12 @@ class AgentController:
             if p is None:
                 Y[c] = self.x_des
                 continue
-            Y[c] = hold_shift(p.x_bar, step - p.step)[:N + 1]  # shift, holding the last point
-            active[c] = True
+            x, s = p.x_bar, step - p.step  # shift by s, holding the last point (hold_shift)
+            if len(x) == N + 1 and Y is self.ocp.jb.Y:  # one gather into the job buffer
+                x.take(self._hold[min(s, N)], out=self._Y_rows[c])
+            else:
+                Y[c] = hold_shift(x, s)[:N + 1]
+            active[c] = 1.0
         return Y, active, late
 
     def _candidate(self) -> tuple[np.ndarray, np.ndarray]:
@@ -454,9 +492,12 @@ class AgentController:
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)
         self._sol = sol
-        x_ticks = _dense(self._interval, sol.x_bar[0], sol.u_bar[0])
-        self.plan = Plan(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
-                         x_bar=sol.x_bar.copy(), u_bar=sol.u_bar.copy())
+        f = self._interval  # at x_bar_0, u_bar_0, the first n + m entries of w
+        x_ticks = f.packed(sol.w[:self.n + self.m]) if hasattr(f, "packed") else _dense(f, sol.x_bar[0], sol.u_bar[0])
+        sol.x_bar.setflags(write=False)  # shared with the plan, read-only as a Plan's arrays are
+        sol.u_bar.setflags(write=False)
+        self.plan = Plan.trusted(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
+                                 x_bar=sol.x_bar, u_bar=sol.u_bar, run_id=0, solve=None)
         self.plans[step] = (self.plan, x_ticks)
         for old in [s for s in self.plans if s < step - 1]:
             del self.plans[old]
@@ -465,7 +506,7 @@ class AgentController:
             self.own_positions.update({step: sol.x_bar[0, pos], step + 1: sol.x_bar[1, pos]})
             for old in [s for s in self.own_positions if s < step - spatial.LAG - 1]:
                 del self.own_positions[old]
-        info = SolveInfo(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
-                         fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
-                         attempt_times_s=tuple(a.time_s for a in sol.attempts))
+        info = SolveInfo.trusted(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                                 fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
+                                 attempt_times_s=tuple(a.time_s for a in sol.attempts))
         return self.plan, info

@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -81,10 +82,10 @@ class _CasadiSolver:
     def __init__(self, fn: ca.Function):
         self.fn = fn
 
-    def call(self, args: list[np.ndarray]) -> list[np.ndarray]:
+    def call(self, args: list[np.ndarray]) -> np.ndarray:
+        """The results in one array: x, g, lam_x, lam_g, 0.0 (the layout NominalOCP reads)."""
         r = self.fn.call([a.tolist() for a in args])
-        return [np.array(r[0].nonzeros()), np.array(r[2].nonzeros()), np.array(r[3].nonzeros()),
-                np.array(r[4].nonzeros())]
+        return np.array(r[0].nonzeros() + r[2].nonzeros() + r[3].nonzeros() + r[4].nonzeros() + [0.0])
 
     @staticmethod
     def violation(args, w: np.ndarray, g: np.ndarray) -> float:
@@ -107,8 +108,7 @@ RESCUE_OPTS = ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "
 COLD_STARTS = ("hold", "rollout", "line")
 
 
-@dataclass(frozen=True)
-class Attempt:
+class Attempt(NamedTuple):  # a NamedTuple: built once per solve, several times cheaper than a frozen dataclass
     solver: str
     status: str
     iterations: int
@@ -130,6 +130,38 @@ class Solution:
     accepted: bool
     solver: str = ""  # the rung whose solution this is
     attempts: tuple[Attempt, ...] = ()
+    flat: np.ndarray | None = None  # the solver's results, w, g, lam_x, lam_g, 0.0 (the arrays above are views)
+
+
+@dataclass(frozen=True)
+class JobBuffer:
+    """One solve's inputs in one preallocated float64 array `flat` (its bytes are the job a solver process
+    receives), and views of it.  p = [Y, C, ref] is itself one view: the solver's parameter argument."""
+    flat: np.ndarray
+    w0: np.ndarray  # (nw,) the primal warm start
+    lam_x: np.ndarray  # (nw,) the multipliers' warm start (zeros: none)
+    lam_g: np.ndarray  # (ng,)
+    Y: np.ndarray  # (n_nb, N+1, n) the neighbours' predictions
+    C: np.ndarray  # (M, N+1, 2) the collision slots' trajectories
+    p: np.ndarray  # the NLP's parameter vector: Y, C, ref
+    x_init: np.ndarray  # (n,) x_bar(t_k), eq. (19b)
+    active: np.ndarray  # (n_nb,) 1.0 where the pair constrains the solve
+    limits: np.ndarray  # (n_nb,) the coupling limits
+    lower: np.ndarray  # (M,) the collision rows' lower bounds
+
+
+def job_buffer(nw: int, ng: int, n: int, m: int, N: int, n_nb: int, slots: int, ref: np.ndarray) -> JobBuffer:
+    sizes = (("w0", nw), ("lam_x", nw), ("lam_g", ng), ("Y", n_nb * (N + 1) * n), ("C", slots * (N + 1) * 2),
+             ("ref", n + m), ("x_init", n), ("active", n_nb), ("limits", n_nb), ("lower", slots))
+    flat = np.zeros(sum(k for _, k in sizes))
+    at, v = 0, {}
+    for name, k in sizes:
+        v[name] = flat[at:at + k]
+        at += k
+    v["ref"][:] = ref
+    p = flat[2 * nw + ng:2 * nw + ng + v["Y"].size + v["C"].size + n + m]
+    return JobBuffer(flat, v["w0"], v["lam_x"], v["lam_g"], v["Y"].reshape(n_nb, N + 1, n),
+                     v["C"].reshape(slots, N + 1, 2), p, v["x_init"], v["active"], v["limits"], v["lower"])
 
 
 _COLD_FNS: dict[tuple, tuple] = {}  # cold-start functions, one per model, horizon and input box
@@ -207,6 +239,20 @@ class NominalOCP:
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
         self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
         self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
+        self.jb = job_buffer(self.nw, self.ng, n, m, N, self.n_nb, slots, self._ref)  # prepare writes the job here
+        sw = n + m
+        self._x_idx = np.array([[k * sw + i for i in range(n)] for k in range(N + 1)], dtype=np.intp)
+        self._u_idx = np.array([[k * sw + n + i for i in range(m)] for k in range(N)], dtype=np.intp)
+        # shift_duals: stage k+1's multipliers at stage k, the last stage's repeated
+        self._shift_x = np.r_[sw:N * sw, (N - 1) * sw:N * sw, N * sw:self.nw].astype(np.intp)
+        self._shift_g = np.r_[sg:N * sg, (N - 1) * sg:N * sg, N * sg:self.ng].astype(np.intp)
+        # warm_start: [w0 | lam_x | lam_g] of the job buffer gathered from a result [w, g, lam_x, lam_g, 0] at once:
+        # w shifted by a stage (its last stage left to the caller: u_loc, x_N+), the multipliers by shift_duals
+        nw, ng, zero = self.nw, self.ng, 2 * self.nw + 2 * self.ng
+        self._warm_idx = np.concatenate([np.arange(sw, nw), np.full(sw, zero),  # w0 (its last stage: the caller's)
+                                         np.full(n, zero), nw + ng + self._shift_x[n:],  # lam_x (x_0's: zero)
+                                         2 * nw + ng + self._shift_g]).astype(np.intp)
+        self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
         key = nlp_key(self._nlp, plugin, opts)
@@ -290,22 +336,29 @@ class NominalOCP:
         self._ubg_active = {}
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n, m, N = self.n, self.m, self.N
-        xu = w[:N * (n + m)].reshape(N, n + m)
-        x = np.vstack([xu[:, :n], w[N * (n + m):][None, :]])
-        return x, xu[:, n:].copy()
+        """(x_bar (N+1, n), u_bar (N, m)) of w, as new arrays (one gather each)."""
+        return w[self._x_idx], w[self._u_idx]
 
     @staticmethod
     def pack(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.concatenate([np.hstack([x[:-1], u]).ravel(), x[-1]])
 
-    def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start."""
-        sw, sg = self.n + self.m, self.n + self.n_nb + self.slots
-        lx = np.concatenate([lam_x[sw:self.N * sw], lam_x[(self.N - 1) * sw:self.N * sw], lam_x[self.N * sw:]])
+    def shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Shift stage-wise multipliers by one stage (last stage repeated) for the warm start (into `out`)."""
+        lx, lg = out if out is not None else (np.empty(self.nw), np.empty(self.ng))
+        np.take(lam_x, self._shift_x, out=lx)
         lx[:self.n] = 0.0  # x_0 is fixed by its bounds
-        lg = np.concatenate([lam_g[sg:self.N * sg], lam_g[(self.N - 1) * sg:self.N * sg], lam_g[self.N * sg:]])
+        np.take(lam_g, self._shift_g, out=lg)
         return lx, lg
+
+    def warm_start(self, sol: "Solution") -> bool:
+        """jb's w0 (but its last stage), lam_x and lam_g from the last solution: the tail of its w and its
+        shifted multipliers (shift_duals), in one gather; False for a solution without its result array."""
+        if sol.flat is None:
+            return False
+        np.take(sol.flat, self._warm_idx, out=self.jb.flat[:self._warm_idx.size])
+        return True
 
     def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
         """lbg with the collision rows' lower bounds `lower` (M,): s_ij^2 of the agent in each slot, -inf when empty."""
@@ -327,37 +380,50 @@ class NominalOCP:
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None, collide=None) -> Solution:
         """Y: (n_nb, N+1, n) neighbour predictions; active: which pairs constrain this solve;
         collide: (C (M, N+1, 2) slot trajectories, (M,) lower bounds of their rows), when M > 0.
+        The inputs are copied into the job buffer `jb` (AgentController.prepare writes them there: solve_job)."""
+        jb = self.jb
+        jb.x_init[:] = x_init
+        if self.n_nb:
+            jb.Y[:] = Y
+        jb.active[:] = active
+        jb.w0[:] = w0
+        jb.lam_x[:] = 0.0 if lam_x0 is None else lam_x0
+        jb.lam_g[:] = 0.0 if lam_g0 is None else lam_g0
+        if self.slots:
+            jb.C[:], jb.lower[:] = collide
+        return self._solve()
+
+    def _solve(self) -> Solution:
+        """The solve of the job in `jb`.
 
         The ladder: the configured solver; if its result is not accepted (not finite, or a
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
         primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
+        jb, n = self.jb, self.n
         lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
-        lbw[:self.n] = x_init  # eq. (19b): x_bar(t_k) given
-        ubw[:self.n] = x_init
-        key = active.tobytes()
+        lbw[:n] = jb.x_init  # eq. (19b): x_bar(t_k) given
+        ubw[:n] = jb.x_init
+        key = jb.active.tobytes()
         ubg = self._ubg_active.get(key)
         if ubg is None:
             ubg = self._ubg.copy()
             if self.n_nb:
-                ubg[self._coupling_rows[:, ~active]] = np.inf
+                ubg[self._coupling_rows[:, jb.active == 0.0]] = np.inf
             self._ubg_active[key] = ubg
         lbg = self._lbg
         if self.slots:
-            C, lower = collide
-            lbg = self.collision_bounds(lower)
-        p = self._params(Y, C if self.slots else None)
-        zeros_x, zeros_g = self._zeros
-        args = [w0 if w0.dtype == float and w0.flags.c_contiguous else np.ascontiguousarray(w0, dtype=float),
-                p, lbw, ubw, lbg, ubg,
-                zeros_x if lam_x0 is None else np.ascontiguousarray(lam_x0, dtype=float),
-                zeros_g if lam_g0 is None else np.ascontiguousarray(lam_g0, dtype=float)]
-        sol = self._attempt(self.solver, self.solver_name, args, lbw, ubw, ubg, lbg)
+            lower = jb.lower.tobytes()
+            if self._lbg_lower is None or self._lbg_lower[0] != lower:
+                self._lbg_lower = (lower, self.collision_bounds(jb.lower))
+            lbg = self._lbg_lower[1]
+        args = [jb.w0, jb.p, lbw, ubw, lbg, ubg, jb.lam_x, jb.lam_g]  # the same arrays every solve
+        sol = self._attempt(self.solver, self.solver_name, args)
         if sol.accepted or not self.ladder:
             return sol
         first = sol
-        args[6:8] = zeros_x, zeros_g  # IPOPT starts from the primal guess; its multipliers start at zero
-        sol = self._attempt(self.rescue(), RESCUE, args, lbw, ubw, ubg, lbg)
+        args[6:8] = self._zeros  # IPOPT starts from the primal guess; its multipliers start at zero
+        sol = self._attempt(self.rescue(), RESCUE, args)
         if not sol.accepted:
             sol, first = first, sol  # every rung failed: the first rung's point, as without the ladder
         sol.attempts = first.attempts + sol.attempts if sol.accepted else sol.attempts + first.attempts
@@ -365,22 +431,27 @@ class NominalOCP:
         return sol
 
     def solve_job(self, job) -> Solution:
-        """Solve an `AgentController.prepare` job (in any process holding this OCP)."""
-        if np.asarray(job.limits, dtype=float).tobytes() != self.limits.tobytes():
-            self.set_limits(job.limits)
+        """Solve an `AgentController.prepare` job (in any process holding this OCP): written into this OCP's
+        job buffer (prepare, or the solver process's decoding) or copied there."""
+        if job.limits.tobytes() != self.limits.tobytes():
+            self.set_limits(job.limits.copy())
+        if job.buf is self.jb.flat:
+            return self._solve()
         collide = {"collide": job.collide} if job.collide is not None else {}
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
 
-    def _attempt(self, solver, name: str, args: list, lbw, ubw, ubg, lbg) -> Solution:
+    def _attempt(self, solver, name: str, args: list) -> Solution:
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        w, g, lam_x, lam_g = solver.call(args)
+        r = solver.call(args)  # w, g, lam_x, lam_g, 0.0
         elapsed = time.perf_counter() - t0
+        nw, ng = self.nw, self.ng
+        w, g, lam_x, lam_g = r[:nw], r[nw:nw + ng], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
         status, iters = solver.status()
         viol = solver.violation(args, w, g)  # NaN when not finite
         x, u = self.unpack(w)
         accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
-                        (Attempt(name, status, iters, elapsed, accepted),))
+                        (Attempt(name, status, iters, elapsed, accepted),), r)
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray,
                    collide=None) -> list[tuple[float, str]]:
