@@ -157,6 +157,10 @@ class AgentController:
         p = self.near_inbox[j].get(step - 1)
         return None if p is None else p.x_bar[1, list(self._pos[j])]
 
+    def plan_position(self, plan: Plan, stage: int) -> np.ndarray:
+        """The position p_j of stage `stage` of agent j's plan (j = plan.agent_id; after set_bodies)."""
+        return plan.x_bar[stage, list(self._pos[plan.agent_id])]
+
     def _watched(self, step: int) -> list[int]:
         """The agents whose plan step-1 this one waits for: ||p_i^{k-E} - p_j^{k-E}|| < the watch radius."""
         k = step - spatial.LAG
@@ -321,6 +325,14 @@ class AgentController:
         self.basis.pop(j, None)
         self.notices[j].clear()
         self.near_inbox.get(j, {}).clear()
+
+    def rejoin(self, j: int) -> bool:
+        """Agent j, dropped, is back (its plan came): coupled again from that plan on; False if it was not
+        dropped."""
+        if j not in self.lost:
+            return False
+        self.lost.discard(j)
+        return True
 
     # ------------------------------------------------------------ the loop
     def on_tick(self, tick: int, x: np.ndarray) -> Output:

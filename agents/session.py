@@ -3,11 +3,15 @@
 The shell feeds it what arrives (`receive_message`, `receive_liveliness`,
 `receive_replies`) and the time, and carries out the actions it returns; it calls
 `respond` after each batch of events (answer the newest state: microseconds) and
-`work` when nothing is waiting (one solve).  Phases:
+`work` when nothing is waiting (one solve).  Phases (TRANSITIONS, drawn in
+docs/architecture.md):
 
 joining      declared; waits for the plant's `start`
 discovering  every roster agent alive -> query their announcements
 ready        neighbours from the announced x0, plans subscribed, `ready` sent
+restarting   states arrive, no plan of its own yet: its first plan (of step
+             first_step: 0 at the start, later after a restart) starts from the
+             measured state of that instant, whenever Algorithm 1 lets it start
 running      answers states; plans step k+1 as soon as Algorithm 1 allows it
 done         a Finish action was returned
 
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import replace
+from enum import StrEnum
 
 import numpy as np
 
@@ -34,6 +39,7 @@ from tubempc.problem import spatial
 from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe,
                                       Watch)
 from tubempc.protocol.codec import ProtocolError, decode, encode, encode_trusted
+from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 
@@ -61,18 +67,47 @@ def _cmds_key(run: str, ids: tuple[int, ...]) -> str:
     return keys.cmds(run, ids)
 
 
-_last_graph: tuple = (None, None)
-
-
 def _graph_and_rank(anns: dict[int, Announce], priority: str) -> tuple[dict, dict]:
     """The neighbour graph of the announced x0 and ranges, and its priority rank; the agents a process
     hosts see the same announcements, so it is computed once for all of them (O(N^2))."""
-    global _last_graph
-    key = (priority, tuple((j, a.x0.tobytes(), a.sensing_range) for j, a in sorted(anns.items())))
-    if _last_graph[0] != key:
-        graph = neighbour_graph({j: a.x0 for j, a in anns.items()}, {j: a.sensing_range for j, a in anns.items()})
-        _last_graph = (key, (graph, priority_rank(graph, priority)))
-    return _last_graph[1]
+    return _graph_of(priority, tuple((j, tuple(a.x0.tolist()), a.sensing_range) for j, a in sorted(anns.items())))
+
+
+@functools.lru_cache(maxsize=4)
+def _graph_of(priority: str, anns: tuple) -> tuple[dict, dict]:
+    """_graph_and_rank on a hashable key: (priority, ((j, x0_j, d_j), ...)) sorted by j."""
+    graph = neighbour_graph({j: np.array(x0) for j, x0, _ in anns}, {j: d for j, _, d in anns})
+    return graph, priority_rank(graph, priority)
+
+
+class Phase(StrEnum):
+    JOINING = "joining"
+    DISCOVERING = "discovering"
+    READY = "ready"
+    RESTARTING = "restarting"
+    RUNNING = "running"
+    DONE = "done"
+
+
+class Event(StrEnum):
+    START = "start"  # the plant's first `start`, this agent in its roster
+    JOINED = "joined"  # every roster agent's announcement: neighbours known, plans subscribed, `ready` sent
+    FIRST_STATE = "first state"  # the plant's first state reached this agent
+    RESTART = "restart"  # its nominal state starts over from a later measurement (restart_at)
+    FIRST_PLAN = "first plan"  # its first plan since joining or restarting is adopted
+    END = "end"  # stop, abort, or a failure: a Finish action goes with it (accepted anywhere: idempotent)
+
+
+TRANSITIONS = {
+    (Phase.JOINING, Event.START): Phase.DISCOVERING,
+    (Phase.DISCOVERING, Event.JOINED): Phase.READY,
+    (Phase.READY, Event.FIRST_STATE): Phase.RESTARTING,
+    (Phase.RESTARTING, Event.RESTART): Phase.RESTARTING,
+    (Phase.RESTARTING, Event.FIRST_PLAN): Phase.RUNNING,
+    (Phase.RUNNING, Event.RESTART): Phase.RESTARTING,
+    **every(Phase, Event.END, Phase.DONE),
+}
+LIVE = frozenset({Phase.RESTARTING, Phase.RUNNING})  # the run is on: states arrive and are answered
 
 
 class AgentSession:
@@ -82,7 +117,7 @@ class AgentSession:
         self.spec = scn.agent(self.id)
         self.ctrl_ready, self.make_controller = controller, make_controller
         self.join_timeout = join_timeout
-        self.phase = "joining"
+        self.machine = Machine(f"agent {self.id}", TRANSITIONS, Phase.JOINING)
         self.ctrl: AgentController | None = None
         self.clock = "lockstep"
         self.run_id = 0  # the identity of the plant's run, bound at its first `start`
@@ -90,7 +125,6 @@ class AgentSession:
         self.alive: set[int] = set()
         self.subscribers: set[int] = set()
         self.consumers: set[int] = set()
-        self.lost: set[int] = set()
         self.plant_alive = False
         self.querying = False
         self.query_again_at: float | None = None  # an announcement was missing: ask again then (REQUERY_INTERVAL)
@@ -139,13 +173,17 @@ class AgentSession:
         return [Log("WARN", f"agent {self.id}: rejected message #{n} on {key}: {exc.reason}")] if worth_logging(n) \
             else []
 
+    @property
+    def phase(self) -> Phase:
+        return self.machine.phase
+
     def _fail(self, reason: str) -> list:
-        self.phase = "done"
+        self.machine.fire(Event.END)
         return [Finish("failed", f"agent {self.id}: {reason}")]
 
     # ------------------------------------------------------------ events
     def receive_message(self, key: str, data: bytes, now: float) -> list:
-        if self.phase == "done":
+        if self.phase is Phase.DONE:
             return []
         try:
             if key == self._key_states:
@@ -163,22 +201,23 @@ class AgentSession:
             return self._reject(key, exc)
 
     def _control(self, ctl: Control, now: float) -> list:
-        if self.phase != "joining" and ctl.run_id != self.run_id:
+        if self.phase is not Phase.JOINING and ctl.run_id != self.run_id:
             raise ProtocolError(f"control '{ctl.kind}' of run id {ctl.run_id}, not of the plant this agent joined",
                                 "run_id")
-        if self.phase == "joining" and ctl.kind != "start":  # no plant joined yet: no `stop` can be its
+        if self.phase is Phase.JOINING and ctl.kind != "start":  # no plant joined yet: no `stop` can be its
             raise ProtocolError(f"control '{ctl.kind}' before any start", "run_id")
         if ctl.kind == "start":
-            if self.phase == "joining":
+            if self.phase is Phase.JOINING:
                 if self.id not in ctl.roster:
                     return self._fail(f"not in the plant's roster {list(ctl.roster)}")
-                self.roster, self.clock, self.phase = ctl.roster, ctl.clock, "discovering"
+                self.roster, self.clock = ctl.roster, ctl.clock
+                self.machine.fire(Event.START)
                 self.run_id = ctl.run_id
                 return self._maybe_query()
-            if self.phase in ("ready", "running"):  # the plant repeats `start` until everyone is ready
+            if self.phase is Phase.READY or self.phase in LIVE:  # the plant repeats `start` until everyone is ready
                 return [Publish(keys.ready(self.run, self.id), self._ready())]
             return []
-        self.phase = "done"
+        self.machine.fire(Event.END)
         if ctl.kind == "abort":
             return [Finish("aborted", f"agent {self.id}: the plant aborted the run: {ctl.reason}")]
         return [Finish("completed")]
@@ -188,7 +227,7 @@ class AgentSession:
                             from_step=self.ctrl.first_step))
 
     def _maybe_query(self) -> list:
-        if self.phase == "discovering" and not self.querying and self.query_again_at is None \
+        if self.phase is Phase.DISCOVERING and not self.querying and self.query_again_at is None \
                 and set(self.roster) <= self.alive:
             self.querying = True
             return [Query(keys.announce_all(self.run))]
@@ -213,45 +252,55 @@ class AgentSession:
             raise ProtocolError(f"state for tick {st.tick}, not after {self.last_tick}", "stale")
         if st.tick > self.scn.steps * self.scn.feedback_rate:
             raise ProtocolError(f"state for tick {st.tick}, after the last tick of the run", "range")
+        if st.x.shape != (self.spec.n,):
+            raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
         out = []
+        first_tick = self.first_tick
+        planless = self.phase is not Phase.RUNNING  # ready or restarting: its first plan is not made yet
         gap = self.last_tick >= 0 and self.clock == "realtime" and st.tick - self.last_tick > self.ctrl.rate
         # dropped while it thought itself running (not while it is restarting: no plan yet, or its first
         # instant not reached, by which time the plant has its `ready`; if not, it asks again)
-        dropped = dropped and self.ctrl.plan is not None and st.tick >= self.ctrl.first_step * self.ctrl.rate
+        dropped = dropped and not planless and st.tick >= first_tick
         # restarting, and the state of its first instant never came (dropped, or overtaken by a newer one):
         # its first plan cannot start from it, so it asks for a later instant
-        missed = self.ctrl.plan is None and self.first_state is None and self.last_tick >= 0 and \
-            st.tick > self.ctrl.first_step * self.ctrl.rate
+        missed = planless and self.first_state is None and self.last_tick >= 0 and st.tick > first_tick
         # realtime, restarting, a whole sampling period past its first instant, and its first solve cannot
         # start: a neighbour plan it waits for was lost (sent while this process was frozen, say) and never
         # comes (B9). A solve that is merely slow is waited for: its plan is late, not missing.
-        missed = missed or (self.ctrl.plan is None and self.clock == "realtime" and self.last_tick >= 0
-                            and not self.solving and st.tick >= (self.ctrl.first_step + 1) * self.ctrl.rate
+        missed = missed or (planless and self.clock == "realtime" and self.last_tick >= 0 and not self.solving
+                            and st.tick >= first_tick + self.ctrl.rate
                             and bool(self.ctrl.waiting_for(self.ctrl.first_step)))
-        if (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed:
+        restart = (self.last_tick < 0 and st.tick > 0) or gap or dropped or missed
+        if not restart and self.clock == "lockstep" and st.tick != self.last_tick + 1:
+            raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
+        if self.phase is Phase.READY:
+            self.machine.fire(Event.FIRST_STATE)
+        if restart:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
-            # or without the state of its first instant: start over from the measurement three instants on, so that every neighbour plan it
-            # needs is made after now
+            # or without the state of its first instant: start over from the measurement three instants on,
+            # so that every neighbour plan it needs is made after now
             why = f"no state for {st.tick - self.last_tick} ticks" if gap else \
                 "the plant drives its body with the safe input" if dropped else \
                 f"no first plan for its first instant {self.ctrl.first_step}" if missed else \
                 "joined a running run"
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
+            self.machine.fire(Event.RESTART)
             self.first_state = None
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
                                f"measurement at step {self.ctrl.first_step}")]
-        elif self.clock == "lockstep" and st.tick != self.last_tick + 1:
-            raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
-        if st.x.shape != (self.spec.n,):
-            raise ProtocolError(f"state of shape {st.x.shape}, agent {self.id} has {self.spec.n} states", "shape")
         if self.state is not None:  # newest state wins: the older one is never answered
             self.counters["dropped_states"] += 1
-        if self.ctrl.plan is None and st.tick == self.ctrl.first_step * self.ctrl.rate:
+        if self.phase is Phase.RESTARTING and st.tick == self.first_tick:
             self.first_state = st  # the first plan starts from it, whenever Algorithm 1 lets it start
-        self.last_tick, self.state, self.phase = st.tick, st, "running"
+        self.last_tick, self.state = st.tick, st
         return out
+
+    @property
+    def first_tick(self) -> int:
+        """The tick of its first plan's instant (step first_step: 0, or the step it restarts from)."""
+        return self.ctrl.first_step * self.ctrl.rate
 
     def _neighbours_message(self, p: Plan | Unchanged, what: str = "plan") -> None:
         """The checks every plan or notice of a neighbour passes."""
@@ -282,8 +331,7 @@ class AgentSession:
         self._neighbours_message(p)
         self._check_shape(p)
         out = []
-        if p.agent_id in self.ctrl.lost:  # it came back: coupled again from its first plan on
-            self.ctrl.lost.discard(p.agent_id)
+        if self.ctrl.rejoin(p.agent_id):  # it came back: coupled again from its first plan on
             out.append(Log("WARN", f"agent {self.id}: neighbour {p.agent_id} rejoined at step {p.step}"))
         self.ctrl.receive_plan(p)
         return out
@@ -296,21 +344,21 @@ class AgentSession:
             raise ProtocolError(f"near plan of agent {p.agent_id}, not of another agent of this run", "agent_id")
         self._check_window(p)
         self._check_shape(p)
-        pos = list(self.ctrl._pos[p.agent_id])
-        if spatial.cell_of(p.x_bar[0, pos], self.ctrl.reach.cell) != cell:
+        p0 = self.ctrl.plan_position(p, 0)
+        if spatial.cell_of(p0, self.ctrl.reach.cell) != cell:
             raise ProtocolError(f"near plan of agent {p.agent_id} under cell {cell}, not the cell of its position "
-                                f"{p.x_bar[0, pos].tolist()}", "range")
+                                f"{p0.tolist()}", "range")
         if p.agent_id not in self.ctrl.lost:
             self.ctrl.receive_plan(p)
         return []
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
-        if self.phase == "done":
+        if self.phase is Phase.DONE:
             return []
         if key == keys.plant_alive(self.run):
             if alive:
                 self.plant_alive = True
-            elif self.plant_alive and self.phase != "joining":
+            elif self.plant_alive and self.phase is not Phase.JOINING:
                 # a token under this key went; ask whether the plant's own is still there (an impostor's
                 # token, or one the ACL never let through, can go without the plant going)
                 self.pending_query = "plant"
@@ -323,17 +371,15 @@ class AgentSession:
         if "/alive/sub/" in key:  # "agent j has subscribed to my plans"
             new = alive and j not in self.subscribers
             (self.subscribers.add if alive else self.subscribers.discard)(j)
-            if new and self.phase == "running" and self.sent_plans:
+            if new and self.phase in LIVE and self.sent_plans:
                 # a neighbour that (re)joined mid-run: its subscription may have come after my newest plans
                 return [Publish(keys.plan(self.run, self.id), data) for _, data in sorted(self.sent_plans.items())]
             return []
         if alive:
             self.alive.add(j)
-            self.lost.discard(j)
             return self._maybe_query()
         self.alive.discard(j)
         if self.ctrl is not None and j in self.ctrl.neighbours and self.last_tick < self.scn.steps * self.scn.feedback_rate:
-            self.lost.add(j)
             self.ctrl.drop(j)
             return [Log("WARN", f"agent {self.id}: neighbour {j} left the run; its coupling constraint is dropped")]
         if self.ctrl is not None and j in self.ctrl.near_inbox and j not in self.ctrl.lost:
@@ -370,7 +416,7 @@ class AgentSession:
             if a.agent_id in self.roster:
                 found[a.agent_id] = a
         missing = set(self.roster) - set(found)
-        if self.phase != "discovering":
+        if self.phase is not Phase.DISCOVERING:
             return out
         if missing:  # asked again in REQUERY_INTERVAL s, from `advance`: never from here (B11: that recursed)
             self.missing = missing
@@ -403,7 +449,7 @@ class AgentSession:
             out += self._join_near(anns, set(nb))
         out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
         out.append(Publish(keys.ready(self.run, self.id), self._ready()))
-        self.phase = "ready"
+        self.machine.fire(Event.JOINED)
         return out
 
     def _join_near(self, anns: dict[int, Announce], nb: set[int]) -> list:
@@ -431,10 +477,10 @@ class AgentSession:
 
     def _near_publish(self, plan: Plan, data: bytes) -> list:
         """The plan also under the cell of p_i^k, then the cells around p_i^k and p_i^{k+1}."""
-        pos = list(self.ctrl._pos[self.id])
-        cell = spatial.cell_of(plan.x_bar[0, pos], self.ctrl.reach.cell)
+        p0, p1 = self.ctrl.plan_position(plan, 0), self.ctrl.plan_position(plan, 1)
+        cell = spatial.cell_of(p0, self.ctrl.reach.cell)
         return [Publish(keys.near(self.run, *cell, self.id), data, droppable=self.clock == "realtime")] + \
-            self._resubscribe([plan.x_bar[0, pos], plan.x_bar[1, pos]])
+            self._resubscribe([p0, p1])
 
     # ------------------------------------------------------------ the loop
     def _command(self, st: State) -> list:
@@ -465,15 +511,15 @@ class AgentSession:
     def respond(self, now: float) -> list:
         """Answer the newest state if its plan exists; in realtime, replace a missing plan by the candidate."""
         st = self.state
-        if self.phase != "running" or st is None:
+        if self.phase not in LIVE or st is None:
             return []
         step = st.tick // self.ctrl.rate
         out = []
-        if self.ctrl.plan is None and st.tick < self.ctrl.first_step * self.ctrl.rate:
+        if self.phase is Phase.RESTARTING and st.tick < self.first_tick:
             self.state = None  # joined mid-run: the plant drives this body until the first plan
             return []
         if not self.ctrl.has_plan(step):
-            if self.clock != "realtime" or self.ctrl.plan is None:
+            if self.clock != "realtime" or self.phase is Phase.RESTARTING:
                 if self.waiting_since is None:
                     self.waiting_since = now
                 return []
@@ -485,16 +531,21 @@ class AgentSession:
 
     def can_work(self) -> bool:
         """A solve is possible now: the next plan's inputs are all here."""
-        if self.phase != "running" or self.ctrl is None or self.solving:
+        if self.phase not in LIVE or self.solving:
             return False
         step = self.ctrl.next_step
         if step > self.scn.steps or step > self.last_tick // self.ctrl.rate + 1:  # plan k+1 during [t_k, t_k+1)
             return False
         first = self.first_state
-        if self.ctrl.plan is None and not (first is not None and first.tick == step * self.ctrl.rate
-                                           and self.consumers <= self.subscribers | self.lost):
+        if self.phase is Phase.RESTARTING and not (first is not None and first.tick == step * self.ctrl.rate
+                                                   and not self._unsubscribed()):
             return False  # the first plan (step 0, or a rejoin) starts from the measured state of its instant
         return not self.ctrl.waiting_for(step)
+
+    def _unsubscribed(self) -> set[int]:
+        """The consumers still in the run (their token up) not yet subscribed to its plans: its first plan
+        waits for them, so that it reaches them."""
+        return (self.consumers & self.alive) - self.subscribers
 
     def work(self, now: float) -> list:
         """One solve of Algorithm 1, here (call only when can_work())."""
@@ -505,7 +556,7 @@ class AgentSession:
         """The next solve as a job for the shell's solver (call only when can_work()); its solution
         goes to finish_work.  Feedback goes on meanwhile."""
         self.solving = True
-        return self.ctrl.prepare(self.ctrl.next_step, self.first_state.x if self.ctrl.plan is None else None)
+        return self.ctrl.prepare(self.ctrl.next_step, self.first_state.x if self.phase is Phase.RESTARTING else None)
 
     def finish_work(self, job: PlanJob, sol: Solution, now: float) -> list:
         """Publish the plan of a solved job; a job overtaken meanwhile (its step got the candidate, or the
@@ -516,16 +567,18 @@ class AgentSession:
             self.counters["stale_solves"] += 1
             return [Log("WARN", f"agent {self.id}: the step-{job.step} solve ended after its plan was replaced "
                                 f"({sol.solve_time_s * 1e3:.1f} ms); dropped")]
+        if self.phase is Phase.RESTARTING:
+            self.machine.fire(Event.FIRST_PLAN)
         return self._publish_plan(*adopted)
 
     def next_deadline(self) -> float | None:
-        if self.plant_gone_at is not None and self.phase != "done":
+        if self.plant_gone_at is not None and self.phase is not Phase.DONE:
             return self.plant_gone_at + PLANT_GRACE
-        if self.phase == "discovering" and self.query_again_at is not None:
+        if self.phase is Phase.DISCOVERING and self.query_again_at is not None:
             return min(self.query_again_at, self.deadline)
-        if self.phase in ("joining", "discovering", "ready"):
+        if self.phase in (Phase.JOINING, Phase.DISCOVERING, Phase.READY):
             return self.deadline
-        if self.phase == "running" and self.waiting_since is not None and self.clock == "lockstep":
+        if self.phase in LIVE and self.waiting_since is not None and self.clock == "lockstep":
             return self.waiting_since + LOCKSTEP_PLAN_TIMEOUT
         return None
 
@@ -536,20 +589,20 @@ class AgentSession:
             return []
         if self.plant_gone_at is not None:
             return self._fail("the plant left the run")
-        if self.phase == "discovering" and self.query_again_at is not None and now < self.deadline:
+        if self.phase is Phase.DISCOVERING and self.query_again_at is not None and now < self.deadline:
             self.query_again_at = None
             return self._maybe_query()
-        if self.phase == "joining":
+        if self.phase is Phase.JOINING:
             return self._fail(f"no start from a plant on run '{self.run}' within {self.join_timeout:.0f} s")
-        if self.phase == "discovering":
+        if self.phase is Phase.DISCOVERING:
             missing = sorted(set(self.roster) - self.alive)
             return self._fail(f"agents {missing} never appeared" if missing else
                               f"no announcement from agents {sorted(self.missing)} within {self.join_timeout:.0f} s "
                               "although their liveliness tokens are up (a token without its agent?)")
-        if self.phase == "ready":
+        if self.phase is Phase.READY:
             return self._fail("the plant sent no state within the join timeout")
         step = self.ctrl.next_step
-        if self.ctrl.plan is None and not self.consumers <= self.subscribers | self.lost:
-            return self._fail(f"agents {sorted(self.consumers - self.subscribers)} never subscribed to its plans")
+        if self.phase is Phase.RESTARTING and self._unsubscribed():
+            return self._fail(f"agents {sorted(self._unsubscribed())} never subscribed to its plans")
         return self._fail(f"no step-{step} plan from agents {list(self.ctrl.waiting_for(step))} within "
                           f"{LOCKSTEP_PLAN_TIMEOUT:.0f} s")

@@ -1,8 +1,10 @@
 """The plant's side of the protocol as a sans-I/O state machine: it owns time and the world.
 
-Phases: joining (wait until every agent's token is up) -> starting (`start`,
-repeated until every agent is ready) -> running (one tick: states out, commands
-in) -> draining (plans still on their way, at most DRAIN s) -> done.
+Phases (TRANSITIONS, drawn in docs/architecture.md): joining (wait until every
+agent's token is up) -> starting (`start`, repeated until every agent is ready)
+-> running (one tick: states out, commands in; realtime: -> waiting for the
+wall clock -> running) -> draining (plans still on their way, at most DRAIN s)
+-> done.  The run's figures are in one RunStats (`stats`).
 
 lockstep: tick n+1 starts when every command of tick n has arrived, so the run
 equals `tubempc sim` bit for bit.  realtime: tick n's commands are due by the
@@ -11,6 +13,9 @@ is a missed deadline and the previous command is held.  Every solve is recorded
 however late its command arrives.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -22,11 +27,66 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
 
 LOCKSTEP_TIMEOUT = 60.0  # s without a command for a lockstep tick: the agent has failed
 START_REPEAT = 0.5  # s between repeated `start` broadcasts (a put can race a fresh subscription)
 DRAIN = 1.0  # s to wait at the end for plans still on their way
+
+
+class Phase(StrEnum):
+    JOINING = "joining"
+    STARTING = "starting"
+    RUNNING = "running"
+    WAITING = "waiting"
+    DRAINING = "draining"
+    DONE = "done"
+
+
+class Event(StrEnum):
+    JOINED = "joined"  # every agent's liveliness token is up
+    READY = "ready"  # every agent is ready: tick 0's states go out
+    STEPPED = "stepped"  # realtime: a tick recorded and the world stepped; the next one starts on the wall clock
+    DUE = "due"  # realtime: the next tick's time has come; its states go out
+    LAST_TICK = "last tick"  # the last tick recorded: the last plans may still be on their way
+    END = "end"  # `stop` after the drain, an abort, or a failure (accepted anywhere: the shell may abort on its way out)
+
+
+TRANSITIONS = {
+    (Phase.JOINING, Event.JOINED): Phase.STARTING,
+    (Phase.STARTING, Event.READY): Phase.RUNNING,
+    (Phase.RUNNING, Event.STEPPED): Phase.WAITING,  # lockstep: the next tick's states go out at once, still running
+    (Phase.WAITING, Event.DUE): Phase.RUNNING,
+    (Phase.RUNNING, Event.LAST_TICK): Phase.DRAINING,
+    **every(Phase, Event.END, Phase.DONE),
+}
+LIVE = frozenset({Phase.RUNNING, Phase.WAITING})  # the run is on: ticks go out
+
+
+@dataclass
+class RunStats:
+    """The run's figures: what summary.json, the status line and the record report; the protocol decides
+    nothing on them."""
+    latency: list[float] = field(default_factory=list)  # state out -> command in, per agent and tick
+    tick_times: list[float] = field(default_factory=list)  # states out -> the tick recorded
+    missed: dict[int, int] = field(default_factory=dict)  # missed deadlines per agent (logs: the first ten, then
+    # every hundredth)
+    rejected: int = 0  # messages the plant rejected
+    agent_rejected: dict[int, int] = field(default_factory=dict)  # what each agent rejected (its newest solve says)
+    first_solve_at: float | None = None  # when the first solve's record arrived
+    loop_t0: float = 0.0  # when tick 0 went out
+    loop_time: float = 0.0  # tick 0 out -> the last tick recorded
+
+    def rejected_total(self) -> int:
+        return self.rejected + sum(self.agent_rejected.values())
+
+    def info(self, lost) -> dict:
+        """Timing figures of the run for summary.json."""
+        lat, tt = np.array(self.latency), np.array(self.tick_times)
+        pct = (lambda a, q: float(np.percentile(a, q)) if a.size else None)
+        return {"latency_p50_s": pct(lat, 50), "latency_p99_s": pct(lat, 99), "tick_time_median_s": pct(tt, 50),
+                "tick_time_p95_s": pct(tt, 95), "lost": sorted(lost)}
 
 
 class PlantSession:
@@ -43,7 +103,10 @@ class PlantSession:
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
-        self.phase = "joining"
+        self.machine = Machine("plant", TRANSITIONS, Phase.JOINING)
+        self._handlers = {Phase.JOINING: self._joining, Phase.STARTING: self._starting, Phase.RUNNING: self._running,
+                          Phase.WAITING: self._waiting, Phase.DRAINING: self._draining}
+        self.stats = RunStats(agent_rejected={i: 0 for i in scn.ids})
         self.started = False  # the run is this plant's: every agent is ready and tick 0 went out
         self.alive: set[int] = set()
         self.ready: dict[int, tuple[int, ...]] = {}
@@ -52,23 +115,27 @@ class PlantSession:
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self.last_tick = {i: -1 for i in scn.ids}
-        self.agent_rejected = {i: 0 for i in scn.ids}
-        self.rejected = 0
         self.deadline = 0.0
         self.next_start = 0.0
         self.tick_start = 0.0  # when the current tick's states went out
         self.t0: float | None = None  # wall time of tick 0 in realtime (ticks follow t0 + n h)
-        self.first_solve_at: float | None = None
-        self.tick_times: list[float] = []
-        self.latency: list[float] = []  # state out -> command in, per agent and tick
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
         self.rejoined: set[int] = set()  # agents taken back whose first command has not come yet
         self.last_heard: dict[int, float] = {}
         self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
-        self.missed: dict[int, int] = {}  # missed deadlines per agent (the first ten logged, then every hundredth)
-        self.loop_time = 0.0
-        self._loop_t0 = 0.0
+
+    @property
+    def phase(self) -> Phase:
+        return self.machine.phase
+
+    @property
+    def loop_time(self) -> float:
+        return self.stats.loop_time
+
+    @property
+    def first_solve_at(self) -> float | None:
+        return self.stats.first_solve_at
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -78,7 +145,7 @@ class PlantSession:
 
     def receive_replies(self, replies: list, now: float) -> list:
         if replies:  # refused before it said anything: nothing to abort
-            self.phase = "done"
+            self.machine.fire(Event.END)
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
         return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)),
@@ -112,9 +179,9 @@ class PlantSession:
         return np.clip(u, spec.input_box[:, 0], spec.input_box[:, 1])
 
     def _reject(self, key: str, exc: ProtocolError) -> list:
-        self.rejected += 1
-        return self._event(f"rejected message #{self.rejected} on {key}: {exc.reason}", "WARN") \
-            if worth_logging(self.rejected) else []
+        self.stats.rejected += 1
+        n = self.stats.rejected
+        return self._event(f"rejected message #{n} on {key}: {exc.reason}", "WARN") if worth_logging(n) else []
 
     def _control(self, kind: str, reason: str = "") -> bytes:
         return encode(Control(kind=kind, roster=tuple(self.scn.ids), reason=reason[:200], clock=self.clock,
@@ -122,7 +189,7 @@ class PlantSession:
 
     def abort(self, reason: str) -> list:
         """The run cannot go on: tell the agents."""
-        self.phase = "done"
+        self.machine.fire(Event.END)
         return [Publish(keys.control(self.run), self._control("abort", reason))]
 
     def _fail(self, reason: str) -> list:
@@ -138,21 +205,21 @@ class PlantSession:
             out = [] if i in self.alive else self._event(
                 f"agent {i} joined" + ("" if i in self.ids else " (not in the scenario)"))
             self.alive.add(i)
-            if i in self.lost and self.phase in ("running", "waiting"):  # a restart: let it join the run
+            if i in self.lost and self.phase in LIVE:  # a restart: let it join the run
                 out.append(Publish(keys.control(self.run), self._control("start")))
             return out
         was_alive = i in self.alive
         self.alive.discard(i)
-        if i in self.ids and was_alive and self.phase == "joining":  # B10: do not wait the join out for it
+        if i in self.ids and was_alive and self.phase is Phase.JOINING:  # B10: do not wait the join out for it
             return self._fail(f"agent {i} left before the run started (its process ended while the others joined)")
-        if i in self.ids and (self.phase == "starting" or (self.phase == "running" and self.world.tick == 0)):
+        if i in self.ids and (self.phase is Phase.STARTING or (self.phase is Phase.RUNNING and self.world.tick == 0)):
             return self._fail(f"agent {i} left before the run started")  # the others' t = 0 plans need it
-        if i in self.ids and i not in self.lost and self.phase in ("running", "waiting"):
+        if i in self.ids and i not in self.lost and self.phase in LIVE:
             return self._lose(i, "left the run")
         return self._event(f"agent {i} left", "WARN")
 
     def receive_message(self, key: str, data: bytes, now: float) -> list:
-        if self.phase == "done":
+        if self.phase is Phase.DONE:
             return []
         try:
             if key.startswith(self._cmds_prefix):
@@ -265,8 +332,8 @@ class PlantSession:
     def _command(self, c: Command, now: float) -> list:
         self.last_tick[c.agent_id] = c.tick
         out = []
-        if c.tick != self.world.tick or self.phase != "running":  # too late for its tick: counted as missed
-            if not worth_logging(self.missed.get(c.agent_id, 1)):
+        if c.tick != self.world.tick or self.phase is not Phase.RUNNING:  # too late for its tick: counted as missed
+            if not worth_logging(self.stats.missed.get(c.agent_id, 1)):
                 return out
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
                                      f"{self.world.tick}", "WARN")
@@ -276,14 +343,14 @@ class PlantSession:
         self.silent[c.agent_id] = 0
         self.rejoined.discard(c.agent_id)
         self.last_heard[c.agent_id] = now
-        self.latency.append(now - self.tick_start)
+        self.stats.latency.append(now - self.tick_start)
         return out
 
     def _solve(self, i: int, solve, now: float) -> list:
         self.rec.solve(i, solve)
-        self.agent_rejected[i] = solve.rejected
-        if self.first_solve_at is None:
-            self.first_solve_at = now
+        self.stats.agent_rejected[i] = solve.rejected
+        if self.stats.first_solve_at is None:
+            self.stats.first_solve_at = now
         out = []
         if solve.fallback:
             out += self._event(f"agent {i}: fallback at step {solve.step} ({solve.status})", "WARN", observe=False)
@@ -294,31 +361,28 @@ class PlantSession:
 
     def run_info(self) -> dict:
         """Timing figures of the run for summary.json."""
-        lat, tt = np.array(self.latency), np.array(self.tick_times)
-        pct = (lambda a, q: float(np.percentile(a, q)) if a.size else None)
-        return {"latency_p50_s": pct(lat, 50), "latency_p99_s": pct(lat, 99), "tick_time_median_s": pct(tt, 50),
-                "tick_time_p95_s": pct(tt, 95), "lost": sorted(self.lost)}
+        return self.stats.info(self.lost)
 
     def tick_complete(self) -> bool:
         """The running tick has every command it waits for (the lost agents' are the safe input)."""
-        return self.phase == "running" and self.cmds.keys() | self.lost >= self.ids
+        return self.phase is Phase.RUNNING and self.cmds.keys() | self.lost >= self.ids
 
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:
-        return None if self.phase == "done" else self.deadline
+        return None if self.phase is Phase.DONE else self.deadline
 
     def advance(self, now: float) -> list:
         """Everything that the events so far and the time allow: start, ticks, the end."""
         out: list = []
-        while self.phase != "done":
-            step = getattr(self, f"_{self.phase}")(now, out)
-            if not step:
+        while self.phase is not Phase.DONE:  # each phase's handler: True if it moved on
+            if not self._handlers[self.phase](now, out):
                 break
         return out
 
     def _joining(self, now: float, out: list) -> bool:
         if self.ids <= self.alive:
-            self.phase, self.deadline = "starting", now + self.join_timeout
+            self.machine.fire(Event.JOINED)
+            self.deadline = now + self.join_timeout
             self.next_start = now
             return True
         if now >= self.deadline:
@@ -328,7 +392,8 @@ class PlantSession:
 
     def _starting(self, now: float, out: list) -> bool:
         if self.ids <= set(self.ready):
-            self.phase, self._loop_t0, self.started = "running", now, True
+            self.machine.fire(Event.READY)
+            self.stats.loop_t0, self.started = now, True
             self.last_heard = {i: now for i in self.ids}
             out += self._states(now)
             return True
@@ -367,7 +432,7 @@ class PlantSession:
         for i in sorted(self.ids - self.lost - self.cmds.keys()):
             if now - self.last_heard[i] > self.scn.agent_timeout and w.tick > 0:
                 out += self._lose(i, f"sent no command for {self.scn.agent_timeout:g} s")
-        if self.phase == "done":
+        if self.phase is Phase.DONE:
             return False
         for i in self.lost:
             self.cmds[i] = self._safe_command(i)
@@ -396,9 +461,9 @@ class PlantSession:
                     self.rec.counters["unreachable"] += 1
                     self.cmds[i] = self._safe_command(i)
                     continue
-                self.missed[i] = self.missed.get(i, 0) + 1
-                if worth_logging(self.missed[i]):
-                    out += self._event(f"agent {i} missed the deadline of tick {w.tick} (its miss #{self.missed[i]}); "
+                missed = self.stats.missed[i] = self.stats.missed.get(i, 0) + 1
+                if worth_logging(missed):
+                    out += self._event(f"agent {i} missed the deadline of tick {w.tick} (its miss #{missed}); "
                                        "previous command held", "WARN")
                 if i in self.last:
                     self.cmds[i] = self.last[i]
@@ -407,8 +472,9 @@ class PlantSession:
                 return False
         out += self._record(now)
         if w.done:
-            self.loop_time = now - self._loop_t0
-            self.phase, self.deadline = "draining", now + DRAIN
+            self.stats.loop_time = now - self.stats.loop_t0
+            self.machine.fire(Event.LAST_TICK)
+            self.deadline = now + DRAIN
             return True
         try:
             w.step({i: c.u for i, c in self.cmds.items()},
@@ -419,7 +485,8 @@ class PlantSession:
         if self.clock == "realtime":
             if self.t0 is None:  # the wall clock starts after tick 0 (the first solves)
                 self.t0 = now - w.h
-            self.phase, self.deadline = "waiting", self.t0 + w.tick * w.h
+            self.machine.fire(Event.STEPPED)
+            self.deadline = self.t0 + w.tick * w.h
             return True
         out += self._states(now)
         return True
@@ -428,7 +495,7 @@ class PlantSession:
         """realtime: the next tick starts on the wall clock."""
         if now < self.deadline:
             return False
-        self.phase = "running"
+        self.machine.fire(Event.DUE)
         out += self._states(now)
         return True
 
@@ -436,7 +503,7 @@ class PlantSession:
         w = self.world
         self.last.update(self.cmds)
         self.rec.record(w.tick, w.t, w.X, self.cmds, w.W)
-        self.tick_times.append(now - self.tick_start)
+        self.stats.tick_times.append(now - self.tick_start)
         return [Observe("tick", (w.tick, w.t, w.x, dict(self.cmds)))]  # w.x: a fresh dict of read-only views
 
     def _draining(self, now: float, out: list) -> bool:
@@ -448,7 +515,7 @@ class PlantSession:
         for i in missing:
             out += self._event(f"agent {i}: its step-{last} plan never reached the plant", "WARN")
         out.append(Publish(keys.control(self.run), self._control("stop")))
-        self.rec.counters["rejected_messages"] = self.rejected + sum(self.agent_rejected.values())
-        self.phase = "done"
+        self.rec.counters["rejected_messages"] = self.stats.rejected_total()
+        self.machine.fire(Event.END)
         out.append(Finish("completed"))
         return False

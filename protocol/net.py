@@ -17,6 +17,9 @@ from contextlib import closing
 
 import zenoh
 
+from tubempc.protocol.actions import (Answer, Finish, Log, Observe, Publish, Query, Serve, Subscribe, Token,
+                                      Unsubscribe, Watch)
+
 
 class NetError(RuntimeError):
     pass
@@ -224,54 +227,54 @@ class Shell:
         """Carry out `actions` in order; replies of a Query go to on_replies(replies) whose
         actions are carried out too."""
         for a in actions:
-            kind = type(a).__name__
-            if kind == "Publish":
-                pub = self.pubs.get((a.key, a.droppable, a.urgent))
-                if pub is None:
-                    pub = self._publisher(a)
-                pub.put(a.data)
-            elif kind == "Answer":
-                self.answers.append(a)
-            elif kind == "Subscribe":
-                self.refs[a.key] = self.refs.get(a.key, 0) + 1
-                if a.key not in self.subscribed:
-                    self.subscribed.add(a.key)
-                    sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
-                    sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, direct(sink))
-                    self.decls.append(sub)
-            elif kind == "Unsubscribe":
-                self.refs[a.key] = self.refs.get(a.key, 0) - 1
-                if self.refs[a.key] <= 0 and a.key in self.subscribed:
-                    del self.refs[a.key]
-                    self.subscribed.discard(a.key)
-                    sub = self.subscribers.pop(a.key)
-                    self.decls.remove(sub)
-                    sub.undeclare()
-            elif kind == "Watch":
-                self.decls.append(self.s.liveliness().declare_subscriber(a.key, direct(self.inbox.liveliness_sink),
-                                                                         history=True))
-            elif kind == "Token":
-                self.decls.append(self.s.liveliness().declare_token(a.key))
-            elif kind == "Serve":
-                self.decls.append(self.s.declare_queryable(a.key, lambda q, k=a.key, d=a.data: q.reply(k, d)))
-            elif kind == "Query":
-                get = self.s.liveliness().get if a.liveliness else self.s.get
-                replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
-                           for r in get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
-                if on_replies is not None:
-                    self.perform(on_replies(replies), on_replies)
-            elif kind == "Log":
-                getattr(self.log, "warning" if a.level == "WARN" else "info")("%s", a.text)
-                if self.observer is not None and a.observe:
-                    self.observer.event(a.text.removeprefix("plant: "), a.level, t=a.t)
-            elif kind == "Observe":
-                if self.observer is not None:
-                    getattr(self.observer, a.what)(*a.args)
-            elif kind == "Finish":
-                if self.finished is None:
-                    self.finished = a
-            else:
-                raise TypeError(f"unknown action {a!r}")
+            match a:
+                case Publish(key=key, droppable=droppable, urgent=urgent, data=data):
+                    pub = self.pubs.get((key, droppable, urgent))
+                    if pub is None:
+                        pub = self._publisher(a)
+                    pub.put(data)
+                case Answer():
+                    self.answers.append(a)
+                case Subscribe(key=key, urgent=urgent):
+                    self.refs[key] = self.refs.get(key, 0) + 1
+                    if key not in self.subscribed:
+                        self.subscribed.add(key)
+                        sink = self.inbox.urgent_sink if urgent else self.inbox.message_sink
+                        sub = self.subscribers[key] = self.s.declare_subscriber(key, direct(sink))
+                        self.decls.append(sub)
+                case Unsubscribe(key=key):
+                    self.refs[key] = self.refs.get(key, 0) - 1
+                    if self.refs[key] <= 0 and key in self.subscribed:
+                        del self.refs[key]
+                        self.subscribed.discard(key)
+                        sub = self.subscribers.pop(key)
+                        self.decls.remove(sub)
+                        sub.undeclare()
+                case Watch(key=key):
+                    self.decls.append(self.s.liveliness().declare_subscriber(key, direct(self.inbox.liveliness_sink),
+                                                                             history=True))
+                case Token(key=key):
+                    self.decls.append(self.s.liveliness().declare_token(key))
+                case Serve(key=key, data=data):
+                    self.decls.append(self.s.declare_queryable(key, lambda q, k=key, d=data: q.reply(k, d)))
+                case Query(selector=selector, liveliness=liveliness):
+                    get = self.s.liveliness().get if liveliness else self.s.get
+                    replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                               for r in get(selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
+                    if on_replies is not None:
+                        self.perform(on_replies(replies), on_replies)
+                case Log(level=level, text=text, observe=observe, t=t):
+                    getattr(self.log, "warning" if level == "WARN" else "info")("%s", text)
+                    if self.observer is not None and observe:
+                        self.observer.event(text.removeprefix("plant: "), level, t=t)
+                case Observe(what=what, args=args):
+                    if self.observer is not None:
+                        getattr(self.observer, what)(*args)
+                case Finish():
+                    if self.finished is None:
+                        self.finished = a
+                case _:
+                    raise TypeError(f"unknown action {a!r}")
 
     def _publisher(self, a):
         with self._declaring:

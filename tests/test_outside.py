@@ -118,7 +118,7 @@ def test_crafted_commands_keys_during_a_lockstep_run_are_rejected_and_the_run_eq
             b.inject(CRAFTED.replace("tubempc/t/", f"tubempc/{RUN}/"), b"\x93\x01\x02\x03")
     bus.run(plant, each=each)
     assert plant.finished.status == "completed"
-    assert plant.s.rejected == 3
+    assert plant.s.stats.rejected == 3
     for i in s3.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i])
 

@@ -81,7 +81,7 @@ def test_messages_from_the_future_of_the_wrong_size_or_outside_the_box_are_rejec
     assert plant.finished.status == "completed"
     assert_equals_sim(plant.s.rec, ref)
     assert agents[2].s.counters["rejected"] == 4  # two States, two plans of agent 1
-    assert plant.s.rejected == 7  # the same two plans (it hears every plan), five commands
+    assert plant.s.stats.rejected == 7  # the same two plans (it hears every plan), five commands
     assert agents[1].s.counters["rejected"] == agents[3].s.counters["rejected"] == 2  # the two States
 
 

@@ -202,7 +202,7 @@ def test_a_notice_in_a_run_that_always_sends_plans_is_rejected():
             b.inject(keys.plan(RUN, 1), note)
     bus.run(plant, each=inject)
     assert plant.finished.status == "completed"
-    assert agents[2].s.counters["rejected"] == 1 and plant.s.rejected == 1
+    assert agents[2].s.counters["rejected"] == 1 and plant.s.stats.rejected == 1
     assert any("exchange = 'always'" in line for line in agents[2].logs)
 
 

@@ -161,6 +161,6 @@ def test_noise_on_every_input_crashes_nothing_and_the_run_still_equals_sim(scn, 
     assert not plant.s.lost
     for i in s3.ids:
         assert np.array_equal(plant.s.rec.rows[i], ref.rows[i]), i
-    assert plant.s.rejected > 0 and {"joining", "running"} <= set(seen), set(seen)
-    print(f"{clock}: {plant.s.rejected} rejected by the plant, "
+    assert plant.s.stats.rejected > 0 and {"joining", "running"} <= set(seen), set(seen)
+    print(f"{clock}: {plant.s.stats.rejected} rejected by the plant, "
           f"{sum(p.s.counters['rejected'] for p in bus.peers if p.name != 'plant')} by the agents; phases {set(seen)}")

@@ -56,9 +56,9 @@ def plant_fields(plant) -> Callable[[], str]:
     ps, c = plant.session, plant.rec.counters
 
     def fields() -> str:
-        lat = ps.latency[-1000 * max(len(ps.ids), 1):]
+        lat = ps.stats.latency[-1000 * max(len(ps.ids), 1):]
         p99 = f"{1e3 * float(np.percentile(lat, 99)):.1f} ms" if lat else "-"
-        rejected = ps.rejected + sum(ps.agent_rejected.values())
+        rejected = ps.stats.rejected_total()
         return (f"t={plant.world.t:.2f} s, missed {c['missed_commands']}, candidates {c['candidates']}, "
                 f"latency p99 {p99}, lost {len(ps.lost)}, rejected {rejected}")
     return fields

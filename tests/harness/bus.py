@@ -10,7 +10,7 @@ from dataclasses import replace
 
 from tubempc import sim
 from tubempc.agents.controller import AgentController, in_process
-from tubempc.agents.session import AgentSession, commands_message
+from tubempc.agents.session import LIVE, AgentSession, Phase, commands_message
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.session import PlantSession
 from tubempc.plant.world import World
@@ -26,6 +26,12 @@ RID = 1  # PlantSession's default run id
 def match(expr: str, key: str) -> bool:
     a, b = expr.split("/"), key.split("/")
     return len(a) == len(b) and all(x == "*" or x == y for x, y in zip(a, b))
+
+
+def check_phase(s: AgentSession) -> None:
+    """The named phase says what the controller holds: no plan of its own exactly while ready or restarting."""
+    if s.ctrl is not None and (s.phase is Phase.READY or s.phase in LIVE):
+        assert (s.phase is not Phase.RUNNING) == (s.ctrl.plan is None), (s.id, s.phase, s.ctrl.plan)
 
 
 class Peer:
@@ -63,36 +69,39 @@ class Bus:
 
     def perform(self, p: Peer, actions) -> None:
         for a in actions:
-            if isinstance(a, Subscribe):
-                p.subs.add(a.key)
-            elif isinstance(a, Unsubscribe):
-                p.subs.discard(a.key)
-            elif isinstance(a, Watch):
-                p.watches.add(a.key)
-                p.inbox.extend(("live", k, True) for k in self.tokens if match(a.key, k))
-            elif isinstance(a, Token):
-                self.tokens[a.key] = p
-                for q in self.peers:
-                    if any(match(w, a.key) for w in q.watches):
-                        q.inbox.append(("live", a.key, True))
-            elif isinstance(a, Serve):
-                self.served[a.key] = a.data
-            elif isinstance(a, Query):
-                pool = {k: b"" for k in self.tokens} if a.liveliness else self.served
-                replies = [(k, d) for k, d in pool.items() if match(a.selector, k)]
-                self.perform(p, p.s.receive_replies(replies, self.now))
-            elif isinstance(a, Publish):
-                for q in self.peers:
-                    if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
-                        q.inbox.append(("msg", a.key, a.data))
-            elif isinstance(a, Answer):
-                self.perform(p, commands_message([a], [a.command.agent_id]))
-            elif isinstance(a, Finish):
-                p.finished = p.finished or a
-            elif isinstance(a, Log):
-                p.logs.append(a.text)
-            elif isinstance(a, Observe):
-                p.observed.append(a)
+            match a:
+                case Subscribe(key=key):
+                    p.subs.add(key)
+                case Unsubscribe(key=key):
+                    p.subs.discard(key)
+                case Watch(key=key):
+                    p.watches.add(key)
+                    p.inbox.extend(("live", k, True) for k in self.tokens if match(key, k))
+                case Token(key=key):
+                    self.tokens[key] = p
+                    for q in self.peers:
+                        if any(match(w, key) for w in q.watches):
+                            q.inbox.append(("live", key, True))
+                case Serve(key=key, data=data):
+                    self.served[key] = data
+                case Query(selector=selector, liveliness=liveliness):
+                    pool = {k: b"" for k in self.tokens} if liveliness else self.served
+                    replies = [(k, d) for k, d in pool.items() if match(selector, k)]
+                    self.perform(p, p.s.receive_replies(replies, self.now))
+                case Publish(key=key, data=data):
+                    for q in self.peers:
+                        if any(match(s, key) for s in q.subs) and not self.drop(q, key):
+                            q.inbox.append(("msg", key, data))
+                case Answer(command=command):
+                    self.perform(p, commands_message([a], [command.agent_id]))
+                case Finish():
+                    p.finished = p.finished or a
+                case Log(text=text):
+                    p.logs.append(text)
+                case Observe():
+                    p.observed.append(a)
+                case _:
+                    raise TypeError(f"unknown action {a!r}")
 
     @staticmethod
     def solve_delay(agent_id, step) -> float:
@@ -128,6 +137,8 @@ class Bus:
                 acts = p.s.advance(self.now)
             moved = moved or bool(acts)
             self.perform(p, acts)
+            if isinstance(p.s, AgentSession):
+                check_phase(p.s)
         return moved
 
     def run(self, plant: Peer, dt: float = 0.001, limit: float = 300.0, each=None) -> None:
