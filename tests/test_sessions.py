@@ -11,7 +11,10 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Publish
 from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, States
+from tubempc.agents import session as agent_session
+from tubempc.plant import session as plant_session
 from tubempc.plant.session import PlantSession
+from tubempc.protocol.machine import Machine, PhaseError
 
 from harness.bus import RID, RUN, Bus, agent, cmds, on_bus, short, sim_rows
 from harness.cli import PAPER
@@ -109,8 +112,14 @@ def test_an_agent_whose_commands_alone_are_cut_off_is_told_so_and_rejoins(scn, d
     s10 = short(scn, 10)
     bus, plant, agents = on_bus(s10, des, clock="realtime")
     bus.drop = lambda peer, key: peer.name == "plant" and key == keys.cmds(RUN, [3]) and 15 <= plant.s.world.tick < 30
-    bus.run(plant)
+    seen = []  # agent 3's phases, as they change
+
+    def watch(b):
+        if not seen or seen[-1] != agents[3].s.phase:
+            seen.append(agents[3].s.phase)
+    bus.run(plant, each=watch)
     assert plant.finished.status == "completed", plant.logs
+    assert seen[-3:] == ["running", "restarting", "running"], seen  # the restart, named, and back
     c = plant.s.rec.counters
     assert c["unreachable"] == 1 and plant.s.lost == set(), plant.logs
     assert any("agent 3 rejoined the run" in t for t in plant.logs), plant.logs
@@ -244,3 +253,27 @@ def test_a_run_that_ends_before_its_first_tick_still_writes_a_summary(scn, des, 
     assert s["run"]["status"] == "failed" and s["run"]["reason"] == "no agent came"
     assert s["agents"]["1"]["final_error"] is None and s["agents"]["1"]["workspace_violation"] is None
     assert (tmp_path / "trajectory.csv").read_text().count("\n") == 1  # the header
+
+
+@pytest.mark.parametrize("m", [agent_session, plant_session], ids=["agent", "plant"])
+def test_the_phase_tables_reach_every_phase_end_anywhere_and_refuse_the_rest(m):
+    """Every phase is reachable from joining, `end` leads to done from every phase, nothing leaves done but `end`,
+    and an event that the table does not hold in the current phase is an error, not a silent change."""
+    reached, todo = {m.Phase.JOINING}, [m.Phase.JOINING]
+    while todo:
+        here = todo.pop()
+        for (src, _), dst in m.TRANSITIONS.items():
+            if src is here and dst not in reached:
+                reached.add(dst)
+                todo.append(dst)
+    assert reached == set(m.Phase)
+    assert all(m.TRANSITIONS[p, m.Event.END] is m.Phase.DONE for p in m.Phase)
+    assert {e for (p, e) in m.TRANSITIONS if p is m.Phase.DONE} == {m.Event.END}
+    machine = Machine("test", m.TRANSITIONS, m.Phase.JOINING)
+    refused = [e for e in m.Event if (m.Phase.JOINING, e) not in m.TRANSITIONS]
+    assert refused
+    for e in refused:
+        with pytest.raises(PhaseError, match=f"event '{e}' in phase 'joining'"):
+            machine.fire(e)
+        assert machine.phase is m.Phase.JOINING
+    assert machine.fire(m.Event.END) == "done"  # the shells compare phases with strings
