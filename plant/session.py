@@ -50,7 +50,7 @@ class Event(StrEnum):
     STEPPED = "stepped"  # realtime: a tick recorded and the world stepped; the next one starts on the wall clock
     DUE = "due"  # realtime: the next tick's time has come; its states go out
     LAST_TICK = "last tick"  # the last tick recorded: the last plans may still be on their way
-    END = "end"  # `stop` after the drain, an abort, or a failure (accepted anywhere: the shell may abort on its way out)
+    END = "end"  # `stop` after the drain, an abort, a failure (accepted anywhere: a shell may abort on its way out)
 
 
 TRANSITIONS = {

@@ -228,48 +228,48 @@ class Shell:
         actions are carried out too."""
         for a in actions:
             match a:
-                case Publish(key=key, droppable=droppable, urgent=urgent, data=data):
-                    pub = self.pubs.get((key, droppable, urgent))
+                case Publish():
+                    pub = self.pubs.get((a.key, a.droppable, a.urgent))
                     if pub is None:
                         pub = self._publisher(a)
-                    pub.put(data)
+                    pub.put(a.data)
                 case Answer():
                     self.answers.append(a)
-                case Subscribe(key=key, urgent=urgent):
-                    self.refs[key] = self.refs.get(key, 0) + 1
-                    if key not in self.subscribed:
-                        self.subscribed.add(key)
-                        sink = self.inbox.urgent_sink if urgent else self.inbox.message_sink
-                        sub = self.subscribers[key] = self.s.declare_subscriber(key, direct(sink))
+                case Subscribe():
+                    self.refs[a.key] = self.refs.get(a.key, 0) + 1
+                    if a.key not in self.subscribed:
+                        self.subscribed.add(a.key)
+                        sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
+                        sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, direct(sink))
                         self.decls.append(sub)
-                case Unsubscribe(key=key):
-                    self.refs[key] = self.refs.get(key, 0) - 1
-                    if self.refs[key] <= 0 and key in self.subscribed:
-                        del self.refs[key]
-                        self.subscribed.discard(key)
-                        sub = self.subscribers.pop(key)
+                case Unsubscribe():
+                    self.refs[a.key] = self.refs.get(a.key, 0) - 1
+                    if self.refs[a.key] <= 0 and a.key in self.subscribed:
+                        del self.refs[a.key]
+                        self.subscribed.discard(a.key)
+                        sub = self.subscribers.pop(a.key)
                         self.decls.remove(sub)
                         sub.undeclare()
-                case Watch(key=key):
-                    self.decls.append(self.s.liveliness().declare_subscriber(key, direct(self.inbox.liveliness_sink),
+                case Watch():
+                    self.decls.append(self.s.liveliness().declare_subscriber(a.key, direct(self.inbox.liveliness_sink),
                                                                              history=True))
-                case Token(key=key):
-                    self.decls.append(self.s.liveliness().declare_token(key))
-                case Serve(key=key, data=data):
-                    self.decls.append(self.s.declare_queryable(key, lambda q, k=key, d=data: q.reply(k, d)))
-                case Query(selector=selector, liveliness=liveliness):
-                    get = self.s.liveliness().get if liveliness else self.s.get
+                case Token():
+                    self.decls.append(self.s.liveliness().declare_token(a.key))
+                case Serve():
+                    self.decls.append(self.s.declare_queryable(a.key, lambda q, k=a.key, d=a.data: q.reply(k, d)))
+                case Query():
+                    get = self.s.liveliness().get if a.liveliness else self.s.get
                     replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
-                               for r in get(selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
+                               for r in get(a.selector, timeout=self.QUERY_TIMEOUT) if r.ok is not None]
                     if on_replies is not None:
                         self.perform(on_replies(replies), on_replies)
-                case Log(level=level, text=text, observe=observe, t=t):
-                    getattr(self.log, "warning" if level == "WARN" else "info")("%s", text)
-                    if self.observer is not None and observe:
-                        self.observer.event(text.removeprefix("plant: "), level, t=t)
-                case Observe(what=what, args=args):
+                case Log():
+                    getattr(self.log, "warning" if a.level == "WARN" else "info")("%s", a.text)
+                    if self.observer is not None and a.observe:
+                        self.observer.event(a.text.removeprefix("plant: "), a.level, t=a.t)
+                case Observe():
                     if self.observer is not None:
-                        getattr(self.observer, what)(*args)
+                        getattr(self.observer, a.what)(*a.args)
                 case Finish():
                     if self.finished is None:
                         self.finished = a

@@ -70,34 +70,34 @@ class Bus:
     def perform(self, p: Peer, actions) -> None:
         for a in actions:
             match a:
-                case Subscribe(key=key):
-                    p.subs.add(key)
-                case Unsubscribe(key=key):
-                    p.subs.discard(key)
-                case Watch(key=key):
-                    p.watches.add(key)
-                    p.inbox.extend(("live", k, True) for k in self.tokens if match(key, k))
-                case Token(key=key):
-                    self.tokens[key] = p
+                case Subscribe():
+                    p.subs.add(a.key)
+                case Unsubscribe():
+                    p.subs.discard(a.key)
+                case Watch():
+                    p.watches.add(a.key)
+                    p.inbox.extend(("live", k, True) for k in self.tokens if match(a.key, k))
+                case Token():
+                    self.tokens[a.key] = p
                     for q in self.peers:
-                        if any(match(w, key) for w in q.watches):
-                            q.inbox.append(("live", key, True))
-                case Serve(key=key, data=data):
-                    self.served[key] = data
-                case Query(selector=selector, liveliness=liveliness):
-                    pool = {k: b"" for k in self.tokens} if liveliness else self.served
-                    replies = [(k, d) for k, d in pool.items() if match(selector, k)]
+                        if any(match(w, a.key) for w in q.watches):
+                            q.inbox.append(("live", a.key, True))
+                case Serve():
+                    self.served[a.key] = a.data
+                case Query():
+                    pool = {k: b"" for k in self.tokens} if a.liveliness else self.served
+                    replies = [(k, d) for k, d in pool.items() if match(a.selector, k)]
                     self.perform(p, p.s.receive_replies(replies, self.now))
-                case Publish(key=key, data=data):
+                case Publish():
                     for q in self.peers:
-                        if any(match(s, key) for s in q.subs) and not self.drop(q, key):
-                            q.inbox.append(("msg", key, data))
-                case Answer(command=command):
-                    self.perform(p, commands_message([a], [command.agent_id]))
+                        if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
+                            q.inbox.append(("msg", a.key, a.data))
+                case Answer():
+                    self.perform(p, commands_message([a], [a.command.agent_id]))
                 case Finish():
                     p.finished = p.finished or a
-                case Log(text=text):
-                    p.logs.append(text)
+                case Log():
+                    p.logs.append(a.text)
                 case Observe():
                     p.observed.append(a)
                 case _:
