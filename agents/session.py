@@ -107,17 +107,19 @@ TRANSITIONS = {
     (Phase.RUNNING, Event.RESTART): Phase.RESTARTING,
     **every(Phase, Event.END, Phase.DONE),
 }
-LIVE = frozenset({Phase.RESTARTING, Phase.RUNNING})  # the run is on: states arrive and are answered
+LIVE = (Phase.RESTARTING, Phase.RUNNING)  # the run is on: states arrive and are answered
 
 
-class AgentSession:
+class AgentSession(Machine):
+    TRANSITIONS = TRANSITIONS
+
     def __init__(self, scn: Scenario, design: AgentDesign, controller: AgentController, run: str,
                  make_controller=None, join_timeout: float = JOIN_TIMEOUT):
         self.scn, self.d, self.run, self.id = scn, design, run, design.id
         self.spec = scn.agent(self.id)
         self.ctrl_ready, self.make_controller = controller, make_controller
         self.join_timeout = join_timeout
-        self.machine = Machine(f"agent {self.id}", TRANSITIONS, Phase.JOINING)
+        self.phase = Phase.JOINING
         self.ctrl: AgentController | None = None
         self.clock = "lockstep"
         self.run_id = 0  # the identity of the plant's run, bound at its first `start`
@@ -173,12 +175,8 @@ class AgentSession:
         return [Log("WARN", f"agent {self.id}: rejected message #{n} on {key}: {exc.reason}")] if worth_logging(n) \
             else []
 
-    @property
-    def phase(self) -> Phase:
-        return self.machine.phase
-
     def _fail(self, reason: str) -> list:
-        self.machine.fire(Event.END)
+        self.fire(Event.END)
         return [Finish("failed", f"agent {self.id}: {reason}")]
 
     # ------------------------------------------------------------ events
@@ -211,13 +209,13 @@ class AgentSession:
                 if self.id not in ctl.roster:
                     return self._fail(f"not in the plant's roster {list(ctl.roster)}")
                 self.roster, self.clock = ctl.roster, ctl.clock
-                self.machine.fire(Event.START)
+                self.fire(Event.START)
                 self.run_id = ctl.run_id
                 return self._maybe_query()
             if self.phase is Phase.READY or self.phase in LIVE:  # the plant repeats `start` until everyone is ready
                 return [Publish(keys.ready(self.run, self.id), self._ready())]
             return []
-        self.machine.fire(Event.END)
+        self.fire(Event.END)
         if ctl.kind == "abort":
             return [Finish("aborted", f"agent {self.id}: the plant aborted the run: {ctl.reason}")]
         return [Finish("completed")]
@@ -274,7 +272,7 @@ class AgentSession:
         if not restart and self.clock == "lockstep" and st.tick != self.last_tick + 1:
             raise ProtocolError(f"state for tick {st.tick} while tick {self.last_tick + 1} is due", "range")
         if self.phase is Phase.READY:
-            self.machine.fire(Event.FIRST_STATE)
+            self.fire(Event.FIRST_STATE)
         if restart:
             # joining a running run (a restart), back after a whole sampling period without states (a
             # partition: its nominal state is stale and the plant has driven its body), dropped by the plant,
@@ -285,7 +283,7 @@ class AgentSession:
                 f"no first plan for its first instant {self.ctrl.first_step}" if missed else \
                 "joined a running run"
             self.ctrl.restart_at(st.tick // self.ctrl.rate + 3)
-            self.machine.fire(Event.RESTART)
+            self.fire(Event.RESTART)
             self.first_state = None
             out = [Publish(keys.ready(self.run, self.id), self._ready()),
                    Log("WARN", f"agent {self.id}: {why} at tick {st.tick}; its nominal state restarts from the "
@@ -449,7 +447,7 @@ class AgentSession:
             out += self._join_near(anns, set(nb))
         out.append(Log("INFO", f"agent {self.id}: neighbours {list(nb)}, consumers {sorted(self.consumers)}"))
         out.append(Publish(keys.ready(self.run, self.id), self._ready()))
-        self.machine.fire(Event.JOINED)
+        self.fire(Event.JOINED)
         return out
 
     def _join_near(self, anns: dict[int, Announce], nb: set[int]) -> list:
@@ -568,7 +566,7 @@ class AgentSession:
             return [Log("WARN", f"agent {self.id}: the step-{job.step} solve ended after its plan was replaced "
                                 f"({sol.solve_time_s * 1e3:.1f} ms); dropped")]
         if self.phase is Phase.RESTARTING:
-            self.machine.fire(Event.FIRST_PLAN)
+            self.fire(Event.FIRST_PLAN)
         return self._publish_plan(*adopted)
 
     def next_deadline(self) -> float | None:

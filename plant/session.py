@@ -61,7 +61,7 @@ TRANSITIONS = {
     (Phase.RUNNING, Event.LAST_TICK): Phase.DRAINING,
     **every(Phase, Event.END, Phase.DONE),
 }
-LIVE = frozenset({Phase.RUNNING, Phase.WAITING})  # the run is on: ticks go out
+LIVE = (Phase.RUNNING, Phase.WAITING)  # the run is on: ticks go out
 
 
 @dataclass
@@ -89,7 +89,9 @@ class RunStats:
                 "tick_time_p95_s": pct(tt, 95), "lost": sorted(lost)}
 
 
-class PlantSession:
+class PlantSession(Machine):
+    TRANSITIONS = TRANSITIONS
+
     def __init__(self, scn: Scenario, design: Design, run: str, clock: str = "lockstep",
                  join_timeout: float = JOIN_TIMEOUT, run_id: int = 1):
         """run_id: this run's identity (the shell draws it at random): agents bind to it and
@@ -103,7 +105,7 @@ class PlantSession:
         self.join_timeout = join_timeout
         self.world, self.rec = World(scn), Recorder(scn, design)
         self.ids = set(scn.ids)
-        self.machine = Machine("plant", TRANSITIONS, Phase.JOINING)
+        self.phase = Phase.JOINING
         self._handlers = {Phase.JOINING: self._joining, Phase.STARTING: self._starting, Phase.RUNNING: self._running,
                           Phase.WAITING: self._waiting, Phase.DRAINING: self._draining}
         self.stats = RunStats(agent_rejected={i: 0 for i in scn.ids})
@@ -126,10 +128,6 @@ class PlantSession:
         self.silent: dict[int, int] = {}  # consecutive realtime ticks without a command
 
     @property
-    def phase(self) -> Phase:
-        return self.machine.phase
-
-    @property
     def loop_time(self) -> float:
         return self.stats.loop_time
 
@@ -145,7 +143,7 @@ class PlantSession:
 
     def receive_replies(self, replies: list, now: float) -> list:
         if replies:  # refused before it said anything: nothing to abort
-            self.machine.fire(Event.END)
+            self.fire(Event.END)
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
         return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)),
@@ -189,7 +187,7 @@ class PlantSession:
 
     def abort(self, reason: str) -> list:
         """The run cannot go on: tell the agents."""
-        self.machine.fire(Event.END)
+        self.fire(Event.END)
         return [Publish(keys.control(self.run), self._control("abort", reason))]
 
     def _fail(self, reason: str) -> list:
@@ -381,7 +379,7 @@ class PlantSession:
 
     def _joining(self, now: float, out: list) -> bool:
         if self.ids <= self.alive:
-            self.machine.fire(Event.JOINED)
+            self.fire(Event.JOINED)
             self.deadline = now + self.join_timeout
             self.next_start = now
             return True
@@ -392,7 +390,7 @@ class PlantSession:
 
     def _starting(self, now: float, out: list) -> bool:
         if self.ids <= set(self.ready):
-            self.machine.fire(Event.READY)
+            self.fire(Event.READY)
             self.stats.loop_t0, self.started = now, True
             self.last_heard = {i: now for i in self.ids}
             out += self._states(now)
@@ -473,7 +471,7 @@ class PlantSession:
         out += self._record(now)
         if w.done:
             self.stats.loop_time = now - self.stats.loop_t0
-            self.machine.fire(Event.LAST_TICK)
+            self.fire(Event.LAST_TICK)
             self.deadline = now + DRAIN
             return True
         try:
@@ -485,7 +483,7 @@ class PlantSession:
         if self.clock == "realtime":
             if self.t0 is None:  # the wall clock starts after tick 0 (the first solves)
                 self.t0 = now - w.h
-            self.machine.fire(Event.STEPPED)
+            self.fire(Event.STEPPED)
             self.deadline = self.t0 + w.tick * w.h
             return True
         out += self._states(now)
@@ -495,7 +493,7 @@ class PlantSession:
         """realtime: the next tick starts on the wall clock."""
         if now < self.deadline:
             return False
-        self.machine.fire(Event.DUE)
+        self.fire(Event.DUE)
         out += self._states(now)
         return True
 
@@ -516,6 +514,6 @@ class PlantSession:
             out += self._event(f"agent {i}: its step-{last} plan never reached the plant", "WARN")
         out.append(Publish(keys.control(self.run), self._control("stop")))
         self.rec.counters["rejected_messages"] = self.stats.rejected_total()
-        self.machine.fire(Event.END)
+        self.fire(Event.END)
         out.append(Finish("completed"))
         return False

@@ -3,11 +3,13 @@
 After h11's `_state.py`: every change of phase goes through `Machine.fire`, and an event the table
 does not hold in the current phase is a programming error (`PhaseError`), never a silent change.
 The tables themselves live with their sessions (`agents/session.py`, `plant/session.py`) and are
-drawn in docs/architecture.md.
+drawn in docs/architecture.md.  `phase` is a plain attribute (read on every tick, so no property),
+written by `fire` alone.
 """
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import ClassVar
 
 
 class PhaseError(RuntimeError):
@@ -16,19 +18,17 @@ class PhaseError(RuntimeError):
 
 
 class Machine:
-    """The phase of one session and its transition table; `phase` compares equal to its string value."""
+    """A session's phase (a StrEnum: it compares equal to its string value) and its transition table."""
 
-    __slots__ = ("phase", "table", "name")
-
-    def __init__(self, name: str, table: dict[tuple[StrEnum, StrEnum], StrEnum], phase: StrEnum):
-        self.name, self.table, self.phase = name, table, phase
+    TRANSITIONS: ClassVar[dict[tuple[StrEnum, StrEnum], StrEnum]] = {}
+    phase: StrEnum
 
     def fire(self, event: StrEnum) -> StrEnum:
         try:
-            self.phase = self.table[self.phase, event]
+            self.phase = self.TRANSITIONS[self.phase, event]
         except KeyError:
-            raise PhaseError(f"{self.name}: event '{event}' in phase '{self.phase}' is not in its transition "
-                             "table") from None
+            raise PhaseError(f"{type(self).__name__}: event '{event}' in phase '{self.phase}' is not in its "
+                             "transition table") from None
         return self.phase
 
 

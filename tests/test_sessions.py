@@ -269,7 +269,8 @@ def test_the_phase_tables_reach_every_phase_end_anywhere_and_refuse_the_rest(m):
     assert reached == set(m.Phase)
     assert all(m.TRANSITIONS[p, m.Event.END] is m.Phase.DONE for p in m.Phase)
     assert {e for (p, e) in m.TRANSITIONS if p is m.Phase.DONE} == {m.Event.END}
-    machine = Machine("test", m.TRANSITIONS, m.Phase.JOINING)
+    machine = type("Session", (Machine,), {"TRANSITIONS": m.TRANSITIONS})()
+    machine.phase = m.Phase.JOINING
     refused = [e for e in m.Event if (m.Phase.JOINING, e) not in m.TRANSITIONS]
     assert refused
     for e in refused:
