@@ -114,9 +114,16 @@ def _failures_must_be_ipopt_failures(seed: int) -> list[str]:
 
 
 def test_default_configuration_never_fails_where_ipopt_succeeds():
-    wrong = []
-    for seed in range(N_SCENARIOS):
-        wrong += _failures_must_be_ipopt_failures(seed)
+    """The scenarios are independent: they are checked in worker processes, one per core (spawned, so that
+    they share nothing with this one but the environment and its disk cache), every seed, in order."""
+    import concurrent.futures
+    import multiprocessing
+    import os
+    workers = max(1, min(4, len(os.sched_getaffinity(0))))
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        per_seed = list(pool.map(_failures_must_be_ipopt_failures, range(N_SCENARIOS)))
+    assert len(per_seed) == N_SCENARIOS
+    wrong = [w for ws in per_seed for w in ws]
     assert not wrong, "\n".join(wrong)
 
 
