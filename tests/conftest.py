@@ -33,6 +33,32 @@ def sim_out(tmp_path_factory):
     return out
 
 
+# simulated seconds of the short paper run: 30 sampling steps (every agent plans, every neighbour's plan arrives,
+# the priorities take turns), for the tests whose property is about the transport (start order, a router, TLS,
+# garbage and intruders on the keys) and not about the run's length; the full 10 s run is test_runtime's
+# test_run_lockstep_equals_sim (and the hosts' tests)
+SHORT = 3.0
+
+
+@pytest.fixture(scope="session")
+def short_paper(tmp_path_factory):
+    """The paper scenario lasting SHORT s (nothing else changed), as a file."""
+    p = tmp_path_factory.mktemp("short") / "paper-short.toml"
+    text = PAPER.read_text()
+    assert text.count("duration = 10.0") == 1
+    p.write_text(text.replace("duration = 10.0", f"duration = {SHORT}"))
+    return p
+
+
+@pytest.fixture(scope="session")
+def short_sim_out(tmp_path_factory, short_paper):
+    """`tubempc sim` of short_paper: what every "equals sim" of a short paper run is held to."""
+    out = tmp_path_factory.mktemp("short-sim")
+    subprocess.run(EXE + ["sim", str(short_paper), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT,
+                   env=ENV, capture_output=True)
+    return out
+
+
 @pytest.fixture
 def cluster(tmp_path):
     """cluster(**kw) makes a Cluster (harness/cluster.py) under tmp_path; every process of each is killed after."""

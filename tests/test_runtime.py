@@ -16,7 +16,7 @@ import zenoh
 from tubempc.protocol.net import free_ports
 
 from harness.cli import ENV, EXE, PAPER, ROOT, reap, wait_all
-from harness.cluster import wait_for_t
+from harness.cluster import scenario_file, wait_for_t
 from harness.equal import assert_equals_sim
 from harness.rrd import assert_one_row_per_step, read_chunks
 
@@ -36,24 +36,24 @@ def test_run_lockstep_equals_sim(tmp_path, sim_out):
     assert s["run"]["missed_commands"] == 0 and s["run"]["rejected_messages"] == 0
 
 
-def test_two_agents_per_process_with_inline_solves_equals_sim_to_the_bit(tmp_path, sim_out):
+def test_two_agents_per_process_with_inline_solves_equals_sim_to_the_bit(tmp_path, short_paper, short_sim_out):
     """The solver placement (a forked solver process by default, inline here) and the hosting change no bit."""
     out = tmp_path / "run"
-    r = subprocess.run(EXE + ["run", str(PAPER), "--out", str(out), "--rerun", "off", "--agents-per-process", "2",
+    r = subprocess.run(EXE + ["run", str(short_paper), "--out", str(out), "--rerun", "off", "--agents-per-process", "2",
                               "--solve-in", "inline"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert_equals_sim(out, sim_out)
+    assert_equals_sim(out, short_sim_out)
 
 
 @pytest.mark.parametrize("order", [("1", "2", "3", "plant"), ("plant", "1", "2", "3"), ("3", "2", "1", "plant")],
                          ids=["plant-last", "plant-first", "agents-reversed"])
-def test_start_order_does_not_matter(cluster, sim_out, order):
-    c = cluster()
+def test_start_order_does_not_matter(cluster, short_paper, short_sim_out, order):
+    c = cluster(scenario=short_paper)
     for who in order:
         c.start("plant" if who == "plant" else int(who))
         time.sleep(0.3)
     c.wait()
-    assert_equals_sim(c.out, sim_out)
+    assert_equals_sim(c.out, short_sim_out)
 
 
 def test_malformed_messages_are_rejected_and_counted(cluster, sim_out):
@@ -188,7 +188,7 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
             p.wait()
 
 
-def test_clients_of_a_router_with_config_files(tmp_path, sim_out):
+def test_clients_of_a_router_with_config_files(tmp_path, short_paper, short_sim_out):
     """As with a zenohd router: a Python session in router mode; every process a client of it.
     The plant takes a --zenoh-config file, agent 1 the ZENOH_CONFIG variable, the others flags."""
     (port,) = free_ports(1)
@@ -203,20 +203,20 @@ def test_clients_of_a_router_with_config_files(tmp_path, sim_out):
     run, out = f"router{os.getpid()}", tmp_path / "out"
     procs = []
     try:
-        procs.append(subprocess.Popen(EXE + ["plant", "--scenario", str(PAPER), "--out", str(out), "--run", run,
+        procs.append(subprocess.Popen(EXE + ["plant", "--scenario", str(short_paper), "--out", str(out), "--run", run,
                                              "--rerun", "off", "--zenoh-config", str(cfg)], cwd=ROOT, env=ENV,
                                       stderr=subprocess.PIPE, text=True))
-        procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(PAPER), "--id", "1", "--run", run], cwd=ROOT,
+        procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(short_paper), "--id", "1", "--run", run], cwd=ROOT,
                                       env={**ENV, "ZENOH_CONFIG": str(cfg)}, stderr=subprocess.PIPE, text=True))
         for i in (2, 3):
-            procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(PAPER), "--id", str(i), "--run", run,
+            procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(short_paper), "--id", str(i), "--run", run,
                                                  "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"],
                                           cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
         wait_all(procs)
     finally:
         reap(procs)
         router.close()
-    assert_equals_sim(out, sim_out)
+    assert_equals_sim(out, short_sim_out)
 
 
 def test_bad_network_options_are_one_line_errors(tmp_path):
@@ -264,7 +264,8 @@ def _rx(proc) -> list[int]:
 
 def test_rt_priority_puts_the_feedback_path_in_sched_fifo_and_leaves_the_solvers_at_nice_10(tmp_path):
     import psutil
-    p = subprocess.Popen(EXE + ["run", str(PAPER), "--out", str(tmp_path / "o"), "--rerun", "off", "--clock",
+    # 4 s of wall time: the processes and Zenoh's threads are all up before the run starts (every agent joined)
+    p = subprocess.Popen(EXE + ["run", str(scenario_file(tmp_path, 4.0)), "--out", str(tmp_path / "o"), "--rerun", "off", "--clock",
                                 "realtime", "--rt-priority", "3"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
