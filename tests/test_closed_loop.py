@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -21,7 +22,7 @@ from tubempc.plant.world import World, WorldError
 from tubempc.protocol.messages import Plan
 from tubempc.problem import scenario
 
-from harness.cli import CERTIFIED, PAPER, run_cli, run_main
+from harness.cli import CERTIFIED, ENV, EXE, PAPER, ROOT, reap, run_cli, run_main, wait_all
 from harness.equal import assert_equals_sim, trajectory
 
 
@@ -263,11 +264,25 @@ def test_compiled_solver_is_bit_identical_and_run_equals_sim(tmp_path):
     text = PAPER.read_text().replace("duration = 10.0", "duration = 2.0")
     p = tmp_path / "short.toml"
     p.write_text(text)
-    for name, args in (("vm", ()), ("c", ("--solver", "sqpmethod-c"))):
-        r = run_cli("sim", p, "--out", tmp_path / name, "--rerun", "off", *args)
-        assert r.returncode == 0, r.stderr
-    r = run_cli("run", p, "--out", tmp_path / "run", "--rerun", "off", "--solver", "sqpmethod-c")
-    assert r.returncode == 0, r.stderr
+
+    def start(*args):
+        return subprocess.Popen([*EXE, *map(str, args)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+    # independent processes side by side: sqpmethod's sim, and `tubempc build` of each agent's compiled libraries
+    # into the cache (gcc, the bulk of the time: one compiler per agent instead of one after the other)
+    procs = [start("sim", p, "--out", tmp_path / "vm", "--rerun", "off")]
+    procs += [start("build", p, "--id", i, "--solver", "sqpmethod-c") for i in (1, 2, 3)]
+    try:
+        wait_all(procs, timeout=280)
+    finally:
+        reap(procs)
+    # then sqpmethod-c's sim and lockstep run, side by side, on those libraries
+    procs = [start("sim", p, "--out", tmp_path / "c", "--rerun", "off", "--solver", "sqpmethod-c"),
+             start("run", p, "--out", tmp_path / "run", "--rerun", "off", "--solver", "sqpmethod-c")]
+    try:
+        wait_all(procs)
+    finally:
+        reap(procs)
     assert_equals_sim(tmp_path / "c", tmp_path / "vm")
     assert_equals_sim(tmp_path / "run", tmp_path / "vm")
     solves = {k: list(csv.DictReader(open(tmp_path / k / "solves.csv"))) for k in ("vm", "c")}

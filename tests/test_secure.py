@@ -234,8 +234,8 @@ def assert_held(c: Cluster, sim_out: Path, ins: list[Intruder], witness: Witness
     assert all(i.max_links >= 1 for i in insiders)  # linked, so their forgeries were refused by the ACL
 
 
-def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):
-    c = SecureCluster(tmp_path / "c", dirs[0])
+def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, short_paper, short_sim_out, cleanup):
+    c = SecureCluster(tmp_path / "c", dirs[0], scenario=short_paper)
     cleanup.append(c)
     wep = f"tls/127.0.0.1:{free_ports(1)[0]}"
     witness = Witness(zconf(dirs[0] / "agent-1.json5", listen=[wep], connect=list(c.eps.values())), c.run)
@@ -252,7 +252,7 @@ def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, sim_out,
     for i in ins:
         i.stop()
     report("secured peer mesh", ins, witness, summary)
-    assert_held(c, sim_out, ins, witness, summary)
+    assert_held(c, short_sim_out, ins, witness, summary)
     assert all(i.max_links >= 5 for i in ins[2:])  # the plant, three agents, the witness
 
 
@@ -292,7 +292,7 @@ def stop_router(router: subprocess.Popen) -> None:
     assert router.wait(timeout=10) == 0
 
 
-def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):
+def test_clients_of_a_plain_router_equal_sim(tmp_path, short_paper, short_sim_out, cleanup):
     """docker-compose.yml: a router and the plant and the agents as its clients, over tcp."""
     rep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     router = start_router(["--listen", rep], cleanup)
@@ -300,21 +300,22 @@ def test_clients_of_a_plain_router_equal_sim(tmp_path, sim_out, cleanup):
     class Clients(Cluster):
         def net(self, me):
             return ["--run", self.run, "--mode", "client", "--connect", rep]
-    c = Clients(tmp_path / "c")
+    c = Clients(tmp_path / "c", scenario=short_paper)
     cleanup.append(c)
     for who in ("plant", 1, 2, 3):
         c.start(who)
     c.wait()
-    assert_equals_sim(c.out, sim_out)
+    assert_equals_sim(c.out, short_sim_out)
     stop_router(router)
 
 
-def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, sim_out, cleanup):
+def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path, dirs, short_paper, short_sim_out,
+                                                                       cleanup):
     """docker-compose.secure.yml: a router with router.json5, the plant and the agents its clients with
     --secure; the router's ACL is the only one between them."""
     rep = f"tls/127.0.0.1:{free_ports(1)[0]}"
     router = start_router(["--secure", str(dirs[0]), "--listen", rep], cleanup)
-    c = SecureCluster(tmp_path / "c", dirs[0], router=rep)
+    c = SecureCluster(tmp_path / "c", dirs[0], router=rep, scenario=short_paper)
     cleanup.append(c)
     witness = Witness(zconf(dirs[0] / "agent-1.json5", connect=[rep]), c.run)
     cleanup.append(witness)
@@ -329,16 +330,16 @@ def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path,
     for i in ins:
         i.stop()
     report("secured router", ins, witness, summary)
-    assert_held(c, sim_out, ins, witness, summary)
+    assert_held(c, short_sim_out, ins, witness, summary)
     stop_router(router)
 
 
-def test_run_secure_equals_sim(tmp_path, dirs, sim_out):
+def test_run_secure_equals_sim(tmp_path, dirs, short_paper, short_sim_out):
     """`tubempc run --secure`, agents 1 and 2 in one process (certificate agents-1-2), agent 3 in another."""
-    r = run_cli("run", PAPER, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off",
+    r = run_cli("run", short_paper, "--secure", dirs[0], "--out", tmp_path / "o", "--rerun", "off",
                 "--agents-per-process", "2")
     assert r.returncode == 0, r.stderr
-    assert_equals_sim(tmp_path / "o", sim_out)
+    assert_equals_sim(tmp_path / "o", short_sim_out)
 
 
 def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
