@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -20,43 +21,78 @@ from harness.cli import ENV, EXE, PAPER, ROOT  # noqa: E402
 from harness.cluster import Cluster  # noqa: E402
 
 
+# the reference runs of `tubempc sim` every "equals sim" of the paper run is held to, one per session, in a
+# folder of their own
+_SIMS_DIR = Path(tempfile.mkdtemp(prefix="tubempc-test-sims-"))
+_SIMS: dict[str, tuple[Path, subprocess.Popen]] = {}
+# simulated seconds of the short paper run: 30 sampling steps (every agent plans, every neighbour's plan arrives,
+# the priorities take turns), for the tests whose property is about the transport (start order, a router, TLS)
+# and not about the run's length; the full 10 s run is test_runtime's test_run_lockstep_equals_sim, the hosts'
+# tests and those that inject garbage or intruders for as long as the run lasts
+SHORT = 3.0
+
+
+def _short_paper() -> Path:
+    p = _SIMS_DIR / "paper-short.toml"
+    if not p.exists():
+        text = PAPER.read_text()
+        assert text.count("duration = 10.0") == 1
+        p.write_text(text.replace("duration = 10.0", f"duration = {SHORT}"))
+    return p
+
+
+def _start_sim(name: str, scenario: Path) -> tuple[Path, subprocess.Popen]:
+    """`tubempc sim SCENARIO` into _SIMS_DIR/name, started once (in the background)."""
+    if name not in _SIMS:
+        out = _SIMS_DIR / name
+        with open(_SIMS_DIR / f"{name}.stderr", "w") as err:
+            _SIMS[name] = out, subprocess.Popen(EXE + ["sim", str(scenario), "--out", str(out), "--rerun", "off"],
+                                                cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=err)
+    return _SIMS[name]
+
+
+def _sim(name: str, scenario: Path) -> Path:
+    out, p = _start_sim(name, scenario)
+    code = p.wait(timeout=280)
+    assert code == 0, f"tubempc sim {scenario} exited {code}: {(_SIMS_DIR / f'{name}.stderr').read_text()}"
+    return out
+
+
+def pytest_collection_finish(session):
+    """The reference sims the collected tests ask for start at once, beside the first tests (a sim is one
+    process; the tests are one after the other): a test that needs one waits only for what is left of it."""
+    used = {n for item in session.items for n in getattr(item, "fixturenames", ())}
+    if "sim_out" in used:
+        _start_sim("sim", PAPER)
+    if "short_sim_out" in used:
+        _start_sim("short-sim", _short_paper())
+
+
 def pytest_sessionfinish(session, exitstatus):
+    for _, p in _SIMS.values():
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    shutil.rmtree(_SIMS_DIR, ignore_errors=True)
     shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
-def sim_out(tmp_path_factory):
+def sim_out():
     """`tubempc sim` of the paper scenario: the run directory every "equals sim" of the paper run is held to."""
-    out = tmp_path_factory.mktemp("sim")
-    subprocess.run(EXE + ["sim", str(PAPER), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
-                   capture_output=True)
-    return out
-
-
-# simulated seconds of the short paper run: 30 sampling steps (every agent plans, every neighbour's plan arrives,
-# the priorities take turns), for the tests whose property is about the transport (start order, a router, TLS,
-# garbage and intruders on the keys) and not about the run's length; the full 10 s run is test_runtime's
-# test_run_lockstep_equals_sim (and the hosts' tests)
-SHORT = 3.0
+    return _sim("sim", PAPER)
 
 
 @pytest.fixture(scope="session")
-def short_paper(tmp_path_factory):
+def short_paper():
     """The paper scenario lasting SHORT s (nothing else changed), as a file."""
-    p = tmp_path_factory.mktemp("short") / "paper-short.toml"
-    text = PAPER.read_text()
-    assert text.count("duration = 10.0") == 1
-    p.write_text(text.replace("duration = 10.0", f"duration = {SHORT}"))
-    return p
+    return _short_paper()
 
 
 @pytest.fixture(scope="session")
-def short_sim_out(tmp_path_factory, short_paper):
+def short_sim_out():
     """`tubempc sim` of short_paper: what every "equals sim" of a short paper run is held to."""
-    out = tmp_path_factory.mktemp("short-sim")
-    subprocess.run(EXE + ["sim", str(short_paper), "--out", str(out), "--rerun", "off"], check=True, cwd=ROOT,
-                   env=ENV, capture_output=True)
-    return out
+    return _sim("short-sim", _short_paper())
 
 
 @pytest.fixture

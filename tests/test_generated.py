@@ -9,6 +9,7 @@ multipliers, which must fail too.  The larger sweep is bench/bench_coldstart.py.
 """
 from __future__ import annotations
 
+import subprocess
 import tomllib
 
 import numpy as np
@@ -23,7 +24,7 @@ from tubempc.generate import FAMILIES, GenerateError, generate, to_toml
 from tubempc.problem.scenario import parse
 from tubempc.sim import closed_loop
 
-from harness.cli import ROOT, run_cli
+from harness.cli import ENV, EXE, ROOT, reap, run_cli, wait_all
 from harness.equal import assert_equals_sim
 
 N_SCENARIOS = 60
@@ -133,9 +134,13 @@ def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
     doc, _, _ = generate(9, 4, "paper_family", "cycle", duration=0.5)
     p = tmp_path / "s9.toml"
     p.write_text(to_toml(doc))
-    for mode in ("sim", "run"):
-        r = run_cli(mode, p, "--out", tmp_path / mode, "--rerun", "off")
-        assert r.returncode == 0, r.stderr
+    procs = [subprocess.Popen([*EXE, mode, str(p), "--out", str(tmp_path / mode), "--rerun", "off"], cwd=ROOT,
+                              env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for mode in ("sim", "run")]  # side by side
+    try:
+        wait_all(procs)
+    finally:
+        reap(procs)
     assert_equals_sim(tmp_path / "run", tmp_path / "sim")
     import csv
     rows = {m: list(csv.DictReader(open(tmp_path / m / "solves.csv"))) for m in ("sim", "run")}

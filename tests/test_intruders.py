@@ -94,9 +94,11 @@ def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_
 def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_path):
     longer = scenario_file(tmp_path, 30.0)  # the first run must outlast the second plant's start
     ref = tmp_path / "sim"
-    subprocess.run(EXE + ["sim", str(longer), "--out", str(ref), "--rerun", "off"], check=True, cwd=ROOT, env=ENV,
-                   capture_output=True)
+    sim = subprocess.Popen(EXE + ["sim", str(longer), "--out", str(ref), "--rerun", "off"], cwd=ROOT, env=ENV,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)  # beside the run
     c = cluster(scenario=longer)
+    c.procs["sim"] = sim  # waited for (exit 0) with the run, killed with it
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 0.5)

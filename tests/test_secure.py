@@ -36,7 +36,7 @@ from tubempc.secure import agent_name, process_name, roles
 
 from harness.bus import RUN, Bus, short
 from harness.bus import agent as session
-from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
 from harness.cluster import Cluster
 from harness.equal import assert_equals_sim
 
@@ -346,11 +346,14 @@ def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
     """The ACL of a scenario with collision avoidance lets the agents put and hear plans on the near keys."""
     crossing = PAPER.parent / "crossing.toml"
     assert run_cli("secure", crossing, "--out", tmp_path / "tls", "--agents-per-process", "2").returncode == 0
-    r = run_cli("run", crossing, "--secure", tmp_path / "tls", "--out", tmp_path / "o", "--rerun", "off",
-                "--agents-per-process", "2")
-    assert r.returncode == 0, r.stderr
-    s = run_cli("sim", crossing, "--out", tmp_path / "sim", "--rerun", "off")
-    assert s.returncode == 0, s.stderr
+    procs = [subprocess.Popen(EXE + [*map(str, args)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+             for args in (["run", crossing, "--secure", tmp_path / "tls", "--out", tmp_path / "o", "--rerun", "off",
+                           "--agents-per-process", "2"], ["sim", crossing, "--out", tmp_path / "sim", "--rerun", "off"])]
+    try:
+        wait_all(procs)  # side by side
+    finally:
+        reap(procs)
     assert_equals_sim(tmp_path / "o", tmp_path / "sim")
 
 
