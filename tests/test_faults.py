@@ -13,7 +13,8 @@ from harness.cluster import rows, scenario_file, stalled, wait_for_t
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_path, clock):
-    c = cluster(scenario=scenario_file(tmp_path, 10.0 if clock == "realtime" else 30.0), clock=clock)
+    # realtime: 8 s, the paper's agents are within 0.1 of their targets from t = 4.2 s on
+    c = cluster(scenario=scenario_file(tmp_path, 8.0 if clock == "realtime" else 30.0), clock=clock)
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
@@ -39,7 +40,7 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
 
 def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_on(cluster, tmp_path):
     import psutil
-    c = cluster(scenario=scenario_file(tmp_path, 6.0), clock="realtime")  # paced by the clock: killed mid-run, surely
+    c = cluster(scenario=scenario_file(tmp_path, 4.0), clock="realtime")  # paced by the clock: killed mid-run, surely
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)
@@ -87,7 +88,8 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
 def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     # realtime: the rejoin step, three sampling periods on, is 0.3 s of wall time (in lockstep, a few tens of
     # ms: a subscription may not have propagated by then, see RELIABILITY.md)
-    c = cluster(scenario=scenario_file(tmp_path, 20.0), clock="realtime")
+    # 15 s: agent 2 is back from t = 5 s or so and the paper's agents settle within 0.1 in about 4.2 s
+    c = cluster(scenario=scenario_file(tmp_path, 15.0), clock="realtime")
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
