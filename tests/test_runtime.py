@@ -206,8 +206,8 @@ def test_clients_of_a_router_with_config_files(tmp_path, short_paper, short_sim_
         procs.append(subprocess.Popen(EXE + ["plant", "--scenario", str(short_paper), "--out", str(out), "--run", run,
                                              "--rerun", "off", "--zenoh-config", str(cfg)], cwd=ROOT, env=ENV,
                                       stderr=subprocess.PIPE, text=True))
-        procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(short_paper), "--id", "1", "--run", run], cwd=ROOT,
-                                      env={**ENV, "ZENOH_CONFIG": str(cfg)}, stderr=subprocess.PIPE, text=True))
+        procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(short_paper), "--id", "1", "--run", run],
+                                      cwd=ROOT, env={**ENV, "ZENOH_CONFIG": str(cfg)}, stderr=subprocess.PIPE, text=True))
         for i in (2, 3):
             procs.append(subprocess.Popen(EXE + ["agent", "--scenario", str(short_paper), "--id", str(i), "--run", run,
                                                  "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"],
@@ -265,8 +265,8 @@ def _rx(proc) -> list[int]:
 def test_rt_priority_puts_the_feedback_path_in_sched_fifo_and_leaves_the_solvers_at_nice_10(tmp_path):
     import psutil
     # 4 s of wall time: the processes and Zenoh's threads are all up before the run starts (every agent joined)
-    p = subprocess.Popen(EXE + ["run", str(scenario_file(tmp_path, 4.0)), "--out", str(tmp_path / "o"), "--rerun", "off", "--clock",
-                                "realtime", "--rt-priority", "3"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+    p = subprocess.Popen(EXE + ["run", str(scenario_file(tmp_path, 4.0)), "--out", str(tmp_path / "o"), "--rerun", "off",
+                                "--clock", "realtime", "--rt-priority", "3"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120

@@ -349,7 +349,8 @@ def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
     procs = [subprocess.Popen(EXE + [*map(str, args)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True)
              for args in (["run", crossing, "--secure", tmp_path / "tls", "--out", tmp_path / "o", "--rerun", "off",
-                           "--agents-per-process", "2"], ["sim", crossing, "--out", tmp_path / "sim", "--rerun", "off"])]
+                           "--agents-per-process", "2"],
+                          ["sim", crossing, "--out", tmp_path / "sim", "--rerun", "off"])]
     try:
         wait_all(procs)  # side by side
     finally:
