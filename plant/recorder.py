@@ -227,6 +227,9 @@ def summary_text(s: dict, out_dir) -> str:
     print(f"{r['mode']}: {r['steps']} steps, {r['sim_time_s']:.2f} s simulated in {r['wall_time_s']:.2f} s; "
           f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
           f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
+    for fact, what in (("left", "left the run"), ("dropped", "dropped for silence"), ("rejoined", "rejoined")):
+        if r.get(fact):
+            print(f"{what}: " + ", ".join(f"agent {e['agent']} at t = {e['t']:.2f} s" for e in r[fact]))
     print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'/z_tilde':>8} {'/z_s':>6} "
           f"{'min dist':>9} {'max dist':>9} {'limit':>6} {'solve p50':>10} {'p95':>9}")
     for i, a in s["agents"].items():

@@ -62,6 +62,7 @@ TRANSITIONS = {
     **every(Phase, Event.END, Phase.DONE),
 }
 LIVE = (Phase.RUNNING, Phase.WAITING)  # the run is on: ticks go out
+LEFT = "left the run"  # why an agent is lost when its liveliness token went
 
 
 @dataclass
@@ -77,6 +78,11 @@ class RunStats:
     first_solve_at: float | None = None  # when the first solve's record arrived
     loop_t0: float = 0.0  # when tick 0 went out
     loop_time: float = 0.0  # tick 0 out -> the last tick recorded
+    # one list per fact, each entry {"agent", "t"[, "why"]}: whose process left the run (its token went), who was
+    # dropped for silence (its body driven by the safe input), who was taken back
+    left: list[dict] = field(default_factory=list)
+    dropped: list[dict] = field(default_factory=list)
+    rejoined: list[dict] = field(default_factory=list)
 
     def rejected_total(self) -> int:
         return self.rejected + sum(self.agent_rejected.values())
@@ -86,7 +92,8 @@ class RunStats:
         lat, tt = np.array(self.latency), np.array(self.tick_times)
         pct = (lambda a, q: float(np.percentile(a, q)) if a.size else None)
         return {"latency_p50_s": pct(lat, 50), "latency_p99_s": pct(lat, 99), "tick_time_median_s": pct(tt, 50),
-                "tick_time_p95_s": pct(tt, 95), "lost": sorted(lost)}
+                "tick_time_p95_s": pct(tt, 95), "lost": sorted(lost), "left": self.left, "dropped": self.dropped,
+                "rejoined": self.rejoined}
 
 
 class PlantSession(Machine):
@@ -163,6 +170,8 @@ class PlantSession(Machine):
             return self._fail(f"agent {i} {why} at t = {self.world.t:.2f} s (on_agent_loss = 'stop')")
         self.lost.add(i)
         self.rec.counters["lost_agents"] += 1
+        (self.stats.left if why == LEFT else self.stats.dropped).append(
+            {"agent": i, "t": round(self.world.t, 9), **({} if why == LEFT else {"why": why})})
         return self._event(f"agent {i} lost at t = {self.world.t:.2f} s ({why}); the terminal controller u_loc is "
                            "applied to it and the others go on", "WARN")
 
@@ -213,7 +222,7 @@ class PlantSession(Machine):
         if i in self.ids and (self.phase is Phase.STARTING or (self.phase is Phase.RUNNING and self.world.tick == 0)):
             return self._fail(f"agent {i} left before the run started")  # the others' t = 0 plans need it
         if i in self.ids and i not in self.lost and self.phase in LIVE:
-            return self._lose(i, "left the run")
+            return self._lose(i, LEFT)
         return self._event(f"agent {i} left", "WARN")
 
     def receive_message(self, key: str, data: bytes, now: float) -> list:
@@ -411,6 +420,7 @@ class PlantSession(Machine):
             self.lost.discard(i)
             self.last_heard[i], self.silent[i] = now, 0
             self.rejoined.add(i)  # its first command needs the solve from this tick's state: it may be late
+            self.stats.rejoined.append({"agent": i, "t": round(w.t, 9)})
             out += self._event(f"agent {i} rejoined the run at t = {w.t:.2f} s", "WARN")
         if self.clock == "lockstep" or w.tick == 0:
             self.deadline = now + min(LOCKSTEP_TIMEOUT, self.scn.agent_timeout + 1e-3)
@@ -457,6 +467,8 @@ class PlantSession(Machine):
                                        "its body gets the safe input until it is back", "WARN")
                     self.lost.add(i)
                     self.rec.counters["unreachable"] += 1
+                    self.stats.dropped.append({"agent": i, "t": round(w.t, 9),
+                                               "why": "sent no command for a whole sampling period"})
                     self.cmds[i] = self._safe_command(i)
                     continue
                 missed = self.stats.missed[i] = self.stats.missed.get(i, 0) + 1

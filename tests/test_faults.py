@@ -26,6 +26,8 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
     assert s["run"]["status"] == "completed" and s["run"]["lost_agents"] == 1, texts
     assert 3 in s["run"]["lost"] and set(s["run"]["lost"]) - {3} <= stalled(s), texts
     assert any("agent 3 lost" in e["text"] for e in s["events"])
+    (left,) = s["run"]["left"]  # one list per fact (B-item 9): whose process left, when; not among the dropped
+    assert left["agent"] == 3 and left["t"] >= 2.0 and 3 not in stalled(s) and s["run"]["rejoined"] == []
     T = rows(c.out)
     for i in (1, 2):
         a = s["agents"][str(i)]
@@ -104,7 +106,10 @@ def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
         texts
     T = rows(c.out)
     x2 = T[T[:, 1] == 2]
-    back = [float(t.split("t = ")[1].split(" s")[0]) for t in texts if "agent 2 rejoined" in t][0]
+    assert [e["agent"] for e in s["run"]["left"]] == [2] and s["run"]["left"][0]["t"] >= 2.0, s["run"]
+    back = next(e["t"] for e in s["run"]["rejoined"] if e["agent"] == 2)  # the list says when
+    assert back > s["run"]["left"][0]["t"] and \
+        back == [float(t.split("t = ")[1].split(" s")[0]) for t in texts if "agent 2 rejoined" in t][0]
     after = x2[x2[:, 0] >= back]
     own = np.isfinite(after[:, 4:6]).all(axis=1)  # on its own nominal state (not u_loc: NaN x_bar)
     assert own.any(), [t for t in texts if "agent 2" in t]  # it answered again, on its own plans

@@ -82,7 +82,7 @@ def rows(out: Path) -> np.ndarray:
 def stalled(s: dict) -> set[int]:
     """Agents the plant dropped for a sampling period of silence (a machine stall under load, say) and that
     had no time left to rejoin: lost at the end of a realtime run for a reason other than the test's."""
-    return {int(e["text"].split()[1]) for e in s["events"] if "sent no command for a whole sampling" in e["text"]}
+    return {e["agent"] for e in s["run"]["dropped"]}
 
 
 def wait_for_t(out: Path, t: float, timeout: float = 90) -> None:
