@@ -24,7 +24,6 @@ replaced by the Appendix B candidate, published as this agent's plan of that ste
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
 from enum import StrEnum
 
 import numpy as np
@@ -488,9 +487,9 @@ class AgentSession(Machine):
                        droppable=self.clock == "realtime")]
 
     def _publish_plan(self, plan: Plan, solve) -> list:
-        solve = replace(solve, rejected=self.counters["rejected"])
+        solve = solve.but(rejected=self.counters["rejected"])
         msg = self.ctrl.outgoing(plan, solve)  # the plan, or a notice that it stays within delta_j (triggered)
-        data = encode(replace(msg, run_id=self.run_id, solve=solve))
+        data = encode(msg.but(run_id=self.run_id, solve=solve))
         basis = self.ctrl.sent.step if self.ctrl.sent is not None else -1  # a notice's plan, for a late joiner
         self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1 or s == basis} \
             | {plan.step: data}

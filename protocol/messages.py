@@ -118,6 +118,14 @@ class _Message:
             object.__setattr__(c, k, v)
         return c
 
+    def but(self, **changes: Any) -> Any:
+        """A copy with `changes`, the other fields shared (`dataclasses.replace` without its copies and checks:
+        for messages whose fields are already checked; `encode` still validates the whole)."""
+        c = object.__new__(type(self))
+        for name, _ in self.SCHEMA:
+            object.__setattr__(c, name, changes[name] if name in changes else getattr(self, name))
+        return c
+
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented

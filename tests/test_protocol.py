@@ -270,6 +270,15 @@ def test_generic_codec_of_a_new_declaration() -> None:
         assert fragment in info.value.reason and info.value.category == category, info.value.reason
 
 
+def test_but_changes_fields_shares_the_rest_and_encode_still_checks() -> None:
+    s = State(1, 4, 0.4, [1.0, 2.0])
+    t = s.but(tick=5, run_id=9)
+    assert (t.tick, t.run_id, t.t) == (5, 9, 0.4) and t.x is s.x and s.tick == 4  # the original unchanged
+    assert decode(encode(t)) == t
+    with pytest.raises(ProtocolError):
+        encode(s.but(tick=-1))  # no checks in but; encode validates the whole
+
+
 def test_messages_copy_and_freeze() -> None:
     x = np.array([1.0, 2.0])
     s = State(1, 0, 0.0, x)
