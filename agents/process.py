@@ -49,14 +49,14 @@ def build_session(scn: Scenario, agent_id: int, run: str, solver: str | None, jo
 
 
 SUBMIT_BURST = 4  # jobs handed to the solver per pass of the loop
-SIMPLE = frozenset({"Publish", "Answer", "Log"})  # what the feedback handler may carry out on Zenoh's thread
+SIMPLE = frozenset({"Publish", "Answer", "Log"})  # what the feedback handler may carry out on its callback thread
 
 
 class AgentHost:
     """The sessions of one process between its two threads of control.
 
-    The states are answered where they arrive (`_on_states`, on Zenoh's receive thread: one wake-up per tick,
-    none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions, time-outs) and hands the
+    The states are answered where they arrive (`_on_states`, on the subscription's callback thread: one
+    wake-up per tick, none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions, time-outs) and hands the
     solves to the solver.  `lock` guards the sessions; `sending` keeps their actions in order, and is taken
     before `lock`, never after it.  A Query (which waits for replies from Zenoh's threads) is carried out by
     the loop only."""
@@ -135,7 +135,7 @@ class AgentHost:
     # ------------------------------------------------------------ carrying out
     def _flush(self, simple_only: bool = False) -> bool:
         """Carry out the actions taken so far, in order, then this pass's commands as one message (one per
-        process and pass, not per agent); call with `sending` held, `lock` not.  simple_only (Zenoh's thread):
+        process and pass, not per agent); call with `sending` held, `lock` not.  simple_only (the callback thread):
         leave them to the loop, and return False, when one of them is not SIMPLE."""
         with self.lock:
             if simple_only and any(type(a).__name__ not in SIMPLE for _, acts in self.out for a in acts):
@@ -155,8 +155,8 @@ class AgentHost:
         return acts
 
     def _on_states(self, key: str, data: bytes) -> None:
-        """Zenoh's receive thread: a States answered at once by every hosted session whose plan is there;
-        the loop is woken only when it has work."""
+        """On the States subscription's callback thread: a States answered at once by every hosted session
+        whose plan is there; the loop is woken only when it has work."""
         if key != self.states_key:  # another urgent key (none today): the loop's
             self.shell.inbox.put(("msg", key, data))
             return

@@ -28,13 +28,13 @@ class PlantProcess:
         self.shell = Shell(session, log, observer)
         self.world, self.rec = self.session.world, self.session.rec
         self.lock = threading.Lock()  # the session, between the loop and the commands' handler
-        self.taken: list[list] = []  # actions of commands taken on Zenoh's thread, for the loop to carry out
+        self.taken: list[list] = []  # actions of commands taken on the callback thread, for the loop to carry out
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
         With out_dir, the CSV files are written as the run goes: a block per sampling period, halfway
         through it (away from the solves at the instants); what was recorded is at most delta old on disk.
-        The commands are taken where they arrive (`_on_commands`, on Zenoh's receive thread); the loop wakes
+        The commands are taken where they arrive (`_on_commands`, on the subscription's callback thread); the loop wakes
         when a tick has all of them, at its deadline, or for anything else."""
         ps, shell = self.session, self.shell
         flushed, rate = 0, ps.scn.feedback_rate
@@ -76,8 +76,8 @@ class PlantProcess:
         return ps.loop_time
 
     def _on_commands(self, key: str, data: bytes) -> None:
-        """Zenoh's receive thread: a process's Commands taken into the tick; the loop is woken when the tick
-        has every command, or to carry out what they returned (a log, a rejection)."""
+        """On the commands subscription's callback thread: a process's Commands taken into the tick; the loop
+        is woken when the tick has every command, or to carry out what they returned (a log, a rejection)."""
         with self.lock:
             acts = self.session.receive_message(key, data, time.monotonic())
             if acts:

@@ -125,12 +125,6 @@ class normal_priority:
             os.sched_setscheduler(0, self._policy, self._param)
 
 
-def direct(sink):
-    """A Zenoh handler that calls `sink` on the thread that received the sample (the sinks only append
-    and wake the loop): no Python thread per subscriber, no hop through it."""
-    return zenoh.handlers.Callback(sink, indirect=False)
-
-
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
@@ -170,8 +164,10 @@ class Inbox:
             pass
 
     def urgent_sink(self, sample) -> None:
-        """The feedback path: handed to `on_urgent` where it arrives (no wake-up of the loop, no thread hop),
-        else queued first.  An exception of the handler goes to the loop as ("error", key, exc)."""
+        """The feedback path: handed to `on_urgent` on the subscription's callback thread (zenoh-python runs a
+        subscription's callbacks on a Python thread of its own; measured cheaper than Zenoh's receive threads
+        calling Python directly, BENCHMARKS.md), so the loop is not woken for it; else queued first.  An
+        exception of the handler goes to the loop as ("error", key, exc)."""
         handler = self.on_urgent
         if handler is None:
             self.message_sink(sample, True)
@@ -240,7 +236,7 @@ class Shell:
                     if a.key not in self.subscribed:
                         self.subscribed.add(a.key)
                         sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
-                        sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, direct(sink))
+                        sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, sink)
                         self.decls.append(sub)
                 case Unsubscribe():
                     self.refs[a.key] = self.refs.get(a.key, 0) - 1
@@ -251,7 +247,7 @@ class Shell:
                         self.decls.remove(sub)
                         sub.undeclare()
                 case Watch():
-                    self.decls.append(self.s.liveliness().declare_subscriber(a.key, direct(self.inbox.liveliness_sink),
+                    self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
                                                                              history=True))
                 case Token():
                     self.decls.append(self.s.liveliness().declare_token(a.key))

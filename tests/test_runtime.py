@@ -243,8 +243,8 @@ def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
     assert box.get(0.01) is None  # an empty inbox waits, then says so
 
 
-def test_the_feedback_handler_runs_where_zenoh_delivers_and_its_errors_reach_the_loop():
-    """An urgent key with a handler: called on Zenoh's receive thread, nothing queued for the loop; an
+def test_the_feedback_handler_runs_on_the_callback_thread_and_its_errors_reach_the_loop():
+    """An urgent key with a handler: called on the subscription's callback thread, nothing queued for the loop; an
     exception of the handler comes out of the loop's inbox as ("error", key, exc), never into Zenoh."""
     from tubempc.protocol.actions import Subscribe
     from tubempc.protocol.net import Shell, config, open_session
