@@ -9,7 +9,9 @@ multipliers, which must fail too.  The larger sweep is bench/bench_coldstart.py.
 """
 from __future__ import annotations
 
+import json
 import subprocess
+import sys
 import tomllib
 
 import numpy as np
@@ -114,17 +116,43 @@ def _failures_must_be_ipopt_failures(seed: int) -> list[str]:
     return wrong
 
 
-def test_default_configuration_never_fails_where_ipopt_succeeds():
-    """The scenarios are independent: they are checked in worker processes, one per core (spawned, so that
-    they share nothing with this one but the environment and its disk cache), every seed, in order."""
-    import concurrent.futures
-    import multiprocessing
+# a worker process: it claims the next seed nobody has claimed (a file created exclusively) and writes its result
+# beside it, until every seed is claimed
+WORKER = """
+import json, os, sys
+from pathlib import Path
+from test_generated import N_SCENARIOS, _failures_must_be_ipopt_failures
+d = Path(sys.argv[1])
+for seed in range(N_SCENARIOS):
+    try:
+        os.close(os.open(d / f"{seed}.claimed", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        continue
+    (d / f"{seed}.part").write_text(json.dumps(_failures_must_be_ipopt_failures(seed)))
+    (d / f"{seed}.part").replace(d / f"{seed}.json")
+"""
+
+
+def test_default_configuration_never_fails_where_ipopt_succeeds(tmp_path):
+    """The scenarios are independent: one worker process per core checks them, each seed once (the workers share
+    nothing but the environment and the disk cache); every seed's result is read back, in order."""
     import os
     workers = max(1, min(4, len(os.sched_getaffinity(0))))
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        per_seed = list(pool.map(_failures_must_be_ipopt_failures, range(N_SCENARIOS)))
-    assert len(per_seed) == N_SCENARIOS
-    wrong = [w for ws in per_seed for w in ws]
+    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), ENV["PYTHONPATH"]])}
+    errs = [tmp_path / f"worker{k}.stderr" for k in range(workers)]  # files: a full pipe would block a worker
+    procs = []
+    try:
+        for err in errs:
+            with open(err, "w") as fh:
+                procs.append(subprocess.Popen([sys.executable, "-c", WORKER, str(tmp_path)], cwd=ROOT, env=env,
+                                              stdout=subprocess.DEVNULL, stderr=fh))
+        for p, err in zip(procs, errs):
+            assert p.wait(timeout=280) == 0, err.read_text()[-3000:]
+    finally:
+        reap(procs)
+    wrong = []
+    for seed in range(N_SCENARIOS):
+        wrong += json.loads((tmp_path / f"{seed}.json").read_text())
     assert not wrong, "\n".join(wrong)
 
 
