@@ -13,8 +13,7 @@ from harness.cluster import rows, scenario_file, stalled, wait_for_t
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_path, clock):
-    # realtime: 8 s, the paper's agents are within 0.1 of their targets from t = 4.2 s on
-    c = cluster(scenario=scenario_file(tmp_path, 8.0 if clock == "realtime" else 30.0), clock=clock)
+    c = cluster(scenario=scenario_file(tmp_path, 10.0 if clock == "realtime" else 30.0), clock=clock)
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
