@@ -6,6 +6,7 @@ to the generated SQP loop, and the ctypes bindings; agents/ocp.py holds the OCP 
 """
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import shutil
@@ -25,7 +26,28 @@ log = logging.getLogger("tubempc.solver")
 GENERATION = 2  # of the edits to the generated SQP code (in the library's name): 2 = with tubempc_violation
 BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
 NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
-STALE_S = 900.0  # a lock older than this is a compiler that died: taken over
+STALE_S = 900.0  # a lock older than this is a compiler that died (where flock cannot tell): taken over
+YOUNG_S = 2.0  # a lock this young is held: its compiler may not have locked it yet
+
+
+def held(lock: Path) -> bool:
+    """A compiler holds `lock`: its process holds an flock on it for its whole life, and the kernel drops that
+    however the process ends (a SIGKILL, an OOM kill), so a lock file left behind is seen as stale at once."""
+    try:
+        fd = os.open(lock, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        if time.time() - os.fstat(fd).st_mtime < YOUNG_S:
+            return True
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:  # no flock here (some network file systems): by its age
+        return time.time() - os.fstat(fd).st_mtime < STALE_S
+    finally:
+        os.close(fd)
 CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
 
 
@@ -155,6 +177,7 @@ class Library:
         self.proc: subprocess.Popen | None = None
         self.owner, self.error, self.started = os.getpid(), None, False
         self.lock = path.with_name(path.name + ".lock")
+        self._make = (fn, instrument, nice, source)
         if path.exists() or not start:  # not started: picked up when another process (`tubempc build`) makes it
             return
         cc = compiler()
@@ -162,20 +185,21 @@ class Library:
             self.error = f"no C compiler ('{os.environ.get('CC', 'gcc')}' not found)"
             return
         path.parent.mkdir(parents=True, exist_ok=True)
-        lock = self.lock
+        lock, fd = self.lock, -1
         for _ in range(2):
             try:
-                os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
                 break
             except FileExistsError:
-                try:
-                    if time.time() - lock.stat().st_mtime < STALE_S:
-                        return  # another process compiles it
-                    lock.unlink()
-                except OSError:
-                    pass
+                if held(lock):
+                    return  # another process compiles it
+                lock.unlink(missing_ok=True)  # its compiler died: this process compiles it
         else:
             return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held by the compiler, to which the fd passes
+        except OSError:
+            pass
         err = path.with_name(f"{path.stem}.{os.getpid()}.err")
         try:
             if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again
@@ -187,14 +211,25 @@ class Library:
                 self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
                                               "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
                                               str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                             stderr=e, process_group=0,
+                                             stderr=e, process_group=0, pass_fds=(fd,),
                                              env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
         except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
             lock.unlink(missing_ok=True)
             err.unlink(missing_ok=True)
             self.error = f"cannot start the compiler: {exc}"
             return
+        finally:
+            os.close(fd)  # the compiler's copy keeps the flock
         self._err, self.started = err, True
+
+    def take_over(self) -> bool:
+        """Compile it here, the compiler of another process having died without it (its lock is stale); True
+        if this process now compiles it (or it is there)."""
+        if self.ready() or self.started:
+            return True
+        fn, instrument, nice, source = self._make
+        self.__init__(self.path, fn, instrument, True, nice, source)
+        return self.started or self.ready()
 
     def ready(self) -> bool:
         if os.path.exists(self.str):
@@ -223,8 +258,8 @@ class Library:
                     pass
             else:
                 time.sleep(poll_s)
-                if not self.lock.exists() and not self.ready():  # the other process's compiler gave up
-                    self.error = "the compiler of another process failed"
+                if not held(self.lock) and not self.ready() and not self.take_over():  # its compiler died
+                    self.error = self.error or "the compiler of another process failed"
 
 
 _LIBRARIES: dict[Path, Library] = {}  # this process's libraries, shared by the OCPs that have the same one
@@ -242,7 +277,7 @@ def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, n
 def pending() -> list[Library]:
     """The libraries this process started compiling, or that another process compiles (its lock is there),
     that are not ready yet (for `tubempc build`); not those left uncompiled (TUBEMPC_COMPILE=off)."""
-    return [lib for lib in _LIBRARIES.values() if not lib.ready() and (lib.started or lib.lock.exists())]
+    return [lib for lib in _LIBRARIES.values() if not lib.ready() and (lib.started or held(lib.lock))]
 
 
 def compile_now(src: Path, lib: Path, instrument: bool, compressed: bool = False) -> None:

@@ -130,6 +130,42 @@ def test_concurrent_compiles_make_one_library(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [codegen._fn_path(_tiny()).name]  # no lock, source or part left
 
 
+def test_a_lock_whose_compiler_was_killed_is_taken_over_at_once(tmp_path):
+    """A compiler holds its lock (an flock) for its life: while it lives, another process waits for its library;
+    once it is killed with SIGKILL (no cleanup runs, the lock file stays), the waiter compiles it itself instead
+    of waiting for ever (`tubempc build` did, on locks left by killed runs)."""
+    lock = tmp_path / (codegen._fn_path(_tiny()).name + ".lock")
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
+                               "fd = os.open(sys.argv[1], os.O_CREAT | os.O_WRONLY)\n"
+                               "fcntl.flock(fd, fcntl.LOCK_EX)\nprint('locked', flush=True)\ntime.sleep(120)\n",
+                               str(lock)], stdout=subprocess.PIPE, text=True)
+    code = ("import sys\nsys.path.insert(0, 'tests')\nfrom test_compile import _tiny\n"
+            "from tubempc.agents import codegen\n"
+            "import numpy as np\nw = codegen.switching_function(_tiny(), wait=True)\n"
+            "w(np.array([0.1, 0.2, 0.3]))\nprint(w.compiled, flush=True)\n")  # the first call waits
+    env = {**os.environ, "TUBEMPC_CACHE": str(tmp_path), codegen.BACKGROUND: "on", "PYTHONPATH": str(ROOT)}
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        waiter = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(codegen.YOUNG_S + 2.0)
+            assert waiter.poll() is None and codegen.held(lock)  # a live compiler's lock: it waits
+            holder.kill()
+            holder.wait()
+            # its lock file stays (nothing ran to remove it); the waiter sees it stale and compiles
+            out, err = waiter.communicate(timeout=120)
+        finally:
+            if waiter.poll() is None:
+                waiter.kill()
+                waiter.wait()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert waiter.returncode == 0 and out.split() == ["True"], err
+    assert not lock.exists() and codegen._fn_path(_tiny()).name in [p.name for p in tmp_path.iterdir()]
+
+
 def test_build_compiles_what_the_agents_need(tmp_path, monkeypatch):
     """`tubempc build` leaves every library of the named agents in the cache: their OCPs then start compiled."""
     p = _short(tmp_path)
@@ -171,3 +207,5 @@ def test_a_background_compiler_and_its_gcc_end_with_the_process_that_started_it(
         p.wait()
     gone, alive = psutil.wait_procs(kids, timeout=10)
     assert not alive, alive
+    time.sleep(codegen.YOUNG_S)  # a lock this young counts as held whatever its flock
+    assert not any(codegen.held(lk) for lk in tmp_path.glob("*.lock"))  # nobody else waits on a dead compiler

@@ -313,8 +313,9 @@ def cmd_build(args) -> int:
             for lib in libs:
                 if lib.path in done:
                     continue
-                if not lib.ready() and not lib.error and not lib.started and not lib.lock.exists():
-                    lib.error = "the compiler of another process gave up"
+                if not lib.ready() and not lib.error and not lib.started and not codegen.held(lib.lock) \
+                        and not lib.take_over():  # another process's compiler died without it: compiled here
+                    lib.error = lib.error or "the compiler of another process gave up"
                 if lib.ready() or lib.error:
                     if lib.error:
                         raise UserError(f"{lib.path.name}: {lib.error}")
