@@ -56,10 +56,10 @@ class AgentHost:
     """The sessions of one process between its two threads of control.
 
     The states are answered where they arrive (`_on_states`, on the subscription's callback thread: one
-    wake-up per tick, none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions, time-outs) and hands the
-    solves to the solver.  `lock` guards the sessions; `sending` keeps their actions in order, and is taken
-    before `lock`, never after it.  A Query (which waits for replies from Zenoh's threads) is carried out by
-    the loop only."""
+    wake-up per tick, none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions,
+    time-outs) and hands the solves to the solver.  `lock` guards the sessions; `sending` keeps their
+    actions in order, and is taken before `lock`, never after it.  A Query (which waits for replies from
+    Zenoh's threads) is carried out by the loop only."""
 
     def __init__(self, sessions: list[AgentSession], shell: Shell, solver):
         self.sessions, self.shell = sessions, shell
