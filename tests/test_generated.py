@@ -157,10 +157,11 @@ def test_default_configuration_never_fails_where_ipopt_succeeds(tmp_path):
 
 
 def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
-    """Seed 9: sqpmethod from the rollout does not converge for agent 1 at t=0, IPOPT does; the
-    multi-process lockstep run takes the same rungs and the same trajectory, bit for bit."""
-    doc, _, _ = generate(9, 4, "paper_family", "cycle", duration=0.5)
-    p = tmp_path / "s9.toml"
+    """Seed 34: sqpmethod does not converge for agent 2 at step 3, IPOPT does; the multi-process lockstep
+    run takes the same rungs and the same trajectory, bit for bit. (Seed 9, agent 1 at t = 0, needed the
+    rescue until the Hessian was convexified by eigen-clip instead of regularize.)"""
+    doc, _, _ = generate(34, 4, "paper_family", "cycle", duration=0.5)
+    p = tmp_path / "s34.toml"
     p.write_text(to_toml(doc))
     procs = [subprocess.Popen([*EXE, mode, str(p), "--out", str(tmp_path / mode), "--rerun", "off"], cwd=ROOT,
                               env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -172,7 +173,7 @@ def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
     assert_equals_sim(tmp_path / "run", tmp_path / "sim")
     import csv
     rows = {m: list(csv.DictReader(open(tmp_path / m / "solves.csv"))) for m in ("sim", "run")}
-    first = [r for r in rows["sim"] if r["agent"] == "1" and r["step"] == "0"][0]
+    first = [r for r in rows["sim"] if r["agent"] == "2" and r["step"] == "3"][0]
     assert first["solver"] == "ipopt-rescue" and first["attempts"] == "2" and first["fallback"] == "0"
     assert len(first["attempt_times_s"].split(";")) == 2
     strip = [{k: v for k, v in r.items() if "time" not in k} for r in rows["sim"]]
