@@ -72,6 +72,7 @@ class AgentHost:
         self.states_key = keys.states(sessions[0].run)
         self.lock, self.sending = threading.Lock(), threading.Lock()
         self.out: list[tuple[AgentSession, list]] = []  # actions not carried out yet, in order
+        self.templates: dict = {}  # the last Commands sent, for the next (agents.session.commands_message)
 
     # ------------------------------------------------------------ the sessions (under lock)
     def _take(self, s: AgentSession, acts: list) -> None:
@@ -145,7 +146,7 @@ class AgentHost:
             self.shell.perform(acts, lambda replies, s=s: self._replies(s, replies))
         if self.shell.answers:
             answers, self.shell.answers = self.shell.answers, []
-            self.shell.perform(commands_message(answers, self.by_id))
+            self.shell.perform(commands_message(answers, self.by_id, self.templates))
         return True
 
     def _replies(self, s: AgentSession, replies) -> list:

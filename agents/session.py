@@ -37,7 +37,7 @@ from tubempc.protocol import keys
 from tubempc.problem import spatial
 from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe,
                                       Watch)
-from tubempc.protocol.codec import ProtocolError, decode, encode, encode_trusted
+from tubempc.protocol.codec import ProtocolError, Template, decode, encode, encode_trusted
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
@@ -49,16 +49,25 @@ REQUERY_INTERVAL = 0.5  # s between two queries for the roster's announcements w
 # without its agent, e.g. an impostor's, or an agent still starting): a bounded rate, never a tight loop
 
 
-def commands_message(answers: list[Answer], ids) -> list[Publish]:
+def commands_message(answers: list[Answer], ids, templates: dict | None = None) -> list[Publish]:
     """The answers of one pass of a process hosting agents `ids` on cmds/<ids>: one Commands message per tick
-    answered (always one, unless a session lags its process's others)."""
+    answered (always one, unless a session lags its process's others). templates: the host's last Commands
+    per key (codec.Template), rendered instead of encoded when the new one has its shape."""
     by_tick: dict[int, list[Command]] = {}
     for a in answers:
         by_tick.setdefault(a.command.tick, []).append(a.command)
-    return [Publish(_cmds_key(answers[0].run, tuple(ids)), encode_trusted(Commands.pack(cmds)),
-                    droppable=answers[0].droppable,
-                    urgent=True)
-            for _, cmds in sorted(by_tick.items())]
+    key = _cmds_key(answers[0].run, tuple(ids))
+    out = []
+    for _, cmds in sorted(by_tick.items()):
+        msg = Commands.pack(cmds)
+        template = templates.get(key) if templates is not None else None
+        data = template.render(msg) if template is not None else None
+        if data is None:
+            data = encode_trusted(msg)
+            if templates is not None:
+                templates[key] = Template.of(msg, data)
+        out.append(Publish(key, data, droppable=answers[0].droppable, urgent=True))
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -145,6 +154,7 @@ class AgentSession(Machine):
         self._offset, self._total_n = (int(ends[k]), int(ends[k + 1])), int(ends[-1])
         self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
         self._key_states, self._key_control = keys.states(run), keys.control(run)
+        self._states_template: Template | None = None  # the last States decoded, for the next (codec.Template)
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -184,7 +194,10 @@ class AgentSession(Machine):
             return []
         try:
             if key == self._key_states:
-                sts = decode(data, expect=States)
+                sts = self._states_template.match(data) if self._states_template is not None else None
+                if sts is None:  # the first States, or one of another shape (a new `lost`, a new run)
+                    sts = decode(data, expect=States)
+                    self._states_template = Template.of(sts, data)
                 return self._state(self._own(sts), now, dropped=self.id in sts.lost)
             if key == self._key_control:
                 return self._control(decode(data, expect=Control), now)

@@ -49,7 +49,7 @@ def main() -> None:
     key = keys.states(RUN)
     payloads = [encode(States(tick=rate, t=scn.delta, x=x + 1e-9 * k, run_id=hosted[0].run_id))
                 for k in range(args.ticks)]
-    per_tick = []
+    per_tick, templates = [], {}  # templates: the host's (AgentHost.templates)
     for _ in range(args.repeat):
         t0 = time.thread_time()  # CPU time: the machine may be shared
         for data in payloads:
@@ -57,7 +57,7 @@ def main() -> None:
                 s.last_tick = rate - 1  # every payload is the first tick of step 1 again
                 s.receive_message(key, data, 0.0)
             answers = [a for s in hosted for a in s.respond(0.0)]
-            commands_message(answers, [s.id for s in hosted])
+            commands_message(answers, [s.id for s in hosted], templates)
         per_tick.append((time.thread_time() - t0) / len(payloads))
     print(f"{args.scenario}, {len(hosted)} agent(s) per process: the feedback path's Python per tick "
           f"min {1e6 * min(per_tick):.1f} µs, median {1e6 * statistics.median(per_tick):.1f} µs "

@@ -9,12 +9,14 @@ import time
 import zenoh
 
 from tubempc.problem.tube import Design
+from tubempc.protocol.actions import Log, Observe
 from tubempc.protocol.net import STOP, Shell, Stopped
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol.rules import JOIN_TIMEOUT
 from tubempc.plant.session import PlantSession
 
 log = logging.getLogger("tubempc.plant")
+DEFERRABLE = (Log, Observe)  # actions of a callback that wait for the loop's next pass
 
 
 class PlantFailure(RuntimeError):
@@ -76,13 +78,14 @@ class PlantProcess:
         return ps.loop_time
 
     def _on_commands(self, key: str, data: bytes) -> None:
-        """On the commands subscription's callback thread: a process's Commands taken into the tick; the loop
-        is woken when the tick has every command, or to carry out what they returned (a log, a rejection)."""
+        """On the commands subscription's callback thread: a process's Commands taken into the tick. The loop
+        is woken only when it must run before the tick's deadline (`PlantSession.wants_loop`) or for an action
+        other than a log or an observation; those wait for its next pass, at most a tick away."""
         with self.lock:
             acts = self.session.receive_message(key, data, time.monotonic())
             if acts:
                 self.taken.append(acts)
-            wake = bool(acts) or self.session.tick_complete()
+            wake = self.session.wants_loop() or any(type(a) not in DEFERRABLE for a in acts)
         if wake:
             self.shell.inbox.put(("wake", key, None))
 

@@ -26,7 +26,7 @@ from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
-from tubempc.protocol.codec import ProtocolError, decode, encode
+from tubempc.protocol.codec import ProtocolError, Template, decode, encode
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
 
@@ -70,7 +70,7 @@ class RunStats:
     """The run's figures: what summary.json, the status line and the record report; the protocol decides
     nothing on them."""
     latency: list[float] = field(default_factory=list)  # state out -> command in, per agent and tick
-    tick_times: list[float] = field(default_factory=list)  # states out -> the tick recorded
+    tick_times: list[float] = field(default_factory=list)  # states out -> the tick had every command (or its deadline)
     missed: dict[int, int] = field(default_factory=dict)  # missed deadlines per agent (logs: the first ten, then
     # every hundredth)
     rejected: int = 0  # messages the plant rejected
@@ -127,6 +127,7 @@ class PlantSession(Machine):
         self.deadline = 0.0
         self.next_start = 0.0
         self.tick_start = 0.0  # when the current tick's states went out
+        self.complete_at: float | None = None  # when the current tick had every command
         self.t0: float | None = None  # wall time of tick 0 in realtime (ticks follow t0 + n h)
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
@@ -230,13 +231,18 @@ class PlantSession(Machine):
             return []
         try:
             if key.startswith(self._cmds_prefix):
-                ids = self._cmd_keys.get(key)
-                if ids is None:  # parsed once per process's key (bounded: an adversary's keys do not pile up)
-                    ids = keys.ids_of_cmds(key, self.ids)
+                known = self._cmd_keys.get(key)
+                if known is None:  # parsed once per process's key (bounded: an adversary's keys do not pile up)
+                    known = [keys.ids_of_cmds(key, self.ids), None]
                     if len(self._cmd_keys) >= 4 * len(self.ids):
                         self._cmd_keys.clear()
-                    self._cmd_keys[key] = ids
-                return self._commands(ids, decode(data, expect=Commands), key, now)
+                    self._cmd_keys[key] = known
+                ids, template = known
+                msg = template.match(data) if template is not None else None
+                if msg is None:  # the key's first message, or one not of the last one's shape
+                    msg = decode(data, expect=Commands)
+                    known[1] = Template.of(msg, data)
+                return self._commands(ids, msg, key, now)
             i = keys.agent_id_of(key)
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
@@ -263,7 +269,7 @@ class PlantSession(Machine):
                                 f"{list(msg.ids)}, who have {m} and {n}", "shape")
         if msg.tick > self.world.tick:
             raise ProtocolError(f"commands for tick {msg.tick} during tick {self.world.tick}", "range")
-        outside = bool((msg.u < lo).any() or (msg.u > hi).any())
+        outside = not (lo <= msg.u).all() or not (msg.u <= hi).all()
         out = []
         for c in msg.unpack(dims):
             try:
@@ -351,6 +357,8 @@ class PlantSession(Machine):
         self.rejoined.discard(c.agent_id)
         self.last_heard[c.agent_id] = now
         self.stats.latency.append(now - self.tick_start)
+        if self.complete_at is None and len(self.cmds) + len(self.lost) >= len(self.ids) and self.tick_complete():
+            self.complete_at = now
         return out
 
     def _solve(self, i: int, solve, now: float) -> list:
@@ -373,6 +381,12 @@ class PlantSession(Machine):
     def tick_complete(self) -> bool:
         """The running tick has every command it waits for (the lost agents' are the safe input)."""
         return self.phase is Phase.RUNNING and self.cmds.keys() | self.lost >= self.ids
+
+    def wants_loop(self) -> bool:
+        """The tick has every command and the next one starts when it is recorded: in lockstep, and at tick 0
+        in realtime (the wall clock starts with it). A later realtime tick is recorded at its deadline, in the
+        loop's one pass per tick that also sends the next states."""
+        return (self.clock == "lockstep" or self.world.tick == 0) and self.tick_complete()
 
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:
@@ -413,7 +427,7 @@ class PlantSession(Machine):
 
     def _states(self, now: float) -> list:
         w = self.world
-        self.cmds, self.tick_start = {}, now
+        self.cmds, self.tick_start, self.complete_at = {}, now, None
         out = []
         for i in sorted(i for i, s in self.rejoining.items() if s * self.scn.feedback_rate <= w.tick):
             del self.rejoining[i]
@@ -513,7 +527,7 @@ class PlantSession(Machine):
         w = self.world
         self.last.update(self.cmds)
         self.rec.record(w.tick, w.t, w.X, self.cmds, w.W)
-        self.stats.tick_times.append(now - self.tick_start)
+        self.stats.tick_times.append((now if self.complete_at is None else self.complete_at) - self.tick_start)
         return [Observe("tick", (w.tick, w.t, w.x, dict(self.cmds)))]  # w.x: a fresh dict of read-only views
 
     def _draining(self, now: float, out: list) -> bool:

@@ -18,6 +18,7 @@ is. :func:`encode` runs the same validation, so anything encode emits, decode ac
 from __future__ import annotations
 
 import math
+import struct
 import typing
 from typing import Any, Callable, Iterator
 
@@ -594,3 +595,180 @@ def decode(
             raise ProtocolError(f"stale {name} {step} <= last accepted {after}", "stale")
     return msg
 
+
+
+_UINT = {0xCC: (1, 0x80), 0xCD: (2, 0x100), 0xCE: (4, 0x10000), 0xCF: (8, 0x100000000)}  # tag: width, least value
+
+
+class Template:
+    """One message's encoding with its varying fields cut out (its sequence number, its unbounded floats, its
+    arrays' values): a later payload that equals it byte for byte outside them is decoded by slicing. On the
+    feedback path every tick's States and every process's Commands differ from the last only there.
+    `match` returns what `decode` returns for the payloads it takes (canonical ints, finite floats and arrays
+    in the same fields of the same shapes), and None for any other: `decode` then decides (the property test in
+    tests/test_protocol.py)."""
+
+    __slots__ = ("cls", "fixed", "parts", "tail")
+
+    def __init__(self, msg: Message, data: bytes):
+        self.cls = type(msg)
+        self.fixed = {name: getattr(msg, name) for name, _ in msg.SCHEMA}
+        wire = {"v": SCHEMA_VERSION, "k": msg.TAG, **_to_wire(msg)}
+        pack = lambda v: msgpack.packb(v, use_bin_type=True, use_single_float=False)  # noqa: E731
+        body = b"".join(pack(k) + pack(v) for k, v in wire.items())
+        if not data.endswith(body):
+            raise ValueError("not the canonical encoding of this message")
+        head = data[:len(data) - len(body)]
+        kinds = _TEMPLATE_FIELDS[self.cls]
+        self.parts: list[tuple[bytes, str, str, Any]] = []  # (bytes before, field, kind, shape)
+        for k, v in wire.items():
+            kind = kinds.get(k)
+            if kind is None:
+                head += pack(k) + pack(v)
+            elif kind == "a":
+                whole = pack(v)
+                head += pack(k) + whole[:len(whole) - len(v["data"])]
+                shape = tuple(v["shape"])
+                count = math.prod(shape)  # small arrays checked finite through struct: no NumPy call
+                self.parts.append((head, k, kind, (shape, count, struct.Struct(f"<{count}d").unpack_from
+                                                   if count <= 32 else None)))
+                head = b""
+            else:
+                self.parts.append((head + pack(k), k, kind, None))
+                head = b""
+        self.tail = head
+        for _, name, _, _ in self.parts:
+            del self.fixed[name]
+
+    @classmethod
+    def of(cls, msg: Message, data: bytes) -> "Template | None":
+        """The template of a decoded message and its payload; None where none applies (no varying field, or a
+        payload that is not `encode`'s)."""
+        if not _TEMPLATE_FIELDS.get(type(msg)) or not _F8_NATIVE:
+            return None
+        try:
+            return cls(msg, data)
+        except ValueError:
+            return None
+
+    def match(self, data: bytes) -> Any:
+        global _last
+        if data is _last[0]:
+            return _last[1] if type(_last[1]) is self.cls else None  # one payload for several hosted agents
+        pos, n = 0, len(data)
+        if n > MAX_PAYLOAD:
+            return None
+        values, arrays = [], []
+        for before, name, kind, shape in self.parts:
+            if not data.startswith(before, pos):
+                return None
+            pos += len(before)
+            if pos >= n:
+                return None
+            if kind == "i":
+                b = data[pos]
+                if b < 0x80:
+                    v, pos = b, pos + 1
+                else:
+                    w, least = _UINT.get(b, (0, 0))
+                    v = int.from_bytes(data[pos + 1:pos + 1 + w], "big")
+                    if not w or pos + 1 + w > n or v < least or v > _INT_MAX:
+                        return None
+                    pos += 1 + w
+            elif kind == "f":
+                if data[pos] != 0xCB or pos + 9 > n:
+                    return None
+                v = _unpack_f8(data, pos + 1)[0]
+                if not math.isfinite(v):
+                    return None
+                pos += 9
+            else:
+                shape, count, unpack = shape
+                if pos + 8 * count > n:
+                    return None
+                if unpack is not None:
+                    if not all(map(math.isfinite, unpack(data, pos))):
+                        return None
+                    v = np.frombuffer(data, _F8, count, pos)
+                else:
+                    v = np.frombuffer(data, _F8, count, pos)
+                    arrays.append(v)
+                if len(shape) > 1:
+                    v = v.reshape(shape)
+                pos += 8 * count
+            values.append((name, v))
+        if pos + len(self.tail) != n or not data.endswith(self.tail):
+            return None
+        for a in arrays:
+            if not _finite(a):
+                return None
+        msg = object.__new__(self.cls)
+        for name, v in self.fixed.items():
+            _set(msg, name, v)
+        for name, v in values:
+            _set(msg, name, v)
+        _last = (data, msg)
+        return msg
+
+
+    def render(self, msg: Message) -> bytes | None:
+        """`encode(msg)`, the same bytes, for a message whose fixed fields are the template's and whose varying
+        ones are of its shapes and valid; None for any other (`encode` then names what is wrong)."""
+        if type(msg) is not self.cls:
+            return None
+        for name, v in self.fixed.items():
+            if getattr(msg, name) != v:
+                return None
+        pieces = []
+        for before, name, kind, extra in self.parts:
+            v = getattr(msg, name)
+            pieces.append(before)
+            if kind == "i":
+                if type(v) is not int or not 0 <= v <= _INT_MAX:
+                    return None
+                pieces.append(_pack_int(v))
+            elif kind == "f":
+                if type(v) is not float or not math.isfinite(v):
+                    return None
+                pieces.append(_pack_f8(v))
+            else:
+                shape, count, unpack = extra
+                if type(v) is not np.ndarray or v.dtype != _F8 or v.shape != shape:
+                    return None
+                b = v.tobytes()
+                if not (all(map(math.isfinite, unpack(b))) if unpack is not None else _finite(v)):
+                    return None
+                pieces.append(b)
+        pieces.append(self.tail)
+        data = b"".join(pieces)
+        return data if len(data) <= MAX_PAYLOAD else None
+
+
+def _template_fields(cls: type) -> dict[str, str]:
+    """The fields a template lets vary: the sequence number ('i'), unbounded floats ('f'), arrays ('a')."""
+    out = {}
+    for name, tp in cls.SCHEMA:
+        if optional_of(tp) is not None:
+            continue
+        base, marks = split(tp)
+        if any(isinstance(m, Shape) for m in marks):
+            out[name] = "a"
+        elif base is int and any(isinstance(m, Seq) for m in marks) and not any(
+                isinstance(m, (Ge, Gt, Below)) for m in marks):
+            out[name] = "i"
+        elif base is float and not any(isinstance(m, (Ge, Gt)) for m in marks):
+            out[name] = "f"
+    involved = {m.other for _, tp in cls.SCHEMA for m in split(tp)[1] if isinstance(m, (Excludes, Below))}
+    return {k: v for k, v in out.items() if k not in involved}  # a cross-checked field stays fixed
+
+
+_TEMPLATE_FIELDS = {cls: _template_fields(cls) for cls in MESSAGE_TYPES.values()}
+_unpack_f8 = struct.Struct(">d").unpack_from
+_F8_BE = struct.Struct(">d").pack
+
+
+def _pack_f8(v: float) -> bytes:
+    return b"\xcb" + _F8_BE(v)  # msgpack float 64, as packb(use_single_float=False) writes every float
+
+
+_pack_int = msgpack.packb  # a non-negative int in its shortest form

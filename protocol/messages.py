@@ -353,6 +353,9 @@ class Commands(_Message):
 
     def unpack(self, dims: "Sequence[tuple[int, int]]") -> "list[Command]":
         """The commands, given each agent's (n, m) in the order of ids; their arrays are read-only views."""
+        if len(self.ids) == 1:  # one agent per process: its arrays as they are
+            return [Command.trusted(agent_id=self.ids[0], tick=self.tick, u=self.u, x_bar=self.x_bar,
+                                    u_bar=self.u_bar, run_id=self.run_id)]
         out, a, b = [], 0, 0
         for i, (n, m) in zip(self.ids, dims):
             out.append(Command.trusted(agent_id=i, tick=self.tick, u=self.u[a:a + m], x_bar=self.x_bar[b:b + n],

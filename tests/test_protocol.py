@@ -425,6 +425,46 @@ def test_the_compiled_decoder_accepts_what_the_field_decoders_accept_and_nothing
     assert fast is None or (slow is not None and fast == slow)
 
 
+@SETTINGS
+@given(messages, messages, st.lists(mutation, min_size=0, max_size=4))
+def test_a_template_takes_what_decode_takes_and_renders_what_encode_emits(first: Any, msg: Any, ops) -> None:
+    """codec.Template, made of one message, decodes a later payload to what `decode` returns, or gives way
+    (None); it renders a message to `encode`'s bytes, or gives way. A message that differs from the first in
+    its varying fields only (sequence number, unbounded floats, arrays' values) takes the template both ways."""
+    from tubempc.protocol.codec import _TEMPLATE_FIELDS, Template
+    template = Template.of(first, encode(first))
+    if template is None:
+        assert not _TEMPLATE_FIELDS[type(first)]
+        return
+    if type(msg) is type(first) and all(_same_shape(getattr(msg, n), getattr(first, n)) for n, _ in msg.SCHEMA):
+        msg = msg.but(**{n: getattr(first, n) for n, _ in msg.SCHEMA if n in template.fixed})
+        assert template.render(msg) == encode(msg)
+        assert template.match(encode(msg)) == msg
+    rendered = template.render(msg)
+    assert rendered is None or rendered == encode(msg)
+    data = bytearray(encode(msg))
+    for op in ops:
+        data = _mutate(data, op)
+    data = bytes(data)
+    try:
+        want = decode(data)
+    except ProtocolError:
+        want = None
+    got = template.match(bytes(bytearray(data)))  # another object: decode's cache of its last payload is not asked
+    assert got is None or (want is not None and got == want and type(got) is type(want))
+    kinds = _TEMPLATE_FIELDS[type(first)]
+    varied = first.but(**{n: getattr(first, n) + 1 if k == "i" else -getattr(first, n) for n, k in kinds.items()
+                          if n in kinds})  # the next tick's: only the varying fields change
+    if all(np.isfinite(getattr(varied, n)).all() and (k != "i" or getattr(varied, n) < 2**63)
+           for n, k in kinds.items()):
+        assert template.render(varied) == encode(varied)
+        assert template.match(encode(varied)) == varied
+
+
+def _same_shape(a: Any, b: Any) -> bool:
+    return not isinstance(a, np.ndarray) or a.shape == b.shape
+
+
 def test_pathological_inputs() -> None:
     cases = [
         b"", b"\xc1", b"\x91" * 60000, b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff",
