@@ -128,6 +128,7 @@ class PlantSession(Machine):
         self.next_start = 0.0
         self.tick_start = 0.0  # when the current tick's states went out
         self.complete_at: float | None = None  # when the current tick had every command
+        self._states_template: Template | None = None  # the last States sent, for the next (codec.Template)
         self.t0: float | None = None  # wall time of tick 0 in realtime (ticks follow t0 + n h)
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
@@ -445,9 +446,12 @@ class PlantSession(Machine):
             bad = next(i for i in self.scn.ids if not np.isfinite(w.x[i]).all())
             return self._fail(f"agent {bad}: the state became non-finite at t = {w.t:.2f} s")
         lost = tuple(sorted(self.lost - set(self.rejoining)))  # an agent that finds itself here starts over
-        return out + [Publish(self._states_key, encode(States(tick=w.tick, t=w.t, x=x, run_id=self.run_id,
-                                                                   lost=lost)),
-                              droppable=self.clock == "realtime", urgent=True)]
+        sts = States(tick=w.tick, t=w.t, x=x, run_id=self.run_id, lost=lost)
+        data = self._states_template.render(sts) if self._states_template is not None else None
+        if data is None:  # the first tick's, or a new `lost`
+            data = encode(sts)
+            self._states_template = Template.of(sts, data)
+        return out + [Publish(self._states_key, data, droppable=self.clock == "realtime", urgent=True)]
 
     def _running(self, now: float, out: list) -> bool:
         w = self.world
