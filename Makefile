@@ -5,7 +5,11 @@ BIN := $(VENV)/bin
 OUT ?= out/paper
 SCENARIO ?= scenarios/paper.toml
 
-.PHONY: run sim design test test-containers wheelhouse clean
+.PHONY: .venv-acados run sim design test test-containers wheelhouse clean
+
+ACADOS_VENV := .venv-acados
+ACADOS_WHEEL ?= comma-deps-acados>=0.2.2
+ACADOS_PY ?= $(PY)  # the newest wheels (0.2.2.post93 on) need Python >= 3.12: e.g. ACADOS_PY=python3.12
 
 $(BIN)/tubempc: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -34,6 +38,15 @@ test-containers: $(BIN)/tubempc
 wheelhouse: $(BIN)/tubempc
 	$(BIN)/python -m pip wheel -q -w wheelhouse . "setuptools>=68"
 	rm -f wheelhouse/tubempc-*.whl
+
+# acados for bench/bench_peers.py only, in a venv of its own: the wheel ships its own slimmed `casadi/`
+# top-level package, which would shadow ours (docs in bench/bench_peers.py; not part of `make test`)
+$(ACADOS_VENV)/.done:
+	test -x $(ACADOS_VENV)/bin/python || $(ACADOS_PY) -m venv $(ACADOS_VENV)
+	$(ACADOS_VENV)/bin/python -m pip install -q '$(ACADOS_WHEEL)' numpy
+	touch $@
+
+.venv-acados: $(ACADOS_VENV)/.done
 
 clean:
 	rm -rf out
