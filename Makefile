@@ -9,7 +9,9 @@ SCENARIO ?= scenarios/paper.toml
 
 ACADOS_VENV := .venv-acados
 ACADOS_WHEEL ?= comma-deps-acados>=0.2.2
-ACADOS_PY ?= $(PY)  # the newest wheels (0.2.2.post93 on) need Python >= 3.12: e.g. ACADOS_PY=python3.12
+# the newest wheels (0.2.2.post93 on) need Python >= 3.12 (e.g. make .venv-acados ACADOS_PY=python3.12);
+# with 3.11 pip takes 0.2.2.post92
+ACADOS_PY ?= $(PY)
 
 $(BIN)/tubempc: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)

@@ -106,6 +106,9 @@ def run_ours(spec: dict, solver: str) -> dict:
     dd = design(scn).agents[i]  # from the disk cache
     t0 = time.perf_counter()
     ctrl = AgentController(scn, dd, {}, solver)
+    sw = ctrl.ocp.solver
+    if solver == "sqpmethod-c" and getattr(sw, "_lib", None) is not None:  # it waits for gcc before its first solve:
+        sw._check()  # that wait is part of its first build (an OCP compiled to C, as acados' is)
     build = time.perf_counter() - t0
     compiled = bool(getattr(ctrl.ocp.solver, "compiled", False))
     a = scn.agent(i)
@@ -413,7 +416,8 @@ def main() -> None:
     print("\n| controller | median ms/step | p95 | solver alone | QPs in 100 steps (step 0) | first build s |"
           " loop / plans vs " + str(ref) + " |\n|---|---|---|---|---|---|---|")
     for c, row in rows.items():
-        agree = f"{row.get('loop_vs_' + str(ref), 0.0):.2g} / {row.get('plans_vs_' + str(ref), 0.0):.2g}"
+        plans = row.get("plans_vs_" + str(ref))
+        agree = f"{row.get('loop_vs_' + str(ref), 0.0):.2g} / {'—' if plans is None else f'{plans:.2g}'}"
         print(f"| {c} | {row['median_ms']:.3f} | {row['p95_ms']:.3f} | {row['solver_ms']:.3f} | {row['qps']} "
               f"({row['qps_step0']}) | {row['build_s']:.2f} | {'—' if c == ref else agree} |")
 
