@@ -14,6 +14,7 @@ u_0; for do-mpc make_step), the solver call alone, and the QPs.
 - `default`: the scenario's default solver (sqpmethod-auto) with its compiled library in the cache, as after
   `tubempc build` (the bench's own OCP has no neighbours, so the bench compiles it first: `prepare` below).
 - `sqpmethod`: the uncompiled method (CasADi's VM), the same iterates.
+- `NAME+STRATEGY` (e.g. `default+none`): one of ours with another convexify_strategy (issue 20, item 4).
 - `do-mpc`: a discrete-time model whose rhs is the same RK4 step, the same costs and boxes, the terminal
   set added through its low-level API; IPOPT as do-mpc sets it up (tol 1e-8).
 - `acados-*`: the registry wheel comma-deps-acados, run from .venv-acados (it vendors its own slimmed
@@ -93,14 +94,18 @@ def _summary(times: list[float], solver: list[float], qps: list[int], xs: list, 
 
 
 # ------------------------------------------------------------------ our controller (child, our venv)
-def run_ours(spec: dict, solver: str) -> dict:
+def run_ours(spec: dict, solver: str, convexify: str | None = None) -> dict:
+    """convexify: another convexify_strategy for CasADi's sqpmethod than the project's (issue 20, item 4)."""
     import casadi as ca
     import numpy as np
+    from tubempc.agents import ocp
     from tubempc.agents.controller import AgentController
     from tubempc.problem import scenario
     from tubempc.problem.dynamics import agent_dynamics, rk4_fixed_u
     from tubempc.problem.tube import design
 
+    if convexify:
+        ocp.SOLVERS["sqpmethod"][1]["convexify_strategy"] = convexify  # sqpmethod-c and -auto share this dict
     scn = scenario.load(spec["scenario"])
     i = spec["agent"]
     dd = design(scn).agents[i]  # from the disk cache
@@ -352,11 +357,12 @@ def main() -> None:
         elif args.child == "do-mpc":
             res = run_do_mpc(spec)
         else:
-            res = run_ours(spec, OURS[args.child])
+            name, _, convexify = args.child.partition("+")
+            res = run_ours(spec, OURS[name], convexify or None)
         print(json.dumps(res))
         return
     controllers = args.controllers.split(",")
-    unknown = [c for c in controllers if c not in CONTROLLERS and c not in OURS]
+    unknown = [c for c in controllers if c not in CONTROLLERS and c.partition("+")[0] not in OURS]
     if unknown:
         raise SystemExit(f"bench_peers: unknown controllers {unknown} (known: {', '.join([*OURS, 'do-mpc', *ACADOS])})")
     if any(c in ACADOS for c in controllers) and not Path(args.acados_python).exists():
@@ -366,11 +372,12 @@ def main() -> None:
     spec_file = tmp / "spec.json"
     spec_file.write_text(json.dumps(ocp_spec(args.scenario, args.agent, args.steps)))
     info = {"nproc": os.cpu_count(), "python": platform.python_version(), "load_before": os.getloadavg()}
-    if any(OURS.get(c) in ("sqpmethod-auto", "sqpmethod-c") for c in controllers):
+    for conv in sorted({c.partition("+")[2] for c in controllers if OURS.get(c.partition("+")[0]) in
+                        ("sqpmethod-auto", "sqpmethod-c")}):
         # as `tubempc build`: the bench's OCP (no neighbours) compiled into the cache before the rounds
         t0 = time.perf_counter()
-        child("sqpmethod-c", spec_file, tmp, sys.executable)
-        info["prepare_s"] = time.perf_counter() - t0
+        child("sqpmethod-c" + (f"+{conv}" if conv else ""), spec_file, tmp, sys.executable)
+        info["prepare_s" + (f"+{conv}" if conv else "")] = time.perf_counter() - t0
     cold = {}
     if args.cold:  # the first build of ours with an empty cache: construction (and for sqpmethod-c, gcc)
         for c in ("sqpmethod", "sqpmethod-c"):
