@@ -38,6 +38,7 @@ import ctypes
 import json
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
@@ -342,8 +343,10 @@ def main() -> None:
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--agent", type=int, default=2)
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument("--rounds", "--repeat", type=int, default=3)
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS),
+                    help="ours (default, or any solver name, +STRATEGY for another convexification), do-mpc, acados-*")
+    ap.add_argument("--solvers", help="the older form: these solvers of ours and do-mpc (no acados)")
     ap.add_argument("--acados-python", default=str(ROOT / ".venv-acados" / "bin" / "python"))
     ap.add_argument("--cold", action="store_true", help="also the first build of ours with an empty cache")
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -358,21 +361,24 @@ def main() -> None:
             res = run_do_mpc(spec)
         else:
             name, _, convexify = args.child.partition("+")
-            res = run_ours(spec, OURS[name], convexify or None)
+            res = run_ours(spec, OURS.get(name, name), convexify or None)
         print(json.dumps(res))
         return
-    controllers = args.controllers.split(",")
-    unknown = [c for c in controllers if c not in CONTROLLERS and c.partition("+")[0] not in OURS]
+    from tubempc.problem.scenario import SOLVERS
+    controllers = [*args.solvers.split(","), "do-mpc"] if args.solvers else args.controllers.split(",")
+    ours = {*OURS, *SOLVERS}
+    unknown = [c for c in controllers if c not in CONTROLLERS and c.partition("+")[0] not in ours]
     if unknown:
-        raise SystemExit(f"bench_peers: unknown controllers {unknown} (known: {', '.join([*OURS, 'do-mpc', *ACADOS])})")
+        raise SystemExit(f"bench_peers: unknown controllers {unknown} (known: {', '.join([*sorted(ours), 'do-mpc', *ACADOS])})")
     if any(c in ACADOS for c in controllers) and not Path(args.acados_python).exists():
         raise SystemExit(f"bench_peers: no {args.acados_python}: run `make .venv-acados` (or pass --acados-python)")
     import numpy as np
     tmp = Path(tempfile.mkdtemp(prefix="bench_peers_"))
     spec_file = tmp / "spec.json"
-    spec_file.write_text(json.dumps(ocp_spec(args.scenario, args.agent, args.steps)))
+    spec = ocp_spec(args.scenario, args.agent, args.steps)
+    spec_file.write_text(json.dumps(spec))
     info = {"nproc": os.cpu_count(), "python": platform.python_version(), "load_before": os.getloadavg()}
-    for conv in sorted({c.partition("+")[2] for c in controllers if OURS.get(c.partition("+")[0]) in
+    for conv in sorted({c.partition("+")[2] for c in controllers if OURS.get(*[c.partition("+")[0]] * 2) in
                         ("sqpmethod-auto", "sqpmethod-c")}):
         # as `tubempc build`: the bench's OCP (no neighbours) compiled into the cache before the rounds
         t0 = time.perf_counter()
@@ -389,8 +395,9 @@ def main() -> None:
             py = args.acados_python if c in ACADOS else sys.executable
             runs[c].append(child(c, spec_file, tmp, py))
     info["load_after"] = os.getloadavg()
+    shutil.rmtree(tmp, ignore_errors=True)  # acados' generated code, the empty caches of --cold
     print(json.dumps({"machine": info, "cold_build_s": cold}))
-    ref = next((c for c in ("default", "sqpmethod") if c in runs), None)
+    ref = next((c for c in ("default", "sqpmethod", *runs) if c in runs), None)
     rows = {}
     for c, rs in runs.items():
         first = [r["build_s"] for r in rs if r.get("fresh_build", True)]
@@ -401,8 +408,7 @@ def main() -> None:
                "qps_same_every_round": all(r["qps"] == rs[0]["qps"] for r in rs),
                "qps_steps_1_11": rs[0]["qps"][1:12], "failures": max(r["failures"] for r in rs),
                "build_s": statistics.median(first) if first else float("nan"),
-               "final_error": float(np.linalg.norm(np.asarray(rs[0]["x"][-1]) - np.asarray(
-                   json.loads(spec_file.read_text())["x_des"])))}
+               "final_error": float(np.linalg.norm(np.asarray(rs[0]["x"][-1]) - np.asarray(spec["x_des"])))}
         if "compiled" in rs[0]:
             row["compiled"] = all(r["compiled"] for r in rs)
         if "acados_time_tot" in rs[0]:
@@ -420,7 +426,7 @@ def main() -> None:
         for c, row in rows.items():
             print(json.dumps({"ratio": f"{ref} / {c}", "per_step": round(rows[ref]["median_ms"] / row["median_ms"], 3),
                               "p95": round(rows[ref]["p95_ms"] / row["p95_ms"], 3)}))
-    print("\n| controller | median ms/step | p95 | solver alone | QPs in 100 steps (step 0) | first build s |"
+    print(f"\n| controller | median ms/step | p95 | solver alone | QPs in {args.steps} steps (step 0) | first build s |"
           " loop / plans vs " + str(ref) + " |\n|---|---|---|---|---|---|---|")
     for c, row in rows.items():
         plans = row.get("plans_vs_" + str(ref))
