@@ -304,3 +304,32 @@ def test_a_realtime_agent_frozen_for_2_s_whose_neighbour_plans_were_lost_rejoins
     events = [e["text"] for e in plant.s.rec.events]
     assert any("agent 2 rejoined" in t for t in events), events[-10:]
     assert 2 not in plant.s.lost, events[-10:]
+
+
+def test_a_forced_stop_inside_a_c_extension_is_an_interrupt_not_a_traceback(monkeypatch, capsys):
+    """A second signal raises KeyboardInterrupt wherever the interpreter is: inside casadi's Python called
+    from C (an agent still designing its tube) it surfaces as a SystemError caused by it. main() ends with the
+    interrupt's one line and 128 + the signal, as for the plain KeyboardInterrupt."""
+    from tubempc import cli
+
+    def design_interrupted(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("<method 'get' of 'dict' objects> returned a result with an exception set") from exc
+
+    class Parser:
+        def parse_args(self, argv):
+            import argparse
+            return argparse.Namespace(fn=design_interrupted, cmd="agent")
+    monkeypatch.setattr(cli, "parser", Parser)
+    monkeypatch.setattr(cli, "_stop_signal", [signal.SIGTERM])
+    assert cli.main([]) == 143
+    err = capsys.readouterr().err
+    assert err.strip() == "tubempc agent: interrupted by SIGTERM"
+
+    def plain_bug(args):
+        raise SystemError("a real bug")
+    Parser.parse_args = lambda self, argv: __import__("argparse").Namespace(fn=plain_bug, cmd="agent")
+    with pytest.raises(SystemError):
+        cli.main([])

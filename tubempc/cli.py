@@ -656,13 +656,33 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tubempc {args.cmd}: failed: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
-        code, name = _interrupted_code(exc)
-        print(f"tubempc {args.cmd}: interrupted by {name}" + ("; every process was stopped" if args.cmd == "run"
-                                                              else ""), file=sys.stderr)
-        return code
+        return _interrupted(args, exc)
     except BrokenPipeError:  # e.g. `tubempc design --json | head`
         sys.stderr.close()
         return 0
+    except Exception as exc:  # noqa: BLE001 - a forced stop inside a C extension's callback comes out wrapped
+        ki = _interrupt_in(exc)
+        if ki is None:
+            raise
+        return _interrupted(args, ki)
+
+
+def _interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt an exception was raised from (a second signal raised inside, e.g., casadi's
+    Python called from C surfaces as a SystemError whose cause it is), or None."""
+    seen = 0
+    while exc is not None and seen < 16:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return None
+
+
+def _interrupted(args, exc: KeyboardInterrupt) -> int:
+    code, name = _interrupted_code(exc)
+    print(f"tubempc {args.cmd}: interrupted by {name}" + ("; every process was stopped" if args.cmd == "run"
+                                                          else ""), file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":
