@@ -1,6 +1,6 @@
 """The Python of one feedback tick in an agent process, without Zenoh: a States payload in, a Commands payload out.
 
-    .venv/bin/python bench/bench_feedback_path.py [SCENARIO] [--agents-per-process K] [--repeat 7]
+    .venv/bin/python bench/bench_feedback_path.py [SCENARIO] [--agents-per-process K] [--repeat 7] [--cold MB]
 
 The scenario runs on the in-memory bus of the tests (real sessions, controllers and solvers) until its agents are
 running; then, for each of `--repeat` rounds, every hosted session takes the same tick's States (what the host's
@@ -11,6 +11,7 @@ this project's Python, the rest being Zenoh's delivery (bench_tick_cpu.py's floo
 from __future__ import annotations
 
 import argparse
+import inspect
 import statistics
 import sys
 import time
@@ -37,6 +38,9 @@ def main() -> None:
     ap.add_argument("--agents-per-process", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--ticks", type=int, default=2000)
+    ap.add_argument("--cold", type=float, default=0.0, metavar="MB",
+                    help="before each tick, touch MB of other memory and sleep 2 ms (what the other processes of a "
+                         "run do to the caches between two ticks); each tick timed alone")
     args = ap.parse_args()
     scn = short(load(args.scenario), steps=3)
     bus, plant, peers = on_bus(scn, design(scn))
@@ -50,18 +54,27 @@ def main() -> None:
     payloads = [encode(States(tick=rate, t=scn.delta, x=x + 1e-9 * k, run_id=hosted[0].run_id))
                 for k in range(args.ticks)]
     per_tick, templates = [], {}  # templates: the host's (AgentHost.templates)
+    junk = np.zeros(int(args.cold * 2**20) // 8)
+    with_templates = (templates,) if "templates" in inspect.signature(commands_message).parameters else ()  # older trees
     for _ in range(args.repeat):
-        t0 = time.thread_time()  # CPU time: the machine may be shared
+        t0, cold = time.thread_time(), 0.0  # CPU time: the machine may be shared
         for data in payloads:
+            if junk.size:
+                junk += 1.0
+                time.sleep(0.002)
+                c0 = time.thread_time()
             for s in hosted:
                 s.last_tick = rate - 1  # every payload is the first tick of step 1 again
                 s.receive_message(key, data, 0.0)
             answers = [a for s in hosted for a in s.respond(0.0)]
-            commands_message(answers, [s.id for s in hosted], templates)
-        per_tick.append((time.thread_time() - t0) / len(payloads))
+            commands_message(answers, [s.id for s in hosted], *with_templates)
+            if junk.size:
+                cold += time.thread_time() - c0
+        per_tick.append((cold if junk.size else time.thread_time() - t0) / len(payloads))
     print(f"{args.scenario}, {len(hosted)} agent(s) per process: the feedback path's Python per tick "
           f"min {1e6 * min(per_tick):.1f} µs, median {1e6 * statistics.median(per_tick):.1f} µs "
-          f"({args.repeat} rounds of {args.ticks} ticks)")
+          f"({args.repeat} rounds of {args.ticks} ticks" + (f", {args.cold:g} MB touched before each" if args.cold else "")
+          + ")")
 
 
 if __name__ == "__main__":
