@@ -254,6 +254,9 @@ def test_secured_run_equals_sim_while_intruders_publish(tmp_path, dirs, short_pa
     report("secured peer mesh", ins, witness, summary)
     assert_held(c, short_sim_out, ins, witness, summary)
     assert all(i.max_links >= 5 for i in ins[2:])  # the plant, three agents, the witness
+    denied = summary["run"]["acl_denied"]  # what the plant's own ACL dropped, seen by the operator
+    print(f"  the plant's ACL denied {denied['total']} ({len(denied['kinds'])} kinds)")
+    assert denied["ingress"] > 0 and {k["from"] for k in denied["kinds"]} == {"agent-3"}
 
 
 def test_the_same_intruder_stops_an_unsecured_run(tmp_path, sim_out, cleanup):

@@ -250,6 +250,17 @@ def _zenoh_config(args, name: str) -> str | None:
         raise UserError(str(exc)) from None
 
 
+def _watch_denials(args, counted_in: str = ""):
+    """With --secure: the ACL's denials as warning lines on stderr, counted (tubempc.secure.watch_denials)."""
+    if not getattr(args, "secure", None):
+        return None
+    import logging
+    import time
+    from tubempc.secure import watch_denials
+    t0 = time.monotonic()
+    return watch_denials(logging.getLogger("tubempc.acl"), lambda: time.monotonic() - t0, counted_in)
+
+
 def cmd_agent(args) -> int:
     from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.protocol.net import NetError
@@ -264,6 +275,7 @@ def cmd_agent(args) -> int:
     unknown = [i for i in ids if i not in scn.ids]
     if unknown:
         raise UserError(f"--id: agent {unknown[0]} is not in {scn.path} (ids: {list(scn.ids)})")
+    _watch_denials(args)
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
                    args.solver, args.join_timeout, args.solve_in, args.rt_priority)
@@ -338,6 +350,7 @@ def cmd_plant(args) -> int:
     zenoh_config = _zenoh_config(args, "plant")
     d = runnable_design(scn)
     _out_dir(args.out)
+    acl = _watch_denials(args, "summary.json's acl_denied")
     try:
         set_rt_priority(args.rt_priority)  # the plant's loop and Zenoh's threads
         session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
@@ -353,7 +366,7 @@ def cmd_plant(args) -> int:
             "mode": f"plant-{args.clock}", "run": run,
             "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
             "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
-            **plant.session.run_info()}, status, reason)
+            **plant.session.run_info(), **({"acl_denied": acl.summary()} if acl else {})}, status, reason)
     try:
         with normal_priority():  # Rerun's threads are not on the feedback path
             obs = _observer(args, scn, d, args.out, recording_id=run)
@@ -392,8 +405,15 @@ def cmd_plant(args) -> int:
             plant.close()
         session.close()
     if not args.quiet:
-        sys.stdout.write(summary_text(summary, args.out))
+        sys.stdout.write(summary_text(summary, args.out) + _denied_text(summary))
     return 0
+
+
+def _denied_text(summary: dict) -> str:
+    """A secured run's last line: how many messages the plant's ACL denied (none: nothing)."""
+    d = summary.get("run", {}).get("acl_denied") or {}
+    return f"the plant's ACL denied {d['total']} message(s) of {len(d['kinds'])} kind(s): summary.json's " \
+           "acl_denied\n" if d.get("total") else ""
 
 
 def _per_process(text: str) -> int | str:
@@ -440,7 +460,7 @@ def cmd_run(args) -> int:
                          out_lock=_out_lock[-1])
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
-    sys.stdout.write(summary_text(summary, args.out))
+    sys.stdout.write(summary_text(summary, args.out) + _denied_text(summary))
     return 0
 
 
@@ -496,6 +516,7 @@ def cmd_router(args) -> int:
     from tubempc.protocol.net import STOP, NetError, config, open_session
     _setup_process(args.verbose)
     zenoh_config = _zenoh_config(args, "router")
+    _watch_denials(args)
     try:
         session = open_session(config(args.listen, args.connect, zenoh_config, "router"))
     except NetError as exc:

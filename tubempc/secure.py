@@ -24,13 +24,18 @@ it (peers do not forward for each other) and in client mode because the router e
 """
 from __future__ import annotations
 
+import atexit
 import base64
 import datetime as dt
 import functools
+import io
 import ipaddress
 import json
 import operator
 import os
+import re
+import sys
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -394,3 +399,148 @@ def check_endpoints(endpoints, what: str) -> None:
     for ep in endpoints:
         if not ep.startswith("tls/"):
             raise SecureError(f"{what} {ep}: a secured process uses tls/ endpoints only")
+
+
+# ------------------------------------------------------------------ what the ACL denied (seen by the operator)
+ACL_TARGET = "zenoh::net::routing::interceptor::access_control"  # Zenoh logs every ACL decision here, at TRACE
+MAX_KINDS = 64  # distinct (sender, message, flow, key) kept; an adversary varying its keys is counted as "other"
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_LINE = re.compile(r"ThreadId\((\d+)\)\s+" + re.escape(ACL_TARGET) + r": (.*)$")
+_CACHING = re.compile(r"ACL \((?:ingress|egress)\): caching permissions for `(.*)` \.\.\.$")
+_DECISION = re.compile(r"(?:Using cached result: )?(\w+)(?: on (\S+))? is (un)?authorized to (.+?) "
+                       r"\((ingress|egress)\) on (.+)$")
+_CN = re.compile(r"CertCommonName\(([^)]*)\)")
+
+
+class Denials:
+    """The messages this process's ACL denied, from Zenoh's own log lines (fed one by one, sans-I/O).
+
+    Zenoh 1.x (``access_control.rs``) logs each decision at TRACE under :data:`ACL_TARGET`:
+    ``<zid> on <subject> is unauthorized to Put (ingress) on <key>`` (``Using cached result: <zid> is ...`` once the
+    key expression's permissions are cached). Caching a key expression also logs the nine decisions it caches, which
+    deny no message: they are skipped. A denial is logged once per (sender, message, flow, key) and counted."""
+
+    def __init__(self, log, clock=None, counted_in: str = ""):
+        """`clock`: seconds for each kind's first denial; `counted_in`: where the further ones are counted."""
+        self.log, self.clock, self.counted_in = log, clock, counted_in
+        self.total = {"ingress": 0, "egress": 0}
+        self.kinds: dict[tuple, dict] = {}
+        self.other = 0
+        self.names: dict[str, str] = {}  # zid -> certificate name (the cached lines name only the zid)
+        self.caching: dict[str, str] = {}  # thread -> the key expression whose permissions it is caching
+        self.unmatched: set[str] = set()
+        self.decisions = 0  # every decision logged, allowed or not (Zenoh logs one per message)
+
+    def feed(self, line: str) -> bool:
+        """One line of Zenoh's log; False if it is not the ACL's (to be passed on unchanged)."""
+        m = _LINE.search(_ANSI.sub("", line.rstrip("\n")))
+        if not m:
+            return False
+        thread, text = m.groups()
+        if c := _CACHING.match(text):
+            self.caching[thread] = c.group(1)
+            return True
+        d = _DECISION.match(text)
+        if d is None:
+            if "did not match any configured ACL subject" in text and len(self.unmatched) < MAX_KINDS:
+                zid = text.split()[0]
+                if zid not in self.unmatched:  # Zenoh logs none of its denials: every message of it is refused
+                    self.unmatched.add(zid)
+                    self.log.warning("the ACL: peer %s matches no subject of this config; everything it sends "
+                                     "is denied, unlogged", zid)
+            return True
+        zid, subject, un, message, flow, key = d.groups()
+        self.decisions += 1
+        if subject:
+            cn = _CN.search(subject)
+            self.names.setdefault(zid, cn.group(1) if cn else subject)
+            if self.caching.get(thread) == key:  # a decision being cached, not a message
+                return True
+        self.caching.pop(thread, None)
+        if un:
+            self._denied(self.names.get(zid, zid), message, flow, key)
+        return True
+
+    def _denied(self, who: str, message: str, flow: str, key: str) -> None:
+        self.total[flow] += 1
+        kind = (who, message, flow, key)
+        entry = self.kinds.get(kind)
+        if entry is None and len(self.kinds) >= MAX_KINDS:
+            self.other += 1
+            return
+        if entry is None:
+            entry = self.kinds[kind] = {"from" if flow == "ingress" else "to": who, "message": message,
+                                        "flow": flow, "key": key, "count": 0}
+            if self.clock:
+                entry["first_s"] = round(self.clock(), 3)
+            self.log.warning("the ACL denied %s %s %s on %s%s", message, "from" if flow == "ingress" else "to",
+                             who, key, f" (the next ones are counted in {self.counted_in})" if self.counted_in else "")
+        entry["count"] += 1
+
+    def summary(self) -> dict:
+        """summary.json's `acl_denied`: the totals and one entry per kind of denial."""
+        return {"total": sum(self.total.values()), **self.total, "kinds": list(self.kinds.values()),
+                "other": self.other, "decisions_seen": self.decisions}
+
+
+class DenialWatch:
+    """Zenoh writes its log to stdout (fd 1): fd 1 becomes a pipe read by a thread, which feeds the ACL's lines to
+    :class:`Denials` and passes every other line on to the real stdout (where ``sys.stdout`` now writes)."""
+
+    def __init__(self, log, clock=None, counted_in: str = ""):
+        self.denials = Denials(log, clock, counted_in)
+        self.lock = threading.Lock()
+        sys.stdout.flush()
+        self.out = os.dup(1)
+        r, w = os.pipe()
+        os.dup2(w, 1)
+        os.close(w)
+        self.r = r
+        sys.stdout = io.TextIOWrapper(io.FileIO(self.out, "w", closefd=False), encoding=sys.stdout.encoding,
+                                      errors=sys.stdout.errors, line_buffering=True)
+        self.thread = threading.Thread(target=self._read, name="acl-log", daemon=True)
+        self.thread.start()
+        ours = f"{ACL_TARGET}=trace"
+        if os.environ.get("RUST_LOG"):  # the operator's own filter is kept, with the ACL's target added
+            os.environ["RUST_LOG"] = f"{os.environ['RUST_LOG']},{ours}"
+        import zenoh
+        zenoh.init_log_from_env_or(ours)
+
+    def _read(self) -> None:
+        rest = b""
+        while True:
+            try:
+                chunk = os.read(self.r, 1 << 16)
+            except OSError:
+                return
+            if not chunk:
+                return
+            *lines, rest = (rest + chunk).split(b"\n")
+            passed = []
+            with self.lock:
+                for raw in lines:
+                    if not self.denials.feed(raw.decode("utf-8", "replace")):
+                        passed.append(raw + b"\n")
+            if passed:
+                try:
+                    os.write(self.out, b"".join(passed))
+                except OSError:
+                    pass
+
+    def summary(self) -> dict:
+        with self.lock:
+            return self.denials.summary()
+
+    def close(self) -> None:
+        """Zenoh's later lines go to /dev/null (a full pipe with no reader would block its threads)."""
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 1)
+        os.close(null)
+
+
+def watch_denials(log, clock=None, counted_in: str = "") -> DenialWatch:
+    """Make this process's ACL denials visible: a warning line for the first of each kind, and a count
+    (:meth:`DenialWatch.summary`). Call before the Zenoh session is opened."""
+    w = DenialWatch(log, clock, counted_in)
+    atexit.register(w.close)
+    return w
