@@ -77,20 +77,65 @@ def test_an_agent_killed_before_the_start_fails_the_run_at_once_naming_it(cluste
     print(f"the plant failed {took:.2f} s after agent 1 was killed (join timeout 60 s)")
 
 
+def freeze(cluster, tmp_path, name: str, frozen: int, freeze_s: float, duration: float, at: float = 2.5) -> dict:
+    """A realtime run of scenarios/<name>.toml lasting `duration` s; agent `frozen` SIGSTOPped at t = `at` for
+    `freeze_s` s of wall time. Asserts it rejoined (summary.json `rejoined`), that no agent is lost but for a
+    stall, and that its neighbours, on Appendix B candidates while it was silent, went back to fresh plans."""
+    import csv
+    from harness.cli import ROOT
+    from harness.cluster import rows, stalled, wait_for_t
+    from tubempc.problem.scenario import load
+    src = ROOT / "scenarios" / f"{name}.toml"
+    scn_file = tmp_path / f"{name}.toml"
+    scn_file.write_text(src.read_text().replace("duration = 10.0", f"duration = {duration}", 1))
+    scn = load(scn_file)
+    assert scn.duration == duration
+    c = cluster(scenario=scn_file, ids=tuple(scn.ids), clock="realtime")
+    t0 = time.monotonic()
+    for who in ("plant", *scn.ids):
+        c.start(who)
+    wait_for_t(c.out, at)
+    os.kill(c.procs[frozen].pid, signal.SIGSTOP)
+    try:
+        t_stop = rows(c.out)[:, 0].max()
+        time.sleep(freeze_s)
+    finally:
+        os.kill(c.procs[frozen].pid, signal.SIGCONT)
+    summary = c.wait()
+    run, events = summary["run"], [e["text"] for e in summary["events"]]
+    why = (t_stop, run["dropped"], run["rejoined"], [t for t in events if f"agent {frozen}" in t][-8:])
+    back = [e["t"] for e in run["rejoined"] if e["agent"] == frozen and e["t"] > t_stop]  # not a slow start's
+    assert back, why
+    assert set(run["lost"]) <= stalled(summary), (run["lost"], why)
+    with open(c.out / "solves.csv") as fh:
+        solves = list(csv.DictReader(fh))
+    step_back = int(round(back[-1] / scn.delta))
+    fresh = {}
+    for j in scn.graph[frozen]:
+        after = [r for r in solves if int(r["agent"]) == j and int(r["step"]) > step_back]
+        assert after, (j, step_back)
+        fresh[j] = sum(r["solver"] != "candidate" for r in after) / len(after)
+        # B9 before its fix: the neighbours stayed on candidates for the rest of the run (0 fresh); a stall
+        # of the machine may cost a few
+        assert fresh[j] >= 0.8, (j, fresh[j], step_back, [r["step"] for r in after if r["solver"] == "candidate"],
+                                 why)
+    print(f"\n{name}, agent {frozen} frozen {freeze_s} s at t = {t_stop}: dropped "
+          f"{[e['t'] for e in run['dropped'] if e['agent'] == frozen]}, rejoined at t = {back} of {duration}; "
+          f"neighbours' fresh plans after it {fresh}; lost {run['lost']}; wall {time.monotonic() - t0:.1f} s")
+    return summary
+
+
 def test_a_realtime_agent_stopped_for_2_s_comes_back(cluster, tmp_path):
     """B9 with SIGSTOP on a real process: it came back to 2 s of queued states and waited for ever for a
     neighbour plan lost meanwhile (29-31 of 101 plans sent, the rest of the run on u_loc)."""
-    from harness.cluster import stalled, wait_for_t
-    c = cluster(scenario=scenario_file(tmp_path, 8.0), clock="realtime")
-    for who in ("plant", 1, 2, 3):
-        c.start(who)
-    wait_for_t(c.out, 2.5)
-    os.kill(c.procs[2].pid, signal.SIGSTOP)
-    try:
-        time.sleep(2.0)
-    finally:
-        os.kill(c.procs[2].pid, signal.SIGCONT)
-    summary = c.wait()
-    events = [e["text"] for e in summary["events"]]
-    assert any("agent 2 rejoined" in t for t in events), events[-8:]
-    assert set(summary["run"]["lost"]) <= stalled(summary), (summary["run"]["lost"], events[-8:])
+    freeze(cluster, tmp_path, "paper", 2, 2.0, 8.0)
+
+
+def test_a_realtime_agent_stopped_for_5_s_comes_back(cluster, tmp_path):
+    """B9, 5 s: back, it works through 5 s of queued states (several restarts) before it rejoins."""
+    freeze(cluster, tmp_path, "paper", 2, 5.0, 11.0)
+
+
+def test_a_realtime_chain12_agent_stopped_for_2_s_comes_back(cluster, tmp_path):
+    """B9 on chain12 (13 processes and 12 solver processes realtime on the machine): agent 6, between 5 and 7."""
+    freeze(cluster, tmp_path, "chain12", 6, 2.0, 8.0)
