@@ -162,10 +162,13 @@ class SolverWorker:
                     how = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
                     self.sink(("solver_failed", 0, f"the solver process exited ({how})"))
                 return
+            sink = self.sink  # None once closed: a result that comes after is dropped (it raised TypeError)
+            if sink is None:
+                continue
             if data[:1] == b"F":
-                self.sink(("solver_failed", struct.unpack_from("<q", data, 1)[0], data[9:].decode(errors="replace")))
+                sink(("solver_failed", struct.unpack_from("<q", data, 1)[0], data[9:].decode(errors="replace")))
             else:
-                self.sink(("solved", *decode_solution(data, self.ocps)))
+                sink(("solved", *decode_solution(data, self.ocps)))
 
     def submit(self, agent_id: int, job: PlanJob) -> None:
         data = encode_job(agent_id, job)

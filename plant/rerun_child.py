@@ -13,12 +13,25 @@ This module must not import rerun (nor tubempc.plant.rerun_log) in the parent.
 """
 from __future__ import annotations
 
+import errno
+import json
 import os
 import pickle
 import subprocess
 import sys
 
 import numpy as np
+
+
+# Rerun's Rust log of its file sink (several lines on a full disk); the observer raises an OSError naming run.rrd
+FILE_SINK_LOG = "re_log_encoding::rrd=off,re_sdk::recording_stream=off"
+WRITE_FAILED = 3  # the child's exit code when run.rrd could not be written; the OSError on its stdout
+
+
+def mute_file_sink_log() -> None:
+    """Before Rerun is imported, in save mode (the file is its only sink, whose failures the observer reports)."""
+    rust_log = os.environ.get("RUST_LOG")
+    os.environ["RUST_LOG"] = f"{rust_log},{FILE_SINK_LOG}" if rust_log else f"warn,{FILE_SINK_LOG}"
 
 
 def wants_deferred_save(mode_text: str) -> bool:
@@ -33,7 +46,8 @@ class DeferredSave:
 
     def __init__(self):
         """Start the child now: it imports Rerun until `begin` tells it what to record."""
-        self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.plant.rerun_child"], stdin=subprocess.PIPE)
+        self._proc = subprocess.Popen([sys.executable, "-m", "tubempc.plant.rerun_child"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE)
         self._calls: list[tuple[str, tuple]] = []
         self.closed = False
 
@@ -72,20 +86,33 @@ class DeferredSave:
             self._proc.stdin.close()
         except (BrokenPipeError, OSError):
             pass
-        if self._proc.wait() != 0:  # the run itself is fine: say so, once, and go on
+        said = self._proc.stdout.read()
+        self._proc.stdout.close()
+        if self._proc.wait() == WRITE_FAILED:  # a full disk: the caller names the file, in one line
+            try:
+                code, text, path = json.loads(said)
+            except (ValueError, TypeError):
+                code, text, path = errno.EIO, "Rerun's recorder failed", None
+            raise OSError(code, text, path)
+        if self._proc.returncode != 0:  # the run itself is fine: say so, once, and go on
             sys.stderr.write(f"tubempc: warning: the Rerun recorder exited with code {self._proc.returncode}; "
                              "run.rrd is missing or incomplete\n")
 
 
 def main() -> int:
+    mute_file_sink_log()
     from tubempc.plant.rerun_log import RerunObserver  # the slow import, in parallel with the run
     scn, design, out_dir, recording_id = pickle.load(sys.stdin.buffer)
-    obs = RerunObserver(scn, design, "save", out_dir, recording_id=recording_id)  # also slow: before the calls
     try:
-        for name, args in pickle.load(sys.stdin.buffer):
-            getattr(obs, name)(*args)
-    finally:
-        obs.close()
+        obs = RerunObserver(scn, design, "save", out_dir, recording_id=recording_id)  # slow too: before the calls
+        try:
+            for name, args in pickle.load(sys.stdin.buffer):
+                getattr(obs, name)(*args)
+        finally:
+            obs.close()
+    except OSError as exc:  # run.rrd could not be written: handed to the parent, which says it in one line
+        sys.stdout.write(json.dumps([exc.errno, exc.strerror, exc.filename]))
+        return WRITE_FAILED
     return 0
 
 

@@ -21,9 +21,11 @@ at construction.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -219,9 +221,12 @@ class RerunObserver:
         out.mkdir(parents=True, exist_ok=True)
         self.path = out / RRD_NAME
         self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
-        self._attach_sinks(url)
-        self.rec.send_recording_name(f"{scn.name}")
-        self.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
+        try:
+            self._attach_sinks(url)
+            self.rec.send_recording_name(f"{scn.name}")
+            self.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
+        except RuntimeError as exc:  # the file sink's first write: "Failed to encode LogMsg: ... (os error 28)"
+            raise self._write_error(exc) or exc from None
 
         self._spec = {a.id: a for a in scn.agents}
         self._position = {a.id: spatial.position_of(models.resolve(a.model)) for a in scn.agents}
@@ -458,15 +463,38 @@ class RerunObserver:
         if self.rec is None:
             return
         t0 = time.perf_counter()
+        failed = None
         try:
             self._flush()
             try:
                 self.rec.flush(timeout_sec=self.flush_timeout_s)
-            except RuntimeError as exc:  # a viewer that went away: the file is still complete
-                log.warning("rerun: %s (viewer %s); %s is still written", exc, self.url, self.path)
+            except RuntimeError as exc:
+                failed = exc
         finally:
             self.rec.disconnect()  # finalises the file sink (footer) and closes viewers / servers
             self.log_time_s += time.perf_counter() - t0
+        if failed is not None:
+            err = self._write_error(failed)
+            if err is not None:
+                raise err
+            log.warning("rerun: %s (viewer %s); %s is still written", failed, self.url, self.path)
+
+    def _write_error(self, exc: RuntimeError) -> OSError | None:
+        """An OSError naming run.rrd if Rerun's file sink could not write it (its own message goes to its Rust log
+        only): the errno in `exc` ("(os error 28)"), or a full disk; None if the file is not what failed (a
+        viewer that went away: the file is still complete)."""
+        m = re.search(r"\(os error (\d+)\)", str(exc))
+        if m:
+            code = int(m.group(1))
+        else:
+            try:
+                full = os.statvfs(self.path.parent).f_bavail == 0
+            except OSError:
+                full = False
+            if not full and self.mode != "save":  # save has no viewer: the file is all that can fail
+                return None
+            code = errno.ENOSPC if full else errno.EIO
+        return OSError(code, f"{os.strerror(code)} (Rerun: {str(exc).splitlines()[0]})", str(self.path))
 
     def __enter__(self):
         return self

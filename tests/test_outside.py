@@ -254,19 +254,24 @@ def test_a_second_process_with_the_same_id_is_refused_by_name(scn, des):
 
 
 # ------------------------------------------------------------ a full disk (B6)
-@pytest.fixture
-def small_disk(tmp_path):
-    """A 64 KiB tmpfs (needs root and mount(2) in this container; else skipped)."""
+def tmpfs(tmp_path, size: str):
+    """A tmpfs of `size` at tmp_path/disk (needs root and mount(2) in this container; else skipped)."""
     import os
     d = tmp_path / "disk"
     d.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)],
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
                                            capture_output=True).returncode != 0:
         pytest.skip("cannot mount a small tmpfs here")
     try:
         yield d
     finally:
         subprocess.run(["umount", str(d)], capture_output=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 KiB tmpfs."""
+    yield from tmpfs(tmp_path, "64k")
 
 
 @pytest.mark.parametrize("cmd", ["sim", "run"])
@@ -280,6 +285,33 @@ def test_a_full_disk_is_one_line_naming_the_path_and_keeps_what_was_written(smal
     assert (out / "trajectory.csv").stat().st_size > 0  # kept
     summary = out / "summary.json"
     assert not summary.exists() or json.loads(summary.read_text())["run"]["status"] == "failed"
+
+
+@pytest.fixture
+def rrd_disk(tmp_path):
+    """A 1000 KiB tmpfs: the paper run's CSV files and summary (656 KB) fit, its run.rrd (675 KB) does not."""
+    yield from tmpfs(tmp_path, "1000k")
+
+
+@pytest.mark.parametrize("cmd", ["sim", "run"])
+def test_a_full_disk_under_reruns_writer_is_one_line_naming_run_rrd(rrd_disk, cmd):
+    """Rerun's file sink fails on a thread of its own and said so in several lines of its Rust log ("Failed to
+    write log stream", "encoder couldn't be finished", "Failed to flush previous sink"), then the run exited 0."""
+    out = rrd_disk / "o"
+    r = run_cli(cmd, PAPER, "--out", out, "--rerun", "save", timeout=120)
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and "re_log" not in r.stderr and "ERROR" not in r.stderr, r.stderr
+    rrd = out / "run.rrd"
+    who = "sim" if cmd == "sim" else "plant"  # in `run` the plant says it, and the launcher blames the plant
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith(f"tubempc {who}:")]
+    assert len(lines) == 1 and f"cannot write the recording '{rrd}': no space left on the device" in lines[0] \
+        and "summary.json are written" in lines[0], r.stderr
+    if cmd == "run":
+        assert r.stderr.strip().splitlines()[-1] == "tubempc run: failed: plant exited with code 1; the run was " \
+            "stopped", r.stderr
+    assert json.loads((out / "summary.json").read_text())["run"]["status"] == "completed"
+    assert len((out / "trajectory.csv").read_text().splitlines()) > 1000  # every tick: kept whole
+    print(f"\n{cmd}: {lines[0]}; run.rrd {rrd.stat().st_size} B")
 
 
 # ------------------------------------------------------------ a long freeze (B9)

@@ -65,6 +65,9 @@ def _observer(args, scn, d, out_dir, recording_id=None):
     """The Rerun observer of --rerun; one recording per run (its id is the run name)."""
     if args.rerun == "off":
         return None  # and rerun is never imported
+    from tubempc.plant.rerun_child import mute_file_sink_log, wants_deferred_save
+    if wants_deferred_save(args.rerun):  # the file is the only sink: its failure is an OSError, not Rust's lines
+        mute_file_sink_log()
     from tubempc.plant.rerun_log import RerunObserver, parse_mode
     try:
         mode, url = parse_mode(args.rerun)
@@ -155,10 +158,24 @@ def cmd_sim(args) -> int:
     except OSError as exc:
         raise RunFailure(_write_failed(exc, args.out)) from None
     finally:
-        if obs:
-            obs.close()
+        recording = _close_observer(obs)  # during a failure, that failure's line is the one said
     sys.stdout.write(summary_text(summary, args.out))
+    if recording:
+        raise RunFailure(f"{recording}; trajectory.csv, solves.csv and summary.json are written")
     return 0
+
+
+def _close_observer(obs) -> str | None:
+    """Close the Rerun observer; a run.rrd that could not be written (a full disk) is one line, not a traceback."""
+    if not obs:
+        return None
+    try:
+        obs.close()
+    except OSError as exc:
+        import errno
+        what = "no space left on the device" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else exc.strerror
+        return f"cannot write the recording '{exc.filename}': {what}; it is incomplete"
+    return None
 
 
 def _write_failed(exc: OSError, out, summary: bool = True) -> str:
@@ -399,13 +416,14 @@ def cmd_plant(args) -> int:
     finally:
         if progress:
             progress.close()  # the status line goes before any message or summary
-        if obs:
-            obs.close()
+        recording = _close_observer(obs)
         if plant:
             plant.close()
         session.close()
     if not args.quiet:
         sys.stdout.write(summary_text(summary, args.out) + _denied_text(summary))
+    if recording:
+        raise RunFailure(f"{recording}; trajectory.csv, solves.csv and summary.json are written")
     return 0
 
 
