@@ -332,12 +332,13 @@ class AgentController:
         return tuple(out)
 
     def drop(self, j: int) -> None:
-        """Neighbour j left the run: its coupling constraint is dropped, nobody waits for its plans."""
+        """Agent j left the run: a neighbour's coupling constraint is dropped, nobody waits for its plans, and
+        with collision avoidance it is no longer avoided."""
         self.lost.add(j)
         for s in [s for s in self.inbox.get(j, ())]:
             del self.inbox[j][s]
         self.basis.pop(j, None)
-        self.notices[j].clear()
+        self.notices.get(j, {}).clear()  # a near-only agent has none (it raised KeyError)
         self.near_inbox.get(j, {}).clear()
 
     def rejoin(self, j: int) -> bool:

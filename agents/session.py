@@ -345,9 +345,16 @@ class AgentSession(Machine):
         if spatial.cell_of(p0, self.ctrl.reach.cell) != cell:
             raise ProtocolError(f"near plan of agent {p.agent_id} under cell {cell}, not the cell of its position "
                                 f"{p0.tolist()}", "range")
-        if p.agent_id not in self.ctrl.lost:
+        out = []
+        j = p.agent_id
+        if j in self.ctrl.lost and j not in self.ctrl.neighbours and j in self.alive and self.ctrl.rejoin(j):
+            # a near-only agent that left is back (its token, then a plan): avoided again from this plan on (a
+            # neighbour comes back at its first plan on its own key, _plan); a plan in flight after its token
+            # went is not enough
+            out.append(Log("WARN", f"agent {self.id}: agent {j} is back; it is avoided again"))
+        if j not in self.ctrl.lost:
             self.ctrl.receive_plan(p)
-        return []
+        return out
 
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase is Phase.DONE:

@@ -245,3 +245,36 @@ def test_the_rerun_view_shows_the_safety_discs(tmp_path):
         idx, centres = temporal(chunks, base, "Ellipses2D:centers")
         assert idx["step"] == list(range(scn.steps + 1))
         np.testing.assert_allclose(centres[0][0], a.x0, atol=1e-6)
+
+
+def test_a_near_only_agent_whose_token_went_and_came_back_is_avoided_again(crossing):
+    """Agent 3 is near agent 1 but not its neighbour. Agent 1 sees 3's liveliness token go (a link between their
+    hosts down a moment) and come back while 3 runs on: it stops avoiding 3, and takes it back at 3's next near
+    plan. Before, 3 stayed in `ctrl.lost` (only a neighbour's plan took an agent back) and was never avoided again."""
+    scn, d = crossing
+    s = replace(scn, duration=25 * scn.delta)
+    bus, plant, agents = on_bus(s, d)
+    c1 = lambda: agents[1].s.ctrl  # noqa: E731 - made at the start
+    token = keys.agent_alive(RUN, 3)
+    seen = {"gone": None, "back": None}
+    near = {}  # step -> agents agent 1 avoids at that step
+
+    def each(b):
+        step = plant.s.world.tick // s.feedback_rate
+        if c1() is not None and plant.s.phase == "running":
+            near.setdefault(step, c1().near(step) if step in c1().plans else None)
+        if step == 3 and seen["gone"] is None:
+            agents[1].inbox.append(("live", token, False))
+            seen["gone"] = step
+        elif step == 6 and seen["back"] is None:
+            assert 3 in c1().lost and 3 not in c1().near(step)  # dropped: no longer avoided
+            agents[1].inbox.append(("live", token, True))
+            seen["back"] = step
+    bus.run(plant, each=each)
+    assert plant.finished.status == "completed", plant.logs
+    assert any("agent 3 left the run; it is no longer avoided" in t for t in agents[1].logs)
+    assert 3 not in c1().lost, agents[1].logs
+    assert any("agent 3 is back; it is avoided again" in t for t in agents[1].logs), agents[1].logs
+    avoided = [k for k, js in near.items() if js and 3 in js and k > seen["back"]]
+    assert avoided, near  # they cross in the middle: 3 is in agent 1's collision slots again
+    assert c1().near_inbox[3]
