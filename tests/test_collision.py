@@ -278,3 +278,22 @@ def test_a_near_only_agent_whose_token_went_and_came_back_is_avoided_again(cross
     avoided = [k for k, js in near.items() if js and 3 in js and k > seen["back"]]
     assert avoided, near  # they cross in the middle: 3 is in agent 1's collision slots again
     assert c1().near_inbox[3]
+
+
+def test_an_agent_that_leaves_a_collision_run_crashes_nobody(crossing):
+    """Agent 3's process goes (its token with it) mid-run: agents 1 and 2, which avoid it without being its
+    neighbours, raised KeyError in ctrl.drop (the notices are kept for neighbours only); now every other agent
+    ends the run, 4 having dropped its coupling to 3 and 1, 2 no longer avoiding it."""
+    scn, d = crossing
+    s = replace(scn, duration=12 * scn.delta)
+    bus, plant, agents = on_bus(s, d)
+
+    def each(b):
+        if plant.s.world.tick == 5 * s.feedback_rate and agents[3] in b.peers:
+            b.remove(agents[3])
+    bus.run(plant, each=each)
+    assert plant.finished.status == "completed", plant.logs
+    for i in (1, 2):
+        assert any("agent 3 left the run; it is no longer avoided" in t for t in agents[i].logs), agents[i].logs
+    assert any("neighbour 3 left the run" in t for t in agents[4].logs), agents[4].logs
+    assert all(agents[i].finished is not None and agents[i].finished.status == "completed" for i in (1, 2, 4))
