@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -470,14 +471,26 @@ class RerunObserver:
                 self.rec.flush(timeout_sec=self.flush_timeout_s)
             except RuntimeError as exc:
                 failed = exc
-        finally:
-            self.rec.disconnect()  # finalises the file sink (footer) and closes viewers / servers
+        finally:  # a sink that failed the flush gets a second to finalise, not flush_timeout_s
+            self._disconnect(self.flush_timeout_s if failed is None else min(self.flush_timeout_s, 1.0))
             self.log_time_s += time.perf_counter() - t0
         if failed is not None:
             err = self._write_error(failed)
             if err is not None:
                 raise err
             log.warning("rerun: %s (viewer %s); %s is still written", failed, self.url, self.path)
+
+    def _disconnect(self, timeout: float) -> None:
+        """rec.disconnect (it finalises the file sink and closes viewers / servers), waited for at most
+        `timeout` s: once Rerun's file writer died (a full disk) it could wait for that writer for ever (a
+        plant hung in 2 of 8 runs, in FileSink::flush_blocking); Rerun's exit hook, which would wait too, is
+        then removed."""
+        done = threading.Thread(target=self.rec.disconnect, name="rerun-disconnect", daemon=True)
+        done.start()
+        done.join(timeout)
+        if done.is_alive():
+            rr.unregister_shutdown()
+            log.info("rerun: %s was not finalised within %.0f s", self.path, timeout)
 
     def _write_error(self, exc: RuntimeError) -> OSError | None:
         """An OSError naming run.rrd if Rerun's file sink could not write it (its own message goes to its Rust log

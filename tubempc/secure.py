@@ -27,6 +27,7 @@ from __future__ import annotations
 import atexit
 import base64
 import datetime as dt
+import fcntl
 import functools
 import io
 import ipaddress
@@ -403,6 +404,7 @@ def check_endpoints(endpoints, what: str) -> None:
 
 # ------------------------------------------------------------------ what the ACL denied (seen by the operator)
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"  # Zenoh logs every ACL decision here, at TRACE
+PIPE_SIZE = 1 << 20  # bytes of Zenoh's log the pipe holds before its lines are dropped
 MAX_KINDS = 64  # distinct (sender, message, flow, key) kept; an adversary varying its keys is counted as "other"
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _LINE = re.compile(r"ThreadId\((\d+)\)\s+" + re.escape(ACL_TARGET) + r": (.*)$")
@@ -493,6 +495,14 @@ class DenialWatch:
         sys.stdout.flush()
         self.out = os.dup(1)
         r, w = os.pipe()
+        try:  # about 7 s of a paper plant's lines, should the reader wait for the GIL
+            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_SIZE)
+        except OSError:
+            pass
+        # never block a Zenoh thread on a full pipe (its lines are then dropped): the main thread holding the GIL
+        # in a long call (Rerun's disconnect after its file sink failed) kept the reader from reading, and Zenoh's
+        # threads, blocked writing, from routing (a plant hung for good, 2 of 8 runs)
+        os.set_blocking(w, False)
         os.dup2(w, 1)
         os.close(w)
         self.r = r
@@ -519,7 +529,8 @@ class DenialWatch:
             passed = []
             with self.lock:
                 for raw in lines:
-                    if not self.denials.feed(raw.decode("utf-8", "replace")):
+                    text = raw.decode("utf-8", "replace")
+                    if not self.denials.feed(text) and ACL_TARGET not in text:  # not a line cut by a full pipe
                         passed.append(raw + b"\n")
             if passed:
                 try:
