@@ -483,7 +483,7 @@ class RerunObserver:
     def _disconnect(self, timeout: float) -> None:
         """rec.disconnect (it finalises the file sink and closes viewers / servers), waited for at most
         `timeout` s: once Rerun's file writer died (a full disk) it could wait for that writer for ever (a
-        plant hung in 2 of 8 runs, in FileSink::flush_blocking); Rerun's exit hook, which would wait too, is
+        secured plant hung in 5 of 27 runs, in FileSink::flush_blocking); Rerun's exit hook, which would wait too, is
         then removed."""
         done = threading.Thread(target=self.rec.disconnect, name="rerun-disconnect", daemon=True)
         done.start()
