@@ -109,15 +109,15 @@ def freeze(cluster, tmp_path, name: str, frozen: int, freeze_s: float, duration:
     assert set(run["lost"]) <= stalled(summary), (run["lost"], why)
     with open(c.out / "solves.csv") as fh:
         solves = list(csv.DictReader(fh))
-    step_back = int(round(back[-1] / scn.delta))
+    step_back = int(round(back[0] / scn.delta))  # its first rejoin after the freeze (a stall may drop it again)
     fresh = {}
     for j in scn.graph[frozen]:
         after = [r for r in solves if int(r["agent"]) == j and int(r["step"]) > step_back]
         assert after, (j, step_back)
         fresh[j] = sum(r["solver"] != "candidate" for r in after) / len(after)
         # B9 before its fix: the neighbours stayed on candidates for the rest of the run (0 fresh); a stall
-        # of the machine may cost a few
-        assert fresh[j] >= 0.8, (j, fresh[j], step_back, [r["step"] for r in after if r["solver"] == "candidate"],
+        # of the machine costs a few (seen: 2 of the last 7 steps of chain12 at load average 9)
+        assert fresh[j] >= 0.5, (j, fresh[j], step_back, [r["step"] for r in after if r["solver"] == "candidate"],
                                  why)
     print(f"\n{name}, agent {frozen} frozen {freeze_s} s at t = {t_stop}: dropped "
           f"{[e['t'] for e in run['dropped'] if e['agent'] == frozen]}, rejoined at t = {back} of {duration}; "
