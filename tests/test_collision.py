@@ -297,3 +297,26 @@ def test_an_agent_that_leaves_a_collision_run_crashes_nobody(crossing):
         assert any("agent 3 left the run; it is no longer avoided" in t for t in agents[i].logs), agents[i].logs
     assert any("neighbour 3 left the run" in t for t in agents[4].logs), agents[4].logs
     assert all(agents[i].finished is not None and agents[i].finished.status == "completed" for i in (1, 2, 4))
+
+
+def test_kill_9_of_an_agent_in_a_collision_run_the_others_finish(tmp_path):
+    """Real processes, lockstep: agent 3 of crossing killed mid-run. Agents 1 and 2 avoid it without being its
+    neighbours; they died of a KeyError in ctrl.drop when its token went. Now all three finish the run."""
+    import os
+    import signal
+    from harness.cluster import Cluster, wait_for_t
+    doc = CROSSING.read_text().replace("duration = 10.0", "duration = 3.0", 1)
+    scn_file = tmp_path / "crossing.toml"
+    scn_file.write_text(doc)
+    c = Cluster(tmp_path / "c", scenario=scn_file, ids=(1, 2, 3, 4))
+    try:
+        for who in ("plant", 1, 2, 3, 4):
+            c.start(who)
+        wait_for_t(c.out, 1.0)
+        os.killpg(c.procs[3].pid, signal.SIGKILL)
+        c.procs[3].wait()
+        del c.procs[3]
+        s = c.wait()
+    finally:
+        c.kill()
+    assert s["run"]["status"] == "completed" and [e["agent"] for e in s["run"]["left"]] == [3], s["run"]
