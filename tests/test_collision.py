@@ -245,3 +245,78 @@ def test_the_rerun_view_shows_the_safety_discs(tmp_path):
         idx, centres = temporal(chunks, base, "Ellipses2D:centers")
         assert idx["step"] == list(range(scn.steps + 1))
         np.testing.assert_allclose(centres[0][0], a.x0, atol=1e-6)
+
+
+def test_a_near_only_agent_whose_token_went_and_came_back_is_avoided_again(crossing):
+    """Agent 3 is near agent 1 but not its neighbour. Agent 1 sees 3's liveliness token go (a link between their
+    hosts down a moment) and come back while 3 runs on: it stops avoiding 3, and takes it back at 3's next near
+    plan. Before, 3 stayed in `ctrl.lost` (only a neighbour's plan took an agent back) and was never avoided again."""
+    scn, d = crossing
+    s = replace(scn, duration=25 * scn.delta)
+    bus, plant, agents = on_bus(s, d)
+    c1 = lambda: agents[1].s.ctrl  # noqa: E731 - made at the start
+    token = keys.agent_alive(RUN, 3)
+    seen = {"gone": None, "back": None}
+    near = {}  # step -> agents agent 1 avoids at that step
+
+    def each(b):
+        step = plant.s.world.tick // s.feedback_rate
+        if c1() is not None and plant.s.phase == "running":
+            near.setdefault(step, c1().near(step) if step in c1().plans else None)
+        if step == 3 and seen["gone"] is None:
+            agents[1].inbox.append(("live", token, False))
+            seen["gone"] = step
+        elif step == 6 and seen["back"] is None:
+            assert 3 in c1().lost and 3 not in c1().near(step)  # dropped: no longer avoided
+            agents[1].inbox.append(("live", token, True))
+            seen["back"] = step
+    bus.run(plant, each=each)
+    assert plant.finished.status == "completed", plant.logs
+    assert any("agent 3 left the run; it is no longer avoided" in t for t in agents[1].logs)
+    assert 3 not in c1().lost, agents[1].logs
+    assert any("agent 3 is back; it is avoided again" in t for t in agents[1].logs), agents[1].logs
+    avoided = [k for k, js in near.items() if js and 3 in js and k > seen["back"]]
+    assert avoided, near  # they cross in the middle: 3 is in agent 1's collision slots again
+    assert c1().near_inbox[3]
+
+
+def test_an_agent_that_leaves_a_collision_run_crashes_nobody(crossing):
+    """Agent 3's process goes (its token with it) mid-run: agents 1 and 2, which avoid it without being its
+    neighbours, raised KeyError in ctrl.drop (the notices are kept for neighbours only); now every other agent
+    ends the run, 4 having dropped its coupling to 3 and 1, 2 no longer avoiding it."""
+    scn, d = crossing
+    s = replace(scn, duration=12 * scn.delta)
+    bus, plant, agents = on_bus(s, d)
+
+    def each(b):
+        if plant.s.world.tick == 5 * s.feedback_rate and agents[3] in b.peers:
+            b.remove(agents[3])
+    bus.run(plant, each=each)
+    assert plant.finished.status == "completed", plant.logs
+    for i in (1, 2):
+        assert any("agent 3 left the run; it is no longer avoided" in t for t in agents[i].logs), agents[i].logs
+    assert any("neighbour 3 left the run" in t for t in agents[4].logs), agents[4].logs
+    assert all(agents[i].finished is not None and agents[i].finished.status == "completed" for i in (1, 2, 4))
+
+
+def test_kill_9_of_an_agent_in_a_collision_run_the_others_finish(tmp_path):
+    """Real processes, lockstep: agent 3 of crossing killed mid-run. Agents 1 and 2 avoid it without being its
+    neighbours; they died of a KeyError in ctrl.drop when its token went. Now all three finish the run."""
+    import os
+    import signal
+    from harness.cluster import Cluster, wait_for_t
+    doc = CROSSING.read_text().replace("duration = 10.0", "duration = 3.0", 1)
+    scn_file = tmp_path / "crossing.toml"
+    scn_file.write_text(doc)
+    c = Cluster(tmp_path / "c", scenario=scn_file, ids=(1, 2, 3, 4))
+    try:
+        for who in ("plant", 1, 2, 3, 4):
+            c.start(who)
+        wait_for_t(c.out, 1.0)
+        os.killpg(c.procs[3].pid, signal.SIGKILL)
+        c.procs[3].wait()
+        del c.procs[3]
+        s = c.wait()
+    finally:
+        c.kill()
+    assert s["run"]["status"] == "completed" and [e["agent"] for e in s["run"]["left"]] == [3], s["run"]

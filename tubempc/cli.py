@@ -65,6 +65,9 @@ def _observer(args, scn, d, out_dir, recording_id=None):
     """The Rerun observer of --rerun; one recording per run (its id is the run name)."""
     if args.rerun == "off":
         return None  # and rerun is never imported
+    from tubempc.plant.rerun_child import mute_file_sink_log, wants_deferred_save
+    if wants_deferred_save(args.rerun):  # the file is the only sink: its failure is an OSError, not Rust's lines
+        mute_file_sink_log()
     from tubempc.plant.rerun_log import RerunObserver, parse_mode
     try:
         mode, url = parse_mode(args.rerun)
@@ -155,10 +158,24 @@ def cmd_sim(args) -> int:
     except OSError as exc:
         raise RunFailure(_write_failed(exc, args.out)) from None
     finally:
-        if obs:
-            obs.close()
+        recording = _close_observer(obs)  # during a failure, that failure's line is the one said
     sys.stdout.write(summary_text(summary, args.out))
+    if recording:
+        raise RunFailure(f"{recording}; trajectory.csv, solves.csv and summary.json are written")
     return 0
+
+
+def _close_observer(obs) -> str | None:
+    """Close the Rerun observer; a run.rrd that could not be written (a full disk) is one line, not a traceback."""
+    if not obs:
+        return None
+    try:
+        obs.close()
+    except OSError as exc:
+        import errno
+        what = "no space left on the device" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else exc.strerror
+        return f"cannot write the recording '{exc.filename}': {what}; it is incomplete"
+    return None
 
 
 def _write_failed(exc: OSError, out, summary: bool = True) -> str:
@@ -250,6 +267,17 @@ def _zenoh_config(args, name: str) -> str | None:
         raise UserError(str(exc)) from None
 
 
+def _watch_denials(args, counted_in: str = ""):
+    """With --secure: the ACL's denials as warning lines on stderr, counted (tubempc.secure.watch_denials)."""
+    if not getattr(args, "secure", None):
+        return None
+    import logging
+    import time
+    from tubempc.secure import watch_denials
+    t0 = time.monotonic()
+    return watch_denials(logging.getLogger("tubempc.acl"), lambda: time.monotonic() - t0, counted_in)
+
+
 def cmd_agent(args) -> int:
     from tubempc.agents.process import AgentFailure, main as agent_main, parse_ids
     from tubempc.protocol.net import NetError
@@ -264,6 +292,7 @@ def cmd_agent(args) -> int:
     unknown = [i for i in ids if i not in scn.ids]
     if unknown:
         raise UserError(f"--id: agent {unknown[0]} is not in {scn.path} (ids: {list(scn.ids)})")
+    _watch_denials(args)
     try:
         agent_main(scn, ids, _run_name(args), args.listen, args.connect, zenoh_config, args.mode,
                    args.solver, args.join_timeout, args.solve_in, args.rt_priority)
@@ -338,6 +367,7 @@ def cmd_plant(args) -> int:
     zenoh_config = _zenoh_config(args, "plant")
     d = runnable_design(scn)
     _out_dir(args.out)
+    acl = _watch_denials(args, "summary.json's acl_denied")
     try:
         set_rt_priority(args.rt_priority)  # the plant's loop and Zenoh's threads
         session = open_session(config(args.listen, args.connect, zenoh_config, args.mode))
@@ -353,7 +383,7 @@ def cmd_plant(args) -> int:
             "mode": f"plant-{args.clock}", "run": run,
             "first_solve_after_start_s": (plant.first_solve_at - t_launch) if plant.first_solve_at else None,
             "first_solve_monotonic_s": plant.first_solve_at,  # CLOCK_MONOTONIC: comparable across processes
-            **plant.session.run_info()}, status, reason)
+            **plant.session.run_info(), **({"acl_denied": acl.summary()} if acl else {})}, status, reason)
     try:
         with normal_priority():  # Rerun's threads are not on the feedback path
             obs = _observer(args, scn, d, args.out, recording_id=run)
@@ -386,14 +416,22 @@ def cmd_plant(args) -> int:
     finally:
         if progress:
             progress.close()  # the status line goes before any message or summary
-        if obs:
-            obs.close()
+        recording = _close_observer(obs)
         if plant:
             plant.close()
         session.close()
     if not args.quiet:
-        sys.stdout.write(summary_text(summary, args.out))
+        sys.stdout.write(summary_text(summary, args.out) + _denied_text(summary))
+    if recording:
+        raise RunFailure(f"{recording}; trajectory.csv, solves.csv and summary.json are written")
     return 0
+
+
+def _denied_text(summary: dict) -> str:
+    """A secured run's last line: how many messages the plant's ACL denied (none: nothing)."""
+    d = summary.get("run", {}).get("acl_denied") or {}
+    return f"the plant's ACL denied {d['total']} message(s) of {len(d['kinds'])} kind(s): summary.json's " \
+           "acl_denied\n" if d.get("total") else ""
 
 
 def _per_process(text: str) -> int | str:
@@ -440,7 +478,7 @@ def cmd_run(args) -> int:
                          out_lock=_out_lock[-1])
     except LaunchFailure as exc:
         raise RunFailure(str(exc)) from None
-    sys.stdout.write(summary_text(summary, args.out))
+    sys.stdout.write(summary_text(summary, args.out) + _denied_text(summary))
     return 0
 
 
@@ -496,6 +534,7 @@ def cmd_router(args) -> int:
     from tubempc.protocol.net import STOP, NetError, config, open_session
     _setup_process(args.verbose)
     zenoh_config = _zenoh_config(args, "router")
+    _watch_denials(args)
     try:
         session = open_session(config(args.listen, args.connect, zenoh_config, "router"))
     except NetError as exc:
