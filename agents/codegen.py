@@ -7,6 +7,7 @@ to the generated SQP loop, and the ctypes bindings; agents/ocp.py holds the OCP 
 from __future__ import annotations
 
 import fcntl
+import functools
 import logging
 import os
 import shutil
@@ -23,7 +24,7 @@ import numpy as np
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.solver")
-GENERATION = 2  # of the edits to the generated SQP code (in the library's name): 2 = with tubempc_violation
+GENERATION = 4  # of the edits to the generated SQP code (in the library's name): 2 = with tubempc_violation, 4 = tubempc_solve
 BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
 NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
 STALE_S = 900.0  # a lock older than this is a compiler that died (where flock cannot tell): taken over
@@ -94,14 +95,15 @@ _SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceed
                3: "Search_Direction_Becomes_Too_Small"}
 
 
-def _instrument(code: str) -> str:
+def _instrument(code: str, name: str) -> str:
     import re
     for pat, rep in _SQP_PATCHES:
         code, k = re.subn(pat, rep, code)
         if not k:
             raise RuntimeError(f"casadi {ca.__version__} generated an SQP loop this project cannot "
                                f"instrument (no match for {pat!r}); use solver 'sqpmethod'")
-    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code + _VIOLATION
+    return "long long int tubempc_iter_count = 0;\nint tubempc_status = 0;\n" + code + _VIOLATION + \
+        _SOLVE.replace("SOLVER", name)
 
 
 # The acceptance test of NominalOCP._attempt in C, on the solve's own argument and result arrays:
@@ -126,12 +128,53 @@ CASADI_SYMBOL_EXPORT double tubempc_violation(const casadi_real** arg, casadi_re
 }
 """
 
+# One call per solve (CompiledSolver.solve): the solve, its acceptance test (tubempc_violation), the plan's arrays
+# and the followers (compiled functions of slices of x, see Followers), into
+# out = [x_bar | u_bar (res[0] gathered at xu, nx entries), per follower (1.0 if evaluated, its output),
+#        violation, iterations, status, return code].
+# A follower is called on its own argument and work arrays (pointers in its table row), its argument and result
+# pointers set to the slices of x and its place in out for the call, then restored.
+_SOLVE = """
+typedef int (*tubempc_fn)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+CASADI_SYMBOL_EXPORT int tubempc_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w,
+                                       int mem, long long int nx, long long int ng, const long long int* xu,
+                                       long long int nf, const long long int* follow, casadi_real* out) {
+  int ret = SOLVER(arg, res, iw, w, mem);
+  long long int i, k;
+  casadi_real* o = out + nx;
+  for (i = 0; i < nx; ++i) out[i] = res[0][xu[i]];
+  for (k = 0; k < nf; ++k) {
+    const long long int* t = follow + FOLLOW_WIDTH * k;  /* fn, argv, resv, iw, w, mem, n_in, n_out, offsets */
+    o[0] = 0.0;
+    if (t[0]) {
+      const casadi_real** a = (const casadi_real**) t[1];
+      casadi_real** r = (casadi_real**) t[2];
+      const casadi_real* keep_a[FOLLOW_IN];
+      casadi_real* keep_r = r[0];
+      for (i = 0; i < t[6]; ++i) { keep_a[i] = a[i]; a[i] = res[0] + t[8 + i]; }
+      r[0] = o + 1;
+      o[0] = ((tubempc_fn) t[0])(a, r, (casadi_int*) t[3], (casadi_real*) t[4], (int) t[5]) ? 0.0 : 1.0;
+      for (i = 0; i < t[6]; ++i) a[i] = keep_a[i];
+      r[0] = keep_r;
+    }
+    o += 1 + t[7];
+  }
+  o[0] = tubempc_violation(arg, res, nx, ng);
+  o[1] = (casadi_real) tubempc_iter_count;
+  o[2] = (casadi_real) tubempc_status;
+  o[3] = (casadi_real) ret;
+  return ret;
+}
+"""
+FOLLOW_WIDTH, FOLLOW_IN = 12, 4  # a follower's table row: 8 numbers and at most 4 input offsets
+_SOLVE = _SOLVE.replace("FOLLOW_WIDTH", str(FOLLOW_WIDTH)).replace("FOLLOW_IN", str(FOLLOW_IN))
+
 
 def _code(fn: ca.Function, instrument: bool) -> str:
     cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     cg.add(fn)
     code = cg.dump()
-    return _instrument(code) if instrument else code
+    return _instrument(code, fn.name()) if instrument else code
 
 
 _SAID: set[str] = set()
@@ -330,16 +373,26 @@ class CompiledSolver(_Compiled):
     through ctypes on preallocated buffers, so a solve crosses from Python into C once.  Same
     interface as ocp._CasadiSolver."""
 
-    def __init__(self, lib: Library, fn: ca.Function):
+    def __init__(self, lib: Library, fn: ca.Function, unpack: np.ndarray | None = None,
+                 follow: "Followers | None" = None):
+        """unpack: the entries of x that are x_bar then u_bar (ocp.NominalOCP's layout; default: x as it is);
+        follow: functions of x evaluated after each solve (see Followers)."""
         self._ret = 0
         nx, ng, n_p = fn.nnz_out(0), fn.nnz_out(2), fn.nnz_out(5)
+        self._follow = follow or Followers([])
+        nf = self._follow.size
         # every output in one buffer, in the result layout (see ocp.NominalOCP: x, g, lam_x, lam_g, a zero), then
-        # f and lam_p: a solve's results are one copy of its first 2 nx + 2 ng + 1 entries
-        self._flat = np.zeros(2 * nx + 2 * ng + 2 + n_p)
+        # tubempc_solve's (x_bar | u_bar, the followers, violation, iterations, status, return code), then f and
+        # lam_p: a solve's results are one copy of its first 3 nx + 2 ng + 5 + nf entries
         self._n = 2 * nx + 2 * ng + 1
-        at = {0: 0, 2: nx, 3: nx + ng, 4: 2 * nx + ng, 1: self._n, 5: self._n + 1}
+        self._flat = np.zeros(self._n + nx + nf + 4 + 1 + n_p)
+        end = self._n + nx + nf + 4
+        at = {0: 0, 2: nx, 3: nx + ng, 4: 2 * nx + ng, 1: end, 5: end + 1}
+        self._unpack = np.ascontiguousarray(np.arange(nx) if unpack is None else unpack, dtype=np.int64)
+        self._nx, self._ng = nx, ng
         self._bind(lib.path, lib.name, [self._flat[at[i]:at[i] + fn.nnz_out(i)] for i in range(6)])
         self._head = self._flat[:self._n]
+        self._all = self._flat[:end]
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -349,11 +402,20 @@ class CompiledSolver(_Compiled):
         viol.restype = ctypes.c_double
         viol.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_longlong]
         argv, resv, nx, ng = self._argv, self._resv, self._out[0].size, self._out[2].size
-        self._violation = lambda: viol(argv, resv, nx, ng)
 
-    def violation(self, args, w, g) -> float:
-        """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
-        return self._violation()
+        def violation(args, w, g) -> float:
+            """max bound violation of the last solve's x and g, NaN if not finite (computed in C)."""
+            return viol(argv, resv, nx, ng)
+        self.violation = violation
+        glue = lib.tubempc_solve
+        glue.restype = ctypes.c_int
+        out = self._flat[self._n:].ctypes.data_as(ctypes.c_void_p)
+        table = self._follow.table
+        glue_args = (self._argv, self._resv, self._iw_p, self._w_p, ctypes.c_int(self._mem),
+                     ctypes.c_longlong(self._nx), ctypes.c_longlong(self._ng),
+                     self._unpack.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(len(table)),
+                     table.ctypes.data_as(ctypes.c_void_p) if table.size else None, out)
+        self._solve_c = functools.partial(glue, *glue_args)
 
     def call(self, args: list[np.ndarray]) -> np.ndarray:
         """args: x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 as C-contiguous float64 arrays; the results in one
@@ -365,6 +427,57 @@ class CompiledSolver(_Compiled):
         if self._ret:
             return "Function_Evaluation_Failed", int(self._iter.value)
         return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
+
+    def solve(self, args: list[np.ndarray]) -> tuple:
+        """One solve as one call into C (tubempc_solve): (r = x, g, lam_x, lam_g, 0.0 in one new array, x_bar | u_bar
+        in a read-only view of the same copy (the `unpack` gather), violation, status, iterations, the solve's
+        time in seconds, the followers' outputs (a view of the same copy; None without followers))."""
+        argv, last = self._argv, self._last
+        for i, a in enumerate(args):
+            if a is not last[i]:
+                argv[i] = a.ctypes.data if a.size else None
+                last[i] = a
+        t0 = time.perf_counter()
+        self._ret = self._solve_c()
+        elapsed = time.perf_counter() - t0
+        o = self._all.copy()
+        n, nx = self._n, self._nx
+        xu = o[n:n + nx]
+        xu.setflags(write=False)
+        viol, iters, code, ret = o[-4:].tolist()
+        status = "Function_Evaluation_Failed" if ret else _SQP_STATUS.get(int(code), "Unknown")
+        return o[:n], xu, viol, status, int(iters), elapsed, o[n + nx:-4] if self._follow.size else None
+
+
+class Followers:
+    """Compiled functions of a solve's x, evaluated in C right after it by tubempc_solve (one call per solve): row k
+    of `table` is follower k's compiled function (its pointers, filled when it has switched to its library; 0: not
+    compiled, skipped) and its inputs' offsets into x.  Their outputs come with the solve's results, each as
+    [1.0 if evaluated, its output] at `at[k]` of the followers' part (CompiledSolver.solve): the same compiled code
+    on the same numbers as calling it afterwards, so the same bits."""
+
+    def __init__(self, fns: list):
+        """fns: (the function as called (a Switching to a CompiledFunction, or else never followed), its casadi
+        Function (one dense output), the offsets into x of its inputs) each."""
+        self.table = np.zeros((len(fns), FOLLOW_WIDTH), dtype=np.int64)
+        self.at, at = [], 0
+        for k, (fn, vm, offsets) in enumerate(fns):
+            if len(offsets) > FOLLOW_IN or vm.n_out() != 1:
+                raise ValueError(f"a follower of {len(offsets)} inputs and {vm.n_out()} outputs (at most "
+                                 f"{FOLLOW_IN}, and 1)")
+            size = vm.nnz_out(0)
+            self.table[k, 6:8] = len(offsets), size
+            self.table[k, 8:8 + len(offsets)] = offsets
+            self.at.append((at, at + 1, at + 1 + size))  # its flag, its output's start and end
+            at += 1 + size
+            if isinstance(fn, Switching):
+                fn.on_switch(lambda cf, k=k: self._fill(k, cf))
+        self.size = at
+
+    def _fill(self, k: int, cf: "CompiledFunction") -> None:
+        import ctypes
+        self.table[k, :6] = (ctypes.cast(cf._fn, ctypes.c_void_p).value, ctypes.addressof(cf._argv),
+                             ctypes.addressof(cf._resv), cf._iw.ctypes.data, cf._w.ctypes.data, cf._mem)
 
 
 class CompiledFunction(_Compiled):
@@ -397,19 +510,18 @@ class CompiledFunction(_Compiled):
         out = [o.reshape(sh, order="F").copy() for o, sh in zip(self._out, self._shapes)]
         return out[0] if len(out) == 1 else out
 
-    def _eval_packed(self, v: np.ndarray) -> None:
+    def packed(self, v: np.ndarray) -> np.ndarray:
+        """The first output, shaped like np.asarray(DM), at the inputs given one after the other in v."""
         self._in_flat[:] = v
         if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
             raise RuntimeError("compiled function failed")
-
-    def packed(self, v: np.ndarray) -> np.ndarray:
-        """The first output, shaped like np.asarray(DM), at the inputs given one after the other in v."""
-        self._eval_packed(v)
         return self._out[0].reshape(self._shapes[0], order="F").copy()
 
     def into(self, dst: np.ndarray, v: np.ndarray) -> None:
         """The first output (a vector) written into dst, at the inputs given one after the other in v."""
-        self._eval_packed(v)
+        self._in_flat[:] = v
+        if self._fn(self._argv, self._resv, self._iw_p, self._w_p, self._mem):
+            raise RuntimeError("compiled function failed")
         dst[:] = self._out[0]
 
 
@@ -426,8 +538,16 @@ class Switching:
 
     def __init__(self, vm, lib: Library | None, make, wait: bool):
         self.active, self._lib, self._make, self._wait = vm, lib, make, wait
+        self._hooks: list = []
         if lib is not None and lib.ready():
             self._switch()
+
+    def on_switch(self, hook) -> None:
+        """hook(the compiled object) once it is active (at once if it is)."""
+        if self.compiled:
+            hook(self.active)
+        else:
+            self._hooks.append(hook)
 
     @property
     def compiled(self) -> bool:
@@ -436,6 +556,18 @@ class Switching:
     def _switch(self) -> None:
         self.active = self._make(self._lib)
         self._lib = self._make = None
+        self._bind_active()
+        for hook in self._hooks:
+            hook(self.active)
+        self._hooks = []
+
+    def _bind_active(self) -> None:
+        """Once nothing is left to switch, the active object's methods as this one's (instance attributes
+        shadow the class's): a call costs no frame of this wrapper."""
+        a = self.active
+        for name in ("call", "status", "violation", "solve") + (("packed", "into") if isinstance(a, CompiledFunction) else ()):
+            if hasattr(a, name):
+                setattr(self, name, getattr(a, name))
 
     def _check(self) -> None:
         lib = self._lib
@@ -447,6 +579,7 @@ class Switching:
         elif lib.error is not None:
             say_once(f"solver: staying on the uncompiled sqpmethod: {lib.error}")
             self._lib = None
+            self._bind_active()
 
     def call(self, args):
         if self._lib is not None:
@@ -455,6 +588,11 @@ class Switching:
 
     def status(self):
         return self.active.status()
+
+    def solve(self, args):
+        if self._lib is not None:
+            self._check()
+        return self.active.solve(args)
 
     def violation(self, args, w, g) -> float:
         return self.active.violation(args, w, g)
@@ -493,14 +631,15 @@ def _start() -> bool:
     return os.environ.get(BACKGROUND, "on") != "off"
 
 
-def switching_solver(vm, fn: ca.Function, key: str, wait: bool, source: Path | None = None) -> Switching:
+def switching_solver(vm, fn: ca.Function, key: str, wait: bool, source: Path | None = None,
+                     unpack: np.ndarray | None = None, follow: Followers | None = None) -> Switching:
     """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching);
-    source: fn serialized in the cache, if it is there."""
+    source: fn serialized in the cache, if it is there; unpack, follow: see CompiledSolver."""
     lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(),
                   nice=not wait, source=source)
     if wait and lib.error is not None:
         raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
-    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn), wait)
+    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn, unpack, follow), wait)
 
 
 def switching_function(fn: ca.Function, wait: bool):

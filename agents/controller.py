@@ -30,6 +30,7 @@ from tubempc.protocol.messages import Plan, SolveInfo, Unchanged, hold_shift
 from tubempc.problem.scenario import Scenario
 
 
+_PLAN, _SOLVE_INFO = Plan.positional(), SolveInfo.positional()  # the controller's own, checked, arrays (_adopt)
 COLD_START = "rollout"  # the t=0 initial guess, see NominalOCP.cold_start (measured: BENCHMARKS.md)
 
 
@@ -81,14 +82,6 @@ def in_process(scn: Scenario, design: Design, solver: str | None = None) -> dict
     return ctrls
 
 
-def _into(fn, dst: np.ndarray, x: np.ndarray) -> None:
-    """A vector-valued fn of one vector x, its value written into dst (a compiled function writes it itself)."""
-    if hasattr(fn, "into"):
-        fn.into(dst, x)
-    else:
-        dst[:] = _dense(fn, x).ravel()
-
-
 def _dense(fn, *args: np.ndarray) -> np.ndarray:
     """fn's (dense) first output at numpy arguments; a casadi Function gets lists (the numpy -> DM -> numpy
     conversions cost more than these small evaluations: issue 18)."""
@@ -112,27 +105,34 @@ class AgentController:
         self.k, self.z_tilde = d.k, d.z_tilde
         self.x_des, self.u_ss, self.n, self.m = a.x_des, d.u_ss, a.n, a.m
         f = agent_dynamics(a)
-        x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
-        self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
-                              P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
-                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver,
-                              K=d.terminal.K, slots=scn.collision_slots,
-                              position=spatial.position_of(models.resolve(a.model)))
         x, u = ca.SX.sym("x", a.n), ca.SX.sym("u", a.m)
         h = self.delta / self.rate
         sub, xk = [], x
         for _ in range(self.rate - 1):  # x_bar at the feedback ticks between two instants
             xk = rk4_fixed_u(f, xk, u, h)
             sub.append(xk.T)
-        self._interval = self.ocp.fast(ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)]))
         K = ca.DM(d.terminal.K)
+        interval = ca.Function("nominal_interval", [x, u], [ca.vertcat(x.T, *sub)])
+        loc_step = ca.Function("loc_step", [x], [rk4_fixed_u(f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)),
+                                                             self.delta)])
+        nw = self.N * (a.n + a.m) + a.n
+        x_box = scn.workspace + np.array([d.z_tilde, -d.z_tilde])  # x_des + E_bar_i
+        self.ocp = NominalOCP(f, n=a.n, m=a.m, N=self.N, delta=self.delta, x_des=a.x_des, u_ss=d.u_ss, Q=a.Q, R=a.R,
+                              P=d.terminal.P, eta=d.terminal.eta, x_box=x_box, u_box=d.input_box_tightened,
+                              limits=[np.inf] * len(self.neighbours), cost=scn.cost, solver=solver or scn.solver,
+                              K=d.terminal.K, slots=scn.collision_slots,
+                              position=spatial.position_of(models.resolve(a.model)),
+                              follow=((interval, (0, a.n)), (loc_step, (nw - a.n,))))  # of x_bar_0, u_bar_0; x_N
+        # the compiled solve evaluates both at its solution (ocp.follower): _adopt and prepare then read them
+        self._interval, self._loc_step = self.ocp.followers
+        self._ticks_shape = interval.size_out(0)
+        self._fo_interval, self._fo_loc = self.ocp._follow.at
         self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
         # _neighbour_trajectories: row c of the job's Y (flat) and, per shift s, hold_shift's entries of a plan's x_bar
         self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
         self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
                       for s in range(self.N + 1)]
-        self._loc_step = self.ocp.fast(ca.Function("loc_step", [x], [rk4_fixed_u(
-            f, x, ca.DM(d.u_ss) - K @ (x - ca.DM(a.x_des)), self.delta)]))
+        self._K = d.terminal.K
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None  # the newest plan
         self.plans: dict[int, tuple[Plan, np.ndarray]] = {}  # step -> (plan, x_bar at its feedback ticks)
@@ -380,9 +380,9 @@ class AgentController:
         """u = u_bar - k (x - x_bar) at a feedback tick, from the plan of its instant (eq. 15)."""
         step, sub = divmod(tick, self.rate)
         plan, x_ticks = self.plans[step]
-        x_bar, u_bar = x_ticks[sub], plan.u_bar[0]
+        x_bar, u_bar = x_ticks[sub], plan.u_bar[0]  # read-only views
         u = u_bar - self.k * (np.asarray(x, dtype=float) - x_bar)  # kappa_i = -k_i (e - e_bar)
-        return Output(tick, u, x_bar.copy(), u_bar.copy())
+        return Output(tick, u, x_bar, u_bar)
 
     def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
         """Solve the DFHOCP of instant `step` here (x0: the measurement, used at the first step only)."""
@@ -406,16 +406,28 @@ class AgentController:
         else:
             # w0: Appendix B's candidate, packed (= pack(*_candidate())): the tail of the last w, then u_loc and
             # x_N+; the shifted multipliers (shift_duals): one gather from the last result
-            sol, w0 = self._sol, jb.w0
-            if not self.ocp.warm_start(sol):
+            sol, w0, ocp = self._sol, jb.w0, self.ocp
+            if sol.flat is not None:  # ocp.warm_start, inlined
+                sol.flat.take(ocp._warm_idx, out=ocp._warm_out)
+            else:
                 w0[:-sw] = sol.w[sw:]
-                self.ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
+                ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
             xN = sol.w[-n:]
-            np.subtract(self.u_ss, self.d.terminal.K @ (xN - self.x_des), out=self._w0_u)  # u_loc, as _terminal_step
-            _into(self._loc_step, self._w0_x, xN)
+            np.subtract(self.u_ss, self._K @ (xN - self.x_des), out=self._w0_u)  # u_loc, as _terminal_step
+            fo, (flag, a, b) = sol.follow, self._fo_loc  # x_N+: evaluated by the compiled solve (ocp.follower)
+            if fo is not None and fo[flag] == 1.0:
+                self._w0_x[:] = fo[a:b]
+            else:
+                into = getattr(self._loc_step, "into", None)  # a compiled function writes it itself
+                if into is None:
+                    self._w0_x[:] = _dense(self._loc_step, xN).ravel()
+                else:
+                    into(self._w0_x, xN)
             jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
             lam = (jb.lam_x, jb.lam_g)
-        _, active, late = self._neighbour_trajectories(step, jb.Y, jb.active)
+        active, late = jb.active, 0
+        if self.neighbours:
+            _, active, late = self._neighbour_trajectories(step, jb.Y, jb.active)
         collide = None
         if self.collide:
             jb.C[:], jb.lower[:] = self._collision_trajectories(step)
@@ -504,21 +516,29 @@ class AgentController:
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)
         self._sol = sol
-        f = self._interval  # at x_bar_0, u_bar_0, the first n + m entries of w
-        x_ticks = f.packed(sol.w[:self.n + self.m]) if hasattr(f, "packed") else _dense(f, sol.x_bar[0], sol.u_bar[0])
+        f, fo, (flag, a, b) = self._interval, sol.follow, self._fo_interval  # at x_bar_0, u_bar_0 (w[:n + m])
+        if fo is not None and fo[flag] == 1.0:  # evaluated by the compiled solve (ocp.follower), as packed does
+            x_ticks = fo[a:b].reshape(self._ticks_shape, order="F").copy()
+        else:
+            packed = getattr(f, "packed", None)
+            x_ticks = packed(sol.w[:self.n + self.m]) if packed is not None else _dense(f, sol.x_bar[0], sol.u_bar[0])
+        x_ticks.setflags(write=False)  # its rows are the Outputs' x_bar
         sol.x_bar.setflags(write=False)  # shared with the plan, read-only as a Plan's arrays are
         sol.u_bar.setflags(write=False)
-        self.plan = Plan.trusted(agent_id=self.id, step=step, t=step * self.delta, z_tilde=self.z_tilde,
-                                 x_bar=sol.x_bar, u_bar=sol.u_bar, run_id=0, solve=None)
-        self.plans[step] = (self.plan, x_ticks)
-        for old in [s for s in self.plans if s < step - 1]:
-            del self.plans[old]
+        # Plan.trusted(agent_id, step, t, z_tilde, x_bar, u_bar, run_id=0, solve=None), positionally
+        self.plan = _PLAN(self.id, step, step * self.delta, self.z_tilde, sol.x_bar, sol.u_bar, 0, None)
+        plans = self.plans
+        plans[step] = (self.plan, x_ticks)
+        if len(plans) > 2:
+            for old in [s for s in plans if s < step - 1]:
+                del plans[old]
         if self.collide:  # p_i^k and p_i^{k+1}, kept for the watch decisions E steps on
             pos = list(self._pos[self.id])
             self.own_positions.update({step: sol.x_bar[0, pos], step + 1: sol.x_bar[1, pos]})
             for old in [s for s in self.own_positions if s < step - spatial.LAG - 1]:
                 del self.own_positions[old]
-        info = SolveInfo.trusted(step=step, status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
-                                 fallback=fallback, late_plans=late, rejected=0, solver=sol.solver,
-                                 attempt_times_s=tuple(a.time_s for a in sol.attempts))
+        # SolveInfo.trusted(step, status, iterations, solve_time_s, fallback, late_plans, rejected=0, solver,
+        # attempt_times_s), positionally
+        info = _SOLVE_INFO(step, status, sol.iterations, sol.solve_time_s, fallback, late, 0, sol.solver,
+                           tuple([a.time_s for a in sol.attempts]))
         return self.plan, info

@@ -101,6 +101,17 @@ class _CasadiSolver:
         st = self.fn.stats()
         return str(st.get("return_status", "")), int(st.get("iter_count", -1))
 
+    def solve(self, args: list[np.ndarray]) -> tuple:
+        """One solve: (the results in one array, None (x_bar | u_bar: the caller's unpack), violation, status,
+        iterations, the solve's time in seconds, None (no followers)); codegen.CompiledSolver.solve in one call
+        into C."""
+        t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
+        r = self.call(args)  # w, g, lam_x, lam_g, 0.0
+        elapsed = time.perf_counter() - t0
+        nx = args[0].size
+        status, iters = self.status()
+        return r, None, self.violation(args, r[:nx], r[nx:nx + args[4].size]), status, iters, elapsed, None
+
 
 RESCUE = "ipopt-rescue"  # the ladder's second rung: IPOPT from the primal guess alone, restoration phase on
 RESCUE_OPTS = ("ipopt", {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 500},
@@ -131,6 +142,7 @@ class Solution:
     solver: str = ""  # the rung whose solution this is
     attempts: tuple[Attempt, ...] = ()
     flat: np.ndarray | None = None  # the solver's results, w, g, lam_x, lam_g, 0.0 (the arrays above are views)
+    follow: np.ndarray | None = None  # the OCP's followers at this w, evaluated by the compiled solve (see follower)
 
 
 @dataclass(frozen=True)
@@ -172,7 +184,9 @@ class NominalOCP:
 
     def __init__(self, f: ca.Function, *, n: int, m: int, N: int, delta: float, x_des, u_ss, Q, R, P, eta: float,
                  x_box, u_box, limits, cost: str = "tracking", solver: str = "sqpmethod", K=None,
-                 ladder: bool = True, slots: int = 0, position=(0, 1)):
+                 ladder: bool = True, slots: int = 0, position=(0, 1), follow: tuple = ()):
+        """follow: (casadi Function, offsets into w of its inputs) each: functions of a solution's w that the
+        compiled solver evaluates with the solve (`followers`, their values: `follower`)."""
         self.n, self.m, self.N, self.n_nb = n, m, N, len(limits)
         self.slots, self.position = slots, list(position)
         self.limits = np.asarray(limits, dtype=float)
@@ -243,6 +257,7 @@ class NominalOCP:
         sw = n + m
         self._x_idx = np.array([[k * sw + i for i in range(n)] for k in range(N + 1)], dtype=np.intp)
         self._u_idx = np.array([[k * sw + n + i for i in range(m)] for k in range(N)], dtype=np.intp)
+        self._xu_idx = np.concatenate([self._x_idx.ravel(), self._u_idx.ravel()])  # unpack: both in one gather
         # shift_duals: stage k+1's multipliers at stage k, the last stage's repeated
         self._shift_x = np.r_[sw:N * sw, (N - 1) * sw:N * sw, N * sw:self.nw].astype(np.intp)
         self._shift_g = np.r_[sg:N * sg, (N - 1) * sg:N * sg, N * sg:self.ng].astype(np.intp)
@@ -252,16 +267,20 @@ class NominalOCP:
         self._warm_idx = np.concatenate([np.arange(sw, nw), np.full(sw, zero),  # w0 (its last stage: the caller's)
                                          np.full(n, zero), nw + ng + self._shift_x[n:],  # lam_x (x_0's: zero)
                                          2 * nw + ng + self._shift_g]).astype(np.intp)
+        self._warm_out = self.jb.flat[:self._warm_idx.size]  # warm_start's destination
         self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
         key = nlp_key(self._nlp, plugin, opts)
         self.solver = _CasadiSolver(cached_nlpsol(name, plugin, self._nlp, opts, key))
+        self.solver_name = solver
+        self.followers = [self.fast(fn) for fn, _ in follow]  # called as the controller's small functions
+        self._follow = codegen.Followers([(f, fn, offs) for f, (fn, offs) in zip(self.followers, follow)])
         if solver in COMPILED:  # the same solver, compiled (sqpmethod-c: before its first solve; auto: when ready)
             self.solver = codegen.switching_solver(self.solver, self.solver.fn, key, wait=solver == "sqpmethod-c",
-                                                   source=cache.path(solver_entry(key)))
+                                                   source=cache.path(solver_entry(key)), unpack=self._xu_idx,
+                                                   follow=self._follow)
         self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
-        self.solver_name = solver
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
         self._cold_args = (f, n, m, N, delta, u_box)
@@ -308,6 +327,14 @@ class NominalOCP:
         _COLD_FNS[key] = (f, fn)  # f kept alive, so that its id stays its own
         return fn
 
+    def follower(self, sol: "Solution", k: int) -> np.ndarray | None:
+        """Follower k's output at sol.w as the compiled solve evaluated it (a view), or None (not evaluated)."""
+        fo = sol.follow
+        if fo is None:
+            return None
+        flag, a, b = self._follow.at[k]
+        return fo[a:b] if fo[flag] == 1.0 else None
+
     def fast(self, fn: ca.Function):
         """fn itself, or fn compiled (codegen.CompiledFunction, switched to like the solver) when this OCP's
         solver is a compiled one: for the controller's small per-step functions."""
@@ -336,8 +363,15 @@ class NominalOCP:
         self._ubg_active = {}
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x_bar (N+1, n), u_bar (N, m)) of w, as new arrays (one gather each)."""
-        return w[self._x_idx], w[self._u_idx]
+        """(x_bar (N+1, n), u_bar (N, m)) of w: read-only views of one new array (one gather)."""
+        xu = w.take(self._xu_idx)
+        xu.setflags(write=False)
+        return self._split(xu)
+
+    def _split(self, xu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_bar, u_bar) as views of x_bar | u_bar."""
+        a = (self.N + 1) * self.n
+        return xu[:a].reshape(self.N + 1, self.n), xu[a:].reshape(self.N, self.m)
 
     @staticmethod
     def pack(x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -357,7 +391,7 @@ class NominalOCP:
         shifted multipliers (shift_duals), in one gather; False for a solution without its result array."""
         if sol.flat is None:
             return False
-        np.take(sol.flat, self._warm_idx, out=self.jb.flat[:self._warm_idx.size])
+        sol.flat.take(self._warm_idx, out=self._warm_out)
         return True
 
     def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
@@ -441,17 +475,13 @@ class NominalOCP:
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
 
     def _attempt(self, solver, name: str, args: list) -> Solution:
-        t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
-        r = solver.call(args)  # w, g, lam_x, lam_g, 0.0
-        elapsed = time.perf_counter() - t0
+        r, xu, viol, status, iters, elapsed, fo = solver.solve(args)  # r: w, g, lam_x, lam_g, 0.0; viol NaN: not finite
         nw, ng = self.nw, self.ng
-        w, g, lam_x, lam_g = r[:nw], r[nw:nw + ng], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
-        status, iters = solver.status()
-        viol = solver.violation(args, w, g)  # NaN when not finite
-        x, u = self.unpack(w)
+        w, lam_x, lam_g = r[:nw], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
+        x, u = self.unpack(w) if xu is None else self._split(xu)  # xu: x_bar | u_bar, gathered in C (read-only)
         accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
-                        (Attempt(name, status, iters, elapsed, accepted),), r)
+                        (Attempt(name, status, iters, elapsed, accepted),), r, fo)
 
     def violations(self, w: np.ndarray, Y: np.ndarray, active: np.ndarray, x_init: np.ndarray,
                    collide=None) -> list[tuple[float, str]]:

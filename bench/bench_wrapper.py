@@ -44,6 +44,12 @@ def _timed_solver(ocp, inside: list[float]) -> None:
             inside.append(time.thread_time() - t0)
             return out
 
+        def solve(self, args):  # this tree's one call per solve (an older tree's: call, status, violation)
+            t0 = time.thread_time()
+            out = real.solve(args)
+            inside.append(time.thread_time() - t0)
+            return out
+
         def status(self):
             return real.status()
 

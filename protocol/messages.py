@@ -118,6 +118,22 @@ class _Message:
             object.__setattr__(c, k, v)
         return c
 
+    @classmethod
+    def positional(cls) -> Callable[..., Any]:
+        """A constructor like `trusted` taking every field in SCHEMA order, positionally (for a hot path: no keyword
+        dict; a field added to the class changes its arity, so a stale caller fails at once)."""
+        sets = tuple(getattr(cls, name).__set__ for name, _ in cls.SCHEMA)  # the slots' descriptors
+        new = object.__new__
+
+        def make(*values: Any) -> Any:
+            if len(values) != len(sets):
+                raise TypeError(f"{cls.__name__}: {len(values)} values for {len(sets)} fields")
+            c = new(cls)
+            for put, v in zip(sets, values):
+                put(c, v)
+            return c
+        return make
+
     def but(self, **changes: Any) -> Any:
         """A copy with `changes`, the other fields shared (`dataclasses.replace` without its copies and checks:
         for messages whose fields are already checked; `encode` still validates the whole)."""
