@@ -430,7 +430,7 @@ class CompiledSolver(_Compiled):
 
     def solve(self, args: list[np.ndarray]) -> tuple:
         """One solve as one call into C (tubempc_solve): (r = x, g, lam_x, lam_g, 0.0 in one new array, x_bar | u_bar
-        in a read-only view of the same copy (the `unpack` gather), violation, status, iterations, the solve's
+        in a view of the same copy (the `unpack` gather), violation, status, iterations, the solve's
         time in seconds, the followers' outputs (a view of the same copy; None without followers))."""
         argv, last = self._argv, self._last
         for i, a in enumerate(args):
@@ -442,11 +442,9 @@ class CompiledSolver(_Compiled):
         elapsed = time.perf_counter() - t0
         o = self._all.copy()
         n, nx = self._n, self._nx
-        xu = o[n:n + nx]
-        xu.setflags(write=False)
         viol, iters, code, ret = o[-4:].tolist()
         status = "Function_Evaluation_Failed" if ret else _SQP_STATUS.get(int(code), "Unknown")
-        return o[:n], xu, viol, status, int(iters), elapsed, o[n + nx:-4] if self._follow.size else None
+        return o[:n], o[n:n + nx], viol, status, int(iters), elapsed, o[n + nx:-4] if self._follow.size else None
 
 
 class Followers:

@@ -478,7 +478,7 @@ class NominalOCP:
         r, xu, viol, status, iters, elapsed, fo = solver.solve(args)  # r: w, g, lam_x, lam_g, 0.0; viol NaN: not finite
         nw, ng = self.nw, self.ng
         w, lam_x, lam_g = r[:nw], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
-        x, u = self.unpack(w) if xu is None else self._split(xu)  # xu: x_bar | u_bar, gathered in C (read-only)
+        x, u = self.unpack(w) if xu is None else self._split(xu)  # xu: x_bar | u_bar, gathered in C
         accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),), r, fo)
