@@ -542,6 +542,7 @@ class AgentController:
                 del self.own_positions[old]
         # SolveInfo.trusted(step, status, iterations, solve_time_s, fallback, late_plans, rejected=0, solver,
         # attempt_times_s), positionally
+        att = sol.attempts
         info = _SOLVE_INFO(step, status, sol.iterations, sol.solve_time_s, fallback, late, 0, sol.solver,
-                           tuple([a.time_s for a in sol.attempts]))
+                           (att[0].time_s,) if len(att) == 1 else tuple([a.time_s for a in att]))
         return self.plan, info
