@@ -438,13 +438,14 @@ class NominalOCP:
         lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
         lbw[:n] = jb.x_init  # eq. (19b): x_bar(t_k) given
         ubw[:n] = jb.x_init
-        key = jb.active.tobytes()
-        ubg = self._ubg_active.get(key)
-        if ubg is None:
-            ubg = self._ubg.copy()
-            if self.n_nb:
+        ubg = self._ubg
+        if self.n_nb:  # the coupling rows of inactive pairs relaxed, one ubg per pattern
+            key = jb.active.tobytes()
+            ubg = self._ubg_active.get(key)
+            if ubg is None:
+                ubg = self._ubg.copy()
                 ubg[self._coupling_rows[:, jb.active == 0.0]] = np.inf
-            self._ubg_active[key] = ubg
+                self._ubg_active[key] = ubg
         lbg = self._lbg
         if self.slots:
             lower = jb.lower.tobytes()
