@@ -132,8 +132,9 @@ class AgentController:
         self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
         self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
                       for s in range(self.N + 1)]
-        K_np = np.asarray(d.terminal.K)  # K @ v for u_loc; ndarray.dot of a C-contiguous K runs the same BLAS gemv as matmul
-        # (the same bits: compared on 120 000 random m x n cases, m <= 5, n <= 6) at half its call's cost
+        # K @ v for u_loc: ndarray.dot of a C-contiguous K runs the same BLAS gemv as matmul (the same bits:
+        # compared on 120 000 random m x n cases, m <= 5, n <= 6) at half its call's cost
+        K_np = np.asarray(d.terminal.K)
         self._K_dot = K_np.dot if K_np.flags.c_contiguous and K_np.dtype == np.float64 else K_np.__matmul__
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None  # the newest plan
