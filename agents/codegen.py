@@ -24,7 +24,7 @@ import numpy as np
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.solver")
-GENERATION = 4  # of the edits to the generated SQP code (in the library's name): 2 = tubempc_violation, 4 = tubempc_solve
+GENERATION = 4  # of the edits to the generated SQP code (in the library name): 2 = tubempc_violation, 4 = tubempc_solve
 BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
 NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
 STALE_S = 900.0  # a lock older than this is a compiler that died (where flock cannot tell): taken over
@@ -563,7 +563,8 @@ class Switching:
         """Once nothing is left to switch, the active object's methods as this one's (instance attributes
         shadow the class's): a call costs no frame of this wrapper."""
         a = self.active
-        names = ("call", "status", "violation", "solve") + (("packed", "into") if isinstance(a, CompiledFunction) else ())
+        names = ("call", "status", "violation", "solve") + (("packed", "into") if isinstance(a, CompiledFunction)
+                                                             else ())
         for name in names:
             if hasattr(a, name):
                 setattr(self, name, getattr(a, name))
