@@ -390,7 +390,7 @@ class AgentController:
     def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
         """Solve the DFHOCP of instant `step` here (x0: the measurement, used at the first step only)."""
         job = self.prepare(step, x0)
-        return self.complete(job, self.ocp.solve_job(job))
+        return self.complete(job, self.ocp._solve())  # = solve_job(job): in the OCP's buffer, with the OCP's limits
 
     def prepare(self, step: int, x0: np.ndarray | None = None) -> PlanJob:
         """The solve of instant `step` as a job (x0: the measurement, used at the first step only), written
