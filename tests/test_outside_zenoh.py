@@ -139,3 +139,9 @@ def test_a_realtime_agent_stopped_for_5_s_comes_back(cluster, tmp_path):
 def test_a_realtime_chain12_agent_stopped_for_2_s_comes_back(cluster, tmp_path):
     """B9 on chain12 (13 processes and 12 solver processes realtime on the machine): agent 6, between 5 and 7."""
     freeze(cluster, tmp_path, "chain12", 6, 2.0, 8.0)
+
+
+def test_a_realtime_chain12_agent_stopped_for_5_s_comes_back(cluster, tmp_path):
+    """B9 on chain12, 5 s: agent 6 works through 5 s of queued states before it rejoins; agents 5 and 7 go back
+    to fresh plans."""
+    freeze(cluster, tmp_path, "chain12", 6, 5.0, 11.0)
