@@ -710,7 +710,6 @@ class Template:
         _last = (data, msg)
         return msg
 
-
     def render(self, msg: Message) -> bytes | None:
         """`encode(msg)`, the same bytes, for a message whose fixed fields are the template's and whose varying
         ones are of its shapes and valid; None for any other (`encode` then names what is wrong)."""

@@ -301,11 +301,17 @@ def test_rt_priority_puts_the_feedback_path_in_sched_fifo_and_leaves_the_solvers
     p = subprocess.Popen(EXE + ["run", str(scenario_file(tmp_path, 4.0)), "--out", str(tmp_path / "o"), "--rerun", "off",
                                 "--clock", "realtime", "--rt-priority", "3"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
+    def solvers(k):  # an agent's forked solver process (its cmdline is the agent's), not a background compiler
+        try:
+            return [c for c in k.children() if c.cmdline() == k.cmdline()]
+        except psutil.NoSuchProcess:
+            return []
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:  # the plant, three agents, their solver processes, Zenoh's threads up
-            kids = psutil.Process(p.pid).children()
-            if len(kids) == 4 and sum(len(k.children()) for k in kids) == 3 and all(_rx(k) for k in kids):
+        while time.monotonic() < deadline:  # the plant, three agents, their solver processes at nice 10, Zenoh's
+            kids = psutil.Process(p.pid).children()  # threads up (a solver sets its niceness just after the fork)
+            if len(kids) == 4 and all(_rx(k) for k in kids) and sum(len(solvers(k)) for k in kids) == 3 and \
+                    all(_sched(c.pid, c.pid)[2] == 10 for k in kids for c in solvers(k)):
                 break
             time.sleep(0.2)
         kids = psutil.Process(p.pid).children()
@@ -314,9 +320,9 @@ def test_rt_priority_puts_the_feedback_path_in_sched_fifo_and_leaves_the_solvers
             assert _sched(k.pid, k.pid)[:2] == (os.SCHED_FIFO, 3), k.cmdline()  # the main thread
             rx = _rx(k)
             assert rx and all(_sched(k.pid, t)[:2] == (os.SCHED_FIFO, 3) for t in rx)
-            for solver in k.children():  # an agent's forked solver process
+            for solver in solvers(k):
                 assert _sched(solver.pid, solver.pid) == (os.SCHED_OTHER, 0, 10)
-        assert sum(len(k.children()) for k in kids) == 3
+        assert sum(len(solvers(k)) for k in kids) == 3
         _, err = p.communicate(timeout=120)
         assert p.returncode == 0, err
     finally:
