@@ -79,7 +79,7 @@ def test_ctrl_c_to_the_plant_of_a_realtime_run_writes_an_aborted_summary(cluster
         c.start(who)
     wait_for_t(c.out, 3.0)
     c.procs["plant"].send_signal(signal.SIGINT)
-    c.procs["plant"].wait(timeout=30)
+    c.wait_for("plant", 30)  # a plant that hangs on its way out fails with its stacks (seen once, in a full suite)
     s = json.loads((c.out / "summary.json").read_text())
     assert s["run"]["status"] == "aborted"
     t_end = rows(c.out)[:, 0].max()

@@ -238,6 +238,8 @@ def _setup_process(verbose: bool) -> None:
         STOP.set()
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGTERM and SIGHUP act like SIGINT (B8)
         signal.signal(sig, stop)
+    import faulthandler
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # a stuck process tells where: `kill -USR1 PID`
     # a Zenoh callback thread waits for the GIL up to this long while the main thread computes: 5 ms by default,
     # half a 10 ms feedback tick
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -59,6 +59,19 @@ class Cluster:
                 pytest.fail(f"{who} exited {p.returncode}: {p.stderr.read()}; the others: {rest}")
         return json.loads((self.out / "summary.json").read_text())
 
+    def wait_for(self, who, timeout: float) -> None:
+        """Wait for one process to exit; if it does not, fail with its threads' stacks (SIGUSR1: faulthandler,
+        set up by every tubempc process) and what it wrote to stderr."""
+        p = self.procs[who]
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            pytest.fail(f"{who} did not exit within {timeout:g} s; its stacks and stderr:\n{p.stderr.read()}")
+
     def kill(self) -> None:
         for p in self.procs.values():
             if p.poll() is None:
