@@ -239,7 +239,10 @@ def _setup_process(verbose: bool) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGTERM and SIGHUP act like SIGINT (B8)
         signal.signal(sig, stop)
     import faulthandler
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # a stuck process tells where: `kill -USR1 PID`
+    try:  # a stuck process tells where: `kill -USR1 PID` (to fd 2: sys.stderr may be a test's capture)
+        faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
+    except (AttributeError, OSError, ValueError):  # no stderr to write to (io.UnsupportedOperation is an OSError)
+        pass
     # a Zenoh callback thread waits for the GIL up to this long while the main thread computes: 5 ms by default,
     # half a 10 ms feedback tick
     sys.setswitchinterval(SWITCH_INTERVAL_S)
