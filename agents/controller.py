@@ -139,6 +139,7 @@ class AgentController:
         self.inbox: dict[int, dict[int, Plan]] = {j: {} for j in self.neighbours}  # j -> step -> plan
         self.plan: Plan | None = None  # the newest plan
         self.plans: dict[int, tuple[Plan, np.ndarray]] = {}  # step -> (plan, x_bar at its feedback ticks)
+        self._floats: dict[int, tuple] = {}  # step -> (its plans entry, x_bar rows and u_bar[0] as floats)
         self._sol: Solution | None = None
         self.lost: set[int] = set()  # neighbours that left the run: no longer coupled
         self.first_step = 0
@@ -382,11 +383,22 @@ class AgentController:
 
     def feedback(self, tick: int, x: np.ndarray) -> Output:
         """u = u_bar - k (x - x_bar) at a feedback tick, from the plan of its instant (eq. 15)."""
+        u, _, _ = self.feedback_values(tick, np.asarray(x, dtype=float).tolist())
         step, sub = divmod(tick, self.rate)
         plan, x_ticks = self.plans[step]
-        x_bar, u_bar = x_ticks[sub], plan.u_bar[0]  # read-only views
-        u = u_bar - self.k * (np.asarray(x, dtype=float) - x_bar)  # kappa_i = -k_i (e - e_bar)
-        return Output(tick, u, x_bar, u_bar)
+        return Output(tick, np.array(u), x_ticks[sub], plan.u_bar[0])  # x_bar, u_bar: read-only views
+
+    def feedback_values(self, tick: int, x: list[float]) -> tuple[list[float], list[float], list[float]]:
+        """`feedback` as Python floats (u, x_bar, u_bar): the same IEEE operations in the same order as NumPy's
+        elementwise ones, so the same bits, without a NumPy call (the agent process's feedback path)."""
+        step, sub = divmod(tick, self.rate)
+        entry = self.plans[step]
+        cached = self._floats.get(step)
+        if cached is None or cached[0] is not entry:  # a plan's x_bar rows and u_bar[0], once per plan
+            cached = self._floats[step] = (entry, entry[1].tolist(), entry[0].u_bar[0].tolist())
+            self._floats.pop(step - 2, None)
+        x_bar, u_bar, k = cached[1][sub], cached[2], self.k
+        return [ub - k * (xi - xb) for ub, xi, xb in zip(u_bar, x, x_bar)], x_bar, u_bar  # kappa_i = -k_i (e - e_bar)
 
     def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
         """Solve the DFHOCP of instant `step` here (x0: the measurement, used at the first step only)."""

@@ -20,7 +20,7 @@ from tubempc.agents.worker import make_solver
 from tubempc.protocol.net import NetError, Shell, config, open_session, set_rt_priority
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.agents.session import AgentSession, commands_message
+from tubempc.agents.session import AgentSession, commands_message, quick_commands
 from tubempc.protocol.rules import JOIN_TIMEOUT
 
 log = logging.getLogger("tubempc.agent")
@@ -163,10 +163,15 @@ class AgentHost:
             return
         now = time.monotonic()
         with self.lock:
-            for s in self.sessions:
-                if s.id not in self.done:
+            live = [s for s in self.sessions if s.id not in self.done]
+            quick = quick_commands(live, self.by_id, data, self.templates) if live else None
+            if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
+                self.out.append((live[0], [quick[0]]))
+                wake = quick[1] and self._wanted()
+            else:
+                for s in live:
                     self._take(s, s.receive_message(key, data, now) + s.respond(now))
-            wake = self._wanted()
+                wake = self._wanted()
         sent = False
         if self.sending.acquire(timeout=0.002):  # else the loop is carrying out a query, and sends after it
             try:

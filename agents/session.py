@@ -70,6 +70,46 @@ def commands_message(answers: list[Answer], ids, templates: dict | None = None) 
     return out
 
 
+def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: dict) -> tuple[Publish, bool] | None:
+    """The common tick of a host's live sessions, all at once: a States payload of the shape of the last one
+    (the first session's template) that is every session's common tick (`AgentSession.quick`), answered with the
+    Commands of the shape of the host's last one (`templates`, as `commands_message` keeps them), in Python
+    floats and by template: what `receive_message`, `respond` and `commands_message` return for it, bit for bit
+    (tests/test_sessions.py), with neither a message object nor a NumPy call. Returns the Publish and whether the
+    tick starts a sampling period (a solve may start); None: the full path decides."""
+    s0 = sessions[0]
+    st = s0._states_template
+    vals = st.scan(data, floats=True) if st is not None else None
+    if vals is None:
+        return None
+    got = dict(zip(st.names, vals))
+    tick, run_id, lost = got["tick"], st.fixed["run_id"], st.fixed["lost"]
+    for s in sessions:
+        if s.id in lost or not s.quick(tick, run_id):
+            return None
+    key = _cmds_key(s0.run, tuple(ids))
+    ct = templates.get(key)
+    if ct is None or ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tuple(s.id for s in sessions):
+        return None
+    x, u, x_bar, u_bar = got["x"], [], [], []
+    if type(x) is not tuple:
+        x = x.tolist()
+    for s in sessions:
+        a, b = s._offset
+        su, sx, sb = s.ctrl.feedback_values(tick, x[a:b])
+        u += su
+        x_bar += sx
+        u_bar += sb
+    out = ct.render_values([{"tick": tick, "u": u, "x_bar": x_bar, "u_bar": u_bar}[n] for n in ct.names])
+    if out is None:
+        return None
+    starts = False
+    for s in sessions:
+        starts = starts or s.last_tick // s.ctrl.rate != tick // s.ctrl.rate
+        s.last_tick, s.waiting_since = tick, None
+    return Publish(key, out, droppable=s0.clock == "realtime", urgent=True), starts
+
+
 @functools.lru_cache(maxsize=64)
 def _cmds_key(run: str, ids: tuple[int, ...]) -> str:
     return keys.cmds(run, ids)
@@ -155,6 +195,7 @@ class AgentSession(Machine):
         self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
         self._key_states, self._key_control = keys.states(run), keys.control(run)
         self._states_template: Template | None = None  # the last States decoded, for the next (codec.Template)
+        self._max_tick = scn.steps * scn.feedback_rate
 
     # ------------------------------------------------------------ set-up
     def start(self, now: float) -> list:
@@ -545,6 +586,15 @@ class AgentSession(Machine):
                 out += self._publish_plan(*self.ctrl.candidate(self.ctrl.next_step))
         self.state, self.waiting_since = None, None
         return out + self._command(st)
+
+    def quick(self, tick: int, run_id: int) -> bool:
+        """A state of `tick` (of run `run_id`, not dropped) is the common case: running, nothing unanswered, the
+        tick after the last (in realtime, within a sampling period of it), and its instant's plan here; then
+        `receive_message` and `respond` only answer it, with last_tick = tick (`quick_commands`)."""
+        last = self.last_tick
+        return self.phase is Phase.RUNNING and self.state is None and run_id == self.run_id and 0 <= last < tick \
+            and tick <= self._max_tick and (tick - last <= self.ctrl.rate if self.clock == "realtime"
+                                            else tick == last + 1) and self.ctrl.has_plan(tick // self.ctrl.rate)
 
     def can_work(self) -> bool:
         """A solve is possible now: the next plan's inputs are all here."""

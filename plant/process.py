@@ -1,6 +1,7 @@
 """`tubempc plant`: the plant's protocol session on a Zenoh session; transport and the wall clock only."""
 from __future__ import annotations
 
+import collections
 import logging
 import secrets
 import threading
@@ -31,6 +32,12 @@ class PlantProcess:
         self.world, self.rec = self.session.world, self.session.rec
         self.lock = threading.Lock()  # the session, between the loop and the commands' handler
         self.taken: list[list] = []  # actions of commands taken on the callback thread, for the loop to carry out
+        # realtime commands as they came, (key, payload, when): taken together when as many have come as the
+        # last tick had, else at the tick's deadline; one warm pass over them instead of a cold callback each
+        # (bounded: a flood is taken one by one as it comes)
+        self.pending: collections.deque = collections.deque()
+        self.max_pending = 4 * len(scn.ids) + 16
+        self.expect, self.came, self._tick = 1, 0, -1  # Commands messages per tick: the last tick's, this one's
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
@@ -53,6 +60,7 @@ class PlantProcess:
                 if kind == "error":
                     raise value
                 with self.lock:
+                    self._drain()
                     now = time.monotonic()
                     acts = [] if kind == "wake" else ps.receive_message(key, value, now) if kind == "msg" \
                         else ps.receive_liveliness(key, value, now)
@@ -61,8 +69,13 @@ class PlantProcess:
                     shell.perform(a)
                 ev = shell.inbox.get(None)
             with self.lock:
+                self._drain()
                 acts = ps.advance(time.monotonic())
-            shell.perform(acts)
+                if self.world.tick != self._tick:  # a new tick, whose states are not sent yet
+                    self._tick, self.expect, self.came = self.world.tick, max(self.came, 1), 0
+                taken, self.taken = self.taken, []
+            for a in taken + [acts]:
+                shell.perform(a)
             if out_dir is not None and self.started and self.rec._files is None:
                 self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
             due = self.world.tick - (self.world.tick - rate // 2) % rate  # the last halfway tick reached
@@ -77,15 +90,39 @@ class PlantProcess:
             raise PlantFailure(shell.finished.reason)
         return ps.loop_time
 
-    def _on_commands(self, key: str, data: bytes) -> None:
-        """On the commands subscription's callback thread: a process's Commands taken into the tick. The loop
-        is woken only when it must run before the tick's deadline (`PlantSession.wants_loop`) or for an action
-        other than a log or an observation; those wait for its next pass, at most a tick away."""
-        with self.lock:
-            acts = self.session.receive_message(key, data, time.monotonic())
+    def _drain(self) -> bool:
+        """The commands kept since the last pass into the session, in order, each at the time it came (with
+        `lock` held); their actions wait in `taken`. True if one of them must not wait for the loop."""
+        urgent = False
+        while self.pending:
+            key, data, at = self.pending.popleft()
+            acts = self.session.receive_message(key, data, at)
             if acts:
                 self.taken.append(acts)
-            wake = self.session.wants_loop() or any(type(a) not in DEFERRABLE for a in acts)
+                urgent = urgent or any(type(a) not in DEFERRABLE for a in acts)
+        return urgent
+
+    def _on_commands(self, key: str, data: bytes) -> None:
+        """On the commands subscription's callback thread: a process's Commands. In realtime past tick 0
+        (`PlantSession.needs_commands_at_once`), kept until as many have come as the last tick had, then taken
+        together; else taken into the tick here. The loop is woken only when it must run before the tick's
+        deadline (`PlantSession.wants_loop`) or for an action other than a log or an observation; those wait
+        for its next pass, at most a tick away."""
+        now = time.monotonic()
+        kept = len(self.pending) < self.max_pending and not self.session.needs_commands_at_once()
+        if kept:
+            self.pending.append((key, data, now))
+            self.came += 1
+            if self.came < self.expect:
+                return
+        with self.lock:
+            wake = self._drain()  # this one among them when kept
+            if not kept:
+                acts = self.session.receive_message(key, data, now)
+                if acts:
+                    self.taken.append(acts)
+                    wake = wake or any(type(a) not in DEFERRABLE for a in acts)
+            wake = wake or self.session.wants_loop()
         if wake:
             self.shell.inbox.put(("wake", key, None))
 

@@ -383,11 +383,17 @@ class PlantSession(Machine):
         """The running tick has every command it waits for (the lost agents' are the safe input)."""
         return self.phase is Phase.RUNNING and self.cmds.keys() | self.lost >= self.ids
 
+    def needs_commands_at_once(self) -> bool:
+        """A command must be taken when it comes: in lockstep, and at tick 0 in realtime, a tick ends when it
+        has them all. A later realtime tick needs its commands at its deadline only, so a shell may take them
+        all there, in one pass, each with the time it came (`receive_message`'s `now`)."""
+        return self.clock == "lockstep" or self.world.tick == 0
+
     def wants_loop(self) -> bool:
         """The tick has every command and the next one starts when it is recorded: in lockstep, and at tick 0
         in realtime (the wall clock starts with it). A later realtime tick is recorded at its deadline, in the
         loop's one pass per tick that also sends the next states."""
-        return (self.clock == "lockstep" or self.world.tick == 0) and self.tick_complete()
+        return self.needs_commands_at_once() and self.tick_complete()
 
     # ------------------------------------------------------------ time
     def next_deadline(self) -> float | None:

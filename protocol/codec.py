@@ -608,7 +608,7 @@ class Template:
     in the same fields of the same shapes), and None for any other: `decode` then decides (the property test in
     tests/test_protocol.py)."""
 
-    __slots__ = ("cls", "fixed", "parts", "tail")
+    __slots__ = ("cls", "fixed", "parts", "tail", "names")
 
     def __init__(self, msg: Message, data: bytes):
         self.cls = type(msg)
@@ -639,6 +639,7 @@ class Template:
         self.tail = head
         for _, name, _, _ in self.parts:
             del self.fixed[name]
+        self.names = tuple(name for _, name, _, _ in self.parts)  # the varying fields, in order
 
     @classmethod
     def of(cls, msg: Message, data: bytes) -> "Template | None":
@@ -655,6 +656,21 @@ class Template:
         global _last
         if data is _last[0]:
             return _last[1] if type(_last[1]) is self.cls else None  # one payload for several hosted agents
+        values = self.scan(data)
+        if values is None:
+            return None
+        msg = object.__new__(self.cls)
+        for name, v in self.fixed.items():
+            _set(msg, name, v)
+        for (_, name, _, _), v in zip(self.parts, values):
+            _set(msg, name, v)
+        _last = (data, msg)
+        return msg
+
+    def scan(self, data: bytes, floats: bool = False) -> list | None:
+        """The varying fields of a payload `match` takes, in the order of `parts` (arrays as read-only views of
+        `data`; with floats, arrays of at most 32 values as tuples of Python floats), without the message; None
+        for one it gives way on."""
         pos, n = 0, len(data)
         if n > MAX_PAYLOAD:
             return None
@@ -687,28 +703,24 @@ class Template:
                 if pos + 8 * count > n:
                     return None
                 if unpack is not None:
-                    if not all(map(math.isfinite, unpack(data, pos))):
+                    v = unpack(data, pos)
+                    if not all(map(math.isfinite, v)):
                         return None
-                    v = np.frombuffer(data, _F8, count, pos)
+                    if not floats or len(shape) > 1:
+                        v = np.frombuffer(data, _F8, count, pos)
                 else:
                     v = np.frombuffer(data, _F8, count, pos)
                     arrays.append(v)
                 if len(shape) > 1:
                     v = v.reshape(shape)
                 pos += 8 * count
-            values.append((name, v))
+            values.append(v)
         if pos + len(self.tail) != n or not data.endswith(self.tail):
             return None
         for a in arrays:
             if not _finite(a):
                 return None
-        msg = object.__new__(self.cls)
-        for name, v in self.fixed.items():
-            _set(msg, name, v)
-        for name, v in values:
-            _set(msg, name, v)
-        _last = (data, msg)
-        return msg
+        return values
 
     def render(self, msg: Message) -> bytes | None:
         """`encode(msg)`, the same bytes, for a message whose fixed fields are the template's and whose varying
@@ -718,9 +730,16 @@ class Template:
         for name, v in self.fixed.items():
             if getattr(msg, name) != v:
                 return None
+        return self.render_values([getattr(msg, name) for name in self.names])
+
+    def render_values(self, values: list) -> bytes | None:
+        """`render` of the message with the template's fixed fields and `values` as its varying ones, in the
+        order of `parts`: arrays as float64 NumPy arrays of the template's shapes, or, for 1-D ones of at most 32
+        values, as sequences of Python floats (no NumPy call); None for values it does not take."""
+        if len(values) != len(self.parts):
+            return None
         pieces = []
-        for before, name, kind, extra in self.parts:
-            v = getattr(msg, name)
+        for (before, _, kind, extra), v in zip(self.parts, values):
             pieces.append(before)
             if kind == "i":
                 if type(v) is not int or not 0 <= v <= _INT_MAX:
@@ -730,14 +749,22 @@ class Template:
                 if type(v) is not float or not math.isfinite(v):
                     return None
                 pieces.append(_pack_f8(v))
-            else:
+            elif type(v) is np.ndarray:
                 shape, count, unpack = extra
-                if type(v) is not np.ndarray or v.dtype != _F8 or v.shape != shape:
+                if v.dtype != _F8 or v.shape != shape:
                     return None
                 b = v.tobytes()
                 if not (all(map(math.isfinite, unpack(b))) if unpack is not None else _finite(v)):
                     return None
                 pieces.append(b)
+            else:
+                shape, count, unpack = extra
+                try:
+                    if unpack is None or len(shape) != 1 or len(v) != count or not all(map(math.isfinite, v)):
+                        return None
+                    pieces.append(_pack_f8s[count](*v))
+                except (TypeError, OverflowError, struct.error):  # not a sequence of floats
+                    return None
         pieces.append(self.tail)
         data = b"".join(pieces)
         return data if len(data) <= MAX_PAYLOAD else None
@@ -771,3 +798,4 @@ def _pack_f8(v: float) -> bytes:
 
 
 _pack_int = msgpack.packb  # a non-negative int in its shortest form
+_pack_f8s = {c: struct.Struct(f"<{c}d").pack for c in range(33)}  # small arrays' values, as NumPy's "<f8" bytes

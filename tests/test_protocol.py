@@ -452,6 +452,9 @@ def test_a_template_takes_what_decode_takes_and_renders_what_encode_emits(first:
         want = None
     got = template.match(bytes(bytearray(data)))  # another object: decode's cache of its last payload is not asked
     assert got is None or (want is not None and got == want and type(got) is type(want))
+    values = template.scan(data, floats=True)  # the feedback path's: Python floats in, the same bytes out
+    assert (values is None) == (got is None)
+    assert values is None or template.render_values(values) == data
     kinds = _TEMPLATE_FIELDS[type(first)]
     varied = first.but(**{n: getattr(first, n) + 1 if k == "i" else -getattr(first, n) for n, k in kinds.items()
                           if n in kinds})  # the next tick's: only the varying fields change

@@ -1,6 +1,8 @@
 """The protocol sessions driven directly, without Zenoh, on the in-memory bus of tests/harness/bus.py."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from tubempc.protocol.actions import Publish
 from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, States
 from tubempc.agents import session as agent_session
+from tubempc.agents.session import commands_message, quick_commands
 from tubempc.plant import session as plant_session
 from tubempc.plant.session import PlantSession
 from tubempc.protocol.machine import Machine, PhaseError
@@ -278,3 +281,56 @@ def test_the_phase_tables_reach_every_phase_end_anywhere_and_refuse_the_rest(m):
             machine.fire(e)
         assert machine.phase is m.Phase.JOINING
     assert machine.fire(m.Event.END) == "done"  # the shells compare phases with strings
+
+
+@pytest.mark.parametrize("clock, hosted", [("lockstep", (1,)), ("realtime", (1,)), ("realtime", (2, 3))])
+def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, clock, hosted):
+    """quick_commands (what an agent process answers a States with) gives way, or returns exactly the Commands
+    bytes and leaves exactly the bookkeeping of receive_message + respond + commands_message, over ticks near the
+    last one, lost agents, another run's id and non-finite states."""
+    from tubempc.protocol.actions import Answer
+    s = short(scn, steps=3)
+    bus, plant, peers = on_bus(s, des, clock=clock)
+    while not all(p.s.phase == "running" and p.s.ctrl.has_plan(1) and p.s.ctrl.has_plan(2) for p in peers.values()):
+        if not bus.step():
+            bus.now += 0.001
+    host = [peers[i].s for i in hosted]
+    rate, key, rng = s.feedback_rate, keys.states(RUN), np.random.default_rng(3)
+    x0 = np.concatenate([a.x0 for a in s.agents])
+
+    def full(data, templates):
+        acts = [a for h in host for a in h.receive_message(key, data, 0.0) + h.respond(0.0)]
+        answers = [a for a in acts if isinstance(a, Answer)]
+        return [a for a in acts if not isinstance(a, Answer)] + commands_message(answers, hosted, templates)
+
+    def books():
+        return [(h.last_tick, h.state, h.waiting_since, dict(h.counters), h.phase) for h in host]
+    templates: dict = {}
+    for h in host:
+        h.last_tick = rate - 1
+    full(encode(States(tick=rate, t=s.delta, x=x0, run_id=host[0].run_id)), templates)  # the templates
+    hits = 0
+    for _ in range(300):
+        for h in host:
+            h.last_tick, h.state = rate - 1 + int(rng.integers(0, 3)), None
+        tick = host[0].last_tick + int(rng.choice([1, 1, 1, 1, 2, rate, rate + 1, 0, -1]))  # plans 1, 2 here
+        x = x0 + rng.normal(scale=0.1, size=x0.size)
+        if rng.random() < 0.05:
+            x[int(rng.integers(x.size))] = np.inf
+        sts = States(tick=max(tick, 0), t=max(tick, 0) * s.delta / rate, x=x,
+                     run_id=host[0].run_id + (rng.random() < 0.05), lost=(hosted[0],) if rng.random() < 0.05 else ())
+        data = encode(sts) if np.isfinite(x).all() else encode(replace(sts, x=x0)).replace(
+            np.asarray(x0, "<f8").tobytes(), np.asarray(x, "<f8").tobytes())
+        before = books()
+        quick = quick_commands(host, hosted, data, templates)
+        if quick is None:
+            assert books() == before  # gave way and changed nothing
+            continue
+        after = books()
+        for h, (last, _, since, _, _) in zip(host, before):
+            h.last_tick, h.waiting_since = last, since
+        assert full(data, dict(templates)) == [quick[0]]
+        assert books() == after
+        assert quick[1] == any(b[0] // rate != tick // rate for b in before)  # a solve may start
+        hits += 1
+    assert hits > 100

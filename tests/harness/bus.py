@@ -10,7 +10,7 @@ from dataclasses import replace
 
 from tubempc import sim
 from tubempc.agents.controller import AgentController, in_process
-from tubempc.agents.session import LIVE, AgentSession, Phase, commands_message
+from tubempc.agents.session import LIVE, AgentSession, Phase, commands_message, quick_commands
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.session import PlantSession
 from tubempc.plant.world import World
@@ -42,6 +42,7 @@ class Peer:
         self.finished: Finish | None = None
         self.logs: list[str] = []
         self.observed: list = []
+        self.templates: dict = {}  # its last Commands, as an agent process keeps them (AgentHost.templates)
 
 
 class Bus:
@@ -93,7 +94,7 @@ class Bus:
                         if any(match(s, a.key) for s in q.subs) and not self.drop(q, a.key):
                             q.inbox.append(("msg", a.key, a.data))
                 case Answer():
-                    self.perform(p, commands_message([a], [a.command.agent_id]))
+                    self.perform(p, commands_message([a], [a.command.agent_id], p.templates))
                 case Finish():
                     p.finished = p.finished or a
                 case Log():
@@ -117,6 +118,11 @@ class Bus:
             while p.inbox and p.finished is None:
                 kind, key, value = p.inbox.popleft()
                 moved = True
+                if kind == "msg" and isinstance(p.s, AgentSession) and key == p.s._key_states:
+                    quick = quick_commands([p.s], [p.name], value, p.templates)  # as agents/process.py
+                    if quick is not None:
+                        self.perform(p, [quick[0]])
+                        continue
                 f = p.s.receive_message if kind == "msg" else p.s.receive_liveliness
                 self.perform(p, f(key, value, self.now))
             if p.finished is not None:
