@@ -32,12 +32,12 @@ class PlantProcess:
         self.world, self.rec = self.session.world, self.session.rec
         self.lock = threading.Lock()  # the session, between the loop and the commands' handler
         self.taken: list[list] = []  # actions of commands taken on the callback thread, for the loop to carry out
-        # realtime commands as they came, (key, payload, when): taken together when as many have come as the
-        # last tick had, else at the tick's deadline; one warm pass over them instead of a cold callback each
-        # (bounded: a flood is taken one by one as it comes)
+        # realtime commands as they came, (key, payload, when): taken together once as many processes' keys
+        # have been heard from as in the last tick, else at the tick's deadline; one warm pass over them
+        # instead of a cold callback each (bounded: a flood is taken one by one as it comes)
         self.pending: collections.deque = collections.deque()
         self.max_pending = 4 * len(scn.ids) + 16
-        self.expect, self.came, self._tick = 1, 0, -1  # Commands messages per tick: the last tick's, this one's
+        self.expect, self.came, self._tick = 1, set(), -1  # keys heard from per tick: the last tick's, this one's
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
@@ -72,7 +72,8 @@ class PlantProcess:
                 self._drain()
                 acts = ps.advance(time.monotonic())
                 if self.world.tick != self._tick:  # a new tick, whose states are not sent yet
-                    self._tick, self.expect, self.came = self.world.tick, max(self.came, 1), 0
+                    # decays by one a tick: a tick in which some were late does not make the next one's batches small
+                    self._tick, self.expect, self.came = self.world.tick, max(len(self.came), self.expect - 1, 1), set()
                 taken, self.taken = self.taken, []
             for a in taken + [acts]:
                 shell.perform(a)
@@ -104,18 +105,18 @@ class PlantProcess:
 
     def _on_commands(self, key: str, data: bytes) -> None:
         """On the commands subscription's callback thread: a process's Commands. In realtime past tick 0
-        (`PlantSession.needs_commands_at_once`), kept until as many have come as the last tick had, then taken
-        together; else taken into the tick here. The loop is woken only when it must run before the tick's
+        (`PlantSession.needs_commands_at_once`), kept until as many processes have sent as in the last tick,
+        then taken together; else taken into the tick here. The loop is woken only when it must run before the tick's
         deadline (`PlantSession.wants_loop`) or for an action other than a log or an observation; those wait
         for its next pass, at most a tick away."""
         now = time.monotonic()
-        kept = len(self.pending) < self.max_pending and not self.session.needs_commands_at_once()
-        if kept:
-            self.pending.append((key, data, now))
-            self.came += 1
-            if self.came < self.expect:
-                return
         with self.lock:
+            kept = len(self.pending) < self.max_pending and not self.session.needs_commands_at_once()
+            if kept:
+                self.pending.append((key, data, now))
+                self.came.add(key)
+                if len(self.came) < self.expect:
+                    return
             wake = self._drain()  # this one among them when kept
             if not kept:
                 acts = self.session.receive_message(key, data, now)
