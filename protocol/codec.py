@@ -17,6 +17,7 @@ is. :func:`encode` runs the same validation, so anything encode emits, decode ac
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import typing
@@ -734,8 +735,8 @@ class Template:
 
     def render_values(self, values: list) -> bytes | None:
         """`render` of the message with the template's fixed fields and `values` as its varying ones, in the
-        order of `parts`: arrays as float64 NumPy arrays of the template's shapes, or, for 1-D ones of at most 32
-        values, as sequences of Python floats (no NumPy call); None for values it does not take."""
+        order of `parts`: arrays as float64 NumPy arrays of the template's shapes, or, for 1-D ones, as sequences
+        of Python floats (no NumPy call); None for values it does not take."""
         if len(values) != len(self.parts):
             return None
         pieces = []
@@ -758,11 +759,11 @@ class Template:
                     return None
                 pieces.append(b)
             else:
-                shape, count, unpack = extra
+                shape, count, _ = extra
                 try:
-                    if unpack is None or len(shape) != 1 or len(v) != count or not all(map(math.isfinite, v)):
+                    if len(shape) != 1 or len(v) != count or not all(map(math.isfinite, v)):
                         return None
-                    pieces.append(_pack_f8s[count](*v))
+                    pieces.append(_pack_f8s(count)(*v))
                 except (TypeError, OverflowError, struct.error):  # not a sequence of floats
                     return None
         pieces.append(self.tail)
@@ -798,4 +799,9 @@ def _pack_f8(v: float) -> bytes:
 
 
 _pack_int = msgpack.packb  # a non-negative int in its shortest form
-_pack_f8s = {c: struct.Struct(f"<{c}d").pack for c in range(33)}  # small arrays' values, as NumPy's "<f8" bytes
+
+
+@functools.lru_cache(maxsize=256)
+def _pack_f8s(count: int):
+    """A 1-D array's values from Python floats, as NumPy's "<f8" bytes."""
+    return struct.Struct(f"<{count}d").pack
