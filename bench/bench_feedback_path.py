@@ -3,10 +3,12 @@
     .venv/bin/python bench/bench_feedback_path.py [SCENARIO] [--agents-per-process K] [--repeat 7] [--cold MB]
 
 The scenario runs on the in-memory bus of the tests (real sessions, controllers and solvers) until its agents are
-running; then, for each of `--repeat` rounds, every hosted session takes the same tick's States (what the host's
-`_route` does), answers it (`respond`), and the host encodes one Commands for them (`commands_message`), as in
-agents/process.py. Prints the minimum and median CPU µs (thread_time) per tick over the rounds: the part of a tick's CPU that is
-this project's Python, the rest being Zenoh's delivery (bench_tick_cpu.py's floor).
+running; then, for each of `--repeat` rounds, every hosted session takes the same tick's States and answers it, in
+two ways, alternating: "full", what the host's `_route` does (`receive_message`, `respond`, and one Commands for
+them by `commands_message`), and "quick", what agents/process.py does first (`quick_commands`: the common tick by
+template, in Python floats, the same bytes). Prints the minimum and median CPU µs (thread_time) per tick over the
+rounds for each: the part of a tick's CPU that is this project's Python, the rest being Zenoh's delivery
+(bench_tick_cpu.py's floor).
 """
 from __future__ import annotations
 
@@ -53,28 +55,54 @@ def main() -> None:
     key = keys.states(RUN)
     payloads = [encode(States(tick=rate, t=scn.delta, x=x + 1e-9 * k, run_id=hosted[0].run_id))
                 for k in range(args.ticks)]
-    per_tick, templates = [], {}  # templates: the host's (AgentHost.templates)
+    templates: dict = {}  # the host's (AgentHost.templates)
     junk = np.zeros(int(args.cold * 2**20) // 8)
     with_templates = (templates,) if "templates" in inspect.signature(commands_message).parameters else ()  # older trees
+    try:
+        from tubempc.agents.session import quick_commands
+    except ImportError:  # older trees
+        quick_commands = None
+    ids = [s.id for s in hosted]
+
+    def full(data):
+        for s in hosted:
+            s.receive_message(key, data, 0.0)
+        answers = [a for s in hosted for a in s.respond(0.0)]
+        return commands_message(answers, ids, *with_templates)[0].data
+
+    def quick(data):
+        out = quick_commands(hosted, ids, data, templates)
+        if out is None:
+            raise RuntimeError("the common tick gave way")
+        return out[0].data
+
+    for s in hosted:
+        s.last_tick = rate - 1
+    first = full(payloads[0])
+    for s in hosted:
+        s.last_tick = rate - 1
+    if quick_commands is not None and quick(payloads[0]) != first:
+        raise RuntimeError("quick_commands and the full path differ")
+    paths = {"full": full} | ({"quick": quick} if quick_commands is not None else {})
+    per_tick: dict[str, list[float]] = {name: [] for name in paths}
     for _ in range(args.repeat):
-        t0, cold = time.thread_time(), 0.0  # CPU time: the machine may be shared
-        for data in payloads:
-            if junk.size:
-                junk += 1.0
-                time.sleep(0.002)
-                c0 = time.thread_time()
-            for s in hosted:
-                s.last_tick = rate - 1  # every payload is the first tick of step 1 again
-                s.receive_message(key, data, 0.0)
-            answers = [a for s in hosted for a in s.respond(0.0)]
-            commands_message(answers, [s.id for s in hosted], *with_templates)
-            if junk.size:
-                cold += time.thread_time() - c0
-        per_tick.append((cold if junk.size else time.thread_time() - t0) / len(payloads))
-    print(f"{args.scenario}, {len(hosted)} agent(s) per process: the feedback path's Python per tick "
-          f"min {1e6 * min(per_tick):.1f} µs, median {1e6 * statistics.median(per_tick):.1f} µs "
-          f"({args.repeat} rounds of {args.ticks} ticks" + (f", {args.cold:g} MB touched before each" if args.cold else "")
-          + ")")
+        for name, path in paths.items():
+            t0, cold = time.thread_time(), 0.0  # CPU time: the machine may be shared
+            for data in payloads:
+                for s in hosted:
+                    s.last_tick = rate - 1  # every payload is the first tick of step 1 again
+                if junk.size:
+                    junk += 1.0
+                    time.sleep(0.002)
+                    c0 = time.thread_time()
+                path(data)
+                if junk.size:
+                    cold += time.thread_time() - c0
+            per_tick[name].append((cold if junk.size else time.thread_time() - t0) / len(payloads))
+    print(f"{args.scenario}, {len(hosted)} agent(s) per process ({args.repeat} rounds of {args.ticks} ticks"
+          + (f", {args.cold:g} MB touched before each" if args.cold else "") + "): the feedback path's Python per tick")
+    for name, v in per_tick.items():
+        print(f"  {name:>5}: min {1e6 * min(v):7.1f} µs, median {1e6 * statistics.median(v):7.1f} µs")
 
 
 if __name__ == "__main__":
