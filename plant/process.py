@@ -114,7 +114,8 @@ class PlantProcess:
             kept = len(self.pending) < self.max_pending and not self.session.needs_commands_at_once()
             if kept:
                 self.pending.append((key, data, now))
-                self.came.add(key)
+                if len(self.came) < self.max_pending:
+                    self.came.add(key)
                 if len(self.came) < self.expect:
                     return
             wake = self._drain()  # this one among them when kept
