@@ -58,14 +58,34 @@ def _sim(name: str, scenario: Path) -> Path:
     return out
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "background(job): the test waits on a harness.background.Job, started at "
+                            "collection on the idle CPU time; such tests run last")
+
+
+def _jobs(items) -> list:
+    return [m.args[0] for item in items for m in item.iter_markers("background")]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The tests that wait on a background job run last (in their order): their job has the whole suite's idle
+    CPU time to get done in."""
+    items.sort(key=lambda item: bool(_jobs([item])))  # stable
+
+
 def pytest_collection_finish(session):
     """The reference sims the collected tests ask for start at once, beside the first tests (a sim is one
-    process; the tests are one after the other): a test that needs one waits only for what is left of it."""
+    process; the tests are one after the other): a test that needs one waits only for what is left of it.
+    The background jobs start too, at the lowest priority (harness/background.py)."""
+    if session.config.option.collectonly:
+        return
     used = {n for item in session.items for n in getattr(item, "fixturenames", ())}
     if "sim_out" in used:
         _start_sim("sim", PAPER)
     if "short_sim_out" in used:
         _start_sim("short-sim", _short_paper())
+    for job in _jobs(session.items):
+        job.start(_SIMS_DIR)
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -73,6 +93,8 @@ def pytest_sessionfinish(session, exitstatus):
         if p.poll() is None:
             p.kill()
             p.wait()
+    for job in _jobs(getattr(session, "items", [])):
+        job.kill()
     shutil.rmtree(_SIMS_DIR, ignore_errors=True)
     shutil.rmtree(_CACHE, ignore_errors=True)
 
@@ -93,6 +115,13 @@ def short_paper():
 def short_sim_out():
     """`tubempc sim` of short_paper: what every "equals sim" of a short paper run is held to."""
     return _sim("short-sim", _short_paper())
+
+
+@pytest.fixture
+def background(request):
+    """The folder of the test's background job (its `background` mark), once every process of it exited 0."""
+    (mark,) = request.node.iter_markers("background")
+    return mark.args[0].wait(_SIMS_DIR, timeout=280)
 
 
 @pytest.fixture

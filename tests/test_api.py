@@ -11,7 +11,7 @@ import pytest
 
 import tubempc
 import tubempc.api
-from harness.cli import ENV, PAPER, ROOT, run_cli, run_main
+from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_main, start, stderr_of
 
 SHORT = tomllib.loads(PAPER.read_text().replace("duration = 10.0", "duration = 1.0"))
 
@@ -83,17 +83,24 @@ def test_design_is_the_cli_design(capsys):
 
 @pytest.fixture(scope="module")
 def cli_sim(tmp_path_factory):
+    """`tubempc sim` of SHORT, started in the background (beside the first test's own simulate): cli_sim() is
+    its run directory once it exited 0."""
     d = tmp_path_factory.mktemp("cli")
     (d / "short.toml").write_text(PAPER.read_text().replace("duration = 10.0", "duration = 1.0"))
-    r = run_cli("sim", d / "short.toml", "--out", d / "out", "--rerun", "off")
-    assert r.returncode == 0, r.stderr
-    return d / "out"
+    p = start(EXE + ["sim", d / "short.toml", "--out", d / "out", "--rerun", "off"], d / "sim.stderr")
+
+    def done():
+        assert p.wait(timeout=120) == 0, stderr_of(p)
+        return d / "out"
+    yield done
+    reap([p])
 
 
 def test_simulate_equals_the_cli_sim_and_reads_back(cli_sim, tmp_path):
     res = tubempc.simulate(tubempc.Scenario.from_dict(SHORT), tmp_path / "api")
-    assert (tmp_path / "api" / "trajectory.csv").read_bytes() == (cli_sim / "trajectory.csv").read_bytes()
-    back = tubempc.Result.load(cli_sim)
+    out = cli_sim()
+    assert (tmp_path / "api" / "trajectory.csv").read_bytes() == (out / "trajectory.csv").read_bytes()
+    back = tubempc.Result.load(out)
     assert set(res.trajectory) == set(back.trajectory) == {1, 2, 3}
     for i, tr in res.trajectory.items():
         other = back.trajectory[i]
@@ -118,7 +125,7 @@ def test_simulate_equals_the_cli_sim_and_reads_back(cli_sim, tmp_path):
 
 def test_to_pandas(cli_sim):
     pd = pytest.importorskip("pandas")
-    res = tubempc.Result.load(cli_sim)
+    res = tubempc.Result.load(cli_sim())
     df = res.to_pandas()
     assert isinstance(df, pd.DataFrame) and list(df.columns[:4]) == ["t", "agent", "x_0", "x_1"]
     assert len(df) == sum(tr.t.size for tr in res.trajectory.values())
@@ -129,7 +136,7 @@ def test_show_puts_the_runs_recording_in_an_inline_viewer(cli_sim, tmp_path):
     """Result.show: the recording written with rerun="save", bytes for bytes, queued for the notebook widget
     (rerun-notebook, the notebook extra); a run without one says how to make it."""
     with pytest.raises(ValueError, match='rerun="save"'):
-        tubempc.Result.load(cli_sim).show()
+        tubempc.Result.load(cli_sim()).show()
     res = tubempc.simulate(tubempc.Scenario.from_dict(SHORT), rerun="save")  # a temporary directory, gone now
     assert res.dir is None and res.recording[:4] == b"RRF2"
     viewer = res.show(width=640, height=480)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,7 +21,8 @@ from tubempc.plant.world import World, WorldError
 from tubempc.protocol.messages import Plan
 from tubempc.problem import scenario
 
-from harness.cli import CERTIFIED, ENV, EXE, PAPER, ROOT, reap, run_cli, run_main, wait_all
+from harness.background import COMPILED_PAPER
+from harness.cli import CERTIFIED, EXE, PAPER, reap, run_cli, run_main, start, wait_all
 from harness.equal import assert_equals_sim, trajectory
 
 
@@ -257,35 +257,26 @@ def test_summary_reports_a_nan_state_as_a_violation(paper):
     assert "**workspace violated**" in _checks(Data(), 2) and "workspace ok" in _checks(Data(), 1)
 
 
-def test_compiled_solver_is_bit_identical_and_run_equals_sim(tmp_path):
+@pytest.mark.background(COMPILED_PAPER)
+def test_compiled_solver_is_bit_identical_and_run_equals_sim(tmp_path, background):
     """sqpmethod-c (the whole SQP method compiled, called through ctypes) takes the same iterates
     as casadi's sqpmethod: same trajectory bit for bit, same statuses and iteration counts; and
     the multi-process lockstep run with it equals sim."""
-    text = PAPER.read_text().replace("duration = 10.0", "duration = 2.0")
-    p = tmp_path / "short.toml"
-    p.write_text(text)
+    # the background job: sqpmethod's sim of short.toml into vm/, and `tubempc build` of each agent's compiled
+    # libraries into the cache, side by side (one compiler per agent)
+    p = background / "short.toml"
 
-    def start(*args):
-        return subprocess.Popen([*EXE, *map(str, args)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
-    # independent processes side by side: sqpmethod's sim, and `tubempc build` of each agent's compiled libraries
-    # into the cache (gcc, the bulk of the time: one compiler per agent instead of one after the other)
-    procs = [start("sim", p, "--out", tmp_path / "vm", "--rerun", "off")]
-    procs += [start("build", p, "--id", i, "--solver", "sqpmethod-c") for i in (1, 2, 3)]
-    try:
-        wait_all(procs, timeout=280)
-    finally:
-        reap(procs)
+    vm = background / "vm"
     # then sqpmethod-c's sim and lockstep run, side by side, on those libraries
-    procs = [start("sim", p, "--out", tmp_path / "c", "--rerun", "off", "--solver", "sqpmethod-c"),
-             start("run", p, "--out", tmp_path / "run", "--rerun", "off", "--solver", "sqpmethod-c")]
+    procs = [start([*EXE, mode, p, "--out", tmp_path / out, "--rerun", "off", "--solver", "sqpmethod-c"],
+                   tmp_path / f"{out}.stderr") for mode, out in (("sim", "c"), ("run", "run"))]
     try:
         wait_all(procs)
     finally:
         reap(procs)
-    assert_equals_sim(tmp_path / "c", tmp_path / "vm")
-    assert_equals_sim(tmp_path / "run", tmp_path / "vm")
-    solves = {k: list(csv.DictReader(open(tmp_path / k / "solves.csv"))) for k in ("vm", "c")}
+    assert_equals_sim(tmp_path / "c", vm)
+    assert_equals_sim(tmp_path / "run", vm)
+    solves = {k: list(csv.DictReader(open(d / "solves.csv"))) for k, d in (("vm", vm), ("c", tmp_path / "c"))}
     assert [(s["status"], s["iterations"]) for s in solves["vm"]] == [(s["status"], s["iterations"])
                                                                       for s in solves["c"]]
     assert {s["solver"] for s in solves["c"]} == {"sqpmethod-c"}

@@ -302,8 +302,6 @@ def test_an_agent_that_leaves_a_collision_run_crashes_nobody(crossing):
 def test_kill_9_of_an_agent_in_a_collision_run_the_others_finish(tmp_path):
     """Real processes, lockstep: agent 3 of crossing killed mid-run. Agents 1 and 2 avoid it without being its
     neighbours; they died of a KeyError in ctrl.drop when its token went. Now all three finish the run."""
-    import os
-    import signal
     from harness.cluster import Cluster, wait_for_t
     doc = CROSSING.read_text().replace("duration = 10.0", "duration = 3.0", 1)
     scn_file = tmp_path / "crossing.toml"
@@ -313,9 +311,7 @@ def test_kill_9_of_an_agent_in_a_collision_run_the_others_finish(tmp_path):
         for who in ("plant", 1, 2, 3, 4):
             c.start(who)
         wait_for_t(c.out, 1.0)
-        os.killpg(c.procs[3].pid, signal.SIGKILL)
-        c.procs[3].wait()
-        del c.procs[3]
+        c.kill_9(3)
         s = c.wait()
     finally:
         c.kill()

@@ -18,6 +18,7 @@ from tubempc.agents import codegen
 from tubempc.problem import scenario
 from tubempc.problem.tube import design
 
+from harness.background import COMPILED_PAPER
 from harness.cli import PAPER, ROOT, run_main
 
 
@@ -49,7 +50,8 @@ class SwitchMidway:
                 shutil.move(src, dst)
 
 
-def test_a_switch_midway_changes_no_bit(tmp_path, monkeypatch):
+@pytest.mark.background(COMPILED_PAPER)  # the libraries of _short() compiled into the cache: none here
+def test_a_switch_midway_changes_no_bit(tmp_path, monkeypatch, background):
     """sqpmethod throughout, sqpmethod-c from the start, and sqpmethod-auto switching to the
     compiled libraries midway: the same trajectory and the same solves, to the last bit."""
     monkeypatch.setattr(codegen, "_LIBRARIES", {})  # this test's libraries only, whatever ran before in this process

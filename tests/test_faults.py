@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 
 import numpy as np
@@ -17,9 +16,7 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
-    os.killpg(c.procs[3].pid, signal.SIGKILL)
-    c.procs[3].wait()
-    del c.procs[3]
+    c.kill_9(3)
     s = c.wait()
     texts = [e["text"] for e in s["events"]]
     assert s["run"]["status"] == "completed" and s["run"]["lost_agents"] == 1, texts
@@ -49,7 +46,7 @@ def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_o
     (solver,) = psutil.Process(c.procs[3].pid).children()  # agent 3's forked solver process
     solver.kill()
     c.procs[3].wait(timeout=30)
-    err = c.procs[3].stderr.read()
+    err = c.stderr(3)
     assert c.procs[3].returncode == 1, err
     assert "the solver process exited (signal 9)" in err and "Traceback" not in err, err
     del c.procs[3]
@@ -62,9 +59,9 @@ def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tm
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)
-    os.killpg(c.procs[3].pid, signal.SIGKILL)
+    c.kill_9(3)
     c.procs["plant"].wait(timeout=60)
-    err = c.procs["plant"].stderr.read()
+    err = c.stderr("plant")
     assert c.procs["plant"].returncode == 1 and "agent 3 left the run" in err, err
     s = json.loads((c.out / "summary.json").read_text())
     assert s["run"]["status"] == "failed" and "agent 3" in s["run"]["reason"]
@@ -95,8 +92,7 @@ def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
-    os.killpg(c.procs[2].pid, signal.SIGKILL)
-    c.procs[2].wait()
+    c.kill_9(2)
     wait_for_t(c.out, 3.0)  # the others went on without it
     c.start(2)  # the same command again: a new process with the same id
     s = c.wait()

@@ -10,7 +10,7 @@ multipliers, which must fail too.  The larger sweep is bench/bench_coldstart.py.
 from __future__ import annotations
 
 import json
-import subprocess
+import os
 import sys
 import tomllib
 
@@ -26,7 +26,8 @@ from tubempc.generate import FAMILIES, GenerateError, generate, to_toml
 from tubempc.problem.scenario import parse
 from tubempc.sim import closed_loop
 
-from harness.cli import ENV, EXE, ROOT, reap, run_cli, wait_all
+from harness.background import Job
+from harness.cli import ENV, EXE, ROOT, reap, run_cli, start, wait_all
 from harness.equal import assert_equals_sim
 
 N_SCENARIOS = 60
@@ -132,27 +133,20 @@ for seed in range(N_SCENARIOS):
     (d / f"{seed}.part").replace(d / f"{seed}.json")
 """
 
+# The scenarios are independent: one worker process per core (at most 4) checks them, each seed once (the workers
+# share nothing but the environment and the disk cache). They start at collection, on the CPU time the other tests
+# leave idle (harness/background.py): the test below waits for what is left.
+IPOPT_PROPERTY = Job(
+    "ipopt-property", lambda d: [[sys.executable, "-c", WORKER, str(d)]] * max(1, min(4, len(os.sched_getaffinity(0)))),
+    env={"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), ENV["PYTHONPATH"]])})
 
-def test_default_configuration_never_fails_where_ipopt_succeeds(tmp_path):
-    """The scenarios are independent: one worker process per core checks them, each seed once (the workers share
-    nothing but the environment and the disk cache); every seed's result is read back, in order."""
-    import os
-    workers = max(1, min(4, len(os.sched_getaffinity(0))))
-    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), ENV["PYTHONPATH"]])}
-    errs = [tmp_path / f"worker{k}.stderr" for k in range(workers)]  # files: a full pipe would block a worker
-    procs = []
-    try:
-        for err in errs:
-            with open(err, "w") as fh:
-                procs.append(subprocess.Popen([sys.executable, "-c", WORKER, str(tmp_path)], cwd=ROOT, env=env,
-                                              stdout=subprocess.DEVNULL, stderr=fh))
-        for p, err in zip(procs, errs):
-            assert p.wait(timeout=280) == 0, err.read_text()[-3000:]
-    finally:
-        reap(procs)
+
+@pytest.mark.background(IPOPT_PROPERTY)
+def test_default_configuration_never_fails_where_ipopt_succeeds(background):
+    """Every seed's result, read back in order."""
     wrong = []
     for seed in range(N_SCENARIOS):
-        wrong += json.loads((tmp_path / f"{seed}.json").read_text())
+        wrong += json.loads((background / f"{seed}.json").read_text())
     assert not wrong, "\n".join(wrong)
 
 
@@ -163,8 +157,7 @@ def test_ladder_rescue_is_recorded_and_run_equals_sim(tmp_path):
     doc, _, _ = generate(34, 4, "paper_family", "cycle", duration=0.5)
     p = tmp_path / "s34.toml"
     p.write_text(to_toml(doc))
-    procs = [subprocess.Popen([*EXE, mode, str(p), "--out", str(tmp_path / mode), "--rerun", "off"], cwd=ROOT,
-                              env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    procs = [start([*EXE, mode, p, "--out", tmp_path / mode, "--rerun", "off"], tmp_path / f"{mode}.stderr")
              for mode in ("sim", "run")]  # side by side
     try:
         wait_all(procs)

@@ -13,7 +13,7 @@ import subprocess
 
 import pytest
 
-from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
+from harness.cli import EXE, PAPER, reap, run_cli, start, stderr_of, wait_all
 from harness.cluster import wait_for_t
 from harness.equal import assert_equals_sim
 
@@ -77,14 +77,13 @@ def test_plant_and_agents_on_four_hosts(hosts, tmp_path, secured, sim_out):
     plant_ep = f"{proto}/{plant_addr}:7447"
     procs = []
     try:
-        procs.append(subprocess.Popen(["ip", "netns", "exec", ns0] + EXE + [
-            "plant", "--scenario", str(PAPER), "--out", str(out), "--run", run, "--rerun", "off",
-            "--listen", f"{proto}/0.0.0.0:7447", "--join-timeout", "60", *sec], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True))
+        procs.append(start(["ip", "netns", "exec", ns0] + EXE + [
+            "plant", "--scenario", PAPER, "--out", out, "--run", run, "--rerun", "off",
+            "--listen", f"{proto}/0.0.0.0:7447", "--join-timeout", "60", *sec], tmp_path / "plant.stderr"))
         for i, (ns, addr) in enumerate(agents, start=1):
-            procs.append(subprocess.Popen(["ip", "netns", "exec", ns] + EXE + [
-                "agent", "--scenario", str(PAPER), "--id", str(i), "--run", run, "--listen", f"{proto}/0.0.0.0:7448",
-                "--connect", plant_ep, "--join-timeout", "60", *sec], cwd=ROOT, env=ENV, stderr=subprocess.PIPE,
-                text=True))
+            procs.append(start(["ip", "netns", "exec", ns] + EXE + [
+                "agent", "--scenario", PAPER, "--id", i, "--run", run, "--listen", f"{proto}/0.0.0.0:7448",
+                "--connect", plant_ep, "--join-timeout", "60", *sec], tmp_path / f"agent{i}.stderr"))
         wait_all(procs)
     finally:
         reap(procs)
@@ -106,15 +105,13 @@ def test_a_two_second_partition_of_one_host_recovers(hosts, tmp_path):
     procs = []
     veth3 = f"tm{os.getpid() % 10000}v3"
     try:
-        procs.append(subprocess.Popen(["ip", "netns", "exec", ns0] + EXE + [
-            "plant", "--scenario", str(scn), "--out", str(out), "--run", run, "--rerun", "off", "--clock",
-            "realtime", "--listen", "tcp/0.0.0.0:7447", "--join-timeout", "60", "-v"], cwd=ROOT, env=ENV,
-            stderr=subprocess.PIPE, text=True))
+        procs.append(start(["ip", "netns", "exec", ns0] + EXE + [
+            "plant", "--scenario", scn, "--out", out, "--run", run, "--rerun", "off", "--clock",
+            "realtime", "--listen", "tcp/0.0.0.0:7447", "--join-timeout", "60", "-v"], tmp_path / "plant.stderr"))
         for i, (ns, addr) in enumerate(agents, start=1):
-            procs.append(subprocess.Popen(["ip", "netns", "exec", ns] + EXE + [
-                "agent", "--scenario", str(scn), "--id", str(i), "--run", run, "--listen", "tcp/0.0.0.0:7448",
-                "--connect", f"tcp/{plant_addr}:7447", "--join-timeout", "60", "-v"], cwd=ROOT, env=ENV,
-                stderr=subprocess.PIPE, text=True))
+            procs.append(start(["ip", "netns", "exec", ns] + EXE + [
+                "agent", "--scenario", scn, "--id", i, "--run", run, "--listen", "tcp/0.0.0.0:7448",
+                "--connect", f"tcp/{plant_addr}:7447", "--join-timeout", "60", "-v"], tmp_path / f"agent{i}.stderr"))
         wait_for_t(out, 3.0)
         ip("link", "set", veth3, "down")
         time.sleep(2.0)
@@ -125,7 +122,7 @@ def test_a_two_second_partition_of_one_host_recovers(hosts, tmp_path):
             for p in procs:
                 if p.poll() is None:
                     p.kill()
-            raise AssertionError("\n".join(p.stderr.read()[-3000:] for p in procs))
+            raise AssertionError("\n".join(stderr_of(p)[-3000:] for p in procs))
     finally:
         subprocess.run(["ip", "link", "set", veth3, "up"], capture_output=True)
         reap(procs)

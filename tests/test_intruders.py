@@ -6,7 +6,6 @@ the future, of the wrong size, outside the input box, or of another run are reje
 from __future__ import annotations
 
 import json
-import subprocess
 import threading
 
 import numpy as np
@@ -17,7 +16,7 @@ from tubempc.protocol.codec import decode, encode
 from tubempc.protocol.messages import Command, Control, Plan, States
 
 from harness.bus import cmds
-from harness.cli import ENV, EXE, ROOT
+from harness.cli import EXE
 from harness.cluster import scenario_file, wait_for_t
 from harness.equal import assert_equals_sim
 
@@ -94,11 +93,9 @@ def test_codec_valid_messages_beyond_their_role_are_rejected_and_the_run_equals_
 def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_path):
     longer = scenario_file(tmp_path, 30.0)  # the first run must outlast the second plant's start
     ref = tmp_path / "sim"
-    sim = subprocess.Popen(EXE + ["sim", str(longer), "--out", str(ref), "--rerun", "off"], cwd=ROOT, env=ENV,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                           start_new_session=True)  # beside the run
     c = cluster(scenario=longer)
-    c.procs["sim"] = sim  # waited for (exit 0) with the run, killed with it
+    c.spawn("sim", EXE + ["sim", str(longer), "--out", str(ref), "--rerun", "off"])  # beside the run; waited for
+    # (exit 0) with it, killed with it
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 0.5)
@@ -107,7 +104,7 @@ def test_a_second_plant_with_the_same_run_name_is_refused_by_name(cluster, tmp_p
     c2.start("plant")
     p2 = c2.procs["plant"]
     p2.wait(timeout=60)
-    err = p2.stderr.read()
+    err = c2.stderr("plant")
     assert p2.returncode == 1 and f"another plant is already running run '{c.run}'" in err, err
     c.wait()
     assert_equals_sim(c.out, ref)

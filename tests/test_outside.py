@@ -20,7 +20,7 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Token
 from tubempc.protocol.codec import ProtocolError
 
-from harness.cli import ENV, EXE, PAPER, ROOT, run_cli, run_main
+from harness.cli import EXE, PAPER, run_cli, run_main, start, stderr_of
 from harness.bus import RUN, Bus, Peer, short, sim_rows
 
 
@@ -194,13 +194,13 @@ def test_a_signal_to_a_realtime_run_leaves_no_process_behind(tmp_path, sig, code
     128 + signum; even a SIGKILL of the launcher leaves none behind (they died with it)."""
     import psutil
     out = tmp_path / "out"
-    launcher = subprocess.Popen([*EXE, "run", str(PAPER), "--clock", "realtime", "--rerun", "off", "--out", str(out)],
-                                cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    launcher = start([*EXE, "run", PAPER, "--clock", "realtime", "--rerun", "off", "--out", out],
+                     tmp_path / "run.stderr")
     try:
         deadline = time.monotonic() + 90
         while not (out / "trajectory.csv").exists() and launcher.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)  # the plant writes it once the run is its own: every agent ready, tick 0 out
-        assert launcher.poll() is None, launcher.stderr.read()
+        assert launcher.poll() is None, stderr_of(launcher)
         time.sleep(1.0)
         family = psutil.Process(launcher.pid).children(recursive=True)
         assert len(family) >= 7  # the plant, three agents, their three solvers
@@ -210,7 +210,7 @@ def test_a_signal_to_a_realtime_run_leaves_no_process_behind(tmp_path, sig, code
         gone, alive = psutil.wait_procs(family, timeout=10)
         assert not alive, [(p.pid, p.name()) for p in alive]
         stopped_in = time.monotonic() - t0
-        err = launcher.stderr.read()
+        err = stderr_of(launcher)
         if sig != signal.SIGKILL:
             assert f"interrupted by {signal.Signals(sig).name}" in err and "Traceback" not in err, err
         summary = json.loads((out / "summary.json").read_text())
@@ -220,7 +220,6 @@ def test_a_signal_to_a_realtime_run_leaves_no_process_behind(tmp_path, sig, code
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
-        launcher.stderr.close()
 
 
 # ------------------------------------------------------------ deaths and twins before the start (B10, item 8)

@@ -69,10 +69,10 @@ def test_an_agent_killed_before_the_start_fails_the_run_at_once_naming_it(cluste
         s.close()
     time.sleep(0.5)
     t0 = time.monotonic()
-    os.killpg(c.procs[1].pid, signal.SIGKILL)
+    c.kill_9(1)
     c.procs["plant"].wait(timeout=20)
     took = time.monotonic() - t0
-    err = c.procs["plant"].stderr.read()
+    err = c.stderr("plant")
     assert c.procs["plant"].returncode == 1 and "agent 1 left before the run started" in err, err
     print(f"the plant failed {took:.2f} s after agent 1 was killed (join timeout 60 s)")
 

@@ -37,7 +37,7 @@ from tubempc.secure import ACL_TARGET, MAX_KINDS, Denials, agent_name, process_n
 
 from harness.bus import RUN, Bus, short
 from harness.bus import agent as session
-from harness.cli import ENV, EXE, PAPER, ROOT, reap, run_cli, wait_all
+from harness.cli import EXE, PAPER, reap, run_cli, start, stderr_of, wait_all
 from harness.cluster import Cluster, scenario_file, wait_for_t
 from harness.equal import assert_equals_sim
 
@@ -276,18 +276,17 @@ def test_the_same_intruder_stops_an_unsecured_run(tmp_path, sim_out, cleanup):
     traj, summary = c.out / "trajectory.csv", c.out / "summary.json"
     lost = json.loads(summary.read_text())["run"].get("lost") if summary.exists() else None
     print(f"\nunsecured: exit codes {codes}; agents lost {lost}; intruder sent {intruder.sent}; plant: "
-          f"{c.procs['plant'].stderr.read().strip().splitlines()[-1:]}")
+          f"{c.stderr('plant').strip().splitlines()[-1:]}")
     assert intruder.sent > 0
     # it did not run as it would have: a process failed, or the record differs from sim's (or is missing)
     assert any(codes.values()) or not traj.exists() or traj.read_bytes() != (sim_out / "trajectory.csv").read_bytes()
 
 
-def start_router(args: list[str], cleanup) -> subprocess.Popen:
+def start_router(args: list[str], err: Path, cleanup) -> subprocess.Popen:
     """`tubempc router ARGS` (standing in for zenohd), once it listens."""
-    router = subprocess.Popen(EXE + ["router", *args], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, start_new_session=True)
+    router = start(EXE + ["router", *args], err, stdout=subprocess.PIPE, start_new_session=True)
     cleanup.append(router)
-    assert "listening on" in router.stdout.readline(), router.stderr.read()
+    assert "listening on" in router.stdout.readline(), stderr_of(router)
     return router
 
 
@@ -299,7 +298,7 @@ def stop_router(router: subprocess.Popen) -> None:
 def test_clients_of_a_plain_router_equal_sim(tmp_path, short_paper, short_sim_out, cleanup):
     """docker-compose.yml: a router and the plant and the agents as its clients, over tcp."""
     rep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
-    router = start_router(["--listen", rep], cleanup)
+    router = start_router(["--listen", rep], tmp_path / "router.stderr", cleanup)
 
     class Clients(Cluster):
         def net(self, me):
@@ -318,7 +317,7 @@ def test_secured_clients_of_a_router_equal_sim_while_intruders_publish(tmp_path,
     """docker-compose.secure.yml: a router with router.json5, the plant and the agents its clients with
     --secure; the router's ACL is the only one between them."""
     rep = f"tls/127.0.0.1:{free_ports(1)[0]}"
-    router = start_router(["--secure", str(dirs[0]), "--listen", rep], cleanup)
+    router = start_router(["--secure", str(dirs[0]), "--listen", rep], tmp_path / "router.stderr", cleanup)
     c = SecureCluster(tmp_path / "c", dirs[0], router=rep, scenario=short_paper)
     cleanup.append(c)
     witness = Witness(zconf(dirs[0] / "agent-1.json5", connect=[rep]), c.run)
@@ -350,8 +349,7 @@ def test_run_secure_with_collision_avoidance_equals_sim(tmp_path):
     """The ACL of a scenario with collision avoidance lets the agents put and hear plans on the near keys."""
     crossing = PAPER.parent / "crossing.toml"
     assert run_cli("secure", crossing, "--out", tmp_path / "tls", "--agents-per-process", "2").returncode == 0
-    procs = [subprocess.Popen(EXE + [*map(str, args)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True)
+    procs = [start(EXE + args, tmp_path / f"{args[0]}.stderr")
              for args in (["run", crossing, "--secure", tmp_path / "tls", "--out", tmp_path / "o", "--rerun", "off",
                            "--agents-per-process", "2"],
                           ["sim", crossing, "--out", tmp_path / "sim", "--rerun", "off"])]
@@ -541,9 +539,9 @@ def test_a_secured_run_logs_and_counts_one_forged_put(tmp_path, dirs, cleanup):
     key = keys.plan(c.run, 2)
     assert denied["total"] == denied["ingress"] == 1, denied  # the one forgery; nothing honest was denied
     assert [(k["from"], k["message"], k["key"], k["count"]) for k in denied["kinds"]] == [("agent-3", "Put", key, 1)]
-    err = {who: p.stderr.read() for who, p in c.procs.items()}
+    err = {who: c.stderr(who) for who in c.procs}
     assert f"the ACL denied Put from agent-3 on {key}" in err["plant"], err["plant"]
     assert f"the ACL denied Put from agent-3 on {key}" in err[1], err[1]  # agent 1 subscribes to agent 2's plans
-    out = {who: p.stdout.read() for who, p in c.procs.items()}
+    out = {who: c.stdout(who) for who in c.procs}
     assert "the plant's ACL denied 1 message(s) of 1 kind(s)" in out["plant"], out["plant"]
     assert ACL_TARGET not in "".join(out.values())  # no raw trace line leaks

@@ -33,13 +33,37 @@ def run_main(*args: str) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
+def start(cmd: list, err: Path, env: dict | None = None, **kw) -> subprocess.Popen:
+    """`cmd` (argv) from the repository root with the tests' environment, stdout discarded unless `kw` says
+    otherwise, stderr into the file `err` (stderr_of reads it): never a pipe read only at the end, which blocks a
+    child that fills it (64 KiB)."""
+    kw.setdefault("stdout", subprocess.DEVNULL)
+    with open(err, "w") as fh:
+        p = subprocess.Popen([*map(str, cmd)], cwd=ROOT, env=env or ENV, stderr=fh, text=True, **kw)
+    p.err_path = err
+    return p
+
+
+def stderr_of(p: subprocess.Popen) -> str:
+    """What a process of start() wrote to stderr so far (or, for one with a pipe, all of it: it must have exited)."""
+    if getattr(p, "err_path", None):
+        return Path(p.err_path).read_text(errors="replace")
+    return p.stderr.read() if p.stderr else ""
+
+
 def wait_all(procs: list[subprocess.Popen], timeout: float = 120) -> None:
     """Wait for every process; each must exit 0 (its stderr is the failure message)."""
     import time
     deadline = time.monotonic() + timeout
     for p in procs:
         p.wait(timeout=max(deadline - time.monotonic(), 1))
-        assert p.returncode == 0, p.stderr.read() if p.stderr else p.returncode
+        assert p.returncode == 0, f"{named(p.args)} exited {p.returncode}: {stderr_of(p)}"
+
+
+def named(cmd) -> str:
+    """A command line as the failure messages name it: `tubempc ARGS` for the CLI (what follows EXE), else all."""
+    cmd = [str(c) for c in cmd]
+    return "tubempc " + " ".join(cmd[cmd.index(EXE[-1]) + 1:]) if EXE[-1] in cmd else " ".join(cmd)
 
 
 def reap(procs: list[subprocess.Popen]) -> None:

@@ -26,8 +26,10 @@ class Cluster:
         self.run = run or f"t{os.getpid()}-{time.monotonic_ns() % 10**9}"
         ports = free_ports(len(ids) + 1)
         self.eps = {name: f"tcp/127.0.0.1:{p}" for name, p in zip(["plant", *ids], ports)}
-        self.out = tmp / "out"
-        self.procs: dict = {}
+        self.out, self.logs = tmp / "out", tmp / "logs"
+        self.procs: dict = {}  # who -> its process (the last one started under that name)
+        self.starts: dict = {}  # who -> how many times it was started, less one
+        self.files: dict = {}  # who -> the path of its stdout and stderr files, less the suffix
 
     def net(self, me) -> list[str]:
         args = ["--run", self.run, "--listen", self.eps[me]]
@@ -43,8 +45,25 @@ class Cluster:
         else:
             cmd = EXE + ["agent", "--scenario", str(self.scenario), "--id", str(who), "--join-timeout", "60"] \
                 + self.net(who)
-        self.procs[who] = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                           start_new_session=True, text=True)
+        self.spawn(who, cmd)
+
+    def spawn(self, who, cmd: list[str]) -> None:
+        """Start `cmd` as process `who` (a session of its own), its stdout and stderr into files under the
+        cluster's folder, never pipes: a pipe nobody reads until the end blocks a child that fills it (64 KiB)."""
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.starts[who] = self.starts.get(who, -1) + 1  # a restarted process writes files of its own
+        base = self.logs / f"{who}.{self.starts[who]}"
+        with open(f"{base}.stdout", "w") as out, open(f"{base}.stderr", "w") as err:
+            self.procs[who] = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=out, stderr=err,
+                                               start_new_session=True, text=True)
+        self.files[who] = base
+
+    def stderr(self, who) -> str:
+        """What process `who` (the last one started under that name) wrote to stderr so far."""
+        return _read(f"{self.files[who]}.stderr")
+
+    def stdout(self, who) -> str:
+        return _read(f"{self.files[who]}.stdout")
 
     def wait(self, timeout=120) -> dict:
         deadline = time.monotonic() + timeout
@@ -52,12 +71,14 @@ class Cluster:
             try:
                 p.wait(timeout=max(deadline - time.monotonic(), 1))
             except subprocess.TimeoutExpired:
-                pytest.fail(f"{who} did not finish: {p.stderr.read() if p.stderr else ''}")
+                pytest.fail(f"{who} did not finish: {self.stderr(who)}; the others: {self._others(who)}")
             if p.returncode != 0:
-                rest = {w: q.stderr.read() if q.poll() is not None else "(running)" for w, q in self.procs.items()
-                        if w != who}
-                pytest.fail(f"{who} exited {p.returncode}: {p.stderr.read()}; the others: {rest}")
+                pytest.fail(f"{who} exited {p.returncode}: {self.stderr(who)}; the others: {self._others(who)}")
         return json.loads((self.out / "summary.json").read_text())
+
+    def _others(self, who) -> dict:
+        return {w: (self.stderr(w) if q.poll() is not None else "(running) " + self.stderr(w))
+                for w, q in self.procs.items() if w != who}
 
     def wait_for(self, who, timeout: float) -> None:
         """Wait for one process to exit; if it does not, fail with its threads' stacks (SIGUSR1: faulthandler,
@@ -70,16 +91,28 @@ class Cluster:
             time.sleep(1.0)
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-            pytest.fail(f"{who} did not exit within {timeout:g} s; its stacks and stderr:\n{p.stderr.read()}")
+            pytest.fail(f"{who} did not exit within {timeout:g} s; its stacks and stderr:\n{self.stderr(who)}")
+
+    def kill_9(self, who) -> None:
+        """kill -9 of process `who` (its whole session: an agent and its solver process), waited for; it is no
+        longer one of the processes wait() waits for (start(who) again starts a new one)."""
+        p = self.procs.pop(who)
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
 
     def kill(self) -> None:
         for p in self.procs.values():
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
-            for s in (p.stdout, p.stderr):
-                if s:
-                    s.close()
+
+
+def _read(path: str) -> str:
+    try:
+        with open(path, errors="replace") as fh:
+            return fh.read()
+    except FileNotFoundError:
+        return ""
 
 
 def rows(out: Path) -> np.ndarray:
