@@ -52,3 +52,28 @@ def test_a_column_of_another_name_or_a_zero_of_another_sign_fails(tmp_path):
         assert_equals_sim(run_dir(tmp_path, "e1", ""), run_dir(tmp_path, "e2", ""))
     with pytest.raises(AssertionError, match="shape"):
         assert_bits_equal(np.zeros((2, 3)), np.zeros((3, 2)), ["a", "b", "c"], "rows")
+
+
+def test_a_process_that_fills_its_stderr_does_not_block_and_its_failure_says_what_it_wrote(tmp_path):
+    """Cluster's processes write to files: 1 MiB of stderr (a pipe read at the end holds 64 KiB) does not block
+    the child, and wait() fails naming the process, its exit code and what it wrote, with the others' stderr."""
+    import sys
+    import time
+    from harness.cluster import Cluster
+    c = Cluster(tmp_path / "c", ids=(1,))
+    try:
+        c.spawn("loud", [sys.executable, "-c", "import sys; sys.stderr.write('x' * 2**20 + 'the end'); sys.exit(3)"])
+        c.spawn("quiet", [sys.executable, "-c", "import sys; print('out'); sys.stderr.write('quiet here')"])
+        c.procs["loud"].wait(timeout=30)  # with a pipe nobody reads, it would block in its write
+        with pytest.raises(pytest.fail.Exception, match=r"loud exited 3: x+the end; the others: .*quiet here"):
+            c.wait(timeout=30)
+        assert c.stdout("quiet") == "out\n" and c.stderr("loud").endswith("the end")
+        c.kill_9("quiet")
+        assert "quiet" not in c.procs
+        c.spawn("loud", [sys.executable, "-c", "import time; time.sleep(60)"])  # a restart: files of its own
+        t0 = time.monotonic()
+        c.kill_9("loud")
+        assert time.monotonic() - t0 < 10 and c.stderr("loud") == ""  # the new one's file
+        assert (c.logs / "loud.0.stderr").stat().st_size > 2**20  # the first one's, kept
+    finally:
+        c.kill()

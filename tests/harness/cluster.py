@@ -97,7 +97,10 @@ class Cluster:
         """kill -9 of process `who` (its whole session: an agent and its solver process), waited for; it is no
         longer one of the processes wait() waits for (start(who) again starts a new one)."""
         p = self.procs.pop(who)
-        os.killpg(p.pid, signal.SIGKILL)
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass  # it had exited (and its session with it)
         p.wait()
 
     def kill(self) -> None:
