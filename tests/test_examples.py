@@ -1,21 +1,26 @@
 """The examples run as a user runs them, so they cannot rot: examples/quickstart.py and examples/quickstart.ipynb."""
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import pytest
 
-from harness.cli import ENV, ROOT
+from harness.background import Job
+from harness.cli import ROOT
 
 
-def test_quickstart_script(tmp_path):
-    r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path)], cwd=tmp_path,
-                       capture_output=True, text=True, env=ENV, timeout=180)
-    assert r.returncode == 0, r.stderr
-    assert "certified" in r.stdout and "sim: 20 steps" in r.stdout and "a bad scenario says what is wrong: " \
-        "problem.delta: must be positive, got -1" in r.stdout
-    assert {"workspace.png", "agent_2_tube.png", "trajectory.csv"} <= {p.name for p in tmp_path.iterdir()}
+# `python examples/quickstart.py OUT` from a folder of its own, OUT = out/ in it: started at collection, on the
+# CPU time the other tests leave idle (harness/background.py)
+QUICKSTART = Job("quickstart", lambda d: [[sys.executable, str(ROOT / "examples" / "quickstart.py"), str(d / "out")]],
+                 in_folder=True)
+
+
+@pytest.mark.background(QUICKSTART)
+def test_quickstart_script(background):
+    stdout = (background / "0.stdout").read_text()  # it exited 0
+    assert "certified" in stdout and "sim: 20 steps" in stdout and "a bad scenario says what is wrong: " \
+        "problem.delta: must be positive, got -1" in stdout
+    assert {"workspace.png", "agent_2_tube.png", "trajectory.csv"} <= {p.name for p in (background / "out").iterdir()}
 
 
 def test_quickstart_notebook(tmp_path):

@@ -41,10 +41,12 @@ def _policy(pid: int, policy: int) -> None:
 
 class Job:
     """`commands(folder)` lists the commands (argv) of the job; each is started with the tests' environment
-    (plus `env`) from the repository root, stdout discarded and stderr into folder/<k>.stderr."""
+    (plus `env`) from the repository root (or from the job's folder, `in_folder`), its stdout into
+    folder/<k>.stdout and its stderr into folder/<k>.stderr."""
 
-    def __init__(self, name: str, commands: Callable[[Path], list[list[str]]], env: dict | None = None):
-        self.name, self.commands, self.env = name, commands, env or {}
+    def __init__(self, name: str, commands: Callable[[Path], list[list[str]]], env: dict | None = None,
+                 in_folder: bool = False):
+        self.name, self.commands, self.env, self.in_folder = name, commands, env or {}, in_folder
         self.folder: Path | None = None
         self.procs: list[subprocess.Popen] = []
 
@@ -54,9 +56,9 @@ class Job:
         self.folder = under / self.name
         self.folder.mkdir(parents=True)
         for k, cmd in enumerate(self.commands(self.folder)):
-            with open(self.folder / f"{k}.stderr", "w") as err:
-                p = subprocess.Popen(cmd, cwd=ROOT, env={**ENV, **self.env}, stdout=subprocess.DEVNULL, stderr=err,
-                                     start_new_session=True)
+            with open(self.folder / f"{k}.stdout", "w") as out, open(self.folder / f"{k}.stderr", "w") as err:
+                p = subprocess.Popen(cmd, cwd=self.folder if self.in_folder else ROOT, env={**ENV, **self.env},
+                                     stdout=out, stderr=err, start_new_session=True)
             if idle:
                 _policy(p.pid, os.SCHED_IDLE)  # before it starts a thread or a child of its own, as a rule
             self.procs.append(p)
