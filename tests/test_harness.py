@@ -65,7 +65,9 @@ def test_a_process_that_fills_its_stderr_does_not_block_and_its_failure_says_wha
         c.spawn("loud", [sys.executable, "-c", "import sys; sys.stderr.write('x' * 2**20 + 'the end'); sys.exit(3)"])
         c.spawn("quiet", [sys.executable, "-c", "import sys; print('out'); sys.stderr.write('quiet here')"])
         c.procs["loud"].wait(timeout=30)  # with a pipe nobody reads, it would block in its write
-        with pytest.raises(pytest.fail.Exception, match=r"loud exited 3: x+the end; the others: .*quiet here"):
+        c.procs["quiet"].wait(timeout=30)
+        with pytest.raises(pytest.fail.Exception, match=r"loud exited 3: \[1028583 characters before\] x+the end; "
+                                                        r"the others: \{'quiet': 'quiet here'\}"):
             c.wait(timeout=30)
         assert c.stdout("quiet") == "out\n" and c.stderr("loud").endswith("the end")
         c.kill_9("quiet")

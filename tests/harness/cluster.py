@@ -71,13 +71,13 @@ class Cluster:
             try:
                 p.wait(timeout=max(deadline - time.monotonic(), 1))
             except subprocess.TimeoutExpired:
-                pytest.fail(f"{who} did not finish: {self.stderr(who)}; the others: {self._others(who)}")
+                pytest.fail(f"{who} did not finish: {tail(self.stderr(who))}; the others: {self._others(who)}")
             if p.returncode != 0:
-                pytest.fail(f"{who} exited {p.returncode}: {self.stderr(who)}; the others: {self._others(who)}")
+                pytest.fail(f"{who} exited {p.returncode}: {tail(self.stderr(who))}; the others: {self._others(who)}")
         return json.loads((self.out / "summary.json").read_text())
 
     def _others(self, who) -> dict:
-        return {w: (self.stderr(w) if q.poll() is not None else "(running) " + self.stderr(w))
+        return {w: ("" if q.poll() is not None else "(running) ") + tail(self.stderr(w), 3000)
                 for w, q in self.procs.items() if w != who}
 
     def wait_for(self, who, timeout: float) -> None:
@@ -91,7 +91,7 @@ class Cluster:
             time.sleep(1.0)
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-            pytest.fail(f"{who} did not exit within {timeout:g} s; its stacks and stderr:\n{self.stderr(who)}")
+            pytest.fail(f"{who} did not exit within {timeout:g} s; its stacks and stderr:\n{tail(self.stderr(who))}")
 
     def kill_9(self, who) -> None:
         """kill -9 of process `who` (its whole session: an agent and its solver process), waited for; it is no
@@ -108,6 +108,11 @@ class Cluster:
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
+
+
+def tail(text: str, n: int = 20000) -> str:
+    """The last n characters of a process's output, as a failure message quotes it (the end says what went wrong)."""
+    return text if len(text) <= n else f"[{len(text) - n} characters before] " + text[-n:]
 
 
 def _read(path: str) -> str:
