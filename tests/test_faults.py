@@ -23,8 +23,10 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
     assert 3 in s["run"]["lost"] and set(s["run"]["lost"]) - {3} <= stalled(s), texts
     assert any("agent 3 lost" in e["text"] for e in s["events"])
     (left,) = s["run"]["left"]  # one list per fact (B-item 9): whose process left, when; not among the dropped
-    assert left["agent"] == 3 and left["t"] >= 2.0 and 3 not in stalled(s)
-    assert all(r["agent"] != 3 for r in s["run"]["rejoined"])  # a stall of another agent may be taken back
+    # (killed once the run had recorded t = 2.0: a drop or a rejoin of agent 3 before that was a stall of a
+    # loaded machine, seen once at a load average of 12)
+    after_kill = [e for e in s["run"]["dropped"] + s["run"]["rejoined"] if e["agent"] == 3 and e["t"] >= 2.0]
+    assert left["agent"] == 3 and left["t"] >= 2.0 and not after_kill, (left, after_kill)
     T = rows(c.out)
     for i in (1, 2):
         a = s["agents"][str(i)]
