@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 
 import numpy as np
@@ -17,17 +16,17 @@ def test_kill_9_of_an_agent_mid_run_and_the_others_finish_the_run(cluster, tmp_p
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
-    os.killpg(c.procs[3].pid, signal.SIGKILL)
-    c.procs[3].wait()
-    del c.procs[3]
+    c.kill_9(3)
     s = c.wait()
     texts = [e["text"] for e in s["events"]]
     assert s["run"]["status"] == "completed" and s["run"]["lost_agents"] == 1, texts
     assert 3 in s["run"]["lost"] and set(s["run"]["lost"]) - {3} <= stalled(s), texts
     assert any("agent 3 lost" in e["text"] for e in s["events"])
     (left,) = s["run"]["left"]  # one list per fact (B-item 9): whose process left, when; not among the dropped
-    assert left["agent"] == 3 and left["t"] >= 2.0 and 3 not in stalled(s)
-    assert all(r["agent"] != 3 for r in s["run"]["rejoined"])  # a stall of another agent may be taken back
+    # (killed once the run had recorded t = 2.0: a drop or a rejoin of agent 3 before that was a stall of a
+    # loaded machine, seen once at a load average of 12)
+    after_kill = [e for e in s["run"]["dropped"] + s["run"]["rejoined"] if e["agent"] == 3 and e["t"] >= 2.0]
+    assert left["agent"] == 3 and left["t"] >= 2.0 and not after_kill, (left, after_kill)
     T = rows(c.out)
     for i in (1, 2):
         a = s["agents"][str(i)]
@@ -49,7 +48,7 @@ def test_a_killed_solver_process_ends_its_agent_with_one_line_and_the_run_goes_o
     (solver,) = psutil.Process(c.procs[3].pid).children()  # agent 3's forked solver process
     solver.kill()
     c.procs[3].wait(timeout=30)
-    err = c.procs[3].stderr.read()
+    err = c.stderr(3)
     assert c.procs[3].returncode == 1, err
     assert "the solver process exited (signal 9)" in err and "Traceback" not in err, err
     del c.procs[3]
@@ -62,9 +61,9 @@ def test_with_on_agent_loss_stop_the_run_fails_and_keeps_its_records(cluster, tm
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 1.0)
-    os.killpg(c.procs[3].pid, signal.SIGKILL)
+    c.kill_9(3)
     c.procs["plant"].wait(timeout=60)
-    err = c.procs["plant"].stderr.read()
+    err = c.stderr("plant")
     assert c.procs["plant"].returncode == 1 and "agent 3 left the run" in err, err
     s = json.loads((c.out / "summary.json").read_text())
     assert s["run"]["status"] == "failed" and "agent 3" in s["run"]["reason"]
@@ -95,8 +94,7 @@ def test_an_agent_killed_and_restarted_mid_run_rejoins(cluster, tmp_path):
     for who in ("plant", 1, 2, 3):
         c.start(who)
     wait_for_t(c.out, 2.0)
-    os.killpg(c.procs[2].pid, signal.SIGKILL)
-    c.procs[2].wait()
+    c.kill_9(2)
     wait_for_t(c.out, 3.0)  # the others went on without it
     c.start(2)  # the same command again: a new process with the same id
     s = c.wait()
