@@ -548,3 +548,44 @@ class AgentController:
         info = _SOLVE_INFO(step, status, sol.iterations, sol.solve_time_s, fallback, late, 0, sol.solver,
                            (att[0].time_s,) if len(att) == 1 else tuple([a.time_s for a in att]))
         return self.plan, info
+
+
+class Feedback:
+    """Eq. (15) for several controllers at once: u = u_bar - k (x - x_bar) of every agent of a tick as three
+    array operations on stacked arrays, the same elementwise arithmetic as `AgentController.feedback`, so the
+    same bits.  `load(step)` stacks each controller's plan of that instant (x_bar at its feedback ticks, u_bar_0);
+    `__call__(tick, X)` (X: the controllers' states stacked in their order) returns (u, x_bar, u_bar) stacked,
+    read-only views valid until the next call."""
+
+    def __init__(self, controllers: list[AgentController]):
+        self.ctrls = controllers
+        self.rate = controllers[0].rate
+        if any(c.m != c.n for c in controllers):
+            raise ValueError("eq. (15) needs m = n for every agent")
+        n = [c.n for c in controllers]
+        self.slices = [slice(o, o + k) for o, k in zip(np.cumsum([0] + n[:-1]).tolist(), n)]  # m = n (eq. 15)
+        self.k = np.concatenate([np.full(c.n, float(c.k)) for c in controllers])
+        self.x_ticks = np.empty((self.rate, sum(n)))  # row `sub`: every agent's x_bar at that feedback tick
+        self.u_bar = np.empty(sum(n))
+        self.u = np.empty(sum(n))
+        self._d = np.empty(sum(n))
+        self.step = None
+
+    def load(self, step: int) -> None:
+        """Stack each controller's plan of instant `step` (every one must have it)."""
+        xt, ub = self.x_ticks, self.u_bar
+        for c, s in zip(self.ctrls, self.slices):
+            plan, x_ticks = c.plans[step]
+            xt[:, s] = x_ticks
+            ub[s] = plan.u_bar[0]
+        self.step = step
+
+    def __call__(self, tick: int, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        step, sub = divmod(tick, self.rate)
+        if step != self.step:
+            self.load(step)
+        x_bar = self.x_ticks[sub]
+        np.subtract(X, x_bar, out=self._d)  # x - x_bar
+        np.multiply(self.k, self._d, out=self._d)  # k (x - x_bar)
+        np.subtract(self.u_bar, self._d, out=self.u)  # kappa_i = -k_i (e - e_bar)
+        return self.u, x_bar, self.u_bar

@@ -96,16 +96,26 @@ class Recorder:
     def record(self, tick: int, t: float, states, outputs: dict, w) -> None:
         """One feedback tick: the state at its start and the command applied over it.  states and w: per
         agent (a dict) or every agent's stacked in the order of ids (World.X, World.W)."""
+        outs = [outputs[i] for i in self.ids]  # gathered column by column: one copy each, not 3 per agent
+        if not isinstance(states, np.ndarray):
+            states = np.concatenate([states[i] for i in self.ids])
+        if not isinstance(w, np.ndarray):
+            w = np.concatenate([w[i] for i in self.ids])
+        self.record_arrays(tick, t, states, np.concatenate([o.x_bar for o in outs]),
+                           np.concatenate([o.u_bar for o in outs]), np.concatenate([o.u for o in outs]), w)
+
+    def record_arrays(self, tick: int, t: float, x, x_bar, u_bar, u, w) -> None:
+        """`record` with every agent's x, x_bar, u_bar, u and w stacked in the order of ids."""
         self.t[tick] = t
         row, n, m = self.data[tick], self.n, self.m
-        A = len(self.ids)
-        row[:, :n] = states.reshape(A, n) if isinstance(states, np.ndarray) else [states[i] for i in self.ids]
-        row[:, -n:] = w.reshape(A, n) if isinstance(w, np.ndarray) else [w[i] for i in self.ids]
-        outs = [outputs[i] for i in self.ids]  # gathered column by column: one copy each, not 3 per agent
-        row[:, n:2 * n] = np.concatenate([o.x_bar for o in outs]).reshape(A, n)
-        row[:, 2 * n:2 * n + m] = np.concatenate([o.u_bar for o in outs]).reshape(A, m)
-        row[:, 2 * n + m:2 * n + 2 * m] = np.concatenate([o.u for o in outs]).reshape(A, m)
-        self.count = max(self.count, tick + 1)
+        A = row.shape[0]
+        row[:, :n] = x.reshape(A, n)
+        row[:, n:2 * n] = x_bar.reshape(A, n)
+        row[:, 2 * n:2 * n + m] = u_bar.reshape(A, m)
+        row[:, 2 * n + m:2 * n + 2 * m] = u.reshape(A, m)
+        row[:, -n:] = w.reshape(A, n)
+        if tick >= self.count:
+            self.count = tick + 1
 
     def solve(self, agent: int, info) -> None:
         """A solve of `agent`, recorded at its instant whenever it arrives."""

@@ -2,19 +2,24 @@
 
 Algorithm 1 in one pass per tick: agents act in the scenario's priority order and
 each new plan is delivered to every other controller before the next one acts.
+The feedback of every agent, eq. (15), is one batched evaluation per tick (`Feedback`, the same bits as
+each controller's), written into the world's inputs and the recorder's row without per-agent objects.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
-from tubempc.agents.controller import AgentController, in_process
+import msgpack
+
+from tubempc.agents.controller import AgentController, Feedback, Output, in_process
 from tubempc.problem.tube import Design
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol.codec import encode
-from tubempc.protocol.messages import Plan
+from tubempc.protocol.messages import Plan, SolveInfo
 from tubempc.status import Status, sim_fields
 
 
@@ -22,29 +27,42 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
                 recorder: Recorder, observer=None, progress: Status | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
     readers = {i: [j for j in order if controllers[j].reads(i)] for i in order}  # who uses i's plans
+    ids, rate = world.ids, scn.feedback_rate
+    feedback = Feedback([controllers[i] for i in ids])  # stacked in the world's order: world.X's
+    slices = [world.state_slice(i) for i in ids]  # m = n: the inputs' slices too
+    sizes = SendSize()
     while True:
         tick, t = world.tick, world.t
-        outputs = {}
-        for i in order:
-            out = controllers[i].on_tick(tick, world.x[i])
-            outputs[i] = out
-            if out.plan is not None:
-                msg = controllers[i].outgoing(out.plan, out.solve)  # the plan, or a notice (triggered exchange)
+        step, sub = divmod(tick, rate)
+        if sub == 0:
+            x = world.x
+            for i in order:  # AgentController.on_tick's plan, if it is due
+                c = controllers[i]
+                if c.has_plan(step):
+                    continue
+                plan, solve = c.make_plan(step, x[i])
+                msg = c.outgoing(plan, solve)  # the plan, or a notice (triggered exchange)
                 for j in readers[i]:
                     controllers[j].receive(msg)
-                recorder.solve(i, out.solve)
-                sent = send_size(msg, out.solve)
-                recorder.sent(i, *sent)
+                recorder.solve(i, solve)
+                recorder.sent(i, *sizes(msg, solve))
                 if observer:
-                    observer.plan(controllers[i].as_sent(msg), out.solve)
-        recorder.record(tick, t, world.X, outputs, world.W)
+                    observer.plan(c.as_sent(msg), solve)
+        X = world.X
+        u, x_bar, u_bar = feedback(tick, X)
+        recorder.record_arrays(tick, t, X, x_bar, u_bar, u, world.W)
         if observer:
-            observer.tick(tick, t, world.x, outputs)
+            observer.tick(tick, t, world.x, {i: Output(tick, u[s].copy(), x_bar[s].copy(), u_bar[s].copy())
+                                             for i, s in zip(ids, slices)})
         if progress:
             progress.update(tick)
         if world.done:
             break
-        world.step({i: outputs[i].u for i in order}, {i: outputs[i].x_bar for i in order} if world.steers else None)
+        if world.steers:
+            world.step({i: u[s] for i, s in zip(ids, slices)}, {i: x_bar[s] for i, s in zip(ids, slices)})
+        else:
+            world.U[:] = u  # every agent's command, in the world's order
+            world.step_held()
 
 
 def send_size(msg, solve) -> tuple[str, int]:
@@ -53,6 +71,54 @@ def send_size(msg, solve) -> tuple[str, int]:
         return "plan", len(encode(replace(msg, solve=solve)))
     return "notice", len(encode(msg))
 
+
+_PACK = msgpack.Packer(use_bin_type=True, use_single_float=False).pack
+_SOLVE_FIELDS = tuple(name for name, _ in SolveInfo.SCHEMA)
+
+
+class SendSize:
+    """`send_size` without encoding every message: a message's msgpack encoding is a map, whose length is the
+    sum of its entries' lengths, and an array's entry has the same length at the same shape.  So per agent and
+    kind (and shapes), the first message is encoded (and validated) whole, and a later one's length is that one's
+    with its scalar fields (step, t, the solve record, ...) packed anew: the same number.  A plan with a
+    non-finite value, or a field msgpack does not pack as `encode` would, goes through `send_size`."""
+
+    def __init__(self):
+        self._base: dict[tuple, tuple[int, tuple[str, ...]]] = {}
+
+    @staticmethod
+    def _scalars(msg, names: tuple[str, ...], solve) -> int:
+        n = 0
+        for name in names:
+            v = getattr(msg, name) if name != "solve" else solve
+            if type(v) is SolveInfo:
+                v = {f: getattr(v, f) for f in _SOLVE_FIELDS}
+            n += len(_PACK(v))
+        return n
+
+    def __call__(self, msg, solve) -> tuple[str, int]:
+        plan = type(msg) is Plan
+        if plan:
+            x, u = msg.x_bar, msg.u_bar
+            if not math.isfinite(float(x.sum()) + float(u.sum())):  # encode names the value (or, overflow: counts)
+                return send_size(msg, solve)
+            key = (Plan, msg.agent_id, x.shape, u.shape)
+        else:
+            key = (type(msg), msg.agent_id)
+            solve = msg.solve
+        base = self._base.get(key)
+        if base is None:
+            kind, full = send_size(msg, solve)
+            names = tuple(name for name, _ in type(msg).SCHEMA if name not in type(msg)._ARRAYS)
+            try:
+                self._base[key] = (full - self._scalars(msg, names, solve), names)
+            except (TypeError, ValueError, OverflowError):  # e.g. a NumPy integer: stays with send_size
+                pass
+            return kind, full
+        try:
+            return ("plan" if plan else "notice"), base[0] + self._scalars(msg, base[1], solve)
+        except (TypeError, ValueError, OverflowError):  # e.g. a NumPy integer: encode converts or names it
+            return send_size(msg, solve)
 
 def run(scn: Scenario, design: Design, out_dir, observer=None, solver: str | None = None) -> dict:
     controllers = in_process(scn, design, solver)
