@@ -132,6 +132,10 @@ class AgentController:
         self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
         self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
                       for s in range(self.N + 1)]
+        self._hold_all: dict[tuple, np.ndarray] = {}  # the neighbours' shifts -> the gather of all their rows
+        self._Y_src = np.empty((len(neighbour_z) * (self.N + 1), a.n))  # their x_bar, stacked
+        self._Y_flat = self.ocp.jb.Y.reshape(-1)
+        assert np.shares_memory(self._Y_flat, self.ocp.jb.Y) or not self._Y_flat.size  # a view: written in place
         # K @ v for u_loc: ndarray.dot of a C-contiguous K runs the same BLAS gemv as matmul (the same bits:
         # compared on 120 000 random m x n cases, m <= 5, n <= 6) at half its call's cost
         K_np = np.asarray(d.terminal.K)
@@ -259,8 +263,9 @@ class AgentController:
     @staticmethod
     def _keep(box: dict[int, Plan], plan: Plan) -> None:
         box[plan.step] = plan
-        for old in [s for s in box if s < plan.step - 2]:
-            del box[old]
+        if min(box) < plan.step - 2:  # (a few entries: min is cheaper than the list)
+            for old in [s for s in box if s < plan.step - 2]:
+                del box[old]
 
     def receive_unchanged(self, note: Unchanged) -> None:
         """j's notice "unchanged at step k": its last sent plan (step `since`), shifted to k, is its step-k
@@ -314,8 +319,12 @@ class AgentController:
         """Algorithm 1: the step-k plan of a higher-priority neighbour, the newest plan before
         step k of a lower-priority one, whatever the order in which they arrived."""
         newest = step if self._higher(j) else step - 1
-        steps = [s for s in self.inbox[j] if s <= newest]
-        return self.inbox[j][max(steps)] if steps else None
+        box = self.inbox[j]
+        p = box.get(newest)  # the newest allowed, when it is here
+        if p is not None:
+            return p
+        steps = [s for s in box if s <= newest]
+        return box[max(steps)] if steps else None
 
     def waiting_for(self, step: int) -> tuple[int, ...]:
         """Neighbours whose plan for this instant is missing: step k of higher-priority ones,
@@ -488,14 +497,35 @@ class AgentController:
         Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
         active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
-        for c, j in enumerate(self.neighbours):
+        usable = []
+        rank, mine, inbox, lost = self.rank, self.rank[self.id], self.inbox, self.lost
+        for j in self.neighbours:  # _usable and _higher, inlined
+            if j in lost:
+                usable.append(None)
+                continue
+            higher = rank[j] < mine
+            p = inbox[j].get(step if higher else step - 1)  # the newest allowed, when it is here
+            if p is None:
+                p = self._usable(j, step)
+            if higher and (p is None or p.step < step):
+                late += 1
+            usable.append(p)
+        if usable and Y is self.ocp.jb.Y and all(p is not None and len(p.x_bar) == N + 1 for p in usable):
+            # the common case: every neighbour's plan, shifted, in one gather into the job buffer
+            shifts = tuple([min(step - p.step, N) for p in usable])
+            idx = self._hold_all.get(shifts)
+            if idx is None:
+                idx = self._hold_all[shifts] = np.concatenate(
+                    [self._hold[s] + c * (N + 1) * n for c, s in enumerate(shifts)])
+            np.concatenate([p.x_bar for p in usable], out=self._Y_src)
+            self._Y_src.take(idx, out=self._Y_flat)
+            active[:] = 1.0
+            return Y, active, late
+        for c, (j, p) in enumerate(zip(self.neighbours, usable)):
             active[c] = 0.0
             if j in self.lost:
                 Y[c] = 0.0
                 continue
-            p = self._usable(j, step)
-            if self._higher(j) and (p is None or p.step < step):
-                late += 1
             if p is None:
                 Y[c] = self.x_des
                 continue

@@ -128,10 +128,11 @@ class World:
         else:
             for i, u in commands.items():
                 U[us[i]] = u
-        return self.step_held()
+        self.step_held()
+        return self.x
 
-    def step_held(self) -> dict[int, np.ndarray]:
-        """`step` with the inputs already in `U` (written in place by the caller)."""
+    def step_held(self) -> None:
+        """`step` with the inputs already in `U` (written in place by the caller); the new states in X (and x)."""
         self._in_X[:] = self.X
         self._in_t0[0] = self.t
         self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
@@ -153,4 +154,3 @@ class World:
         self._x = None
         self._p_next = p1
         self.W = self._out_W.copy()
-        return self.x

@@ -26,7 +26,7 @@ from tubempc.status import Status, sim_fields
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Status | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
-    readers = {i: [j for j in order if controllers[j].reads(i)] for i in order}  # who uses i's plans
+    readers = {i: [controllers[j].receive for j in order if controllers[j].reads(i)] for i in order}  # i's plans
     ids, rate = world.ids, scn.feedback_rate
     feedback = Feedback([controllers[i] for i in ids])  # stacked in the world's order: world.X's
     slices = [world.state_slice(i) for i in ids]  # m = n: the inputs' slices too
@@ -42,8 +42,8 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
                     continue
                 plan, solve = c.make_plan(step, x[i])
                 msg = c.outgoing(plan, solve)  # the plan, or a notice (triggered exchange)
-                for j in readers[i]:
-                    controllers[j].receive(msg)
+                for receive in readers[i]:
+                    receive(msg)
                 recorder.solve(i, solve)
                 recorder.sent(i, *sizes(msg, solve))
                 if observer:
@@ -100,7 +100,9 @@ class SendSize:
         plan = type(msg) is Plan
         if plan:
             x, u = msg.x_bar, msg.u_bar
-            if not math.isfinite(float(x.sum()) + float(u.sum())):  # encode names the value (or, overflow: counts)
+            # an accepted solve's plan is finite (its violation is NaN otherwise: ocp.violation); a candidate's
+            # is checked, and with a non-finite value goes to encode, which names it (an overflow: counted there)
+            if solve.fallback and not math.isfinite(float(x.sum()) + float(u.sum())):
                 return send_size(msg, solve)
             key = (Plan, msg.agent_id, x.shape, u.shape)
         else:
