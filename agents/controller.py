@@ -249,10 +249,13 @@ class AgentController:
 
     def receive_plan(self, plan: Plan) -> None:
         """Keep the last few plans of each neighbour (plans of non-neighbours are ignored)."""
-        box = self.inbox.get(plan.agent_id)
+        j = plan.agent_id
+        box = self.inbox.get(j)
         if box is not None:
-            self._keep(box, plan)
-            j = plan.agent_id
+            box[plan.step] = plan  # _keep, inlined: the plan 3 steps back goes, then any older one
+            box.pop(plan.step - 3, None)
+            if min(box) < plan.step - 2:
+                self._keep(box, plan)
             if self.triggered and (j not in self.basis or plan.step > self.basis[j].step):
                 self.basis[j] = plan
                 for step, since in sorted(self.notices[j].items()):  # a notice that came before its plan
@@ -263,9 +266,8 @@ class AgentController:
     @staticmethod
     def _keep(box: dict[int, Plan], plan: Plan) -> None:
         box[plan.step] = plan
-        if min(box) < plan.step - 2:  # (a few entries: min is cheaper than the list)
-            for old in [s for s in box if s < plan.step - 2]:
-                del box[old]
+        for old in [s for s in box if s < plan.step - 2]:
+            del box[old]
 
     def receive_unchanged(self, note: Unchanged) -> None:
         """j's notice "unchanged at step k": its last sent plan (step `since`), shifted to k, is its step-k
@@ -497,11 +499,13 @@ class AgentController:
         Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
         active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
-        usable = []
+        usable, shifts = [], []
+        gather = Y is self.ocp.jb.Y  # every neighbour's plan of N + 1 points: one gather
         rank, mine, inbox, lost = self.rank, self.rank[self.id], self.inbox, self.lost
         for j in self.neighbours:  # _usable and _higher, inlined
             if j in lost:
                 usable.append(None)
+                gather = False
                 continue
             higher = rank[j] < mine
             p = inbox[j].get(step if higher else step - 1)  # the newest allowed, when it is here
@@ -510,9 +514,14 @@ class AgentController:
             if higher and (p is None or p.step < step):
                 late += 1
             usable.append(p)
-        if usable and Y is self.ocp.jb.Y and all(p is not None and len(p.x_bar) == N + 1 for p in usable):
+            if gather:
+                if p is None or len(p.x_bar) != N + 1:
+                    gather = False
+                else:
+                    shifts.append(min(step - p.step, N))
+        if gather and usable:
             # the common case: every neighbour's plan, shifted, in one gather into the job buffer
-            shifts = tuple([min(step - p.step, N) for p in usable])
+            shifts = tuple(shifts)
             idx = self._hold_all.get(shifts)
             if idx is None:
                 idx = self._hold_all[shifts] = np.concatenate(

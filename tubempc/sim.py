@@ -26,7 +26,7 @@ from tubempc.status import Status, sim_fields
 def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentController], world: World,
                 recorder: Recorder, observer=None, progress: Status | None = None) -> None:
     order = sorted(controllers, key=scn.rank.__getitem__)
-    readers = {i: [controllers[j].receive for j in order if controllers[j].reads(i)] for i in order}  # i's plans
+    readers = {i: [controllers[j] for j in order if controllers[j].reads(i)] for i in order}  # who uses i's plans
     ids, rate = world.ids, scn.feedback_rate
     feedback = Feedback([controllers[i] for i in ids])  # stacked in the world's order: world.X's
     slices = [world.state_slice(i) for i in ids]  # m = n: the inputs' slices too
@@ -42,8 +42,12 @@ def closed_loop(scn: Scenario, design: Design, controllers: dict[int, AgentContr
                     continue
                 plan, solve = c.make_plan(step, x[i])
                 msg = c.outgoing(plan, solve)  # the plan, or a notice (triggered exchange)
-                for receive in readers[i]:
-                    receive(msg)
+                if type(msg) is Plan:
+                    for r in readers[i]:
+                        r.receive_plan(msg)
+                else:
+                    for r in readers[i]:
+                        r.receive(msg)
                 recorder.solve(i, solve)
                 recorder.sent(i, *sizes(msg, solve))
                 if observer:
@@ -88,13 +92,10 @@ class SendSize:
 
     @staticmethod
     def _scalars(msg, names: tuple[str, ...], solve) -> int:
-        n = 0
-        for name in names:
-            v = getattr(msg, name) if name != "solve" else solve
-            if type(v) is SolveInfo:
-                v = {f: getattr(v, f) for f in _SOLVE_FIELDS}
-            n += len(_PACK(v))
-        return n
+        """The packed length of these fields' values, packed as one array (its header's length is the same for
+        the same fields: in the base)."""
+        vals = [solve if name == "solve" else getattr(msg, name) for name in names]
+        return len(_PACK([{f: getattr(v, f) for f in _SOLVE_FIELDS} if type(v) is SolveInfo else v for v in vals]))
 
     def __call__(self, msg, solve) -> tuple[str, int]:
         plan = type(msg) is Plan
