@@ -80,6 +80,7 @@ class World:
             self._buf.set_arg(k, memoryview(a))
         self._buf.set_res(0, memoryview(self._out_X))
         self._buf.set_res(1, memoryview(self._out_W))
+        self._p_fixed = not self._draws and not self._outward
 
     def _params(self, tick: int) -> np.ndarray:
         """p of every agent at `tick` (the random disturbances' samples; zero for the others)."""
@@ -134,13 +135,16 @@ class World:
     def step_held(self) -> None:
         """`step` with the inputs already in `U` (written in place by the caller); the new states in X (and x)."""
         self._in_X[:] = self.X
-        self._in_t0[0] = self.t
-        self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
+        self._in_t0[0] = self.tick * self.h  # = self.t
         self._in_t1[0] = (self.tick + 1) * self.h  # = the next tick's self.t
-        p1 = self._params(self.tick + 1)
-        for i in self._outward:  # held until the next tick's x_bar sets it: the logged w of the next tick
-            p1[self._slices[i]] = self._p_next[self._slices[i]]
-        self._in_P1[:] = p1
+        if self._p_fixed:  # no random or steered disturbance: p stays 0 (the buffers' zeros)
+            p1 = self._p_next
+        else:
+            self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
+            p1 = self._params(self.tick + 1)
+            for i in self._outward:  # held until the next tick's x_bar sets it: the logged w of the next tick
+                p1[self._slices[i]] = self._p_next[self._slices[i]]
+            self._in_P1[:] = p1
         self._eval()
         xn = self._out_X
         if not np.isfinite(xn).all():
