@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_plant_tick.py session SCENARIO [--ticks 500] [--per-process K]
     .venv/bin/python bench/bench_plant_tick.py realtime SCENARIO [--window 3]
     .venv/bin/python bench/bench_plant_tick.py sim SCENARIO [--steps S]
+    .venv/bin/python bench/bench_plant_tick.py loop SCENARIO [--steps S] [--rounds R] [--against PYTHON]
 
 session   the PlantSession (world, recorder, bookkeeping) driven without Zenoh, on a virtual realtime clock: per
           tick the States it publishes are encoded, each agent process's Commands (and, at every sampling
@@ -14,6 +15,10 @@ realtime  `tubempc run SCENARIO --clock realtime --rerun off`, one process per a
           per tick = CPU / (window / h).  Missed commands from summary.json.
 sim       the in-process closed loop: ms per step of the loop and the sum of its solves' own times (solves.csv),
           and their ratio (the target of issue 18: <= 1.5).
+loop      the same closed loop (`tubempc.sim.closed_loop`, libraries from the cache) timed step by step, each
+          round in a fresh process: per round the loop / solves ratio, ms per step, and the median and p95 of the
+          steps' wall times and of their solves'.  --against PYTHON alternates with another tree's interpreter (its
+          own venv, e.g. a checkout of the commit before), round by round, in the same invocation.
 """
 from __future__ import annotations
 
@@ -31,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+if sys.argv[1:2] != ["loop-child"]:  # the child imports the tubempc of its own interpreter's tree
+    sys.path.insert(0, str(ROOT))
 
 
 def _pct(v: list[float], q: float) -> float:
@@ -183,16 +189,83 @@ def bench_sim(path: str, steps: int | None) -> None:
           f"loop / solves = {loop / solve:.2f}; process wall {wall:.1f} s; load average {os.getloadavg()[0]:.2f}")
 
 
+# ---------------------------------------------------------------- loop: step by step, against another tree
+def loop_child(path: str, steps: int | None) -> None:
+    """One timed closed loop in this process; prints JSON: each step's wall time and its solves' sum."""
+    import dataclasses
+    from tubempc.agents.controller import in_process
+    from tubempc.plant.recorder import Recorder
+    from tubempc.plant.world import World
+    from tubempc.problem.scenario import load
+    from tubempc.problem.tube import design
+    from tubempc.sim import closed_loop
+    scn = load(path)
+    if steps is not None:
+        scn = dataclasses.replace(scn, duration=steps * scn.delta)
+    d = design(scn)
+    ctrls = in_process(scn, d)
+    world, rec = World(scn), Recorder(scn, d)
+    stamps = np.zeros(world.ticks + 1)
+
+    class Stamps:  # closed_loop's progress hook: called after every tick's record
+        def update(self, tick: int) -> None:
+            stamps[tick] = time.perf_counter()
+
+    t0 = time.perf_counter()
+    closed_loop(scn, d, ctrls, world, rec, None, Stamps())
+    loop = time.perf_counter() - t0
+    r = scn.feedback_rate
+    ends = stamps[r - 1::r].tolist() + [stamps[-1]]  # the last tick of each step (and the run's last tick)
+    step_s = np.diff([t0] + ends).tolist()
+    solve_s = [0.0] * len(step_s)
+    for s in rec.solves:
+        solve_s[s[1]] += s[5]
+    import tubempc.sim
+    print(json.dumps({"loop": loop, "step_s": step_s, "solve_s": solve_s, "tree": str(Path(tubempc.sim.__file__).parents[1])}))
+
+
+def bench_loop(path: str, steps: int | None, rounds: int, against: str | None) -> None:
+    trees = [("this", sys.executable)] + ([("against", against)] if against else [])
+    got: dict[str, list[dict]] = {name: [] for name, _ in trees}
+    for k in range(rounds):
+        for name, py in (trees if k % 2 == 0 else trees[::-1]):  # alternating: neither always goes first
+            cmd = [py, str(Path(__file__).resolve()), "loop-child", str(Path(path).resolve())]
+            cmd += ["--steps", str(steps)] if steps is not None else []
+            with tempfile.TemporaryDirectory() as cwd:
+                r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"{name}: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+            got[name].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    print(f"{path}: {rounds} rounds of {len(got['this'][0]['step_s'])} steps, alternating; "
+          f"load average {os.getloadavg()[0]:.2f} at the end")
+    for name, py in trees:
+        res = got[name]
+        ratios = [g["loop"] / sum(g["solve_s"]) for g in res]
+        per = [1e3 * g["loop"] / len(g["step_s"]) for g in res]
+        step = np.concatenate([g["step_s"] for g in res]) * 1e3
+        sol = np.concatenate([g["solve_s"] for g in res]) * 1e3
+        print(f"  {name:>7} ({res[0]['tree']}): loop / solves {', '.join(f'{x:.2f}' for x in ratios)} "
+              f"(median {statistics.median(ratios):.2f}); ms per step {', '.join(f'{x:.1f}' for x in per)}; "
+              f"step median {np.median(step):.2f} ms, p95 {_pct(step, 95):.2f} ms; "
+              f"its solves median {np.median(sol):.2f} ms, p95 {_pct(sol, 95):.2f} ms")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["session", "realtime", "sim"])
+    ap.add_argument("what", choices=["session", "realtime", "sim", "loop", "loop-child"])
     ap.add_argument("scenario")
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--per-process", type=int, default=1)
     ap.add_argument("--window", type=float, default=3.0)
-    ap.add_argument("--steps", type=int, default=None, help="sim: shorten the run to this many steps")
+    ap.add_argument("--steps", type=int, default=None, help="sim, loop: shorten the run to this many steps")
+    ap.add_argument("--rounds", type=int, default=3, help="loop: fresh processes per tree")
+    ap.add_argument("--against", default=None, help="loop: another tree's Python, alternated with this one")
     a = ap.parse_args()
-    if a.what == "session":
+    if a.what == "loop":
+        bench_loop(a.scenario, a.steps, a.rounds, a.against)
+    elif a.what == "loop-child":
+        loop_child(a.scenario, a.steps)
+    elif a.what == "session":
         bench_session(a.scenario, a.ticks, a.per_process)
     elif a.what == "realtime":
         bench_realtime(a.scenario, a.window)
