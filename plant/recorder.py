@@ -24,6 +24,9 @@ SOLVE_COLUMNS = ["agent", "step", "t", "status", "iterations", "solve_time_s", "
                  "attempt_times_s"]
 
 
+_EXCHANGE_KEYS = {kind: (f"{kind}s_sent", f"{kind}_bytes") for kind in ("plan", "notice")}
+
+
 def _solve_row(s: tuple) -> list:
     return [s[0], s[1], repr(float(s[2])), s[3], s[4], repr(float(s[5])), s[6], s[7], s[8],
             ";".join(repr(float(v)) for v in s[9])]
@@ -109,11 +112,8 @@ class Recorder:
         self.t[tick] = t
         row, n, m = self.data[tick], self.n, self.m
         A = row.shape[0]
-        row[:, :n] = x.reshape(A, n)
-        row[:, n:2 * n] = x_bar.reshape(A, n)
-        row[:, 2 * n:2 * n + m] = u_bar.reshape(A, m)
-        row[:, 2 * n + m:2 * n + 2 * m] = u.reshape(A, m)
-        row[:, -n:] = w.reshape(A, n)
+        np.concatenate((x.reshape(A, n), x_bar.reshape(A, n), u_bar.reshape(A, m), u.reshape(A, m), w.reshape(A, n)),
+                       axis=1, out=row)  # the row's columns: x, xbar, ubar, u, w
         if tick >= self.count:
             self.count = tick + 1
 
@@ -129,8 +129,9 @@ class Recorder:
     def sent(self, agent: int, kind: str, nbytes: int) -> None:
         """One message of `agent`'s plan exchange: kind "plan" or "notice", its encoded size."""
         c = self.exchange[agent]
-        c[f"{kind}s_sent"] += 1
-        c[f"{kind}_bytes"] += nbytes
+        sent, size = _EXCHANGE_KEYS[kind]
+        c[sent] += 1
+        c[size] += nbytes
 
     def header(self) -> list[str]:
         n, m = self.n, self.m
