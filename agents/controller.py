@@ -125,6 +125,8 @@ class AgentController:
                               follow=((interval, (0, a.n)), (loc_step, (nw - a.n,))))  # of x_bar_0, u_bar_0; x_N
         # the compiled solve evaluates both at its solution (ocp.follower): _adopt and prepare then read them
         self._interval, self._loc_step = self.ocp.followers
+        if COLD_START != "rollout" or d.terminal.K is not None:  # the t=0 guess's function, built here, not at step 0
+            self.ocp._cold_start_fn(COLD_START, *self.ocp._cold_args)
         self._ticks_shape = interval.size_out(0)
         self._fo_interval, self._fo_loc = self.ocp._follow.at
         self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
