@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from operator import attrgetter
 
 import msgpack
 
@@ -77,25 +78,24 @@ def send_size(msg, solve) -> tuple[str, int]:
 
 
 _PACK = msgpack.Packer(use_bin_type=True, use_single_float=False).pack
-_SOLVE_FIELDS = tuple(name for name, _ in SolveInfo.SCHEMA)
+_SOLVE_VALUES = attrgetter(*(name for name, _ in SolveInfo.SCHEMA))
 
 
 class SendSize:
     """`send_size` without encoding every message: a message's msgpack encoding is a map, whose length is the
-    sum of its entries' lengths, and an array's entry has the same length at the same shape.  So per agent and
-    kind (and shapes), the first message is encoded (and validated) whole, and a later one's length is that one's
-    with its scalar fields (step, t, the solve record, ...) packed anew: the same number.  A plan with a
-    non-finite value, or a field msgpack does not pack as `encode` would, goes through `send_size`."""
+    sum of its keys' and values' lengths, and an array's entry has the same length at the same shape.  So per
+    agent and kind (and shapes), the first message is encoded (and validated) whole, and a later one's length is
+    that one's with its scalar values (step, t, the solve record's, ...) packed anew: the same number.  A plan with a
+    non-finite value, or a value msgpack does not pack as `encode` would, goes through `send_size`."""
 
     def __init__(self):
-        self._base: dict[tuple, tuple[int, tuple[str, ...]]] = {}
+        self._base: dict[tuple, tuple[int, attrgetter]] = {}
 
     @staticmethod
-    def _scalars(msg, names: tuple[str, ...], solve) -> int:
-        """The packed length of these fields' values, packed as one array (its header's length is the same for
-        the same fields: in the base)."""
-        vals = [solve if name == "solve" else getattr(msg, name) for name in names]
-        return len(_PACK([{f: getattr(v, f) for f in _SOLVE_FIELDS} if type(v) is SolveInfo else v for v in vals]))
+    def _values(values: attrgetter, msg, solve) -> int:
+        """The packed length of the message's scalar values and its solve record's, as one array (whose header
+        and the maps' keys are the same for the same fields: in the base)."""
+        return len(_PACK((values(msg), _SOLVE_VALUES(solve))))
 
     def __call__(self, msg, solve) -> tuple[str, int]:
         plan = type(msg) is Plan
@@ -112,15 +112,16 @@ class SendSize:
         base = self._base.get(key)
         if base is None:
             kind, full = send_size(msg, solve)
-            names = tuple(name for name, _ in type(msg).SCHEMA if name not in type(msg)._ARRAYS)
+            cls = type(msg)
+            values = attrgetter(*(name for name, _ in cls.SCHEMA if name not in cls._ARRAYS and name != "solve"))
             try:
-                self._base[key] = (full - self._scalars(msg, names, solve), names)
-            except (TypeError, ValueError, OverflowError):  # e.g. a NumPy integer: stays with send_size
+                self._base[key] = (full - self._values(values, msg, solve), values)
+            except (TypeError, ValueError, OverflowError, AttributeError):  # e.g. a NumPy integer: stays with send_size
                 pass
             return kind, full
         try:
-            return ("plan" if plan else "notice"), base[0] + self._scalars(msg, base[1], solve)
-        except (TypeError, ValueError, OverflowError):  # e.g. a NumPy integer: encode converts or names it
+            return ("plan" if plan else "notice"), base[0] + self._values(base[1], msg, solve)
+        except (TypeError, ValueError, OverflowError, AttributeError):  # e.g. a NumPy integer: encode names it
             return send_size(msg, solve)
 
 def run(scn: Scenario, design: Design, out_dir, observer=None, solver: str | None = None) -> dict:
