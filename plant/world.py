@@ -19,6 +19,9 @@ from tubempc.problem.dynamics import agent_dynamics, rk4
 from tubempc.problem.scenario import Scenario
 
 
+_all, _isfinite = np.logical_and.reduce, np.isfinite
+
+
 class WorldError(RuntimeError):
     """The true state became NaN or infinite: the run cannot go on."""
 
@@ -147,7 +150,7 @@ class World:
             self._in_P1[:] = p1
         self._eval()
         xn = self._out_X
-        if not np.isfinite(xn).all():
+        if not _all(_isfinite(xn)):  # = np.isfinite(xn).all(), without ndarray.all's Python layer
             i = next(i for i, s in self._slices.items() if not np.isfinite(xn[s]).all())
             s, u = self._slices[i], self.U[self._uslices[i]]
             raise WorldError(f"agent {i}: state became non-finite at t = {self.t + self.h:.6g} s "
