@@ -125,6 +125,8 @@ class AgentController:
                               follow=((interval, (0, a.n)), (loc_step, (nw - a.n,))))  # of x_bar_0, u_bar_0; x_N
         # the compiled solve evaluates both at its solution (ocp.follower): _adopt and prepare then read them
         self._interval, self._loc_step = self.ocp.followers
+        if COLD_START != "rollout" or d.terminal.K is not None:  # the t=0 guess's function, built here, not at step 0
+            self.ocp._cold_start_fn(COLD_START, *self.ocp._cold_args)
         self._ticks_shape = interval.size_out(0)
         self._fo_interval, self._fo_loc = self.ocp._follow.at
         self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
@@ -132,6 +134,10 @@ class AgentController:
         self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
         self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
                       for s in range(self.N + 1)]
+        self._hold_all: dict[tuple, np.ndarray] = {}  # the neighbours' shifts -> the gather of all their rows
+        self._Y_src = np.empty((len(neighbour_z) * (self.N + 1), a.n))  # their x_bar, stacked
+        self._Y_flat = self.ocp.jb.Y.reshape(-1)
+        assert np.shares_memory(self._Y_flat, self.ocp.jb.Y) or not self._Y_flat.size  # a view: written in place
         # K @ v for u_loc: ndarray.dot of a C-contiguous K runs the same BLAS gemv as matmul (the same bits:
         # compared on 120 000 random m x n cases, m <= 5, n <= 6) at half its call's cost
         K_np = np.asarray(d.terminal.K)
@@ -246,10 +252,13 @@ class AgentController:
 
     def receive_plan(self, plan: Plan) -> None:
         """Keep the last few plans of each neighbour (plans of non-neighbours are ignored)."""
-        box = self.inbox.get(plan.agent_id)
+        j = plan.agent_id
+        box = self.inbox.get(j)
         if box is not None:
-            self._keep(box, plan)
-            j = plan.agent_id
+            box[plan.step] = plan  # _keep, inlined: the plan 3 steps back goes, then any older one
+            box.pop(plan.step - 3, None)
+            if min(box) < plan.step - 2:
+                self._keep(box, plan)
             if self.triggered and (j not in self.basis or plan.step > self.basis[j].step):
                 self.basis[j] = plan
                 for step, since in sorted(self.notices[j].items()):  # a notice that came before its plan
@@ -315,8 +324,12 @@ class AgentController:
         """Algorithm 1: the step-k plan of a higher-priority neighbour, the newest plan before
         step k of a lower-priority one, whatever the order in which they arrived."""
         newest = step if self._higher(j) else step - 1
-        steps = [s for s in self.inbox[j] if s <= newest]
-        return self.inbox[j][max(steps)] if steps else None
+        box = self.inbox[j]
+        p = box.get(newest)  # the newest allowed, when it is here
+        if p is not None:
+            return p
+        steps = [s for s in box if s <= newest]
+        return box[max(steps)] if steps else None
 
     def waiting_for(self, step: int) -> tuple[int, ...]:
         """Neighbours whose plan for this instant is missing: step k of higher-priority ones,
@@ -500,14 +513,42 @@ class AgentController:
         Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
         active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
-        for c, j in enumerate(self.neighbours):
+        usable, shifts = [], []
+        gather = Y is self.ocp.jb.Y  # every neighbour's plan of N + 1 points: one gather
+        rank, mine, inbox, lost = self.rank, self.rank[self.id], self.inbox, self.lost
+        for j in self.neighbours:  # _usable and _higher, inlined
+            if j in lost:
+                usable.append(None)
+                gather = False
+                continue
+            higher = rank[j] < mine
+            p = inbox[j].get(step if higher else step - 1)  # the newest allowed, when it is here
+            if p is None:
+                p = self._usable(j, step)
+            if higher and (p is None or p.step < step):
+                late += 1
+            usable.append(p)
+            if gather:
+                if p is None or len(p.x_bar) != N + 1:
+                    gather = False
+                else:
+                    shifts.append(min(step - p.step, N))
+        if gather and usable:
+            # the common case: every neighbour's plan, shifted, in one gather into the job buffer
+            shifts = tuple(shifts)
+            idx = self._hold_all.get(shifts)
+            if idx is None:
+                idx = self._hold_all[shifts] = np.concatenate(
+                    [self._hold[s] + c * (N + 1) * n for c, s in enumerate(shifts)])
+            np.concatenate([p.x_bar for p in usable], out=self._Y_src)
+            self._Y_src.take(idx, out=self._Y_flat)
+            active[:] = 1.0
+            return Y, active, late
+        for c, (j, p) in enumerate(zip(self.neighbours, usable)):
             active[c] = 0.0
             if j in self.lost:
                 Y[c] = 0.0
                 continue
-            p = self._usable(j, step)
-            if self._higher(j) and (p is None or p.step < step):
-                late += 1
             if p is None:
                 Y[c] = self.x_des
                 continue
@@ -560,3 +601,44 @@ class AgentController:
         info = _SOLVE_INFO(step, status, sol.iterations, sol.solve_time_s, fallback, late, 0, sol.solver,
                            (att[0].time_s,) if len(att) == 1 else tuple([a.time_s for a in att]))
         return self.plan, info
+
+
+class Feedback:
+    """Eq. (15) for several controllers at once: u = u_bar - k (x - x_bar) of every agent of a tick as three
+    array operations on stacked arrays, the same elementwise arithmetic as `AgentController.feedback`, so the
+    same bits.  `load(step)` stacks each controller's plan of that instant (x_bar at its feedback ticks, u_bar_0);
+    `__call__(tick, X)` (X: the controllers' states stacked in their order) returns (u, x_bar, u_bar) stacked,
+    read-only views valid until the next call."""
+
+    def __init__(self, controllers: list[AgentController]):
+        self.ctrls = controllers
+        self.rate = controllers[0].rate
+        if any(c.m != c.n for c in controllers):
+            raise ValueError("eq. (15) needs m = n for every agent")
+        n = [c.n for c in controllers]
+        self.slices = [slice(o, o + k) for o, k in zip(np.cumsum([0] + n[:-1]).tolist(), n)]  # m = n (eq. 15)
+        self.k = np.concatenate([np.full(c.n, float(c.k)) for c in controllers])
+        self.x_ticks = np.empty((self.rate, sum(n)))  # row `sub`: every agent's x_bar at that feedback tick
+        self.u_bar = np.empty(sum(n))
+        self.u = np.empty(sum(n))
+        self._d = np.empty(sum(n))
+        self.step = None
+
+    def load(self, step: int) -> None:
+        """Stack each controller's plan of instant `step` (every one must have it)."""
+        xt, ub = self.x_ticks, self.u_bar
+        for c, s in zip(self.ctrls, self.slices):
+            plan, x_ticks = c.plans[step]
+            xt[:, s] = x_ticks
+            ub[s] = plan.u_bar[0]
+        self.step = step
+
+    def __call__(self, tick: int, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        step, sub = divmod(tick, self.rate)
+        if step != self.step:
+            self.load(step)
+        x_bar = self.x_ticks[sub]
+        np.subtract(X, x_bar, out=self._d)  # x - x_bar
+        np.multiply(self.k, self._d, out=self._d)  # k (x - x_bar)
+        np.subtract(self.u_bar, self._d, out=self.u)  # kappa_i = -k_i (e - e_bar)
+        return self.u, x_bar, self.u_bar

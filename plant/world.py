@@ -19,6 +19,9 @@ from tubempc.problem.dynamics import agent_dynamics, rk4
 from tubempc.problem.scenario import Scenario
 
 
+_all, _isfinite = np.logical_and.reduce, np.isfinite
+
+
 class WorldError(RuntimeError):
     """The true state became NaN or infinite: the run cannot go on."""
 
@@ -80,6 +83,7 @@ class World:
             self._buf.set_arg(k, memoryview(a))
         self._buf.set_res(0, memoryview(self._out_X))
         self._buf.set_res(1, memoryview(self._out_W))
+        self._p_fixed = not self._draws and not self._outward
 
     def _params(self, tick: int) -> np.ndarray:
         """p of every agent at `tick` (the random disturbances' samples; zero for the others)."""
@@ -128,21 +132,25 @@ class World:
         else:
             for i, u in commands.items():
                 U[us[i]] = u
-        return self.step_held()
+        self.step_held()
+        return self.x
 
-    def step_held(self) -> dict[int, np.ndarray]:
-        """`step` with the inputs already in `U` (written in place by the caller)."""
+    def step_held(self) -> None:
+        """`step` with the inputs already in `U` (written in place by the caller); the new states in X (and x)."""
         self._in_X[:] = self.X
-        self._in_t0[0] = self.t
-        self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
+        self._in_t0[0] = self.tick * self.h  # = self.t
         self._in_t1[0] = (self.tick + 1) * self.h  # = the next tick's self.t
-        p1 = self._params(self.tick + 1)
-        for i in self._outward:  # held until the next tick's x_bar sets it: the logged w of the next tick
-            p1[self._slices[i]] = self._p_next[self._slices[i]]
-        self._in_P1[:] = p1
+        if self._p_fixed:  # no random or steered disturbance: p stays 0 (the buffers' zeros)
+            p1 = self._p_next
+        else:
+            self._in_P[:] = self._p_next  # this tick's parameters, drawn when it began
+            p1 = self._params(self.tick + 1)
+            for i in self._outward:  # held until the next tick's x_bar sets it: the logged w of the next tick
+                p1[self._slices[i]] = self._p_next[self._slices[i]]
+            self._in_P1[:] = p1
         self._eval()
         xn = self._out_X
-        if not np.isfinite(xn).all():
+        if not _all(_isfinite(xn)):  # = np.isfinite(xn).all(), without ndarray.all's Python layer
             i = next(i for i, s in self._slices.items() if not np.isfinite(xn[s]).all())
             s, u = self._slices[i], self.U[self._uslices[i]]
             raise WorldError(f"agent {i}: state became non-finite at t = {self.t + self.h:.6g} s "
@@ -153,4 +161,3 @@ class World:
         self._x = None
         self._p_next = p1
         self.W = self._out_W.copy()
-        return self.x
