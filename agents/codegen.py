@@ -10,6 +10,7 @@ import fcntl
 import functools
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -49,38 +50,150 @@ def held(lock: Path) -> bool:
         return time.time() - os.fstat(fd).st_mtime < STALE_S
     finally:
         os.close(fd)
-CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+CC_FLAGS = ["-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+# The optimisation level of each translation unit (see _units): the SQP loop, qrqp and the convexification (loops
+# over sparse matrices: they gain from -O3) and casadi's straight-line expression functions, 10-20k operations
+# each, whose register allocation dominates gcc's time at -O2/-O3 (BENCHMARKS.md, "The build").  No -ffast-math,
+# and x86-64's baseline has no FMA to contract into: every level computes the same IEEE operations in the same
+# order, so the same bits (tests/test_compile.py).  TUBEMPC_CC_OPT="DRIVER,EXPR" overrides both (bench/bench_build.py).
+OPT = tuple(os.environ.get("TUBEMPC_CC_OPT", "-O3,-O1").split(","))
+UNIT_FLAGS = ["-fPIC", "-fno-semantic-interposition", "-pipe", "-DCASADI_MAX_NUM_THREADS=256"]
+
+
+def _build_id() -> str:
+    """What a library's bytes depend on beyond its casadi Function: the flags, the split, casadi's version."""
+    return repr((CC_FLAGS, UNIT_FLAGS, OPT, SPLIT, ca.__version__))
 
 
 def nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
     """The cache key of a solver of `nlp`: its serialized expression graph, the method, the flags, casadi."""
     fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+    return cache.key(fn.serialize(), repr((plugin, opts)), _build_id())
 
 
 def _lib_dir() -> Path:
     return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
 
 
+SPLIT = 3  # the version of _units' split (in the library key)
+_SIG = "(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)"
+_EXPR = re.compile(r"/\* nlp_\w+:\([^\n]*\*/\nstatic int (casadi_f\d+)" + re.escape(_SIG) + r" \{\n.*?\n\}\n",
+                   re.S)
+_DEF = re.compile(r"^[A-Za-z_][\w \*]*\bcasadi_\w+\([^;{}]*?\)\s*\{", re.M)  # a top-level function's start
+_LEX = re.compile(r'"(?:\\.|[^"\\])*"|' + r"'(?:\\.|[^'\\])*'|/\*.*?\*/|//[^\n]*|[{}]", re.S)
+
+
+def _functions(text: str) -> list[tuple[int, int, int]]:
+    """(start, end of the signature, end) of each top-level function definition in text, by matching its braces
+    (strings, characters and comments skipped)."""
+    out, at = [], 0
+    while (m := _DEF.search(text, at)) is not None:
+        depth, end = 0, None
+        for t in _LEX.finditer(text, m.end() - 1):
+            tok = t.group(0)
+            depth += {"{": 1, "}": -1}.get(tok, 0)
+            if depth == 0:
+                end = t.end()
+                break
+        if end is None:
+            raise ValueError("unbalanced braces")
+        out.append((m.start(), m.end() - 1, end))
+        at = end
+    return out
+
+
+_HIDDEN = '__attribute__((visibility("hidden"))) '
+
+
+def _units(code: str) -> list[tuple[str, str, str | None]]:
+    """The generated file as translation units, (text, optimisation level, cache name of its object or None):
+    - the runtime: casadi's helper functions (qrqp, the convexification, the BLAS-like loops), the same text for
+      every OCP of a casadi version and solver options, so compiled once into a cached object, at OPT[0];
+    - each of casadi's expression functions of the NLP (nlp_fg, nlp_jac_fg, nlp_hess_l: straight-line SX code)
+      in a unit of its own, at OPT[1];
+    - the rest (the SQP loop, the QP's sparsity, the memory, tubempc's glue), at OPT[0], with prototypes of the
+      others.
+    Every body moves as it is, text for text: the same operations (only casadi_sq, inlined, is copied into the
+    expression units).  Anything unexpected in the layout: one unit, as casadi wrote it."""
+    one = [(code, OPT[0], None)]
+    if len(OPT) == 1:
+        return one
+    start = code.find("/* How to prefix internal symbols */")  # casadi's macros and includes, up to its first definition
+    head_end = re.compile(r"^(?:void|int|casadi_real|casadi_int|struct) ", re.M).search(code, max(start, 0))
+    rt_end = re.compile(r"^static ", re.M).search(code, head_end.start()) if head_end else None
+    exprs = list(_EXPR.finditer(code))
+    if start < 0 or rt_end is None or not exprs or rt_end.start() > exprs[0].start():
+        return one
+    head, helpers = code[start:head_end.start()], code[head_end.start():rt_end.start()]
+    try:
+        fns = _functions(helpers)
+    except ValueError:
+        return one
+    protos, at = [], 0
+    for a, sig, b in fns:  # the helpers' types, their functions declared
+        protos += [helpers[at:a], _HIDDEN, helpers[a:sig].rstrip(), ";"]
+        at = b
+    protos = "".join(protos) + helpers[at:]
+    if re.search(r"\)\s*\{", protos):
+        return one  # a function _DEF did not recognise: its body would be compiled twice
+    rt = head + helpers
+    units = [(rt, OPT[0], f"rt-{cache.key(rt, repr((UNIT_FLAGS, OPT[0])))}.o")]
+    main, at = [code[:start], head, protos], rt_end.start()
+    for m in exprs:
+        body = m.group(0)
+        inline = []
+        for name in sorted(set(re.findall(r"\b(casadi_\w+)\(", body)) - {m.group(1)}):
+            d = re.search(rf"^casadi_real {name}\(casadi_real x\) {{[^\n]*}}$", helpers, re.M)
+            if d is None:  # only one-line scalar helpers (casadi_sq) are expected
+                return one
+            inline.append("static inline " + d.group(0))
+        units.append((head + "\n".join(inline) + "\n" + body.replace("static int ", _HIDDEN + "int ", 1), OPT[1], None))
+        main.append(code[at:m.start()] + _HIDDEN + f"int {m.group(1)}{_SIG};\n")
+        at = m.end()
+    return [("".join(main) + code[at:], OPT[0], None)] + units
+
+
 def _compile(code: str, lib: Path) -> None:
-    """Run the system compiler on `code` into a private name, then move the library into place
-    (atomically: a reader sees no library or a whole one, and concurrent builds agree)."""
+    """Run the system compiler on `code`'s units (_units, in parallel; the runtime's object from the cache if it is
+    there) into a private name, then move the library into place (atomically: a reader sees no library or a whole
+    one, and concurrent builds agree)."""
     cc = os.environ.get("CC", "gcc")
     tag = f"{os.getpid()}"
-    src = lib.with_name(f"{lib.stem}.{tag}.c")
     part = lib.with_name(f"{lib.stem}.{tag}.so")
-    src.write_text(code)
+    temp, objs, procs = [], [], []
     try:
-        r = subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
+        for k, (text, opt, kept) in enumerate(_units(code)):
+            if kept is not None and (lib.parent / kept).exists():
+                objs.append(lib.parent / kept)
+                continue
+            src, obj = lib.with_name(f"{lib.stem}.{tag}.{k}.c"), lib.with_name(f"{lib.stem}.{tag}.{k}.o")
+            temp += [src, obj]
+            objs.append(obj)
+            src.write_text(text)
+            hidden = ["-fvisibility=hidden"] if k else []  # only the main unit exports (casadi's API, tubempc_*)
+            procs.append((src, obj, kept, subprocess.Popen([cc, opt, *UNIT_FLAGS, *hidden, "-c", str(src), "-o",
+                                                            str(obj)], stdout=subprocess.DEVNULL,
+                                                           stderr=subprocess.PIPE)))
+        for src, obj, kept, p in procs:
+            err = p.communicate()[1]
+            if p.returncode:
+                raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
+        r = subprocess.run([cc, *CC_FLAGS, *map(str, objs), "-o", str(part), "-lm"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if r.returncode:
+            raise RuntimeError(f"'{cc}' failed to link {part.name}: {r.stderr.decode(errors='replace')[:500]}")
+        for src, obj, kept, p in procs:  # the runtime's object kept for the next OCP (renamed: atomic)
+            if kept is not None:
+                obj.replace(lib.parent / kept)
     except OSError as exc:
         raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
     finally:
-        src.unlink(missing_ok=True)
-    if r.returncode:
+        for f in temp:
+            f.unlink(missing_ok=True)
+    try:
+        part.replace(lib)
+    finally:
         part.unlink(missing_ok=True)
-        raise RuntimeError(f"'{cc}' failed on {src.name}: {r.stderr.decode(errors='replace')[:500]}")
-    part.replace(lib)
 
 # The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
 # them into two exported globals (the only change to casadi's code).  Each pattern must match.
@@ -96,7 +209,6 @@ _SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceed
 
 
 def _instrument(code: str, name: str) -> str:
-    import re
     for pat, rep in _SQP_PATCHES:
         code, k = re.subn(pat, rep, code)
         if not k:
@@ -524,7 +636,7 @@ class CompiledFunction(_Compiled):
 
 
 def _fn_path(fn: ca.Function) -> Path:
-    return _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}-{fn.name()}.so"
+    return _lib_dir() / f"fn-{cache.key(fn.serialize(), _build_id())}-{fn.name()}.so"
 
 
 class Switching:

@@ -33,13 +33,15 @@ FEAS_TOL = 1e-6
 # earlier choice) shifts the whole Hessian by a multiple of I whenever a Gershgorin bound cannot exclude a
 # negative eigenvalue, which damps the steps: agent 2 of paper.toml took 230 QPs over the 100-step loop (11 at
 # step 0) against 150 (5) clipped, to the same plans (BENCHMARKS.md, "QPs of the transient").
+# calc_lam_p False: the parameters' multipliers (nlp_grad after every solve, a fifth of the generated code) are
+# never read.
 SOLVERS = {
     "sqpmethod": ("sqpmethod", {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
                                                                    "print_info": False, "error_on_fail": False},
                                 "print_header": False, "print_iteration": False, "print_status": False,
                                 "print_time": False, "max_iter": 50, "tol_pr": 1e-8, "tol_du": 1e-6,
                                 "min_step_size": 1e-12, "convexify_strategy": "eigen-clip",
-                                "error_on_fail": False}),
+                                "error_on_fail": False, "calc_lam_p": False}),
     "sqpmethod-osqp": ("sqpmethod", {"qpsol": "osqp", "qpsol_options": {"osqp": {"verbose": False, "eps_abs": 1e-9,
                                                                                    "eps_rel": 1e-9, "polish": True},
                                                                           "error_on_fail": False},
