@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -318,9 +319,90 @@ def _nice_prefix() -> list[str]:
     return [nice, "-n", str(NICE)] if nice else []
 
 
+class _Batch:
+    """One background compiler process (`python -m tubempc.agents.codegen`) and the libraries it compiles, one
+    after the other: a process that hosts several OCPs starts one compiler, not one per library (each Popen of
+    this process and each python + casadi start-up of a compiler cost the run its time)."""
+
+    def __init__(self, jobs: list["Library"], nice: bool):
+        self.err = jobs[0].path.with_name(f"{jobs[0].path.stem}.{os.getpid()}.err")
+        argv = []
+        for lib in jobs:
+            argv += [str(lib._src), lib.str, "1" if lib._make[1] else "0", str(lib.lock), lib._kept or "-"]
+        with open(self.err, "wb") as e:
+            self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
+                                          "tubempc.agents.codegen", *argv], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=e, process_group=0,
+                                         pass_fds=tuple(lib._fd for lib in jobs),
+                                         env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
+        self.text: list[str] | None = None
+        self.jobs = jobs
+
+    def finish(self) -> None:
+        """Once every library of the batch is in place: the compiler reaped (it exits right after the last) and its
+        stderr file removed."""
+        if self.text is None and all(os.path.exists(lib.str) for lib in self.jobs):
+            self.proc.wait()
+            self.text = []
+            self.err.unlink(missing_ok=True)
+
+    def failed(self, lib: "Library") -> str | None:
+        """Why lib was not made, once the compiler has exited without it (None while it runs)."""
+        rc = self.proc.poll()
+        if rc is None:
+            return None
+        if self.text is None:
+            try:
+                self.text = self.err.read_bytes().decode(errors="replace").strip().splitlines()
+            except OSError:
+                self.text = []
+            self.err.unlink(missing_ok=True)
+        mine = [ln for ln in self.text if ln.startswith(lib.path.name + ": ")]
+        last = mine[-1][len(lib.path.name) + 2:] if mine else (self.text[-1] if self.text else f"exit {rc}")
+        return f"compiler failed ({last})"
+
+
+_QUEUE: list["Library"] = []  # libraries locked by this process, their compiler not started yet (see launch)
+_QUEUE_LOCK = threading.Lock()
+LAUNCH_S = 1.0  # the background compiler starts this long after the first library is wanted (or when one is waited for)
+
+
+def launch() -> None:
+    """Start one compiler for every queued library (if any), the waited-for ones at normal priority."""
+    with _QUEUE_LOCK:
+        jobs = [lib for lib in _QUEUE if lib.owner == os.getpid()]
+        _QUEUE.clear()
+        if not jobs:
+            return
+        jobs.sort(key=lambda lib: not lib._make[1])  # the solvers first: their switch gains the most
+        for nice in (True, False):
+            group = [lib for lib in jobs if lib._make[2] == nice]
+            if not group:
+                continue
+            try:
+                batch = _Batch(group, nice)
+            except OSError as exc:  # no python to start: not compiled
+                for lib in group:
+                    lib.error = f"cannot start the compiler: {exc}"
+                    lib.lock.unlink(missing_ok=True)
+            else:
+                for lib in group:
+                    lib.batch = batch
+            finally:
+                for lib in group:
+                    os.close(lib._fd)  # the compiler's copy keeps the flock
+                    lib._fd = -1
+
+
+def _launch_later() -> None:
+    t = threading.Timer(LAUNCH_S, launch)
+    t.daemon = True
+    t.start()
+
+
 class Library:
-    """One shared library of the cache, compiled from a casadi Function by a child process
-    (`python -m tubempc.agents.codegen`) at low priority, so that the caller goes on solving.
+    """One shared library of the cache, compiled from a casadi Function by a background compiler process (_Batch)
+    at low priority, so that the caller goes on solving.
 
     One compiler per library across processes and hosts sharing the cache: the first creates
     `LIB.lock` (O_EXCL) and compiles; the others wait for the file, which appears whole (the
@@ -329,7 +411,7 @@ class Library:
     def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
                  source: Path | None = None):
         self.path, self.name, self.str = path, fn.name(), str(path)
-        self.proc: subprocess.Popen | None = None
+        self.batch: _Batch | None = None
         self.owner, self.error, self.started = os.getpid(), None, False
         self.lock = path.with_name(path.name + ".lock")
         self._make = (fn, instrument, nice, source)
@@ -352,30 +434,28 @@ class Library:
         else:
             return
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held by the compiler, to which the fd passes
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held here until the compiler starts, then by it
         except OSError:
             pass
-        err = path.with_name(f"{path.stem}.{os.getpid()}.err")
         try:
             if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again
-                src, kept = source, "z"
+                self._src, self._kept = source, "z"
             else:
-                src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
-                src.write_text(fn.serialize())
-            with open(err, "wb") as e:
-                self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
-                                              "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
-                                              str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                             stderr=e, process_group=0, pass_fds=(fd,),
-                                             env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
-        except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
+                self._src, self._kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
+                self._src.write_text(fn.serialize())
+        except OSError as exc:  # a cache that cannot be written: not compiled
+            os.close(fd)
             lock.unlink(missing_ok=True)
-            err.unlink(missing_ok=True)
             self.error = f"cannot start the compiler: {exc}"
             return
-        finally:
-            os.close(fd)  # the compiler's copy keeps the flock
-        self._err, self.started = err, True
+        self._fd, self.started = fd, True
+        with _QUEUE_LOCK:
+            first = not _QUEUE
+            _QUEUE.append(self)
+        if not nice:
+            launch()  # waited for (sqpmethod-c, `tubempc build`): now
+        elif first:
+            _launch_later()
 
     def take_over(self) -> bool:
         """Compile it here, the compiler of another process having died without it (its lock is stale); True
@@ -388,27 +468,24 @@ class Library:
 
     def ready(self) -> bool:
         if os.path.exists(self.str):
-            if self.proc is not None and os.getpid() == self.owner:
-                self.proc.wait()
-                self._err.unlink(missing_ok=True)
-                self.proc = None
+            if self.batch is not None and os.getpid() == self.owner:
+                self.batch.finish()
+                self.batch = None
             return True
-        if self.error is None and self.proc is not None and os.getpid() == self.owner:
-            rc = self.proc.poll()
-            if rc is not None and not os.path.exists(self.str):
-                text = self._err.read_bytes().decode(errors="replace").strip().splitlines()
-                self.error = f"compiler failed ({text[-1] if text else f'exit {rc}'})"
-                self._err.unlink(missing_ok=True)
+        if self.error is None and self.batch is not None and os.getpid() == self.owner:
+            self.error = self.batch.failed(self)
         return False
 
     def wait(self, poll_s: float = 0.05) -> None:
         """Until the library is in place (or raise RuntimeError with why it is not)."""
+        if self.started and self.batch is None:
+            launch()
         while not self.ready():
             if self.error is not None:
                 raise RuntimeError(f"{self.path.name}: {self.error}")
-            if self.proc is not None and os.getpid() == self.owner:
+            if self.batch is not None and os.getpid() == self.owner:
                 try:
-                    self.proc.wait(poll_s)
+                    self.batch.proc.wait(poll_s)
                 except subprocess.TimeoutExpired:
                     pass
             else:
@@ -424,14 +501,17 @@ def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, n
             source: Path | None = None) -> Library:
     """The Library at `path`, being compiled from fn if it is not cached and `start`."""
     lib = _LIBRARIES.get(path)
-    if lib is None or (start and lib.proc is None and lib.error is None and not lib.ready()):
+    if lib is None or (start and not lib.started and lib.error is None and not lib.ready()):
         lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice, source)
+    elif start and not nice and lib.started and lib.batch is None:
+        launch()
     return lib
 
 
 def pending() -> list[Library]:
     """The libraries this process started compiling, or that another process compiles (its lock is there),
     that are not ready yet (for `tubempc build`); not those left uncompiled (TUBEMPC_COMPILE=off)."""
+    launch()
     return [lib for lib in _LIBRARIES.values() if not lib.ready() and (lib.started or held(lib.lock))]
 
 
@@ -762,9 +842,35 @@ def switching_function(fn: ca.Function, wait: bool):
     return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
 
 
-if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
-    src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
-    def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally below removes the lock
+def _compile_jobs(argv: list[str]) -> int:
+    """The background compiler: the libraries of argv (SRC LIB INSTRUMENT LOCK KEPT each; KEPT "z": SRC is the
+    solver's cache entry, else a file of this job, removed), one after the other.  A failure is one line on stderr,
+    `LIB: why`; the next library is compiled all the same.  Each lock goes when its library is done or failed."""
+    jobs = [argv[k:k + 5] for k in range(0, len(argv), 5)]
+    failed = 0
+    try:
+        for src, lib, instrument, lock, kept in jobs:
+            src, lib, lock = Path(src), Path(lib), Path(lock)
+            try:
+                compile_now(src, lib, instrument == "1", kept == "z")
+            except Exception as exc:  # noqa: BLE001 - reported to the parent, in one line
+                failed += 1
+                print(f"{lib.name}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+                      file=sys.stderr, flush=True)
+            finally:
+                if kept != "z":
+                    src.unlink(missing_ok=True)
+                lock.unlink(missing_ok=True)
+    finally:
+        for src, lib, instrument, lock, kept in jobs:  # stopped midway (SIGTERM): no lock left behind
+            Path(lock).unlink(missing_ok=True)
+            if kept != "z":
+                Path(src).unlink(missing_ok=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":  # the background compiler: (SRC LIB INSTRUMENT LOCK KEPT) per library
+    def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally above removes the locks
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
             os.killpg(0, signal.SIGTERM)
@@ -774,9 +880,4 @@ if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUM
     signal.signal(signal.SIGTERM, _stop)
     from tubempc.protocol.rules import die_with_parent
     die_with_parent(int(os.environ.get("TUBEMPC_COMPILE_PARENT", os.getppid())))  # gcc goes with it: _stop
-    try:
-        compile_now(src, lib, sys.argv[3] == "1", entry)
-    finally:
-        if not entry:
-            src.unlink(missing_ok=True)
-        lock.unlink(missing_ok=True)
+    sys.exit(_compile_jobs(sys.argv[1:]))
