@@ -34,7 +34,10 @@ FEAS_TOL = 1e-6
 # negative eigenvalue, which damps the steps: agent 2 of paper.toml took 230 QPs over the 100-step loop (11 at
 # step 0) against 150 (5) clipped, to the same plans (BENCHMARKS.md, "QPs of the transient").
 # calc_lam_p False: the parameters' multipliers (nlp_grad after every solve, a fifth of the generated code) are
-# never read.
+# never read.  qrqp's max_iter is set per OCP (NominalOCP) to nw + ng, one active-set change per bound and
+# constraint: qrqp can cycle, enforcing and dropping one nearly degenerate constraint without reducing |du|, until
+# its default 1000 iterations (paper's agent 2 at step 6: 38-52 ms; crossing.toml: one 5.7 s solve), and a QP
+# that needs more changes than that is not converging either (docs/solver.md).
 SOLVERS = {
     "sqpmethod": ("sqpmethod", {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
                                                                    "print_info": False, "error_on_fail": False},
@@ -252,6 +255,9 @@ class NominalOCP:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         plugin, opts = SOLVERS[solver]
+        if opts.get("qpsol") == "qrqp":  # qrqp's iterations capped at one active-set change per bound and constraint
+            opts = {**opts, "qpsol_options": {**opts["qpsol_options"], "max_iter": self.nw + self.ng}}
+        self.solver_opts = (plugin, opts)
         P = ca.vertcat(Y, C, ref) if slots else ca.vertcat(Y, ref)
         self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
         self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])

@@ -41,7 +41,6 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tubempc.agents import codegen  # noqa: E402
-from tubempc.agents.ocp import SOLVERS  # noqa: E402
 
 
 def record(path: str):
@@ -58,8 +57,8 @@ def record(path: str):
     ocps: dict[str, tuple] = {}
     for c in ctrls.values():
         ocp = c.ocp
-        key = codegen.nlp_key(ocp._nlp, *SOLVERS["sqpmethod"])
-        calls = ocps.setdefault(key, (ocp._nlp, ocp._xu_idx, ocp.solver.fn, []))[3]
+        key = codegen.nlp_key(ocp._nlp, *ocp.solver_opts)
+        calls = ocps.setdefault(key, (ocp._nlp, ocp._xu_idx, ocp.solver_opts, []))[3]
         real = ocp.solver
 
         class Recording:
@@ -83,10 +82,11 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def build(variant: str, nlp: dict, folder: Path, name: str) -> tuple[float, float, ca.Function, Path]:
+def build(variant: str, nlp: dict, solver_opts: tuple, folder: Path, name: str) -> tuple[float, float, ca.Function,
+                                                                                         Path]:
     """(wall s, compilers' CPU s, the solver, the library) of one OCP's library under `variant`."""
     lamp, _, opt = variant.rpartition(":")
-    plugin, opts = SOLVERS["sqpmethod"]
+    plugin, opts = solver_opts
     opts = {**opts, "calc_lam_p": True} if lamp else opts
     fn = ca.nlpsol("ocp_sqpmethod", plugin, nlp, opts)
     codegen.OPT = tuple(opt.split(","))
@@ -139,8 +139,8 @@ def main() -> None:
                 per_step = np.zeros(steps + 1)
                 for o in folder.glob("rt-*.o"):  # the first OCP of a variant compiles casadi's runtime
                     o.unlink()
-                for k, (key, (nlp, unpack, _, calls)) in enumerate(ocps.items()):
-                    wall, cpu, fn, lib = build(v, nlp, folder, f"ocp{k}")
+                for k, (key, (nlp, unpack, solver_opts, calls)) in enumerate(ocps.items()):
+                    wall, cpu, fn, lib = build(v, nlp, solver_opts, folder, f"ocp{k}")
                     r["first" if k == 0 else "build"].append(wall)
                     r["cpu"].append(cpu)
                     if k == 0:
