@@ -138,7 +138,7 @@ def _units(code: str) -> list[tuple[str, str, str | None]]:
     if re.search(r"\)\s*\{", protos):
         return one  # a function _DEF did not recognise: its body would be compiled twice
     rt = head + helpers
-    units = [(rt, OPT[0], f"rt-{cache.key(rt, repr((UNIT_FLAGS, OPT[0])))}.o")]
+    units = [(rt, OPT[0], f"rt-{cache.key(rt, repr((os.environ.get('CC', 'gcc'), UNIT_FLAGS, OPT[0])))}.o")]
     main, at = [code[:start], head, protos], rt_end.start()
     for m in exprs:
         body = m.group(0)

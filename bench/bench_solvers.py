@@ -1,11 +1,14 @@
 """Solver choice by measurement: the in-process closed loop of a scenario with each NLP solver.
 
     .venv/bin/python bench/bench_solvers.py [SCENARIO ...] [--generated K] [--repeat 3] [--solvers a,b]
+        [--qp-max-iter N,M]
 
 For every solver, over all scenarios and repeats (the solvers run in turn on each scenario):
 per-solve wall time (median, p95, max; all rungs of the ladder included), iterations, how
 often IPOPT rescued the fast solver, fallbacks, infeasible starts, the loop time (median,
 solver build excluded) and the final errors.
+--qp-max-iter N,M: each solver once per qrqp max_iter (0: the project's own, nw + ng per OCP; casadi's default
+is 1000), side by side, as solver@N.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from tubempc.agents.controller import InfeasibleStart, in_process  # noqa: E402
-from tubempc.agents.ocp import SOLVERS  # noqa: E402
+from tubempc.agents.ocp import COMPILED, SOLVERS  # noqa: E402
 from tubempc.problem.tube import design  # noqa: E402
 from tubempc.plant.recorder import Recorder  # noqa: E402
 from tubempc.plant.world import World  # noqa: E402
@@ -30,8 +33,26 @@ from tubempc.problem import scenario  # noqa: E402
 from tubempc.sim import closed_loop  # noqa: E402
 
 
+def _qp_max_iter(n: int):
+    """ocp.cached_nlpsol with qrqp's max_iter forced to n (0: as the OCP sets it)."""
+    from tubempc.agents import ocp
+    real = ocp.cached_nlpsol.__wrapped__ if hasattr(ocp.cached_nlpsol, "__wrapped__") else ocp.cached_nlpsol
+
+    def forced(name, plugin, nlp, opts, key=None):
+        if n and opts.get("qpsol") == "qrqp":
+            opts = {**opts, "qpsol_options": {**opts["qpsol_options"], "max_iter": n}}
+            key = None
+        return real(name, plugin, nlp, opts, key)
+    forced.__wrapped__ = real
+    ocp.cached_nlpsol = forced
+
+
 def one_run(scn, d, solver: str) -> dict:
-    """One closed loop of `scn` with `solver`: its solves, final errors and loop time."""
+    """One closed loop of `scn` with `solver` (NAME@N: qrqp's max_iter N): its solves, final errors and loop time."""
+    solver, _, cap = solver.partition("@")
+    if cap and int(cap) and solver in COMPILED:  # its library would be cached under the OCP's own key
+        return {"error": f"--qp-max-iter with the compiled '{solver}'"}
+    _qp_max_iter(int(cap or 0))
     try:
         t0 = time.perf_counter()
         ctrls = in_process(scn, d, solver)
@@ -72,6 +93,7 @@ def main() -> None:
     ap.add_argument("--generated", type=int, default=0, help="also K generated scenarios (seeds 0..K-1)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--solvers", default=",".join(SOLVERS))
+    ap.add_argument("--qp-max-iter", default="", help="comma-separated qrqp max_iter values (0: the project's)")
     args = ap.parse_args()
     cases = []
     for path in args.scenarios:
@@ -85,6 +107,8 @@ def main() -> None:
             continue
         cases.append((scn, d))
     solvers = args.solvers.split(",")
+    if args.qp_max_iter:
+        solvers = [f"{s}@{n}" for s in solvers for n in args.qp_max_iter.split(",")]
     runs = {s: [] for s in solvers}
     for rep in range(args.repeat + 1):  # the first round, untimed, fills the caches (a compiled solver's first
         for scn, d in cases:            # build waits for its compiler)
