@@ -13,8 +13,9 @@ after every solve; the project's solvers do not ask for them).
    - build: its C generated (codegen._code) and compiled (codegen._compile: the units in parallel, then linked)
      into a private folder, wall time and the compilers' CPU time; and once per round the whole background
      compiler, `python -m tubempc.agents.codegen` (python, casadi, the deserialization, the C, gcc), wall time;
-   - per solve: the recorded solves replayed on the library (CompiledSolver.solve, wall time of each), every
-     result compared bit for bit with the uncompiled method's.
+3. --replays times (the variants' order alternating), per variant: the recorded solves replayed on its last
+   libraries (CompiledSolver.solve, CPU time of each: time.thread_time), every result compared bit for bit with
+   the uncompiled method's.
 Prints one line per variant: the build of the first OCP (with casadi's runtime, see codegen._units) and of
 the next ones (the runtime's object reused; medians), the compilers' CPU per OCP (median), the process, per-solve median / p95, the solves'
 sum per closed-loop step, and the bits.
@@ -110,13 +111,13 @@ def process(variant: str, fn: ca.Function, folder: Path) -> float:
 
 
 def replay(fn: ca.Function, lib: Path, unpack: np.ndarray, calls: list) -> tuple[list[float], int]:
-    """Each recorded solve's wall time on the library, and how many results differ from the VM's in any bit."""
+    """Each recorded solve's CPU time on the library, and how many results differ from the VM's in any bit."""
     solver = codegen.CompiledSolver(codegen.Library(lib, fn, True, start=False), fn, unpack)
     times, differ = [], 0
     for args, r, status, iters in calls:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()  # CPU time of this thread: the machine is shared
         out = solver.solve(args)
-        times.append(time.perf_counter() - t0)
+        times.append(time.thread_time() - t0)
         differ += out[0].tobytes() != r.tobytes() or out[3] != status or out[4] != iters
     return times, differ
 
@@ -126,12 +127,14 @@ def main() -> None:
     ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--variants", default="lamp:-O3;-O3;-O3,-O1;-O2,-O1;-O1,-O1;-O3,-O0")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--replays", type=int, default=4, help="replays of every variant's libraries after the builds")
     args = ap.parse_args()
     scn, ocps = record(args.scenario)
     steps = round(scn.duration / scn.delta)
     variants = args.variants.split(";")
     res = {v: {"first": [], "build": [], "cpu": [], "proc": [], "solve": [], "step": [], "differ": 0, "n": 0} for v in variants}
     folder = Path(tempfile.mkdtemp(prefix="tubempc-bench-build-"))
+    built: dict = {}
     try:
         for rnd in range(args.rounds):
             for v in variants if rnd % 2 == 0 else variants[::-1]:
@@ -140,21 +143,28 @@ def main() -> None:
                 for o in folder.glob("rt-*.o"):  # the first OCP of a variant compiles casadi's runtime
                     o.unlink()
                 for k, (key, (nlp, unpack, solver_opts, calls)) in enumerate(ocps.items()):
-                    wall, cpu, fn, lib = build(v, nlp, solver_opts, folder, f"ocp{k}")
+                    wall, cpu, fn, lib = build(v, nlp, solver_opts, folder, f"v{variants.index(v)}-ocp{k}")
+                    built[v, k] = (fn, lib)
                     r["first" if k == 0 else "build"].append(wall)
                     r["cpu"].append(cpu)
                     if k == 0:
                         r["proc"].append(process(v, fn, folder))
-                    times, differ = replay(fn, lib, unpack, calls)
+                print(f"round {rnd} {v}: build {r['first'][-1]:.2f} s, then {r['build'][-1]:.2f} s", flush=True)
+        for rnd in range(args.replays):  # the solves, alternating variant by variant
+            for v in variants if rnd % 2 == 0 else variants[::-1]:
+                r = res[v]
+                per_step = np.zeros(steps + 1)
+                for k, (key, (nlp, unpack, solver_opts, calls)) in enumerate(ocps.items()):
+                    times, differ = replay(*built[v, k], unpack, calls)
                     r["solve"] += times
                     r["differ"] += differ
                     r["n"] += len(times)
                     per_step[:len(times)] += times  # one solve per agent and step (no ladder rescue recorded)
                 r["step"] += per_step[per_step > 0].tolist()
-                print(f"round {rnd} {v}: build {r['first'][-1]:.2f} s, then {r['build'][-1]:.2f} s", flush=True)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     print(f"\n{args.scenario}: {len(ocps)} OCPs, {sum(len(o[3]) for o in ocps.values())} solves, {args.rounds} rounds, "
+          f"{args.replays} replays, "
           f"load {os.getloadavg()[0]:.1f}")
     print(f"{'variant':14s} {'1st OCP s':>9s} {'next OCP s':>10s} {'gcc CPU s':>9s} {'process s':>9s} {'solve ms':>8s} {'p95':>6s} "
           f"{'ms/step':>7s} {'bits':>10s}")
