@@ -209,3 +209,22 @@ def test_a_background_compiler_and_its_gcc_end_with_the_process_that_started_it(
     assert not alive, alive
     time.sleep(codegen.YOUNG_S)  # a lock this young counts as held whatever its flock
     assert not any(codegen.held(lk) for lk in tmp_path.glob("*.lock"))  # nobody else waits on a dead compiler
+
+
+def test_the_generated_solver_is_cut_into_units_each_body_once():
+    """codegen._units: casadi's runtime, one unit per NLP expression function, the rest; every function defined in
+    exactly one unit (the others declare it), text for text; a file of another layout stays one unit."""
+    x = ca.SX.sym("x", 2)
+    nlp = {"x": x, "f": (x[0] - 1) ** 2 + ca.sin(x[1]) ** 2, "g": x[0] * x[1]}
+    fn = ca.nlpsol("ocp_sqpmethod", "sqpmethod", nlp, {"qpsol": "qrqp", "calc_lam_p": False, "print_time": False})
+    code = codegen._code(fn, True)
+    units = codegen._units(code)
+    names = [m.group(1) for m in codegen._EXPR.finditer(code)]
+    assert len(units) == 2 + len(names) and len(names) >= 3  # main, runtime, nlp_fg, nlp_jac_fg, nlp_hess_l
+    assert [opt for _, opt, _ in units] == [codegen.OPT[0], codegen.OPT[0]] + [codegen.OPT[1]] * len(names)
+    assert units[1][2].startswith("rt-") and all(kept is None for _, _, kept in units[:1] + units[2:])
+    texts = [text for text, _, _ in units]
+    for a, sig, b in codegen._functions(code):  # each body (from its brace) in one unit, but casadi_sq (inlined)
+        holders = sum(t.count(code[sig:b]) for t in texts)
+        assert holders == 1 or code[a:sig].startswith("casadi_real casadi_sq("), code[a:sig]
+    assert codegen._units(codegen._code(_tiny(), False)) == [(codegen._code(_tiny(), False), codegen.OPT[0], None)]
