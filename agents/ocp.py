@@ -36,8 +36,9 @@ FEAS_TOL = 1e-6
 # calc_lam_p False: the parameters' multipliers (nlp_grad after every solve, a fifth of the generated code) are
 # never read.  qrqp's max_iter is set per OCP (NominalOCP) to nw + ng, one active-set change per bound and
 # constraint: qrqp can cycle, enforcing and dropping one nearly degenerate constraint without reducing |du|, until
-# its default 1000 iterations (paper's agent 2 at step 6: 38-52 ms; crossing.toml: one 5.7 s solve), and a QP
-# that needs more changes than that is not converging either (docs/solver.md).
+# its default 1000 iterations (paper's agent 2 at step 6: 38-52 ms; crossing.toml: one 5.7 s solve).  The cost:
+# one IPOPT rescue more on the generated seed 34 (bench/rescue_scan.py); 2 (nw + ng) had none, but made
+# crossing's slowest solve 0.5 s (BENCHMARKS.md, "qrqp's cycling").
 SOLVERS = {
     "sqpmethod": ("sqpmethod", {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
                                                                    "print_info": False, "error_on_fail": False},
