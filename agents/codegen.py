@@ -10,11 +10,13 @@ import fcntl
 import functools
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -49,38 +51,150 @@ def held(lock: Path) -> bool:
         return time.time() - os.fstat(fd).st_mtime < STALE_S
     finally:
         os.close(fd)
-CC_FLAGS = ["-O3", "-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+CC_FLAGS = ["-shared", "-fPIC", "-DCASADI_MAX_NUM_THREADS=256"]  # one memory per OCP of a process
+# The optimisation level of each translation unit (see _units): the SQP loop, qrqp and the convexification (loops
+# over sparse matrices: they gain from -O3) and casadi's straight-line expression functions, 10-20k operations
+# each, whose register allocation dominates gcc's time at -O2/-O3 (BENCHMARKS.md, "The build").  No -ffast-math,
+# and x86-64's baseline has no FMA to contract into: every level computes the same IEEE operations in the same
+# order, so the same bits (tests/test_compile.py).  TUBEMPC_CC_OPT="DRIVER,EXPR" overrides both (bench/bench_build.py).
+OPT = tuple(os.environ.get("TUBEMPC_CC_OPT", "-O3,-O1").split(","))
+UNIT_FLAGS = ["-fPIC", "-fno-semantic-interposition", "-pipe", "-DCASADI_MAX_NUM_THREADS=256"]
+
+
+def _build_id() -> str:
+    """What a library's bytes depend on beyond its casadi Function: the flags, the split, casadi's version."""
+    return repr((CC_FLAGS, UNIT_FLAGS, OPT, SPLIT, ca.__version__))
 
 
 def nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
     """The cache key of a solver of `nlp`: its serialized expression graph, the method, the flags, casadi."""
     fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-    return cache.key(fn.serialize(), repr((plugin, opts, CC_FLAGS, ca.__version__)))
+    return cache.key(fn.serialize(), repr((plugin, opts)), _build_id())
 
 
 def _lib_dir() -> Path:
     return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
 
 
+SPLIT = 3  # the version of _units' split (in the library key)
+_SIG = "(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)"
+_EXPR = re.compile(r"/\* nlp_\w+:\([^\n]*\*/\nstatic int (casadi_f\d+)" + re.escape(_SIG) + r" \{\n.*?\n\}\n",
+                   re.S)
+_DEF = re.compile(r"^[A-Za-z_][\w \*]*\bcasadi_\w+\([^;{}]*?\)\s*\{", re.M)  # a top-level function's start
+_LEX = re.compile(r'"(?:\\.|[^"\\])*"|' + r"'(?:\\.|[^'\\])*'|/\*.*?\*/|//[^\n]*|[{}]", re.S)
+
+
+def _functions(text: str) -> list[tuple[int, int, int]]:
+    """(start, end of the signature, end) of each top-level function definition in text, by matching its braces
+    (strings, characters and comments skipped)."""
+    out, at = [], 0
+    while (m := _DEF.search(text, at)) is not None:
+        depth, end = 0, None
+        for t in _LEX.finditer(text, m.end() - 1):
+            tok = t.group(0)
+            depth += {"{": 1, "}": -1}.get(tok, 0)
+            if depth == 0:
+                end = t.end()
+                break
+        if end is None:
+            raise ValueError("unbalanced braces")
+        out.append((m.start(), m.end() - 1, end))
+        at = end
+    return out
+
+
+_HIDDEN = '__attribute__((visibility("hidden"))) '
+
+
+def _units(code: str) -> list[tuple[str, str, str | None]]:
+    """The generated file as translation units, (text, optimisation level, cache name of its object or None):
+    - the runtime: casadi's helper functions (qrqp, the convexification, the BLAS-like loops), the same text for
+      every OCP of a casadi version and solver options, so compiled once into a cached object, at OPT[0];
+    - each of casadi's expression functions of the NLP (nlp_fg, nlp_jac_fg, nlp_hess_l: straight-line SX code)
+      in a unit of its own, at OPT[1];
+    - the rest (the SQP loop, the QP's sparsity, the memory, tubempc's glue), at OPT[0], with prototypes of the
+      others.
+    Every body moves as it is, text for text: the same operations (only casadi_sq, inlined, is copied into the
+    expression units).  Anything unexpected in the layout: one unit, as casadi wrote it."""
+    one = [(code, OPT[0], None)]
+    if len(OPT) == 1:
+        return one
+    start = code.find("/* How to prefix internal symbols */")  # casadi's macros and includes, up to its first definition
+    head_end = re.compile(r"^(?:void|int|casadi_real|casadi_int|struct) ", re.M).search(code, max(start, 0))
+    rt_end = re.compile(r"^static ", re.M).search(code, head_end.start()) if head_end else None
+    exprs = list(_EXPR.finditer(code))
+    if start < 0 or rt_end is None or not exprs or rt_end.start() > exprs[0].start():
+        return one
+    head, helpers = code[start:head_end.start()], code[head_end.start():rt_end.start()]
+    try:
+        fns = _functions(helpers)
+    except ValueError:
+        return one
+    protos, at = [], 0
+    for a, sig, b in fns:  # the helpers' types, their functions declared
+        protos += [helpers[at:a], _HIDDEN, helpers[a:sig].rstrip(), ";"]
+        at = b
+    protos = "".join(protos) + helpers[at:]
+    if re.search(r"\)\s*\{", protos):
+        return one  # a function _DEF did not recognise: its body would be compiled twice
+    rt = head + helpers
+    units = [(rt, OPT[0], f"rt-{cache.key(rt, repr((os.environ.get('CC', 'gcc'), UNIT_FLAGS, OPT[0])))}.o")]
+    main, at = [code[:start], head, protos], rt_end.start()
+    for m in exprs:
+        body = m.group(0)
+        inline = []
+        for name in sorted(set(re.findall(r"\b(casadi_\w+)\(", body)) - {m.group(1)}):
+            d = re.search(rf"^casadi_real {name}\(casadi_real x\) {{[^\n]*}}$", helpers, re.M)
+            if d is None:  # only one-line scalar helpers (casadi_sq) are expected
+                return one
+            inline.append("static inline " + d.group(0))
+        units.append((head + "\n".join(inline) + "\n" + body.replace("static int ", _HIDDEN + "int ", 1), OPT[1], None))
+        main.append(code[at:m.start()] + _HIDDEN + f"int {m.group(1)}{_SIG};\n")
+        at = m.end()
+    return [("".join(main) + code[at:], OPT[0], None)] + units
+
+
 def _compile(code: str, lib: Path) -> None:
-    """Run the system compiler on `code` into a private name, then move the library into place
-    (atomically: a reader sees no library or a whole one, and concurrent builds agree)."""
+    """Run the system compiler on `code`'s units (_units, in parallel; the runtime's object from the cache if it is
+    there) into a private name, then move the library into place (atomically: a reader sees no library or a whole
+    one, and concurrent builds agree)."""
     cc = os.environ.get("CC", "gcc")
     tag = f"{os.getpid()}"
-    src = lib.with_name(f"{lib.stem}.{tag}.c")
     part = lib.with_name(f"{lib.stem}.{tag}.so")
-    src.write_text(code)
+    temp, objs, procs = [], [], []
     try:
-        r = subprocess.run([cc, *CC_FLAGS, str(src), "-o", str(part), "-lm"], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
+        for k, (text, opt, kept) in enumerate(_units(code)):
+            if kept is not None and (lib.parent / kept).exists():
+                objs.append(lib.parent / kept)
+                continue
+            src, obj = lib.with_name(f"{lib.stem}.{tag}.{k}.c"), lib.with_name(f"{lib.stem}.{tag}.{k}.o")
+            temp += [src, obj]
+            objs.append(obj)
+            src.write_text(text)
+            hidden = ["-fvisibility=hidden"] if k else []  # only the main unit exports (casadi's API, tubempc_*)
+            procs.append((src, obj, kept, subprocess.Popen([cc, opt, *UNIT_FLAGS, *hidden, "-c", str(src), "-o",
+                                                            str(obj)], stdout=subprocess.DEVNULL,
+                                                           stderr=subprocess.PIPE)))
+        for src, obj, kept, p in procs:
+            err = p.communicate()[1]
+            if p.returncode:
+                raise RuntimeError(f"'{cc}' failed on {src.name}: {err.decode(errors='replace')[:500]}")
+        r = subprocess.run([cc, *CC_FLAGS, *map(str, objs), "-o", str(part), "-lm"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if r.returncode:
+            raise RuntimeError(f"'{cc}' failed to link {part.name}: {r.stderr.decode(errors='replace')[:500]}")
+        for src, obj, kept, p in procs:  # the runtime's object kept for the next OCP (renamed: atomic)
+            if kept is not None:
+                obj.replace(lib.parent / kept)
     except OSError as exc:
         raise RuntimeError(f"cannot run the C compiler '{cc}': {exc}") from None
     finally:
-        src.unlink(missing_ok=True)
-    if r.returncode:
+        for f in temp:
+            f.unlink(missing_ok=True)
+    try:
+        part.replace(lib)
+    finally:
         part.unlink(missing_ok=True)
-        raise RuntimeError(f"'{cc}' failed on {src.name}: {r.stderr.decode(errors='replace')[:500]}")
-    part.replace(lib)
 
 # The generated SQP loop keeps its iteration counter and exit reason in locals; these edits copy
 # them into two exported globals (the only change to casadi's code).  Each pattern must match.
@@ -96,7 +210,6 @@ _SQP_STATUS = {0: "Unknown", 1: "Solve_Succeeded", 2: "Maximum_Iterations_Exceed
 
 
 def _instrument(code: str, name: str) -> str:
-    import re
     for pat, rep in _SQP_PATCHES:
         code, k = re.subn(pat, rep, code)
         if not k:
@@ -206,9 +319,90 @@ def _nice_prefix() -> list[str]:
     return [nice, "-n", str(NICE)] if nice else []
 
 
+class _Batch:
+    """One background compiler process (`python -m tubempc.agents.codegen`) and the libraries it compiles, one
+    after the other: a process that hosts several OCPs starts one compiler, not one per library (each Popen of
+    this process and each python + casadi start-up of a compiler cost the run its time)."""
+
+    def __init__(self, jobs: list["Library"], nice: bool):
+        self.err = jobs[0].path.with_name(f"{jobs[0].path.stem}.{os.getpid()}.err")
+        argv = []
+        for lib in jobs:
+            argv += [str(lib._src), lib.str, "1" if lib._make[1] else "0", str(lib.lock), lib._kept or "-"]
+        with open(self.err, "wb") as e:
+            self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
+                                          "tubempc.agents.codegen", *argv], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=e, process_group=0,
+                                         pass_fds=tuple(lib._fd for lib in jobs),
+                                         env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
+        self.text: list[str] | None = None
+        self.jobs = jobs
+
+    def finish(self) -> None:
+        """Once every library of the batch is in place: the compiler reaped (it exits right after the last) and its
+        stderr file removed."""
+        if self.text is None and all(os.path.exists(lib.str) for lib in self.jobs):
+            self.proc.wait()
+            self.text = []
+            self.err.unlink(missing_ok=True)
+
+    def failed(self, lib: "Library") -> str | None:
+        """Why lib was not made, once the compiler has exited without it (None while it runs)."""
+        rc = self.proc.poll()
+        if rc is None:
+            return None
+        if self.text is None:
+            try:
+                self.text = self.err.read_bytes().decode(errors="replace").strip().splitlines()
+            except OSError:
+                self.text = []
+            self.err.unlink(missing_ok=True)
+        mine = [ln for ln in self.text if ln.startswith(lib.path.name + ": ")]
+        last = mine[-1][len(lib.path.name) + 2:] if mine else (self.text[-1] if self.text else f"exit {rc}")
+        return f"compiler failed ({last})"
+
+
+_QUEUE: list["Library"] = []  # libraries locked by this process, their compiler not started yet (see launch)
+_QUEUE_LOCK = threading.Lock()
+LAUNCH_S = 1.0  # the background compiler starts this long after the first library is wanted (or when one is waited for)
+
+
+def launch() -> None:
+    """Start one compiler for every queued library (if any), the waited-for ones at normal priority."""
+    with _QUEUE_LOCK:
+        jobs = [lib for lib in _QUEUE if lib.owner == os.getpid()]
+        _QUEUE.clear()
+        if not jobs:
+            return
+        jobs.sort(key=lambda lib: not lib._make[1])  # the solvers first: their switch gains the most
+        for nice in (True, False):
+            group = [lib for lib in jobs if lib._make[2] == nice]
+            if not group:
+                continue
+            try:
+                batch = _Batch(group, nice)
+            except OSError as exc:  # no python to start: not compiled
+                for lib in group:
+                    lib.error = f"cannot start the compiler: {exc}"
+                    lib.lock.unlink(missing_ok=True)
+            else:
+                for lib in group:
+                    lib.batch = batch
+            finally:
+                for lib in group:
+                    os.close(lib._fd)  # the compiler's copy keeps the flock
+                    lib._fd = -1
+
+
+def _launch_later() -> None:
+    t = threading.Timer(LAUNCH_S, launch)
+    t.daemon = True
+    t.start()
+
+
 class Library:
-    """One shared library of the cache, compiled from a casadi Function by a child process
-    (`python -m tubempc.agents.codegen`) at low priority, so that the caller goes on solving.
+    """One shared library of the cache, compiled from a casadi Function by a background compiler process (_Batch)
+    at low priority, so that the caller goes on solving.
 
     One compiler per library across processes and hosts sharing the cache: the first creates
     `LIB.lock` (O_EXCL) and compiles; the others wait for the file, which appears whole (the
@@ -217,7 +411,7 @@ class Library:
     def __init__(self, path: Path, fn: ca.Function, instrument: bool, start: bool = True, nice: bool = True,
                  source: Path | None = None):
         self.path, self.name, self.str = path, fn.name(), str(path)
-        self.proc: subprocess.Popen | None = None
+        self.batch: _Batch | None = None
         self.owner, self.error, self.started = os.getpid(), None, False
         self.lock = path.with_name(path.name + ".lock")
         self._make = (fn, instrument, nice, source)
@@ -240,30 +434,28 @@ class Library:
         else:
             return
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held by the compiler, to which the fd passes
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held here until the compiler starts, then by it
         except OSError:
             pass
-        err = path.with_name(f"{path.stem}.{os.getpid()}.err")
         try:
             if source is not None and source.exists():  # the solver's cache entry (zlib): not serialized again
-                src, kept = source, "z"
+                self._src, self._kept = source, "z"
             else:
-                src, kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
-                src.write_text(fn.serialize())
-            with open(err, "wb") as e:
-                self.proc = subprocess.Popen([*(_nice_prefix() if nice else []), sys.executable, "-m",
-                                              "tubempc.agents.codegen", str(src), self.str, "1" if instrument else "0",
-                                              str(lock), kept], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                             stderr=e, process_group=0, pass_fds=(fd,),
-                                             env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
-        except OSError as exc:  # a cache that cannot be written, no python to start: not compiled
+                self._src, self._kept = path.with_name(f"{path.stem}.{os.getpid()}.casadi"), ""
+                self._src.write_text(fn.serialize())
+        except OSError as exc:  # a cache that cannot be written: not compiled
+            os.close(fd)
             lock.unlink(missing_ok=True)
-            err.unlink(missing_ok=True)
             self.error = f"cannot start the compiler: {exc}"
             return
-        finally:
-            os.close(fd)  # the compiler's copy keeps the flock
-        self._err, self.started = err, True
+        self._fd, self.started = fd, True
+        with _QUEUE_LOCK:
+            first = not _QUEUE
+            _QUEUE.append(self)
+        if not nice:
+            launch()  # waited for (sqpmethod-c, `tubempc build`): now
+        elif first:
+            _launch_later()
 
     def take_over(self) -> bool:
         """Compile it here, the compiler of another process having died without it (its lock is stale); True
@@ -276,27 +468,24 @@ class Library:
 
     def ready(self) -> bool:
         if os.path.exists(self.str):
-            if self.proc is not None and os.getpid() == self.owner:
-                self.proc.wait()
-                self._err.unlink(missing_ok=True)
-                self.proc = None
+            if self.batch is not None and os.getpid() == self.owner:
+                self.batch.finish()
+                self.batch = None
             return True
-        if self.error is None and self.proc is not None and os.getpid() == self.owner:
-            rc = self.proc.poll()
-            if rc is not None and not os.path.exists(self.str):
-                text = self._err.read_bytes().decode(errors="replace").strip().splitlines()
-                self.error = f"compiler failed ({text[-1] if text else f'exit {rc}'})"
-                self._err.unlink(missing_ok=True)
+        if self.error is None and self.batch is not None and os.getpid() == self.owner:
+            self.error = self.batch.failed(self)
         return False
 
     def wait(self, poll_s: float = 0.05) -> None:
         """Until the library is in place (or raise RuntimeError with why it is not)."""
+        if self.started and self.batch is None:
+            launch()
         while not self.ready():
             if self.error is not None:
                 raise RuntimeError(f"{self.path.name}: {self.error}")
-            if self.proc is not None and os.getpid() == self.owner:
+            if self.batch is not None and os.getpid() == self.owner:
                 try:
-                    self.proc.wait(poll_s)
+                    self.batch.proc.wait(poll_s)
                 except subprocess.TimeoutExpired:
                     pass
             else:
@@ -312,14 +501,17 @@ def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, n
             source: Path | None = None) -> Library:
     """The Library at `path`, being compiled from fn if it is not cached and `start`."""
     lib = _LIBRARIES.get(path)
-    if lib is None or (start and lib.proc is None and lib.error is None and not lib.ready()):
+    if lib is None or (start and not lib.started and lib.error is None and not lib.ready()):
         lib = _LIBRARIES[path] = Library(path, fn, instrument, start, nice, source)
+    elif start and not nice and lib.started and lib.batch is None:
+        launch()
     return lib
 
 
 def pending() -> list[Library]:
     """The libraries this process started compiling, or that another process compiles (its lock is there),
     that are not ready yet (for `tubempc build`); not those left uncompiled (TUBEMPC_COMPILE=off)."""
+    launch()
     return [lib for lib in _LIBRARIES.values() if not lib.ready() and (lib.started or held(lib.lock))]
 
 
@@ -524,7 +716,7 @@ class CompiledFunction(_Compiled):
 
 
 def _fn_path(fn: ca.Function) -> Path:
-    return _lib_dir() / f"fn-{cache.key(fn.serialize(), repr((CC_FLAGS, ca.__version__)))}-{fn.name()}.so"
+    return _lib_dir() / f"fn-{cache.key(fn.serialize(), _build_id())}-{fn.name()}.so"
 
 
 class Switching:
@@ -650,9 +842,35 @@ def switching_function(fn: ca.Function, wait: bool):
     return Switching(fn, lib, lambda lb: CompiledFunction(lb, fn), wait)
 
 
-if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUMENT LOCK [z: SRC is a cache entry]
-    src, lib, lock, entry = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[4]), sys.argv[5:] == ["z"]
-    def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally below removes the lock
+def _compile_jobs(argv: list[str]) -> int:
+    """The background compiler: the libraries of argv (SRC LIB INSTRUMENT LOCK KEPT each; KEPT "z": SRC is the
+    solver's cache entry, else a file of this job, removed), one after the other.  A failure is one line on stderr,
+    `LIB: why`; the next library is compiled all the same.  Each lock goes when its library is done or failed."""
+    jobs = [argv[k:k + 5] for k in range(0, len(argv), 5)]
+    failed = 0
+    try:
+        for src, lib, instrument, lock, kept in jobs:
+            src, lib, lock = Path(src), Path(lib), Path(lock)
+            try:
+                compile_now(src, lib, instrument == "1", kept == "z")
+            except Exception as exc:  # noqa: BLE001 - reported to the parent, in one line
+                failed += 1
+                print(f"{lib.name}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+                      file=sys.stderr, flush=True)
+            finally:
+                if kept != "z":
+                    src.unlink(missing_ok=True)
+                lock.unlink(missing_ok=True)
+    finally:
+        for src, lib, instrument, lock, kept in jobs:  # stopped midway (SIGTERM): no lock left behind
+            Path(lock).unlink(missing_ok=True)
+            if kept != "z":
+                Path(src).unlink(missing_ok=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":  # the background compiler: (SRC LIB INSTRUMENT LOCK KEPT) per library
+    def _stop(*_) -> None:  # its gcc (in its process group) goes with it; the finally above removes the locks
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
             os.killpg(0, signal.SIGTERM)
@@ -662,9 +880,4 @@ if __name__ == "__main__":  # the background compiler: SRC.casadi LIB.so INSTRUM
     signal.signal(signal.SIGTERM, _stop)
     from tubempc.protocol.rules import die_with_parent
     die_with_parent(int(os.environ.get("TUBEMPC_COMPILE_PARENT", os.getppid())))  # gcc goes with it: _stop
-    try:
-        compile_now(src, lib, sys.argv[3] == "1", entry)
-    finally:
-        if not entry:
-            src.unlink(missing_ok=True)
-        lock.unlink(missing_ok=True)
+    sys.exit(_compile_jobs(sys.argv[1:]))
