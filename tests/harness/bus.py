@@ -119,7 +119,7 @@ class Bus:
                 kind, key, value = p.inbox.popleft()
                 moved = True
                 if kind == "msg" and isinstance(p.s, AgentSession) and key == p.s._key_states:
-                    quick = quick_commands([p.s], [p.name], value, p.templates)  # as agents/process.py
+                    quick = quick_commands([p.s], [p.s.id], value, p.templates)  # as agents/process.py
                     if quick is not None:
                         self.perform(p, [quick[0]])
                         continue
@@ -129,11 +129,11 @@ class Bus:
                 continue
             if isinstance(p.s, AgentSession):
                 acts = p.s.respond(self.now) + p.s.advance(self.now)
-                for job, sol, due in [h for h in self.held if h[0].agent_id == p.name and h[2] <= self.now]:
+                for job, sol, due in [h for h in self.held if h[0].agent_id == p.s.id and h[2] <= self.now]:
                     self.held.remove((job, sol, due))
                     acts += p.s.finish_work(job, sol, self.now) + p.s.respond(self.now)
                 if p.s.can_work():
-                    delay = self.solve_delay(p.name, p.s.ctrl.next_step)
+                    delay = self.solve_delay(p.s.id, p.s.ctrl.next_step)
                     if delay:  # a slow solve: its solution arrives `delay` s later, the feedback goes on
                         job = p.s.begin_work(self.now)
                         self.held.append((job, p.s.ctrl.ocp.solve_job(job), self.now + delay))
