@@ -35,6 +35,28 @@ START_REPEAT = 0.5  # s between repeated `start` broadcasts (a put can race a fr
 DRAIN = 1.0  # s to wait at the end for plans still on their way
 
 
+_COMMAND = Command.positional()
+
+
+def _ro(a) -> np.ndarray:
+    """A read-only float64 array of a template's array value (a tuple of floats or a read-only view)."""
+    if type(a) is np.ndarray:
+        return a
+    a = np.array(a)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, slots=True)
+class _Quick:
+    """A commands key's template, checked once: where its varying fields are, the input boxes, each agent's
+    slices (agent, u from, u to, x_bar from, x_bar to)."""
+    at: tuple[int, int, int, int]  # tick, u, x_bar, u_bar among Template.names
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    cuts: tuple[tuple[int, int, int, int, int], ...]
+
+
 class Phase(StrEnum):
     JOINING = "joining"
     STARTING = "starting"
@@ -234,16 +256,23 @@ class PlantSession(Machine):
             if key.startswith(self._cmds_prefix):
                 known = self._cmd_keys.get(key)
                 if known is None:  # parsed once per process's key (bounded: an adversary's keys do not pile up)
-                    known = [keys.ids_of_cmds(key, self.ids), None]
+                    known = [keys.ids_of_cmds(key, self.ids), None, None]  # ids, Template, _Quick
                     if len(self._cmd_keys) >= 4 * len(self.ids):
                         self._cmd_keys.clear()
                     self._cmd_keys[key] = known
-                ids, template = known
+                ids, template, quick = known
+                if quick is not None:
+                    out = self._quick_commands(quick, template, data, now)
+                    if out is not None:
+                        return out
                 msg = template.match(data) if template is not None else None
                 if msg is None:  # the key's first message, or one not of the last one's shape
                     msg = decode(data, expect=Commands)
-                    known[1] = Template.of(msg, data)
-                return self._commands(ids, msg, key, now)
+                    known[1], known[2] = Template.of(msg, data), None
+                out = self._commands(ids, msg, key, now)
+                if known[2] is None and known[1] is not None:
+                    known[2] = self._quickable(ids, msg, known[1])
+                return out
             i = keys.agent_id_of(key)
             if i not in self.ids:
                 raise ProtocolError(f"message from agent {i}, who is not in the scenario", "agent_id")
@@ -286,6 +315,57 @@ class PlantSession(Machine):
                 out += self._command(c, now)
             except ProtocolError as exc:
                 out += self._reject(key, exc)
+        return out
+
+    def _quickable(self, ids: tuple[int, ...], msg: Commands, template: Template) -> "_Quick | None":
+        """What `_quick_commands` needs of a key's template, once its fixed fields (the agents, the run id, the
+        shapes) have passed `_commands`' checks; None where they do not."""
+        if template.cls is not Commands or sorted(template.names) != ["tick", "u", "u_bar", "x_bar"] \
+                or msg.run_id != self.run_id or not set(msg.ids) <= set(ids):
+            return None
+        try:
+            dims, n, m, lo, hi = self._shape(msg.ids)
+        except ProtocolError:
+            return None
+        if msg.x_bar.shape != (n,) or msg.u.shape != (m,):
+            return None
+        cuts, a, b = [], 0, 0
+        for i, (ni, mi) in zip(msg.ids, dims):
+            cuts.append((i, a, a + mi, b, b + ni))
+            a, b = a + mi, b + ni
+        at = tuple(template.names.index(f) for f in ("tick", "u", "x_bar", "u_bar"))
+        return _Quick(at, tuple(lo.tolist()), tuple(hi.tolist()), tuple(cuts))
+
+    def _quick_commands(self, q: "_Quick", template: Template, data: bytes, now: float) -> list | None:
+        """The common Commands, the running tick's, in the input boxes, each agent's next and none of them lost,
+        decoded by its key's template with the checks in Python floats; None for any other payload, which
+        `_commands` then judges. The same commands as `_commands` makes, to the bit (tests/test_sessions.py)."""
+        v = template.scan(data, floats=True)
+        if v is None:
+            return None
+        tick = v[q.at[0]]
+        if tick != self.world.tick or self.phase is not Phase.RUNNING:
+            return None
+        u, x_bar, u_bar = v[q.at[1]], v[q.at[2]], v[q.at[3]]
+        for x, lo, hi in zip(u if type(u) is tuple else u.tolist(), q.lo, q.hi):
+            if not lo <= x <= hi:
+                return None
+        last, lost = self.last_tick, self.lost
+        for i, *_ in q.cuts:
+            if tick <= last[i] or i in lost:
+                return None
+        if type(u) is tuple and type(x_bar) is tuple and type(u_bar) is tuple:  # one array, three views
+            buf = np.array(u + x_bar + u_bar)
+            buf.flags.writeable = False
+            m, n = len(u), len(x_bar)
+            u, x_bar, u_bar = buf[:m], buf[m:m + n], buf[m + n:]
+        else:
+            u, x_bar, u_bar = _ro(u), _ro(x_bar), _ro(u_bar)
+        out, rid = [], self.run_id
+        if len(q.cuts) == 1:
+            return self._command(_COMMAND(q.cuts[0][0], tick, u, x_bar, u_bar, rid), now)
+        for i, a, a1, b, b1 in q.cuts:
+            out += self._command(_COMMAND(i, tick, u[a:a1], x_bar[b:b1], u_bar[a:a1], rid), now)
         return out
 
     def _shape(self, ids: tuple[int, ...]) -> tuple:

@@ -1,6 +1,7 @@
 """The protocol sessions driven directly, without Zenoh, on the in-memory bus of tests/harness/bus.py."""
 from __future__ import annotations
 
+import pickle
 from dataclasses import replace
 
 import numpy as np
@@ -334,3 +335,68 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
         assert quick[1] == any(b[0] // rate != tick // rate for b in before)  # a solve may start
         hits += 1
     assert hits > 100
+
+
+@pytest.mark.parametrize("clock, layout", [("lockstep", ((1,), (2, 3))), ("realtime", ((1,), (2,), (3,))),
+                                           ("realtime", ((1, 2, 3),))])
+def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock, layout):
+    """PlantSession._quick_commands (a key's template, checks in Python floats) takes the common Commands and
+    gives way on the rest: fed the same stream of good, late, early, stale, out-of-the-box, non-finite and
+    foreign-run commands, a plant with it and one without return the same actions, keep the same books, record
+    the same bytes."""
+    from tubempc.protocol.messages import Commands, Ready
+    s = short(scn, steps=8)
+    plants = [PlantSession(s, des, RUN, clock=clock, run_id=RID) for _ in range(2)]
+    plants[1]._quickable = lambda *a: None  # the full path only
+    hits = []
+    quick = plants[0]._quick_commands
+    plants[0]._quick_commands = lambda *a: hits.append(quick(*a)) or hits[-1]
+    h, rng = plants[0].world.h, np.random.default_rng(5)
+
+    def both(f, *args):
+        outs = [getattr(p, f)(*args) for p in plants]
+        assert pickle.dumps(outs[0]) == pickle.dumps(outs[1]), f  # actions hold arrays: compared as bytes
+        return outs[0]
+
+    def books(p):
+        return ({i: (c.tick, c.u.tobytes(), c.x_bar.tobytes(), c.u_bar.tobytes()) for i, c in p.cmds.items()},
+                dict(p.last_tick), list(p.stats.latency), p.stats.rejected, p.complete_at, p.phase, p.world.tick)
+    both("start", 0.0)
+    both("receive_replies", [], 0.0)
+    for i in s.ids:
+        both("receive_liveliness", keys.agent_alive(RUN, i), True, 0.0)
+        both("receive_message", keys.ready(RUN, i),
+             encode(Ready(agent_id=i, neighbours=des.agents[i].neighbours, run_id=RID)), 0.0)
+    both("advance", 0.0)
+    spec = {a.id: a for a in s.agents}
+    now = 0.0
+    for k in range(s.steps * s.feedback_rate):
+        for ids in layout:
+            U = np.concatenate([spec[i].input_box for i in ids])
+            n = sum(spec[i].n for i in ids)
+            for _ in range(int(rng.integers(1, 4))):
+                u = rng.uniform(U[:, 0], U[:, 1]) * (3.0 if rng.random() < 0.1 else 1.0)
+                x_bar, u_bar = rng.normal(size=n), rng.normal(size=u.size)
+                tick = k + int(rng.choice([0, 0, 0, 0, 0, -1, 1]))
+                msg = Commands(tick=max(tick, 0), ids=ids, u=u, x_bar=x_bar, u_bar=u_bar,
+                               run_id=RID + (rng.random() < 0.05))
+                data = encode(msg)
+                if rng.random() < 0.05:  # a non-finite value where the template expects a float
+                    data = data.replace(np.asarray(u, "<f8").tobytes()[:8], np.asarray([np.nan], "<f8").tobytes())
+                now += 1e-4
+                both("receive_message", keys.cmds(RUN, ids), data, now)
+                assert books(plants[0]) == books(plants[1])
+            good = Commands(tick=k, ids=ids, u=U.mean(axis=1), x_bar=np.zeros(n), u_bar=np.zeros(U.shape[0]),
+                            run_id=RID)
+            both("receive_message", keys.cmds(RUN, ids), encode(good), now)  # so that a lockstep tick ends
+        if plants[0].t0 is not None:
+            now = max(now, plants[0].t0 + (k + 1) * h)
+        both("advance", now)
+        assert books(plants[0]) == books(plants[1])
+        if plants[0].phase == "draining":
+            break
+    for p in plants:
+        p.rec.flush() if p.rec._files else None
+    assert plants[0].rec.data.tobytes() == plants[1].rec.data.tobytes()
+    assert plants[0].world.X.tobytes() == plants[1].world.X.tobytes()
+    assert sum(x is not None for x in hits) > 30 * len(layout) and sum(x is None for x in hits) > 10
