@@ -38,6 +38,7 @@ class PlantProcess:
         self.pending: collections.deque = collections.deque()
         self.max_pending = 4 * len(scn.ids) + 16
         self.expect, self.came, self._tick = 1, set(), -1  # keys heard from per tick: the last tick's, this one's
+        self.later: collections.deque = collections.deque()  # plans kept for the loop's next pass (key, data, when)
 
     def run(self, progress=None, out_dir=None) -> float:
         """Run to the end; returns the loop's wall time (start of tick 0 to the last record).
@@ -50,7 +51,7 @@ class PlantProcess:
         with self.lock:
             acts = ps.start(time.monotonic())
         shell.perform(acts, self._replies)
-        shell.inbox.on_urgent = self._on_commands
+        shell.inbox.on_urgent, shell.inbox.on_lazy = self._on_commands, self._on_plan
         while shell.finished is None:
             with self.lock:
                 dl = ps.next_deadline()
@@ -61,6 +62,7 @@ class PlantProcess:
                     raise value
                 with self.lock:
                     self._drain()
+                    self._take_later()  # in the order they came
                     now = time.monotonic()
                     acts = [] if kind == "wake" else ps.receive_message(key, value, now) if kind == "msg" \
                         else ps.receive_liveliness(key, value, now)
@@ -77,6 +79,12 @@ class PlantProcess:
                 taken, self.taken = self.taken, []
             for a in taken + [acts]:
                 shell.perform(a)
+            if self.later and (not ps.plans_can_wait() or time.monotonic() - self.later[0][2] > self.world.h):
+                with self.lock:  # plans no tick's commands took in time (or the drain has begun)
+                    self._take_later()
+                    taken, self.taken = self.taken, []
+                for a in taken:
+                    shell.perform(a)
             if out_dir is not None and self.started and self.rec._files is None:
                 self.rec.stream(out_dir)  # only once the run is this plant's: a refused one writes nothing
             due = self.world.tick - (self.world.tick - rate // 2) % rate  # the last halfway tick reached
@@ -103,6 +111,31 @@ class PlantProcess:
                 urgent = urgent or any(type(a) not in DEFERRABLE for a in acts)
         return urgent
 
+    def _take_later(self) -> bool:
+        """The plans kept since they came into the session, each at the time it came (with `lock` held); their
+        actions wait in `taken`. True if one of them must not wait for the loop."""
+        urgent = False
+        while self.later:
+            key, data, at = self.later.popleft()
+            acts = self.session.receive_message(key, data, at)
+            if acts:
+                self.taken.append(acts)
+                urgent = urgent or any(type(a) not in DEFERRABLE for a in acts)
+        return urgent
+
+    def _on_plan(self, key: str, data: bytes) -> None:
+        """On the plans subscription's callback thread: kept while nothing waits on it
+        (`PlantSession.plans_can_wait`: a realtime run past tick 0), so that a burst of plans after a sampling
+        instant does not wake the loop once each, and taken when the next tick has all its commands (the agents
+        are idle then), else after the loop's next states went out; queued as before otherwise (or when too many
+        wait)."""
+        now = time.monotonic()
+        with self.lock:
+            if len(self.later) < self.max_pending and self.session.plans_can_wait():
+                self.later.append((key, data, now))
+                return
+        self.shell.inbox.put(("msg", key, data))
+
     def _on_commands(self, key: str, data: bytes) -> None:
         """On the commands subscription's callback thread: a process's Commands. In realtime past tick 0
         (`PlantSession.needs_commands_at_once`), kept until as many processes have sent as in the last tick,
@@ -119,6 +152,8 @@ class PlantProcess:
                 if len(self.came) < self.expect:
                     return
             wake = self._drain()  # this one among them when kept
+            if kept:  # the tick has its commands: the agents are done with it, the plans kept are taken now
+                wake = self._take_later() or wake
             if not kept:
                 acts = self.session.receive_message(key, data, now)
                 if acts:

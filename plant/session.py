@@ -177,7 +177,7 @@ class PlantSession(Machine):
             self.fire(Event.END)
             return [Finish("failed", f"another plant is already running run '{self.run}': choose another --run name")]
         run = self.run
-        return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run)),
+        return [Subscribe(keys.cmds_all(run), urgent=True), Subscribe(keys.plan_all(run), lazy=True),
                 Subscribe(keys.ready_all(run)),
                 Watch(keys.agent_alive_all(run)), Token(keys.plant_alive(run))]
 
@@ -468,6 +468,12 @@ class PlantSession(Machine):
         has them all. A later realtime tick needs its commands at its deadline only, so a shell may take them
         all there, in one pass, each with the time it came (`receive_message`'s `now`)."""
         return self.clock == "lockstep" or self.world.tick == 0
+
+    def plans_can_wait(self) -> bool:
+        """A plan (with its solve's record) may be taken at the loop's next pass, up to a tick after it came
+        (`receive_message`'s `now` its arrival): nothing waits on it while a realtime run is on past tick 0. In
+        lockstep, at the start and in the drain (which ends when the last plans are in) it is taken at once."""
+        return self.clock == "realtime" and self.phase in LIVE and self.world.tick > 0
 
     def wants_loop(self) -> bool:
         """The tick has every command and the next one starts when it is recorded: in lockstep, and at tick 0

@@ -12,9 +12,11 @@ from typing import Any
 @dataclass(frozen=True)
 class Subscribe:
     """urgent: the feedback path (states to an agent, commands to the plant): the shell hands these
-    messages over before anything else that is waiting."""
+    messages over before anything else that is waiting. lazy: nothing waits on these messages (the plant's
+    plans and their solve records): a shell may keep them for its loop's next pass instead of waking it."""
     key: str
     urgent: bool = False
+    lazy: bool = False
 
 
 @dataclass(frozen=True)

@@ -152,6 +152,7 @@ class Inbox:
         self._urgent: collections.deque = collections.deque()
         self._normal: collections.deque = collections.deque()
         self.on_urgent = None  # handler(key, data) run on Zenoh's receive thread instead of the urgent lane
+        self.on_lazy = None  # handler(key, data) of a lazy subscription's messages (the normal lane without one)
 
     def put(self, event, urgent: bool = False) -> None:
         (self._urgent if urgent else self._normal).append(event)  # before its token: a token always finds one
@@ -171,6 +172,20 @@ class Inbox:
         handler = self.on_urgent
         if handler is None:
             self.message_sink(sample, True)
+            return
+        key = ""
+        try:
+            key = str(sample.key_expr)
+            handler(key, sample.payload.to_bytes())
+        except BaseException as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
+            self.put(("error", key, exc))
+
+    def lazy_sink(self, sample) -> None:
+        """A lazy subscription's message (`Subscribe.lazy`): to `on_lazy` on the callback thread, which may keep
+        it for the loop's next pass; else queued like any other."""
+        handler = self.on_lazy
+        if handler is None:
+            self.message_sink(sample)
             return
         key = ""
         try:
@@ -235,7 +250,8 @@ class Shell:
                     self.refs[a.key] = self.refs.get(a.key, 0) + 1
                     if a.key not in self.subscribed:
                         self.subscribed.add(a.key)
-                        sink = self.inbox.urgent_sink if a.urgent else self.inbox.message_sink
+                        sink = self.inbox.urgent_sink if a.urgent else self.inbox.lazy_sink if a.lazy \
+                            else self.inbox.message_sink
                         sub = self.subscribers[a.key] = self.s.declare_subscriber(a.key, sink)
                         self.decls.append(sub)
                 case Unsubscribe():

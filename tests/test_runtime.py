@@ -1,6 +1,8 @@
 """The distributed runtime: real processes, real Zenoh sessions on loopback, ports of their own."""
 from __future__ import annotations
 
+import csv
+
 import json
 import os
 import signal
@@ -102,6 +104,10 @@ def test_realtime_meets_every_deadline(cluster, tmp_path):
     assert s["run"]["missed_commands"] == 0
     for ag in s["agents"].values():
         assert ag["max_tube_deviation"] <= ag["tube_radius"]
+    # every solve recorded once, though past tick 0 the plant takes plans at its next pass (PlantProcess._on_plan)
+    with open(c.out / "solves.csv") as fh:
+        rows = [(int(r["agent"]), int(r["step"])) for r in csv.DictReader(fh)]
+    assert sorted(rows) == [(i, k) for i in (1, 2, 3) for k in range(31)]
 
 
 def test_an_agent_that_dies_is_named_and_the_run_goes_on(tmp_path):
