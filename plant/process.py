@@ -102,21 +102,16 @@ class PlantProcess:
     def _drain(self) -> bool:
         """The commands kept since the last pass into the session, in order, each at the time it came (with
         `lock` held); their actions wait in `taken`. True if one of them must not wait for the loop."""
-        urgent = False
-        while self.pending:
-            key, data, at = self.pending.popleft()
-            acts = self.session.receive_message(key, data, at)
-            if acts:
-                self.taken.append(acts)
-                urgent = urgent or any(type(a) not in DEFERRABLE for a in acts)
-        return urgent
+        return self._take(self.pending)
 
     def _take_later(self) -> bool:
-        """The plans kept since they came into the session, each at the time it came (with `lock` held); their
-        actions wait in `taken`. True if one of them must not wait for the loop."""
+        """`_drain` of the plans kept since they came."""
+        return self._take(self.later)
+
+    def _take(self, kept: collections.deque) -> bool:
         urgent = False
-        while self.later:
-            key, data, at = self.later.popleft()
+        while kept:
+            key, data, at = kept.popleft()
             acts = self.session.receive_message(key, data, at)
             if acts:
                 self.taken.append(acts)

@@ -169,23 +169,16 @@ class Inbox:
         subscription's callbacks on a Python thread of its own; measured cheaper than Zenoh's receive threads
         calling Python directly, BENCHMARKS.md), so the loop is not woken for it; else queued first.  An
         exception of the handler goes to the loop as ("error", key, exc)."""
-        handler = self.on_urgent
-        if handler is None:
-            self.message_sink(sample, True)
-            return
-        key = ""
-        try:
-            key = str(sample.key_expr)
-            handler(key, sample.payload.to_bytes())
-        except BaseException as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
-            self.put(("error", key, exc))
+        self._hand(self.on_urgent, sample, True)
 
     def lazy_sink(self, sample) -> None:
         """A lazy subscription's message (`Subscribe.lazy`): to `on_lazy` on the callback thread, which may keep
         it for the loop's next pass; else queued like any other."""
-        handler = self.on_lazy
+        self._hand(self.on_lazy, sample, False)
+
+    def _hand(self, handler, sample, urgent: bool) -> None:
         if handler is None:
-            self.message_sink(sample)
+            self.message_sink(sample, urgent)
             return
         key = ""
         try:
