@@ -9,6 +9,7 @@ from __future__ import annotations
 import fcntl
 import functools
 import logging
+import operator
 import os
 import re
 import shutil
@@ -26,6 +27,7 @@ import numpy as np
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.solver")
+_reshape = np.ndarray.reshape
 GENERATION = 4  # of the edits to the generated SQP code (in the library name): 2 = tubempc_violation, 4 = tubempc_solve
 BACKGROUND = "TUBEMPC_COMPILE"  # "off": the default solver starts no compiler (libraries already cached are used)
 NICE = 19  # the background compiler's niceness: it must not delay a solve or a feedback tick
@@ -566,8 +568,9 @@ class CompiledSolver(_Compiled):
     interface as ocp._CasadiSolver."""
 
     def __init__(self, lib: Library, fn: ca.Function, unpack: np.ndarray | None = None,
-                 follow: "Followers | None" = None):
-        """unpack: the entries of x that are x_bar then u_bar (ocp.NominalOCP's layout; default: x as it is);
+                 follow: "Followers | None" = None, blocks: list[tuple[int, ...]] | None = None):
+        """unpack: the entries of x that are x_bar then u_bar (ocp.NominalOCP's layout; default: x as it is), and
+        blocks: the shapes of its consecutive parts (default: one, (len(unpack),));
         follow: functions of x evaluated after each solve (see Followers)."""
         self._ret = 0
         nx, ng, n_p = fn.nnz_out(0), fn.nnz_out(2), fn.nnz_out(5)
@@ -575,7 +578,7 @@ class CompiledSolver(_Compiled):
         nf = self._follow.size
         # every output in one buffer, in the result layout (see ocp.NominalOCP: x, g, lam_x, lam_g, a zero), then
         # tubempc_solve's (x_bar | u_bar, the followers, violation, iterations, status, return code), then f and
-        # lam_p: a solve's results are one copy of its first 3 nx + 2 ng + 5 + nf entries
+        # lam_p: a solve's results are one gather of its first 3 nx + 2 ng + 5 + nf entries (`_order`)
         self._n = 2 * nx + 2 * ng + 1
         self._flat = np.zeros(self._n + nx + nf + 4 + 1 + n_p)
         end = self._n + nx + nf + 4
@@ -585,6 +588,27 @@ class CompiledSolver(_Compiled):
         self._bind(lib.path, lib.name, [self._flat[at[i]:at[i] + fn.nnz_out(i)] for i in range(6)])
         self._head = self._flat[:self._n]
         self._all = self._flat[:end]
+        # the gathered copy: r, the unpack gather, each follower's output in row-major order, their flags, then
+        # violation, iterations, status, return code (the flags and those four: one tolist); views of it: r, x,
+        # lam_x, lam_g (_flat_parts), the unpack blocks and the followers, shaped (_parts, _follow_parts)
+        self._flat_parts = (slice(0, self._n), slice(0, nx), slice(nx + ng, 2 * nx + ng),
+                            slice(2 * nx + ng, 2 * nx + 2 * ng))
+        self._parts, at_b = [], self._n
+        for shape in blocks or [(nx,)]:
+            size = int(np.prod(shape))
+            self._parts.append((tuple(shape), slice(at_b, at_b + size)))
+            at_b += size
+        if at_b != self._n + nx:
+            raise ValueError(f"blocks {blocks} of {at_b - self._n} entries for an unpack of {nx}")
+        order, base, self._follow_parts = list(range(self._n + nx)), self._n + nx, []
+        for (flag, a, _), (rows, cols) in zip(self._follow.at, self._follow.shapes):
+            start = len(order)
+            order += [base + a + i + j * rows for i in range(rows) for j in range(cols)]
+            self._follow_parts.append(((rows, cols), slice(start, len(order))))
+        order += [base + flag for flag, _, _ in self._follow.at] + list(range(end - 4, end))
+        self._order = np.array(order, dtype=np.intp)
+        self._tail = slice(-len(self._follow_parts) - 4, None)
+        self._parts, self._follow_parts = tuple(zip(*self._parts)), tuple(zip(*self._follow_parts)) or ((), ())
 
     def _after_bind(self, lib) -> None:
         import ctypes
@@ -621,41 +645,52 @@ class CompiledSolver(_Compiled):
         return _SQP_STATUS.get(self._status.value, "Unknown"), int(self._iter.value)
 
     def solve(self, args: list[np.ndarray]) -> tuple:
-        """One solve as one call into C (tubempc_solve): (r = x, g, lam_x, lam_g, 0.0 in one new array, x_bar | u_bar
-        in a view of the same copy (the `unpack` gather), violation, status, iterations, the solve's
-        time in seconds, the followers' outputs (a view of the same copy; None without followers))."""
+        """One solve as one call into C (tubempc_solve): (r = x, g, lam_x, lam_g, 0.0 in one new read-only array,
+        views of the same copy: [x, lam_x, lam_g, the `unpack` gather's blocks], violation, status, iterations, the
+        solve's time in seconds, the followers' outputs (per follower a view of the same copy, shaped like
+        np.asarray of its DM, or None where it was not evaluated; None without followers))."""
         argv, last = self._argv, self._last
-        for i, a in enumerate(args):
-            if a is not last[i]:
-                argv[i] = a.ctypes.data if a.size else None
-                last[i] = a
+        if any(map(operator.is_not, args, last)):
+            for i, a in enumerate(args):
+                if a is not last[i]:
+                    argv[i] = a.ctypes.data if a.size else None
+                    last[i] = a
         t0 = time.perf_counter()
         self._ret = self._solve_c()
         elapsed = time.perf_counter() - t0
-        o = self._all.copy()
-        n, nx = self._n, self._nx
-        viol, iters, code, ret = o[-4:].tolist()
-        status = "Function_Evaluation_Failed" if ret else _SQP_STATUS.get(int(code), "Unknown")
-        return o[:n], o[n:n + nx], viol, status, int(iters), elapsed, o[n + nx:-4] if self._follow.size else None
+        o = self._all.take(self._order)
+        o.setflags(write=False)  # the plan's arrays are views of it
+        *flags, viol, iters, code, ret = o[self._tail].tolist()
+        status = "Function_Evaluation_Failed" if ret else _SQP_STATUS.get(code, "Unknown")  # 1.0 finds 1
+        r, *views = map(o.__getitem__, self._flat_parts)
+        views += map(_reshape, map(o.__getitem__, self._parts[1]), self._parts[0])
+        if not flags:
+            return r, views, viol, status, int(iters), elapsed, None
+        follow = list(map(_reshape, map(o.__getitem__, self._follow_parts[1]), self._follow_parts[0]))
+        if 0.0 in flags:  # a follower not evaluated (not compiled yet, or it failed)
+            follow = [v if flag == 1.0 else None for v, flag in zip(follow, flags)]
+        return r, views, viol, status, int(iters), elapsed, follow
 
 
 class Followers:
     """Compiled functions of a solve's x, evaluated in C right after it by tubempc_solve (one call per solve): row k
     of `table` is follower k's compiled function (its pointers, filled when it has switched to its library; 0: not
     compiled, skipped) and its inputs' offsets into x.  Their outputs come with the solve's results, each as
-    [1.0 if evaluated, its output] at `at[k]` of the followers' part (CompiledSolver.solve): the same compiled code
-    on the same numbers as calling it afterwards, so the same bits."""
+    [1.0 if evaluated, its output (column-major, of shape `shapes[k]`)] at `at[k]` of the followers' part, which
+    CompiledSolver.solve hands back as views: the same compiled code on the same numbers as calling it afterwards,
+    so the same bits."""
 
     def __init__(self, fns: list):
         """fns: (the function as called (a Switching to a CompiledFunction, or else never followed), its casadi
         Function (one dense output), the offsets into x of its inputs) each."""
         self.table = np.zeros((len(fns), FOLLOW_WIDTH), dtype=np.int64)
-        self.at, at = [], 0
+        self.at, self.shapes, at = [], [], 0
         for k, (fn, vm, offsets) in enumerate(fns):
             if len(offsets) > FOLLOW_IN or vm.n_out() != 1:
                 raise ValueError(f"a follower of {len(offsets)} inputs and {vm.n_out()} outputs (at most "
                                  f"{FOLLOW_IN}, and 1)")
             size = vm.nnz_out(0)
+            self.shapes.append((vm.size1_out(0), vm.size2_out(0)))
             self.table[k, 6:8] = len(offsets), size
             self.table[k, 8:8 + len(offsets)] = offsets
             self.at.append((at, at + 1, at + 1 + size))  # its flag, its output's start and end
@@ -824,14 +859,15 @@ def _start() -> bool:
 
 
 def switching_solver(vm, fn: ca.Function, key: str, wait: bool, source: Path | None = None,
-                     unpack: np.ndarray | None = None, follow: Followers | None = None) -> Switching:
+                     unpack: np.ndarray | None = None, follow: Followers | None = None,
+                     blocks: list | None = None) -> Switching:
     """The SQP solver `vm` (wrapping nlpsol fn), switching to its compiled library (see Switching);
-    source: fn serialized in the cache, if it is there; unpack, follow: see CompiledSolver."""
+    source: fn serialized in the cache, if it is there; unpack, follow, blocks: see CompiledSolver."""
     lib = library(_lib_dir() / f"sqp{GENERATION}-{key}-{fn.name()}.so", fn, True, start=wait or _start(),
                   nice=not wait, source=source)
     if wait and lib.error is not None:
         raise RuntimeError(f"solver 'sqpmethod-c': {lib.error}")
-    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn, unpack, follow), wait)
+    return Switching(vm, lib, lambda lb: CompiledSolver(lb, fn, unpack, follow, blocks), wait)
 
 
 def switching_function(fn: ca.Function, wait: bool):

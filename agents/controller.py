@@ -42,7 +42,7 @@ class TooManyNear(InfeasibleStart):
     """More agents near than the OCP has collision slots (stops the run like an infeasible start)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class PlanJob:
     """The inputs of one DFHOCP solve, as data: `NominalOCP.solve_job` solves it anywhere (in this
     process or a solver worker), `AgentController.complete` adopts the result."""
@@ -127,17 +127,17 @@ class AgentController:
         self._interval, self._loc_step = self.ocp.followers
         if COLD_START != "rollout" or d.terminal.K is not None:  # the t=0 guess's function, built here, not at step 0
             self.ocp._cold_start_fn(COLD_START, *self.ocp._cold_args)
-        self._ticks_shape = interval.size_out(0)
-        self._fo_interval, self._fo_loc = self.ocp._follow.at
         self._w0_u, self._w0_x = self.ocp.jb.w0[-a.n - a.m:-a.n], self.ocp.jb.w0[-a.n:]  # w0's u_loc, x_N+
+        self._w0_x_col = self._w0_x.reshape(a.n, 1)  # as loc_step's output (a column)
         # _neighbour_trajectories: row c of the job's Y (flat) and, per shift s, hold_shift's entries of a plan's x_bar
-        self._Y_rows = [self.ocp.jb.Y[c].reshape(-1) for c in range(len(neighbour_z))]
+        jb, nb = self.ocp.jb, len(neighbour_z)
+        self._Y_rows = [jb.Y[c].reshape(-1) for c in range(nb)]
         self._hold = [(np.minimum(np.arange(self.N + 1) + s, self.N)[:, None] * a.n + np.arange(a.n)).ravel()
                       for s in range(self.N + 1)]
-        self._hold_all: dict[tuple, np.ndarray] = {}  # the neighbours' shifts -> the gather of all their rows
-        self._Y_src = np.empty((len(neighbour_z) * (self.N + 1), a.n))  # their x_bar, stacked
-        self._Y_flat = self.ocp.jb.Y.reshape(-1)
-        assert np.shares_memory(self._Y_flat, self.ocp.jb.Y) or not self._Y_flat.size  # a view: written in place
+        self._hold_all: dict[tuple, np.ndarray] = {}  # the neighbours' shifts -> the gather of active and Y
+        self._Y_src_flat = np.empty(nb * (self.N + 1) * a.n + 1)  # their x_bar, stacked, then a 1.0 (active's)
+        self._Y_src_flat[-1] = 1.0
+        self._Y_src = self._Y_src_flat[:-1].reshape(nb * (self.N + 1), a.n)
         # K @ v for u_loc: ndarray.dot of a C-contiguous K runs the same BLAS gemv as matmul (the same bits:
         # compared on 120 000 random m x n cases, m <= 5, n <= 6) at half its call's cost
         K_np = np.asarray(d.terminal.K)
@@ -434,25 +434,25 @@ class AgentController:
             lam = (None, None)
         else:
             # w0: Appendix B's candidate, packed (= pack(*_candidate())): the tail of the last w, then u_loc and
-            # x_N+; the shifted multipliers (shift_duals): one gather from the last result
-            sol, w0, ocp = self._sol, jb.w0, self.ocp
+            # x_N+; the shifted multipliers (shift_duals) and x_init: one gather from the last result
+            sol, ocp = self._sol, self.ocp
             if sol.flat is not None:  # ocp.warm_start, inlined
                 sol.flat.take(ocp._warm_idx, out=ocp._warm_out)
             else:
-                w0[:-sw] = sol.w[sw:]
+                jb.w0[:-sw] = sol.w[sw:]
                 ocp.shift_duals(sol.lam_x, sol.lam_g, out=(jb.lam_x, jb.lam_g))
+                jb.x_init[:] = jb.w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
             xN = sol.w[-n:]
             np.subtract(self.u_ss, self._K_dot(xN - self.x_des), out=self._w0_u)  # u_loc, as _terminal_step
-            fo, (flag, a, b) = sol.follow, self._fo_loc  # x_N+: evaluated by the compiled solve (ocp.follower)
-            if fo is not None and fo[flag] == 1.0:
-                self._w0_x[:] = fo[a:b]
+            fo = sol.follow  # x_N+: evaluated by the compiled solve (ocp.follower 1)
+            if fo is not None and fo[1] is not None:
+                self._w0_x_col[:] = fo[1]
             else:
                 into = getattr(self._loc_step, "into", None)  # a compiled function writes it itself
                 if into is None:
                     self._w0_x[:] = _dense(self._loc_step, xN).ravel()
                 else:
                     into(self._w0_x, xN)
-            jb.x_init[:] = w0[:n]  # nominal successor, never reset to the measurement (Algorithm 2, step 3)
             lam = (jb.lam_x, jb.lam_g)
         active, late = jb.active, 0
         if self.neighbours:
@@ -461,9 +461,9 @@ class AgentController:
         if self.collide:
             jb.C[:], jb.lower[:] = self._collision_trajectories(step)
             collide = (jb.C, jb.lower)
-        jb.limits[:] = self.ocp.limits
-        return PlanJob(self.id, step, self.epoch, jb.x_init, jb.Y, active, w0=jb.w0, lam_x=lam[0], lam_g=lam[1],
-                       limits=jb.limits, late=late, collide=collide, buf=jb.flat)
+        # jb.limits: the OCP's (NominalOCP.set_limits)
+        return PlanJob(self.id, step, self.epoch, jb.x_init, jb.Y, active, jb.w0, *lam, jb.limits, late, collide,
+                       jb.flat)
 
     def complete(self, job: PlanJob, sol: Solution) -> tuple[Plan, SolveInfo] | None:
         """Adopt the solution of `job` as the plan of its step; None if the job is stale (its step was
@@ -502,6 +502,8 @@ class AgentController:
                             violation: float = 0.0, attempts: tuple = ()) -> Solution:
         """Appendix B's candidate as a Solution, with the shifted duals of the last one as its warm start."""
         xc, uc = self._candidate()
+        xc.setflags(write=False)
+        uc.setflags(write=False)
         return Solution(NominalOCP.pack(xc, uc), *self.ocp.shift_duals(self._sol.lam_x, self._sol.lam_g), xc, uc,
                         status, iterations, solve_time_s, violation, False, "candidate", attempts)
 
@@ -513,8 +515,8 @@ class AgentController:
         Y = np.empty((len(self.neighbours), N + 1, n)) if Y is None else Y
         active = np.empty(len(self.neighbours)) if active is None else active
         late = 0
-        usable, shifts = [], []
-        gather = Y is self.ocp.jb.Y  # every neighbour's plan of N + 1 points: one gather
+        usable, shifts, xs = [], [], []
+        gather = Y is self.ocp.jb.Y and active is self.ocp.jb.active  # every neighbour's plan of N + 1 points: one gather
         rank, mine, inbox, lost = self.rank, self.rank[self.id], self.inbox, self.lost
         for j in self.neighbours:  # _usable and _higher, inlined
             if j in lost:
@@ -533,16 +535,17 @@ class AgentController:
                     gather = False
                 else:
                     shifts.append(min(step - p.step, N))
+                    xs.append(p.x_bar)
         if gather and usable:
-            # the common case: every neighbour's plan, shifted, in one gather into the job buffer
+            # the common case: every neighbour's plan, shifted, and active = 1.0 in one gather into the job buffer
             shifts = tuple(shifts)
             idx = self._hold_all.get(shifts)
             if idx is None:
                 idx = self._hold_all[shifts] = np.concatenate(
-                    [self._hold[s] + c * (N + 1) * n for c, s in enumerate(shifts)])
-            np.concatenate([p.x_bar for p in usable], out=self._Y_src)
-            self._Y_src.take(idx, out=self._Y_flat)
-            active[:] = 1.0
+                    [np.full(len(shifts), self._Y_src.size)] + [self._hold[s] + c * (N + 1) * n
+                                                                for c, s in enumerate(shifts)])
+            np.concatenate(xs, out=self._Y_src)
+            self._Y_src_flat.take(idx, out=self.ocp.jb.active_Y)
             return Y, active, late
         for c, (j, p) in enumerate(zip(self.neighbours, usable)):
             active[c] = 0.0
@@ -573,15 +576,15 @@ class AgentController:
     def _adopt(self, step: int, sol: Solution, fallback: bool, late: int, status: str) -> tuple[Plan, SolveInfo]:
         self.fallbacks += int(fallback)
         self._sol = sol
-        f, fo, (flag, a, b) = self._interval, sol.follow, self._fo_interval  # at x_bar_0, u_bar_0 (w[:n + m])
-        if fo is not None and fo[flag] == 1.0:  # evaluated by the compiled solve (ocp.follower), as packed does
-            x_ticks = fo[a:b].reshape(self._ticks_shape, order="F").copy()
+        fo = sol.follow  # x_bar at the feedback ticks, from x_bar_0, u_bar_0 (w[:n + m])
+        if fo is not None and fo[0] is not None:  # evaluated by the compiled solve (ocp.follower 0), as packed does
+            x_ticks = fo[0]  # a read-only view of the solve's results
         else:
+            f = self._interval
             packed = getattr(f, "packed", None)
             x_ticks = packed(sol.w[:self.n + self.m]) if packed is not None else _dense(f, sol.x_bar[0], sol.u_bar[0])
-        x_ticks.setflags(write=False)  # its rows are the Outputs' x_bar
-        sol.x_bar.setflags(write=False)  # shared with the plan, read-only as a Plan's arrays are
-        sol.u_bar.setflags(write=False)
+            x_ticks.setflags(write=False)  # its rows are the Outputs' x_bar
+        # sol.x_bar, sol.u_bar: shared with the plan, read-only as a Plan's arrays are (every Solution's are)
         # Plan.trusted(agent_id, step, t, z_tilde, x_bar, u_bar, run_id=0, solve=None), positionally
         self.plan = _PLAN(self.id, step, step * self.delta, self.z_tilde, sol.x_bar, sol.u_bar, 0, None)
         plans = self.plans

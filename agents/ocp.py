@@ -91,7 +91,9 @@ class _CasadiSolver:
     def call(self, args: list[np.ndarray]) -> np.ndarray:
         """The results in one array: x, g, lam_x, lam_g, 0.0 (the layout NominalOCP reads)."""
         r = self.fn.call([a.tolist() for a in args])
-        return np.array(r[0].nonzeros() + r[2].nonzeros() + r[3].nonzeros() + r[4].nonzeros() + [0.0])
+        out = np.array(r[0].nonzeros() + r[2].nonzeros() + r[3].nonzeros() + r[4].nonzeros() + [0.0])
+        out.setflags(write=False)  # as codegen.CompiledSolver's
+        return out
 
     @staticmethod
     def violation(args, w: np.ndarray, g: np.ndarray) -> float:
@@ -108,9 +110,8 @@ class _CasadiSolver:
         return str(st.get("return_status", "")), int(st.get("iter_count", -1))
 
     def solve(self, args: list[np.ndarray]) -> tuple:
-        """One solve: (the results in one array, None (x_bar | u_bar: the caller's unpack), violation, status,
-        iterations, the solve's time in seconds, None (no followers)); codegen.CompiledSolver.solve in one call
-        into C."""
+        """One solve: (the results in one array, None (its views: the caller's), violation, status, iterations,
+        the solve's time in seconds, None (no followers)); codegen.CompiledSolver.solve in one call into C."""
         t0 = time.perf_counter()  # instrumentation only: never feeds back into the control
         r = self.call(args)  # w, g, lam_x, lam_g, 0.0
         elapsed = time.perf_counter() - t0
@@ -133,7 +134,7 @@ class Attempt(NamedTuple):  # a NamedTuple: built once per solve, several times 
     accepted: bool
 
 
-@dataclass
+@dataclass(slots=True)
 class Solution:
     w: np.ndarray
     lam_x: np.ndarray
@@ -148,13 +149,14 @@ class Solution:
     solver: str = ""  # the rung whose solution this is
     attempts: tuple[Attempt, ...] = ()
     flat: np.ndarray | None = None  # the solver's results, w, g, lam_x, lam_g, 0.0 (the arrays above are views)
-    follow: np.ndarray | None = None  # the OCP's followers at this w, evaluated by the compiled solve (see follower)
+    follow: list | None = None  # the OCP's followers at this w, evaluated by the compiled solve (see follower)
 
 
 @dataclass(frozen=True)
 class JobBuffer:
     """One solve's inputs in one preallocated float64 array `flat` (its bytes are the job a solver process
-    receives), and views of it.  p = [Y, C, ref] is itself one view: the solver's parameter argument."""
+    receives), and views of it.  p = [Y, C, ref] is itself one view: the solver's parameter argument.  In `flat`,
+    w0, lam_x, lam_g, x_init are adjacent (the warm start's one gather) and so are active, Y (the neighbours')."""
     flat: np.ndarray
     w0: np.ndarray  # (nw,) the primal warm start
     lam_x: np.ndarray  # (nw,) the multipliers' warm start (zeros: none)
@@ -166,20 +168,23 @@ class JobBuffer:
     active: np.ndarray  # (n_nb,) 1.0 where the pair constrains the solve
     limits: np.ndarray  # (n_nb,) the coupling limits
     lower: np.ndarray  # (M,) the collision rows' lower bounds
+    active_Y: np.ndarray  # active, then Y flat: one view
 
 
 def job_buffer(nw: int, ng: int, n: int, m: int, N: int, n_nb: int, slots: int, ref: np.ndarray) -> JobBuffer:
-    sizes = (("w0", nw), ("lam_x", nw), ("lam_g", ng), ("Y", n_nb * (N + 1) * n), ("C", slots * (N + 1) * 2),
-             ("ref", n + m), ("x_init", n), ("active", n_nb), ("limits", n_nb), ("lower", slots))
+    sizes = (("w0", nw), ("lam_x", nw), ("lam_g", ng), ("x_init", n), ("active", n_nb), ("Y", n_nb * (N + 1) * n),
+             ("C", slots * (N + 1) * 2), ("ref", n + m), ("limits", n_nb), ("lower", slots))
     flat = np.zeros(sum(k for _, k in sizes))
     at, v = 0, {}
     for name, k in sizes:
         v[name] = flat[at:at + k]
         at += k
     v["ref"][:] = ref
-    p = flat[2 * nw + ng:2 * nw + ng + v["Y"].size + v["C"].size + n + m]
+    at = 2 * nw + ng + n
+    p = flat[at + n_nb:at + n_nb + v["Y"].size + v["C"].size + n + m]
     return JobBuffer(flat, v["w0"], v["lam_x"], v["lam_g"], v["Y"].reshape(n_nb, N + 1, n),
-                     v["C"].reshape(slots, N + 1, 2), p, v["x_init"], v["active"], v["limits"], v["lower"])
+                     v["C"].reshape(slots, N + 1, 2), p, v["x_init"], v["active"], v["limits"], v["lower"],
+                     flat[at:at + n_nb + v["Y"].size])
 
 
 _COLD_FNS: dict[tuple, tuple] = {}  # cold-start functions, one per model, horizon and input box
@@ -249,7 +254,9 @@ class NominalOCP:
         lbw += list(x_box[:, 0])
         ubw += list(x_box[:, 1])
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
-        self._lbw_x, self._ubw_x = self._lbw.copy(), self._ubw.copy()  # with x_0 fixed, per solve (see solve)
+        self._bounds_x = np.concatenate([self._lbw, self._ubw])  # lbw | ubw with x_0 fixed, per solve (_solve)
+        self._lbw_x, self._ubw_x = self._bounds_x[:len(lbw)], self._bounds_x[len(lbw):]
+        self._x0_bounds = np.r_[0:n, len(lbw):len(lbw) + n].astype(np.intp)  # x_0's entries of both
         self.nw, self.ng = len(lbw), len(lbg)
         self._ubg_active: dict[bytes, np.ndarray] = {}  # active pattern -> ubg
         self._zeros = (np.zeros(self.nw), np.zeros(self.ng))
@@ -263,6 +270,7 @@ class NominalOCP:
         self._p_split = (Y.numel(), Y.numel() + (C.numel() if slots else 0))
         self._p = np.concatenate([np.zeros(self._p_split[1]), self._ref])
         self.jb = job_buffer(self.nw, self.ng, n, m, N, self.n_nb, slots, self._ref)  # prepare writes the job here
+        self.jb.limits[:] = self.limits  # kept by set_limits
         sw = n + m
         self._x_idx = np.array([[k * sw + i for i in range(n)] for k in range(N + 1)], dtype=np.intp)
         self._u_idx = np.array([[k * sw + n + i for i in range(m)] for k in range(N)], dtype=np.intp)
@@ -270,13 +278,15 @@ class NominalOCP:
         # shift_duals: stage k+1's multipliers at stage k, the last stage's repeated
         self._shift_x = np.r_[sw:N * sw, (N - 1) * sw:N * sw, N * sw:self.nw].astype(np.intp)
         self._shift_g = np.r_[sg:N * sg, (N - 1) * sg:N * sg, N * sg:self.ng].astype(np.intp)
-        # warm_start: [w0 | lam_x | lam_g] of the job buffer gathered from a result [w, g, lam_x, lam_g, 0] at once:
-        # w shifted by a stage (its last stage left to the caller: u_loc, x_N+), the multipliers by shift_duals
+        # warm_start: [w0 | lam_x | lam_g | x_init] of the job buffer gathered from a result [w, g, lam_x, lam_g, 0]
+        # at once: w shifted by a stage (its last stage left to the caller: u_loc, x_N+), the multipliers by
+        # shift_duals, x_init = the shifted w's x_0 (Algorithm 2, step 3: the nominal successor)
         nw, ng, zero = self.nw, self.ng, 2 * self.nw + 2 * self.ng
         self._warm_idx = np.concatenate([np.arange(sw, nw), np.full(sw, zero),  # w0 (its last stage: the caller's)
                                          np.full(n, zero), nw + ng + self._shift_x[n:],  # lam_x (x_0's: zero)
-                                         2 * nw + ng + self._shift_g]).astype(np.intp)
+                                         2 * nw + ng + self._shift_g, np.arange(sw, sw + n)]).astype(np.intp)
         self._warm_out = self.jb.flat[:self._warm_idx.size]  # warm_start's destination
+        self._r_parts = (slice(0, nw), slice(nw + ng, 2 * nw + ng), slice(2 * nw + ng, -1))  # w, lam_x, lam_g of r
         self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
         name = "ocp_sqpmethod" if solver in COMPILED else f"ocp_{solver.replace('-', '_')}"
@@ -288,7 +298,7 @@ class NominalOCP:
         if solver in COMPILED:  # the same solver, compiled (sqpmethod-c: before its first solve; auto: when ready)
             self.solver = codegen.switching_solver(self.solver, self.solver.fn, key, wait=solver == "sqpmethod-c",
                                                    source=cache.path(solver_entry(key)), unpack=self._xu_idx,
-                                                   follow=self._follow)
+                                                   follow=self._follow, blocks=[(N + 1, n), (N, m)])
         self._g = ca.Function("g", [self._nlp["x"], P], [self._nlp["g"]])
         self.ladder = ladder
         self._rescue: ca.Function | None = None  # built on first need, once
@@ -336,13 +346,11 @@ class NominalOCP:
         _COLD_FNS[key] = (f, fn)  # f kept alive, so that its id stays its own
         return fn
 
-    def follower(self, sol: "Solution", k: int) -> np.ndarray | None:
-        """Follower k's output at sol.w as the compiled solve evaluated it (a view), or None (not evaluated)."""
-        fo = sol.follow
-        if fo is None:
-            return None
-        flag, a, b = self._follow.at[k]
-        return fo[a:b] if fo[flag] == 1.0 else None
+    @staticmethod
+    def follower(sol: "Solution", k: int) -> np.ndarray | None:
+        """Follower k's output at sol.w as the compiled solve evaluated it (shaped like np.asarray of its DM, a
+        read-only view: codegen.CompiledSolver.solve), or None (not evaluated)."""
+        return None if sol.follow is None else sol.follow[k]
 
     def fast(self, fn: ca.Function):
         """fn itself, or fn compiled (codegen.CompiledFunction, switched to like the solver) when this OCP's
@@ -367,6 +375,7 @@ class NominalOCP:
     def set_limits(self, limits) -> None:
         """New coupling limits (they enter only the constraint bounds, so nothing is rebuilt)."""
         self.limits = np.asarray(limits, dtype=float)
+        self.jb.limits[:] = self.limits
         if self.n_nb:
             self._ubg[self._coupling_rows] = self.limits[None, :] ** 2
         self._ubg_active = {}
@@ -375,10 +384,6 @@ class NominalOCP:
         """(x_bar (N+1, n), u_bar (N, m)) of w: read-only views of one new array (one gather)."""
         xu = w.take(self._xu_idx)
         xu.setflags(write=False)
-        return self._split(xu)
-
-    def _split(self, xu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x_bar, u_bar) as views of x_bar | u_bar."""
         a = (self.N + 1) * self.n
         return xu[:a].reshape(self.N + 1, self.n), xu[a:].reshape(self.N, self.m)
 
@@ -396,8 +401,9 @@ class NominalOCP:
         return lx, lg
 
     def warm_start(self, sol: "Solution") -> bool:
-        """jb's w0 (but its last stage), lam_x and lam_g from the last solution: the tail of its w and its
-        shifted multipliers (shift_duals), in one gather; False for a solution without its result array."""
+        """jb's w0 (but its last stage), lam_x, lam_g and x_init from the last solution: the tail of its w, its
+        shifted multipliers (shift_duals) and its x_1, in one gather; False for a solution without its result
+        array."""
         if sol.flat is None:
             return False
         sol.flat.take(self._warm_idx, out=self._warm_out)
@@ -443,10 +449,8 @@ class NominalOCP:
         constraint violated by more than FEAS_TOL, whatever its status says), IPOPT from the same
         primal guess (RESCUE).  The returned Solution is the first accepted attempt, else the first
         one (whose point names the violated constraints as without the ladder), and lists every attempt.  Deterministic: the same inputs give the same attempts."""
-        jb, n = self.jb, self.n
-        lbw, ubw = self._lbw_x, self._ubw_x  # preallocated: nothing is rebuilt per solve
-        lbw[:n] = jb.x_init  # eq. (19b): x_bar(t_k) given
-        ubw[:n] = jb.x_init
+        jb = self.jb
+        self._bounds_x.put(self._x0_bounds, jb.x_init)  # eq. (19b): x_bar(t_k) given, in lbw and ubw (preallocated)
         ubg = self._ubg
         if self.n_nb:  # the coupling rows of inactive pairs relaxed, one ubg per pattern
             key = jb.active.tobytes()
@@ -461,7 +465,7 @@ class NominalOCP:
             if self._lbg_lower is None or self._lbg_lower[0] != lower:
                 self._lbg_lower = (lower, self.collision_bounds(jb.lower))
             lbg = self._lbg_lower[1]
-        args = [jb.w0, jb.p, lbw, ubw, lbg, ubg, jb.lam_x, jb.lam_g]  # the same arrays every solve
+        args = [jb.w0, jb.p, self._lbw_x, self._ubw_x, lbg, ubg, jb.lam_x, jb.lam_g]  # the same arrays every solve
         sol = self._attempt(self.solver, self.solver_name, args)
         if sol.accepted or not self.ladder:
             return sol
@@ -485,10 +489,12 @@ class NominalOCP:
         return self.solve(job.x_init, job.Y, job.active, job.w0, job.lam_x, job.lam_g, **collide)
 
     def _attempt(self, solver, name: str, args: list) -> Solution:
-        r, xu, viol, status, iters, elapsed, fo = solver.solve(args)  # r: w, g, lam_x, lam_g, 0.0; viol NaN: not finite
-        nw, ng = self.nw, self.ng
-        w, lam_x, lam_g = r[:nw], r[nw + ng:2 * nw + ng], r[2 * nw + ng:-1]
-        x, u = self.unpack(w) if xu is None else self._split(xu)  # xu: x_bar | u_bar, gathered in C
+        r, views, viol, status, iters, elapsed, fo = solver.solve(args)  # r: w, g, lam_x, lam_g, 0.0; viol NaN: not finite
+        if views is None:
+            w, lam_x, lam_g = map(r.__getitem__, self._r_parts)
+            x, u = self.unpack(w)
+        else:  # views of r and of x_bar, u_bar gathered in C
+            w, lam_x, lam_g, x, u = views
         accepted = viol <= FEAS_TOL  # judge by feasibility, not the status string
         return Solution(w, lam_x, lam_g, x, u, status, iters, elapsed, viol, accepted, name,
                         (Attempt(name, status, iters, elapsed, accepted),), r, fo)

@@ -122,17 +122,13 @@ class _Message:
     def positional(cls) -> Callable[..., Any]:
         """A constructor like `trusted` taking every field in SCHEMA order, positionally (for a hot path: no keyword
         dict; a field added to the class changes its arity, so a stale caller fails at once)."""
-        sets = tuple(getattr(cls, name).__set__ for name, _ in cls.SCHEMA)  # the slots' descriptors
-        new = object.__new__
-
-        def make(*values: Any) -> Any:
-            if len(values) != len(sets):
-                raise TypeError(f"{cls.__name__}: {len(values)} values for {len(sets)} fields")
-            c = new(cls)
-            for put, v in zip(sets, values):
-                put(c, v)
-            return c
-        return make
+        # the slots' descriptors, one call each, unrolled (as dataclasses writes __init__): no loop per message
+        env = {"new": object.__new__, "cls": cls} | {f"set{i}": getattr(cls, name).__set__
+                                                     for i, (name, _) in enumerate(cls.SCHEMA)}
+        names = [f"v{i}" for i in range(len(cls.SCHEMA))]
+        body = "".join(f"    set{i}(c, {v})\n" for i, v in enumerate(names))
+        exec(f"def {cls.__name__}({', '.join(names)}):\n    c = new(cls)\n{body}    return c\n", env)
+        return env[cls.__name__]
 
     def but(self, **changes: Any) -> Any:
         """A copy with `changes`, the other fields shared (`dataclasses.replace` without its copies and checks:

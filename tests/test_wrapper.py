@@ -14,6 +14,8 @@ from tubempc.agents.worker import decode_job, decode_solution, encode_job, encod
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.world import World
 
+from harness.background import COMPILED_PAPER
+
 
 @pytest.fixture(scope="module")
 def midway(scn, des):
@@ -49,6 +51,17 @@ def test_the_warm_start_is_the_candidate_and_the_shifted_multipliers(midway):
     assert np.array_equal(c.ocp.shift_duals(sol.lam_x, sol.lam_g)[0], lx)  # the candidate's, not gathered
     assert np.array_equal(job.x_init, sol.x_bar[1]) and job.active.tolist() == [1.0, 1.0]
     assert job.lam_x[c.n] != 0.0 and np.all(job.lam_x[:c.n] == 0.0)
+    assert job.limits.tobytes() == c.ocp.limits.tobytes()  # kept in the buffer by set_limits
+
+
+def test_every_plan_s_arrays_are_read_only(midway):
+    """A solve's x_bar, u_bar and x_bar at the feedback ticks, and the candidate's, are never written again."""
+    _, ctrls = midway
+    c = ctrls[1]
+    for plan, x_ticks in c.plans.values():
+        assert not (plan.x_bar.flags.writeable or plan.u_bar.flags.writeable or x_ticks.flags.writeable)
+    cand = c._candidate_solution("not ready in time")  # what candidate() adopts
+    assert not (cand.x_bar.flags.writeable or cand.u_bar.flags.writeable)
 
 
 def test_a_job_and_its_solution_cross_the_pipe_bit_for_bit(midway, des):
@@ -90,3 +103,24 @@ def test_a_job_without_a_buffer_is_solved_from_its_fields(midway):
                                                                                  "lam_g", "limits")}, buf=None)
     _, got = decode_job(encode_job(3, loose), {3: c.ocp})
     assert got.buf is None and c.ocp.solve_job(got).flat.tobytes() == ref
+
+
+@pytest.mark.background(COMPILED_PAPER)
+def test_the_compiled_solve_hands_back_views_of_one_copy(scn, des, background):
+    """sqpmethod-c: w, lam_x, lam_g, the plan's x_bar and u_bar and the followers' outputs (x_bar at the feedback
+    ticks, x_N+) are read-only views of one gathered copy per solve, C-contiguous, and the followers' are the bits
+    of calling their compiled functions afterwards."""
+    short = dataclasses.replace(scn, duration=1.0)
+    ctrls = in_process(short, des, "sqpmethod-c")
+    sim.closed_loop(short, des, ctrls, World(short), Recorder(short, des))
+    c = ctrls[2]
+    sol, (plan, x_ticks) = c._sol, c.plans[c.plan.step]
+    x_next = c.ocp.follower(sol, 1)
+    views = (sol.w, sol.lam_x, sol.lam_g, sol.x_bar, sol.u_bar, x_ticks, x_next)
+    assert plan.x_bar is sol.x_bar and x_ticks is c.ocp.follower(sol, 0)
+    for v in views:
+        assert v.base is sol.flat.base and not v.flags.writeable and v.flags.c_contiguous
+    n, m = c.n, c.m
+    assert x_ticks.tobytes() == c._interval.packed(sol.w[:n + m]).tobytes()
+    assert x_next.shape == (n, 1) and x_next.tobytes() == c._loc_step(sol.w[-n:]).tobytes()
+    assert np.array_equal(sol.x_bar, c.ocp.unpack(sol.w)[0]) and np.array_equal(sol.u_bar, c.ocp.unpack(sol.w)[1])
