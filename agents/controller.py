@@ -436,7 +436,7 @@ class AgentController:
             # w0: Appendix B's candidate, packed (= pack(*_candidate())): the tail of the last w, then u_loc and
             # x_N+; the shifted multipliers (shift_duals) and x_init: one gather from the last result
             sol, ocp = self._sol, self.ocp
-            if sol.flat is not None:  # ocp.warm_start, inlined
+            if sol.flat is not None:  # one take through the OCP's warm-start index (NominalOCP.__init__)
                 sol.flat.take(ocp._warm_idx, out=ocp._warm_out)
             else:
                 jb.w0[:-sw] = sol.w[sw:]

@@ -278,14 +278,15 @@ class NominalOCP:
         # shift_duals: stage k+1's multipliers at stage k, the last stage's repeated
         self._shift_x = np.r_[sw:N * sw, (N - 1) * sw:N * sw, N * sw:self.nw].astype(np.intp)
         self._shift_g = np.r_[sg:N * sg, (N - 1) * sg:N * sg, N * sg:self.ng].astype(np.intp)
-        # warm_start: [w0 | lam_x | lam_g | x_init] of the job buffer gathered from a result [w, g, lam_x, lam_g, 0]
+        # the warm start (AgentController.prepare): [w0 | lam_x | lam_g | x_init] of the job buffer gathered from a
+        # result [w, g, lam_x, lam_g, 0]
         # at once: w shifted by a stage (its last stage left to the caller: u_loc, x_N+), the multipliers by
         # shift_duals, x_init = the shifted w's x_0 (Algorithm 2, step 3: the nominal successor)
         nw, ng, zero = self.nw, self.ng, 2 * self.nw + 2 * self.ng
         self._warm_idx = np.concatenate([np.arange(sw, nw), np.full(sw, zero),  # w0 (its last stage: the caller's)
                                          np.full(n, zero), nw + ng + self._shift_x[n:],  # lam_x (x_0's: zero)
                                          2 * nw + ng + self._shift_g, np.arange(sw, sw + n)]).astype(np.intp)
-        self._warm_out = self.jb.flat[:self._warm_idx.size]  # warm_start's destination
+        self._warm_out = self.jb.flat[:self._warm_idx.size]  # the warm start's destination
         self._r_parts = (slice(0, nw), slice(nw + ng, 2 * nw + ng), slice(2 * nw + ng, -1))  # w, lam_x, lam_g of r
         self._lbg_lower: tuple[bytes, np.ndarray] | None = None  # the last collision lbg, by its lower bounds
         self._nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g), "p": P}
@@ -399,15 +400,6 @@ class NominalOCP:
         lx[:self.n] = 0.0  # x_0 is fixed by its bounds
         np.take(lam_g, self._shift_g, out=lg)
         return lx, lg
-
-    def warm_start(self, sol: "Solution") -> bool:
-        """jb's w0 (but its last stage), lam_x, lam_g and x_init from the last solution: the tail of its w, its
-        shifted multipliers (shift_duals) and its x_1, in one gather; False for a solution without its result
-        array."""
-        if sol.flat is None:
-            return False
-        sol.flat.take(self._warm_idx, out=self._warm_out)
-        return True
 
     def collision_bounds(self, lower: np.ndarray) -> np.ndarray:
         """lbg with the collision rows' lower bounds `lower` (M,): s_ij^2 of the agent in each slot, -inf when empty."""
