@@ -62,7 +62,7 @@ class PlantProcess:
                     raise value
                 with self.lock:
                     self._drain()
-                    self._take_later()  # in the order they came
+                    self._take(self.later)  # the plans kept, in the order they came
                     now = time.monotonic()
                     acts = [] if kind == "wake" else ps.receive_message(key, value, now) if kind == "msg" \
                         else ps.receive_liveliness(key, value, now)
@@ -81,7 +81,7 @@ class PlantProcess:
                 shell.perform(a)
             if self.later and (not ps.plans_can_wait() or time.monotonic() - self.later[0][2] > self.world.h):
                 with self.lock:  # plans no tick's commands took in time (or the drain has begun)
-                    self._take_later()
+                    self._take(self.later)
                     taken, self.taken = self.taken, []
                 for a in taken:
                     shell.perform(a)
@@ -103,10 +103,6 @@ class PlantProcess:
         """The commands kept since the last pass into the session, in order, each at the time it came (with
         `lock` held); their actions wait in `taken`. True if one of them must not wait for the loop."""
         return self._take(self.pending)
-
-    def _take_later(self) -> bool:
-        """`_drain` of the plans kept since they came."""
-        return self._take(self.later)
 
     def _take(self, kept: collections.deque) -> bool:
         urgent = False
@@ -148,8 +144,8 @@ class PlantProcess:
                     return
             wake = self._drain()  # this one among them when kept
             if kept:  # the tick has its commands: the agents are done with it, the plans kept are taken now
-                wake = self._take_later() or wake
-            if not kept:
+                wake = self._take(self.later) or wake
+            else:
                 acts = self.session.receive_message(key, data, now)
                 if acts:
                     self.taken.append(acts)

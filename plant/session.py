@@ -362,8 +362,6 @@ class PlantSession(Machine):
         else:
             u, x_bar, u_bar = _ro(u), _ro(x_bar), _ro(u_bar)
         out, rid = [], self.run_id
-        if len(q.cuts) == 1:
-            return self._command(_COMMAND(q.cuts[0][0], tick, u, x_bar, u_bar, rid), now)
         for i, a, a1, b, b1 in q.cuts:
             out += self._command(_COMMAND(i, tick, u[a:a1], x_bar[b:b1], u_bar[a:a1], rid), now)
         return out
