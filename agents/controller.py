@@ -146,6 +146,7 @@ class AgentController:
         self.plan: Plan | None = None  # the newest plan
         self.plans: dict[int, tuple[Plan, np.ndarray]] = {}  # step -> (plan, x_bar at its feedback ticks)
         self._floats: dict[int, tuple] = {}  # step -> (its plans entry, x_bar rows and u_bar[0] as floats)
+        self._packed: dict[int, tuple] = {}  # step -> (its plans entry, x_bar rows then u_bar[0], its address)
         self._sol: Solution | None = None
         self.lost: set[int] = set()  # neighbours that left the run: no longer coupled
         self.first_step = 0
@@ -412,6 +413,18 @@ class AgentController:
             self._floats.pop(step - 2, None)
         x_bar, u_bar, k = cached[1][sub], cached[2], self.k
         return [ub - k * (xi - xb) for ub, xi, xb in zip(u_bar, x, x_bar)], x_bar, u_bar  # kappa_i = -k_i (e - e_bar)
+
+    def plan_address(self, tick: int) -> int:
+        """The address of the plan of `tick`'s instant as agents/tick.c reads it: its x_bar rows at the period's
+        feedback ticks (rate x n), then u_bar[0] (m); contiguous float64, kept with the plan."""
+        step = tick // self.rate
+        entry = self.plans[step]
+        packed = self._packed.get(step)
+        if packed is None or packed[0] is not entry:
+            a = np.ascontiguousarray(np.concatenate([entry[1].ravel(), entry[0].u_bar[0]]), dtype=np.float64)
+            packed = self._packed[step] = (entry, a, a.ctypes.data)
+            self._packed.pop(step - 2, None)
+        return packed[2]
 
     def make_plan(self, step: int, x0: np.ndarray | None = None) -> tuple[Plan, SolveInfo]:
         """Solve the DFHOCP of instant `step` here (x0: the measurement, used at the first step only)."""

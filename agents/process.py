@@ -14,6 +14,7 @@ import time
 
 import zenoh
 
+from tubempc.agents import tick
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.problem.tube import DesignError, design_agent_cached
 from tubempc.agents.worker import make_solver
@@ -61,8 +62,8 @@ class AgentHost:
     actions in order, and is taken before `lock`, never after it.  A Query (which waits for replies from
     Zenoh's threads) is carried out by the loop only."""
 
-    def __init__(self, sessions: list[AgentSession], shell: Shell, solver):
-        self.sessions, self.shell = sessions, shell
+    def __init__(self, sessions: list[AgentSession], shell: Shell, solver, tick=None):
+        self.sessions, self.shell, self.tick = sessions, shell, tick  # tick: agents/tick.py's C tick, or None
         self.by_id = {s.id: s for s in sessions}
         self.done: dict[int, object] = {}
         self.jobs: dict[int, object] = {}  # agent id -> its job out with the solver
@@ -162,21 +163,29 @@ class AgentHost:
             self.shell.inbox.put(("msg", key, data))
             return
         now = time.monotonic()
-        with self.lock:
-            live = [s for s in self.sessions if s.id not in self.done]
-            quick = quick_commands(live, self.by_id, data, self.templates) if live else None
-            if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
-                self.out.append((live[0], [quick[0]]))
-                wake = quick[1] and self._wanted()
+        got = self.sending.acquire(timeout=0.002)  # else the loop is carrying out a query, and sends after it
+        try:
+            direct = None
+            with self.lock:
+                live = [s for s in self.sessions if s.id not in self.done]
+                quick = quick_commands(live, self.by_id, data, self.templates, self.tick) if live else None
+                if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
+                    if got and not self.out:
+                        direct = quick[0]  # nothing before it to keep in order
+                    else:
+                        self.out.append((live[0], [quick[0]]))
+                    wake = quick[1] and self._wanted()
+                else:
+                    for s in live:
+                        self._take(s, s.receive_message(key, data, now) + s.respond(now))
+                    wake = self._wanted()
+            if direct is not None:
+                self.shell.publish(direct)
+                sent = True
             else:
-                for s in live:
-                    self._take(s, s.receive_message(key, data, now) + s.respond(now))
-                wake = self._wanted()
-        sent = False
-        if self.sending.acquire(timeout=0.002):  # else the loop is carrying out a query, and sends after it
-            try:
-                sent = self._flush(simple_only=True)
-            finally:
+                sent = got and self._flush(simple_only=True)
+        finally:
+            if got:
                 self.sending.release()
         if wake or not sent:
             self.shell.inbox.put(("wake", key, None))
@@ -270,6 +279,7 @@ def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_c
          join_timeout: float = JOIN_TIMEOUT, solve_in: str = "worker", rt_priority: int | None = None) -> None:
     sessions = [build_session(scn, i, run, solver, join_timeout) for i in agent_ids]
     conf = config(listen, connect, zenoh_config, mode)
+    tk = tick.make()  # compiled once per cache
     placement = make_solver(solve_in, {s.id: s.ctrl_ready.ocp for s in sessions})  # forks before Zenoh starts
     try:
         set_rt_priority(rt_priority)  # this thread and Zenoh's; the solver process, forked, stays SCHED_OTHER
@@ -277,7 +287,7 @@ def main(scn: Scenario, agent_ids: list[int], run: str, listen, connect, zenoh_c
         try:
             shell = Shell(session, log)
             try:
-                AgentHost(sessions, shell, placement).run()
+                AgentHost(sessions, shell, placement, tk).run()
             finally:
                 shell.close()
         finally:

@@ -23,8 +23,10 @@ replaced by the Appendix B candidate, published as this agent's plan of that ste
 """
 from __future__ import annotations
 
+import ctypes
 import functools
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +43,9 @@ from tubempc.protocol.codec import ProtocolError, Template, decode, encode, enco
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
+
+if TYPE_CHECKING:
+    from tubempc.agents.tick import Tick
 
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
@@ -70,16 +75,27 @@ def commands_message(answers: list[Answer], ids, templates: dict | None = None) 
     return out
 
 
-def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: dict) -> tuple[Publish, bool] | None:
+def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: dict,
+                   tk: "Tick | None" = None) -> tuple[Publish, bool] | None:
     """The common tick of a host's live sessions, all at once: a States payload of the shape of the last one
     (the first session's template) that is every session's common tick (`AgentSession.quick`), answered with the
     Commands of the shape of the host's last one (`templates`, as `commands_message` keeps them), in Python
     floats and by template: what `receive_message`, `respond` and `commands_message` return for it, bit for bit
     (tests/test_sessions.py), with neither a message object nor a NumPy call. Returns the Publish and whether the
-    tick starts a sampling period (a solve may start); None: the full path decides."""
+    tick starts a sampling period (a solve may start); None: the full path decides. tk: agents/tick.py's C tick,
+    the same bytes again, where it takes the templates."""
     s0 = sessions[0]
     st = s0._states_template
-    vals = st.scan(data, floats=True) if st is not None else None
+    if st is None:
+        return None
+    if tk is not None:
+        key = _cmds_key(s0.run, tuple(ids))
+        ct = templates.get(key)
+        if ct is None:
+            return None
+        if (tk.st is st and tk.ct is ct) or tk.bind(st, ct, sessions):
+            return _quick_c(sessions, data, st, ct, key, tk)
+    vals = st.scan(data, floats=True)
     if vals is None:
         return None
     got = dict(zip(st.names, vals))
@@ -108,6 +124,30 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
         starts = starts or s.last_tick // s.ctrl.rate != tick // s.ctrl.rate
         s.last_tick, s.waiting_since = tick, None
     return Publish(key, out, droppable=s0.clock == "realtime", urgent=True), starts
+
+
+def _quick_c(sessions: list["AgentSession"], data: bytes, st: Template, ct: Template, key: str,
+             tk: "Tick") -> tuple[Publish, bool] | None:
+    """quick_commands by agents/tick.c: the same checks in the same order, the arithmetic and the bytes in C."""
+    floats, ints, out = tk.addr
+    if tk.scan(tk.sprog, data, len(data), ints, floats, tk.fcap) < 0:
+        return None
+    tick, run_id, lost = int(tk.ints[tk.tick_at]), st.fixed["run_id"], st.fixed["lost"]
+    plans = tk.plans
+    for i, s in enumerate(sessions):
+        if s.id in lost or not s.quick(tick, run_id):
+            return None
+        plans[i] = s.ctrl.plan_address(tick)
+    if ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tk.ids or len(sessions) != len(tk.ids):
+        return None
+    n = tk.answer(tk.cprog, tick, floats, len(sessions), *tk.addr3, out, tk.cap)
+    if n < 0:
+        return None
+    starts = False
+    for s in sessions:
+        starts = starts or s.last_tick // s.ctrl.rate != tick // s.ctrl.rate
+        s.last_tick, s.waiting_since = tick, None
+    return Publish(key, ctypes.string_at(out, n), droppable=sessions[0].clock == "realtime", urgent=True), starts
 
 
 @functools.lru_cache(maxsize=64)

@@ -4,9 +4,10 @@
 
 The scenario runs on the in-memory bus of the tests (real sessions, controllers and solvers) until its agents are
 running; then, for each of `--repeat` rounds, every hosted session takes the same tick's States and answers it, in
-two ways, alternating: "full", what the host's `_route` does (`receive_message`, `respond`, and one Commands for
-them by `commands_message`), and "quick", what agents/process.py does first (`quick_commands`: the common tick by
-template, in Python floats, the same bytes). Prints the minimum and median CPU µs (thread_time) per tick over the
+three ways, alternating: "full", what the host's `_route` does (`receive_message`, `respond`, and one Commands for
+them by `commands_message`), "quick", `quick_commands` in Python (the common tick by template, in Python floats,
+the same bytes), and "c", what agents/process.py does first (`quick_commands` by agents/tick.c, where a C compiler
+is). Prints the minimum and median CPU µs (thread_time) per tick over the
 rounds for each: the part of a tick's CPU that is this project's Python, the rest being Zenoh's delivery
 (bench_tick_cpu.py's floor).
 """
@@ -63,6 +64,11 @@ def main() -> None:
     except ImportError:  # older trees
         quick_commands = None
     ids = [s.id for s in hosted]
+    try:
+        from tubempc.agents import tick as c_tick
+        tk = c_tick.make()
+    except ImportError:  # older trees
+        tk = None
 
     def full(data):
         for s in hosted:
@@ -70,11 +76,14 @@ def main() -> None:
         answers = [a for s in hosted for a in s.respond(0.0)]
         return commands_message(answers, ids, *with_templates)[0].data
 
-    def quick(data):
-        out = quick_commands(hosted, ids, data, templates)
+    def quick(data, tk=None):
+        out = quick_commands(hosted, ids, data, templates, *((tk,) if tk is not None else ()))
         if out is None:
             raise RuntimeError("the common tick gave way")
         return out[0].data
+
+    def in_c(data):
+        return quick(data, tk)
 
     for s in hosted:
         s.last_tick = rate - 1
@@ -83,7 +92,12 @@ def main() -> None:
         s.last_tick = rate - 1
     if quick_commands is not None and quick(payloads[0]) != first:
         raise RuntimeError("quick_commands and the full path differ")
-    paths = {"full": full} | ({"quick": quick} if quick_commands is not None else {})
+    for s in hosted:
+        s.last_tick = rate - 1
+    if tk is not None and in_c(payloads[0]) != first:
+        raise RuntimeError("the C tick and the full path differ")
+    paths = {"full": full} | ({"quick": quick} if quick_commands is not None else {}) | (
+        {"c": in_c} if tk is not None else {})
     per_tick: dict[str, list[float]] = {name: [] for name in paths}
     for _ in range(args.repeat):
         for name, path in paths.items():

@@ -79,10 +79,13 @@ class PlantProcess:
                 taken, self.taken = self.taken, []
             for a in taken + [acts]:
                 shell.perform(a)
-            if self.later and (not ps.plans_can_wait() or time.monotonic() - self.later[0][2] > self.world.h):
-                with self.lock:  # plans no tick's commands took in time (or the drain has begun)
-                    self._take(self.later)
-                    taken, self.taken = self.taken, []
+            if self.later:
+                with self.lock:  # plans no tick's commands took in time (or the drain has begun); checked under the
+                    # lock: the commands' callback takes them too
+                    taken = []
+                    if self.later and (not ps.plans_can_wait() or time.monotonic() - self.later[0][2] > self.world.h):
+                        self._take(self.later)
+                        taken, self.taken = self.taken, []
                 for a in taken:
                     shell.perform(a)
             if out_dir is not None and self.started and self.rec._files is None:

@@ -233,10 +233,7 @@ class Shell:
         for a in actions:
             match a:
                 case Publish():
-                    pub = self.pubs.get((a.key, a.droppable, a.urgent))
-                    if pub is None:
-                        pub = self._publisher(a)
-                    pub.put(a.data)
+                    self.publish(a)
                 case Answer():
                     self.answers.append(a)
                 case Subscribe():
@@ -280,6 +277,12 @@ class Shell:
                         self.finished = a
                 case _:
                     raise TypeError(f"unknown action {a!r}")
+
+    def publish(self, a: Publish) -> None:
+        pub = self.pubs.get((a.key, a.droppable, a.urgent))
+        if pub is None:
+            pub = self._publisher(a)
+        pub.put(a.data)
 
     def _publisher(self, a):
         with self._declaring:

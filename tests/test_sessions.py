@@ -4,6 +4,7 @@ from __future__ import annotations
 import pickle
 from dataclasses import replace
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -284,12 +285,21 @@ def test_the_phase_tables_reach_every_phase_end_anywhere_and_refuse_the_rest(m):
     assert machine.fire(m.Event.END) == "done"  # the shells compare phases with strings
 
 
+@pytest.mark.parametrize("in_c", [False, True], ids=["python", "c"])
 @pytest.mark.parametrize("clock, hosted", [("lockstep", (1,)), ("realtime", (1,)), ("realtime", (2, 3))])
-def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, clock, hosted):
-    """quick_commands (what an agent process answers a States with) gives way, or returns exactly the Commands
-    bytes and leaves exactly the bookkeeping of receive_message + respond + commands_message, over ticks near the
-    last one, lost agents, another run's id and non-finite states."""
+def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, clock, hosted, in_c):
+    """quick_commands (what an agent process answers a States with), in Python or by agents/tick.c, gives way, or
+    returns exactly the Commands bytes and leaves exactly the bookkeeping of receive_message + respond +
+    commands_message, over ticks near the last one, lost agents, another run's id and non-finite states."""
+    from tubempc.agents import tick as c_tick
     from tubempc.protocol.actions import Answer
+    tk, in_tk = None, []
+    if in_c:
+        tk = c_tick.make()
+        if tk is None:
+            pytest.skip("no C compiler here: the feedback tick runs in Python")
+        answer = tk.answer
+        tk.answer = lambda *a: in_tk.append(answer(*a)) or in_tk[-1]
     s = short(scn, steps=3)
     bus, plant, peers = on_bus(s, des, clock=clock)
     while not all(p.s.phase == "running" and p.s.ctrl.has_plan(1) and p.s.ctrl.has_plan(2) for p in peers.values()):
@@ -322,8 +332,10 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
                      run_id=host[0].run_id + (rng.random() < 0.05), lost=(hosted[0],) if rng.random() < 0.05 else ())
         data = encode(sts) if np.isfinite(x).all() else encode(replace(sts, x=x0)).replace(
             np.asarray(x0, "<f8").tobytes(), np.asarray(x, "<f8").tobytes())
+        if rng.random() < 0.05:  # the tick in a wider form than msgpack's shortest: not canonical
+            data = data.replace(b"\xa4tick" + msgpack.packb(sts.tick), b"\xa4tick\xcd" + sts.tick.to_bytes(2, "big"))
         before = books()
-        quick = quick_commands(host, hosted, data, templates)
+        quick = quick_commands(host, hosted, data, templates, tk)
         if quick is None:
             assert books() == before  # gave way and changed nothing
             continue
@@ -335,6 +347,7 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
         assert quick[1] == any(b[0] // rate != tick // rate for b in before)  # a solve may start
         hits += 1
     assert hits > 100
+    assert not in_c or sum(n > 0 for n in in_tk) == hits  # every hit was tick.c's
 
 
 @pytest.mark.parametrize("clock, layout", [("lockstep", ((1,), (2, 3))), ("realtime", ((1,), (2,), (3,))),

@@ -10,6 +10,7 @@ from dataclasses import replace
 
 from tubempc import sim
 from tubempc.agents.controller import AgentController, in_process
+from tubempc.agents import tick
 from tubempc.agents.session import LIVE, AgentSession, Phase, commands_message, quick_commands
 from tubempc.plant.recorder import Recorder
 from tubempc.plant.session import PlantSession
@@ -43,6 +44,7 @@ class Peer:
         self.logs: list[str] = []
         self.observed: list = []
         self.templates: dict = {}  # its last Commands, as an agent process keeps them (AgentHost.templates)
+        self.tick = tick.make() if isinstance(session, AgentSession) else None  # its C tick (AgentHost.tick)
 
 
 class Bus:
@@ -119,7 +121,7 @@ class Bus:
                 kind, key, value = p.inbox.popleft()
                 moved = True
                 if kind == "msg" and isinstance(p.s, AgentSession) and key == p.s._key_states:
-                    quick = quick_commands([p.s], [p.s.id], value, p.templates)  # as agents/process.py
+                    quick = quick_commands([p.s], [p.s.id], value, p.templates, p.tick)  # as agents/process.py
                     if quick is not None:
                         self.perform(p, [quick[0]])
                         continue

@@ -1,0 +1,156 @@
+"""The common feedback tick in C: agents/tick.c, compiled once per cache by the system compiler, called through
+ctypes from `agents.session.quick_commands`.
+
+In a realtime run the feedback tick wakes an agent process whose caches the other processes have emptied; there
+each line of Python costs several times what it costs warm (BENCHMARKS.md, "The tick in C"). The C path scans
+the States, computes eq. (15) and renders the Commands in two calls, the same bytes as the Python path
+(tests/test_sessions.py); the session's checks stay in Python. Without a compiler, with TUBEMPC_TICK=python, or
+for a template it does not take, the Python path answers.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import logging
+import os
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.problem import cache
+
+log = logging.getLogger("tubempc.agent")
+SOURCE = Path(__file__).with_name("tick.c")
+FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math"]  # no fused multiply-add: eq. (15)'s bits
+KINDS = {"i": 0, "f": 1, "a": 2}
+SOURCES = {"tick": 0, "u": 1, "x_bar": 2, "u_bar": 3}  # tk_answer's fields of a Commands
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+
+
+@functools.cache
+def _library() -> ctypes.CDLL | None:
+    """tick.c compiled (into the cache, or a temporary folder without one) and loaded; None, with the reason in the
+    log, where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a big-endian host)."""
+    if os.environ.get("TUBEMPC_TICK") == "python" or sys.byteorder != "little":
+        return None
+    cc = os.environ.get("CC", "gcc")
+    try:
+        code = SOURCE.read_bytes()
+    except OSError as exc:
+        log.info("the feedback tick runs in Python: %s", exc)
+        return None
+    name = f"tick-{cache.key(code, cc, ' '.join(FLAGS))}.so"
+    lib = cache.path(name)
+    tmp = None
+    try:
+        if lib is None or not lib.exists():
+            if shutil.which(cc) is None:
+                log.info("the feedback tick runs in Python: no C compiler '%s'", cc)
+                return None
+            if lib is None:
+                tmp = tempfile.TemporaryDirectory(prefix="tubempc-tick-")
+                lib = Path(tmp.name) / name
+            lib.parent.mkdir(parents=True, exist_ok=True)
+            part = lib.with_name(f"{name}.{os.getpid()}.part")
+            r = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(part)], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, timeout=60)
+            if r.returncode:
+                part.unlink(missing_ok=True)
+                log.info("the feedback tick runs in Python: '%s' failed: %s", cc,
+                         " ".join(r.stderr.decode(errors="replace").split())[:300])
+                return None
+            part.replace(lib)  # atomic: concurrent builds agree
+        return _bind(ctypes.CDLL(str(lib)))
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.info("the feedback tick runs in Python: %s", exc)
+        return None
+    finally:
+        if tmp is not None:
+            tmp.cleanup()  # the library stays mapped
+
+
+def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
+    lib.tk_scan.restype = _I
+    lib.tk_scan.argtypes = [ctypes.c_char_p, ctypes.c_char_p, _I, _P, _P, _I]
+    lib.tk_answer.restype = _I
+    lib.tk_answer.argtypes = [ctypes.c_char_p, _I, _P, _I, _P, _P, _P, _P, _I]
+    return lib
+
+
+def program(template, sources: dict | None = None) -> bytes | None:
+    """A template as tick.c reads it; sources: each varying field's source for tk_answer (None: scan only).
+    None for a template that has a field it does not take."""
+    out = [struct.pack("<I", len(template.parts))]
+    for before, name, kind, extra in template.parts:
+        src = 0 if sources is None else sources.get(name)
+        if src is None or (kind == "a" and len(extra[0]) != 1):
+            return None
+        out += [struct.pack("<I", len(before)), before, struct.pack("<BBI", KINDS[kind], src,
+                                                                    extra[1] if kind == "a" else 0)]
+    out += [struct.pack("<I", len(template.tail)), template.tail]
+    return b"".join(out)
+
+
+class Tick:
+    """One agent process's C tick: the programs of the current States and Commands templates, and buffers that
+    the two calls share (`quick_commands` uses it; one feedback handler at a time, under the host's lock)."""
+
+    def __init__(self, lib: ctypes.CDLL, cap: int = 65536 + 64):
+        self.scan, self.answer = lib.tk_scan, lib.tk_answer
+        self.st = self.ct = self.sprog = self.cprog = None
+        self.ids: tuple = ()
+        self.fcap = 4096
+        self.floats = np.zeros(self.fcap)
+        self.ints = np.zeros(64, dtype=np.int64)
+        self.out = np.zeros(cap // 8 + 1)
+        self.cap = cap
+        self.addr = (self.floats.ctypes.data, self.ints.ctypes.data, self.out.ctypes.data)
+        self.meta = self.plans = self.k = None
+        self.tick_at = self.x_at = 0
+
+    def bind(self, st, ct, sessions) -> bool:
+        """Programs and tables for this States template, Commands template and hosted sessions; False where the
+        C path does not apply."""
+        self.st = self.ct = None
+        sprog, cprog = program(st), program(ct, SOURCES)
+        names = [(name, kind, extra) for _, name, kind, extra in st.parts]
+        if sprog is None or cprog is None or "tick" not in st.names or "x" not in st.names \
+                or sum(1 for _, kind, _ in names if kind == "i") > len(self.ints):
+            return False
+        floats_before, ints_before = 0, 0
+        for name, kind, extra in names:
+            if name == "tick":
+                self.tick_at = ints_before
+            if name == "x":
+                self.x_at = floats_before
+            if kind == "i":
+                ints_before += 1
+            else:
+                floats_before += 1 if kind == "f" else extra[1]
+        if floats_before > self.fcap:
+            return False
+        meta = []
+        for s in sessions:
+            a, b = s._offset
+            n, m = b - a, s.ctrl.m
+            if m > n:
+                return False
+            meta += [self.x_at + a, n, m, s.ctrl.rate]
+        self.meta = np.array(meta, dtype=np.int64)
+        self.plans = (ctypes.c_void_p * len(sessions))()
+        self.k = np.array([float(s.ctrl.k) for s in sessions])
+        self.addr3 = (self.meta.ctypes.data, ctypes.addressof(self.plans), self.k.ctypes.data)
+        self.sprog, self.cprog, self.st, self.ct = sprog, cprog, st, ct
+        self.ids = tuple(s.id for s in sessions)
+        return True
+
+
+def make() -> Tick | None:
+    lib = _library()
+    return Tick(lib) if lib is not None else None
