@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_tick_cpu.py SCENARIO [--agents-per-process K] [--window 3] [--rounds 1] [--threads]
 
 1. `tubempc run SCENARIO --clock realtime --rerun off`: once the plant's trajectory grows, the CPU time of every
-   process (user + system, all threads, from /proc through psutil) is sampled over `--window` seconds of the
+   process (its threads' time on the CPU, from /proc/<pid>/task/*/schedstat, in ns) is sampled over `--window` s of the
    steady state; per tick = CPU / (window / h), h = delta / feedback_rate. Missed commands from summary.json.
 2. The floor, in the same invocation and the same layout: a bare plant process that puts one message per tick
    (the size of `States`) and takes the answers, and as many bare responder processes as the run has agent
@@ -30,50 +30,52 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def _cpu(p) -> float:
-    t = p.cpu_times()
-    return t.user + t.system
+def _kind(pid: int, tid: int, comm: str) -> str:
+    """main, Zenoh's rx, tx, net, acc... (their names less the number), other Python threads as 'py'."""
+    kind = "main" if tid == pid else comm.rstrip("0123456789").rstrip("-") or "?"
+    return "py" if kind in ("python", "Thread", "tubempc-solver-reader") else kind
 
 
-def _threads(p) -> dict[str, float]:
-    """CPU seconds of a process's threads by kind: main, and Zenoh's rx, tx, net, acc... (their names less
-    the number), other Python threads as 'py'."""
-    out: dict[str, float] = {}
-    for t in p.threads():
+def _tasks(p) -> dict[int, tuple[str, float]]:
+    """Every thread of a process: tid -> (kind, CPU seconds), from /proc/<pid>/task/<tid>/schedstat (nanoseconds on
+    the CPU; /proc's stat counts 10 ms ticks, too coarse for a thread's few µs a tick), else psutil's times."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{p.pid}/task")
+    except OSError:
+        tids = []
+    for tid in tids:
         try:
-            comm = Path(f"/proc/{p.pid}/task/{t.id}/comm").read_text().strip()
-        except OSError:
+            ns = int(Path(f"/proc/{p.pid}/task/{tid}/schedstat").read_text().split()[0])
+            comm = Path(f"/proc/{p.pid}/task/{tid}/comm").read_text().strip()
+        except (OSError, ValueError, IndexError):
             continue
-        kind = "main" if t.id == p.pid else comm.rstrip("0123456789").rstrip("-") or "?"
-        kind = "py" if kind in ("python", "Thread", "tubempc-solver-reader") else kind
-        out[kind] = out.get(kind, 0.0) + t.user_time + t.system_time
+        out[int(tid)] = (_kind(p.pid, int(tid), comm), ns / 1e9)
+    if not out:  # no schedstat here
+        t = p.cpu_times()
+        out[p.pid] = ("main", t.user + t.system)
     return out
 
 
 def sample(procs: dict[str, object], window: float, threads: bool = False) -> dict[str, float]:
-    """CPU seconds each process spent over `window` s of wall time (processes gone meanwhile are left out);
-    threads: also "<name>/<thread kind>" for each of its kinds of thread."""
-    import psutil
-
-    def read(p):
-        return {"": _cpu(p), **({f"/{k}": v for k, v in _threads(p).items()} if threads else {})}
+    """CPU seconds each process spent over `window` s of wall time, summed over its threads alive at both ends
+    (processes gone meanwhile are left out); threads: also "<name>/<thread kind>" for each of its kinds of thread."""
     c0 = {}
     for name, p in procs.items():
-        try:
-            c0[name] = read(p)
-        except psutil.Error:
-            pass
+        c0[name] = _tasks(p)
     t0 = time.monotonic()
     time.sleep(window)
     wall = time.monotonic() - t0
     out = {}
     for name, p in procs.items():
-        try:
-            if name in c0:
-                c1 = read(p)
-                out.update({name + k: (c1[k] - c0[name].get(k, 0.0)) * window / wall for k in c1})
-        except psutil.Error:
-            pass
+        c1 = _tasks(p)
+        both = [(c1[t][0], c1[t][1] - c0[name][t][1]) for t in c1 if t in c0[name]]
+        if not both:
+            continue
+        out[name] = sum(v for _, v in both) * window / wall
+        if threads:
+            for kind, v in both:
+                out[f"{name}/{kind}"] = out.get(f"{name}/{kind}", 0.0) + v * window / wall
     return out
 
 
