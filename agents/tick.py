@@ -111,29 +111,33 @@ class Tick:
         self.out = np.zeros(cap // 8 + 1)
         self.cap = cap
         self.addr = (self.floats.ctypes.data, self.ints.ctypes.data, self.out.ctypes.data)
-        self.meta = self.plans = self.k = None
+        self.meta = self.plans = self.k = self.addr3 = None
         self.tick_at = self.x_at = 0
+        self._refused: tuple = (None, None, 0)  # the templates and host size bind last refused
 
     def bind(self, st, ct, sessions) -> bool:
         """Programs and tables for this States template, Commands template and hosted sessions; False where the
         C path does not apply."""
+        if self._refused[0] is st and self._refused[1] is ct and self._refused[2] == len(sessions):
+            return False  # asked already: not tried again each tick
         self.st = self.ct = None
+        self._refused = (st, ct, len(sessions))
         sprog, cprog = program(st), program(ct, SOURCES)
         names = [(name, kind, extra) for _, name, kind, extra in st.parts]
         if sprog is None or cprog is None or "tick" not in st.names or "x" not in st.names \
                 or sum(1 for _, kind, _ in names if kind == "i") > len(self.ints):
             return False
-        floats_before, ints_before = 0, 0
+        floats, ints = 0, 0  # read before the part, then in all
         for name, kind, extra in names:
             if name == "tick":
-                self.tick_at = ints_before
+                self.tick_at = ints
             if name == "x":
-                self.x_at = floats_before
+                self.x_at = floats
             if kind == "i":
-                ints_before += 1
+                ints += 1
             else:
-                floats_before += 1 if kind == "f" else extra[1]
-        if floats_before > self.fcap:
+                floats += 1 if kind == "f" else extra[1]
+        if floats > self.fcap:
             return False
         meta = []
         for s in sessions:
@@ -148,6 +152,7 @@ class Tick:
         self.addr3 = (self.meta.ctypes.data, ctypes.addressof(self.plans), self.k.ctypes.data)
         self.sprog, self.cprog, self.st, self.ct = sprog, cprog, st, ct
         self.ids = tuple(s.id for s in sessions)
+        self._refused = (None, None, 0)
         return True
 
 
