@@ -148,7 +148,7 @@ def bench_realtime(path: str, window: float) -> None:
         cmd = [sys.executable, "-m", "tubempc.cli", "run", str(Path(path).resolve()), "--out", out, "--rerun", "off",
                "--clock", "realtime"]
         # cwd: the temporary directory, so that PYTHONPATH may name another tree (a before/after comparison)
-        with realtime_run(cmd, out, out) as (p, result):
+        with realtime_run(cmd, out, out, len(scn.ids)) as (p, result):
             plant = next(c for c in psutil.Process(p.pid).children() if "plant" in c.cmdline())
             traj = Path(out) / "trajectory.csv"
             c0, t0, r0 = _cpu_s(plant.pid), time.monotonic(), _rows(traj)

@@ -16,6 +16,7 @@ SCHED_OTHER): on a machine loaded by others, the feedback path then runs when it
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
 import os
@@ -23,6 +24,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -95,40 +97,50 @@ def classify(launcher) -> dict[str, object]:
 
 
 @contextlib.contextmanager
-def realtime_run(cmd: list[str], cwd, out: str):
-    """`tubempc run` (cmd) started and yielded as (process, result) once its trajectory grows, past the start's
-    transient; after the block it runs to its end and result["run"] is its summary's run section. Killed if it
-    still runs however the block ends."""
+def realtime_run(cmd: list[str], cwd, out: str, agents: int = 12):
+    """`tubempc run` (cmd) started and yielded as (process, result) once its trajectory holds about 30 ticks of its
+    `agents` (tick 0's rows are written before the loop runs: with 100 agents they alone are 90 kB), past the
+    start's transient; after the block it runs to its end and result["run"] is its summary's run section. Killed
+    if it still runs however the block ends."""
     p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     result: dict = {}
+    tail: collections.deque = collections.deque(maxlen=20)  # its stderr read as it comes: a full pipe would stall the
+    reader = threading.Thread(target=lambda: tail.extend(p.stderr), daemon=True)  # run (its logs block on it)
+    reader.start()
     try:
         traj = Path(out) / "trajectory.csv"
         deadline = time.monotonic() + 300
-        while (not traj.exists() or traj.stat().st_size < 20000) and p.poll() is None:
+        least = max(20000, 30 * agents * 300)  # a row is 250-350 bytes
+        while (not traj.exists() or traj.stat().st_size < least) and p.poll() is None:
             if time.monotonic() > deadline:
                 raise RuntimeError("the run did not start within 300 s")
             time.sleep(0.05)
         time.sleep(0.5)  # past the start's transient
         yield p, result
-        _, err = p.communicate(timeout=600)
+        p.wait(timeout=600)
+        reader.join(timeout=10)
         if p.returncode != 0:
-            raise RuntimeError(f"run failed: {err.strip().splitlines()[-1] if err.strip() else p.returncode}")
+            raise RuntimeError(f"run failed: {tail[-1].strip() if tail else p.returncode}")
         result["run"] = json.loads((Path(out) / "summary.json").read_text())["run"]
     finally:
         if p.poll() is None:
-            p.kill()
-            p.wait()
+            p.terminate()  # `run` stops its processes on SIGTERM; a SIGKILL would leave them behind
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def measure_run(scenario: str, per_process: int, window: float, h: float, extra: list[str],
-                repo: Path = ROOT, threads: bool = False) -> dict:
+                repo: Path = ROOT, threads: bool = False, agents: int = 12) -> dict:
     """`repo`: the checkout whose `tubempc run` is measured (its own .venv), e.g. an earlier commit's."""
     import psutil
     py = repo / ".venv" / "bin" / "python" if repo != ROOT else Path(sys.executable)
     with tempfile.TemporaryDirectory() as out:
         cmd = [str(py), "-m", "tubempc.cli", "run", str(Path(scenario).resolve()), "--out", out, "--rerun", "off",
                "--clock", "realtime", "--agents-per-process", str(per_process), *extra]
-        with realtime_run(cmd, repo, out) as (p, result):
+        with realtime_run(cmd, repo, out, agents) as (p, result):
             cpu = sample(classify(psutil.Process(p.pid)), window, threads)
     s = result["run"]
     ticks = window / h
@@ -260,7 +272,8 @@ def main() -> None:
         extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])
         for what, repo in [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else []):
             try:
-                run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo, args.threads)
+                run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo, args.threads,
+                                  len(scn.ids))
             except RuntimeError as exc:
                 print(f"{r:>5}  {what:<8}  {exc}", flush=True)
                 continue

@@ -223,13 +223,15 @@ def _interrupted_code(exc: KeyboardInterrupt) -> tuple[int, str]:
 
 
 def _setup_process(verbose: bool) -> None:
-    """Logging, and signals that stop the process at its next wait (so every Zenoh session is
-    closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
+    """Logging (tubempc/logs.py: written behind the process), and signals that stop the process at its next wait
+    (so every Zenoh session is closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
     import logging
     import signal
+    from tubempc.logs import BehindLog
     from tubempc.protocol.net import STOP
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(relativeCreated)6.0f ms  %(message)s" if verbose else "%(message)s")
+    handler = BehindLog(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(relativeCreated)6.0f ms  %(message)s" if verbose else "%(message)s"))
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, handlers=[handler])
 
     def stop(signum, frame):
         if STOP.is_set():
