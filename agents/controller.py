@@ -416,11 +416,14 @@ class AgentController:
 
     def plan_address(self, tick: int) -> int:
         """The address of the plan of `tick`'s instant as agents/tick.c reads it: its x_bar rows at the period's
-        feedback ticks (rate x n), then u_bar[0] (m); contiguous float64, kept with the plan."""
+        feedback ticks (rate x n), then u_bar[0] (m); contiguous float64, kept with the plan. 0 for a plan of
+        other shapes."""
         step = tick // self.rate
         entry = self.plans[step]
         packed = self._packed.get(step)
         if packed is None or packed[0] is not entry:
+            if entry[1].shape != (self.rate, self.n) or entry[0].u_bar.shape[1:] != (self.m,):
+                return 0  # not what tick.c reads: the Python path answers
             a = np.ascontiguousarray(np.concatenate([entry[1].ravel(), entry[0].u_bar[0]]), dtype=np.float64)
             packed = self._packed[step] = (entry, a, a.ctypes.data)
             self._packed.pop(step - 2, None)

@@ -137,7 +137,9 @@ def _quick_c(sessions: list["AgentSession"], data: bytes, st: Template, ct: Temp
     for i, s in enumerate(sessions):
         if s.id in lost or not s.quick(tick, run_id):
             return None
-        plans[i] = s.ctrl.plan_address(tick)
+        plans[i] = address = s.ctrl.plan_address(tick)
+        if not address:
+            return None
     if ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tk.ids or len(sessions) != len(tk.ids):
         return None
     n = tk.answer(tk.cprog, tick, floats, len(sessions), *tk.addr3, out, tk.cap)
