@@ -13,15 +13,14 @@ import ctypes
 import functools
 import logging
 import os
-import shutil
 import struct
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from tubempc.agents import codegen
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.agent")
@@ -35,29 +34,20 @@ _I = ctypes.c_int64
 
 @functools.cache
 def _library() -> ctypes.CDLL | None:
-    """tick.c compiled (into the cache, or a temporary folder without one) and loaded; None, with the reason in the
-    log, where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a big-endian host)."""
+    """tick.c compiled (beside the solver libraries: codegen's folder, the cache or a temporary one) and loaded;
+    None, with the reason in the log, where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a
+    big-endian host)."""
     if os.environ.get("TUBEMPC_TICK") == "python" or sys.byteorder != "little":
         return None
     cc = os.environ.get("CC", "gcc")
     try:
-        code = SOURCE.read_bytes()
-    except OSError as exc:
-        log.info("the feedback tick runs in Python: %s", exc)
-        return None
-    name = f"tick-{cache.key(code, cc, ' '.join(FLAGS))}.so"
-    lib = cache.path(name)
-    tmp = None
-    try:
-        if lib is None or not lib.exists():
-            if shutil.which(cc) is None:
+        lib = codegen._lib_dir() / f"tick-{cache.key(SOURCE.read_bytes(), cc, ' '.join(FLAGS))}.so"
+        if not lib.exists():
+            if codegen.compiler() is None:
                 log.info("the feedback tick runs in Python: no C compiler '%s'", cc)
                 return None
-            if lib is None:
-                tmp = tempfile.TemporaryDirectory(prefix="tubempc-tick-")
-                lib = Path(tmp.name) / name
             lib.parent.mkdir(parents=True, exist_ok=True)
-            part = lib.with_name(f"{name}.{os.getpid()}.part")
+            part = lib.with_name(f"{lib.name}.{os.getpid()}.part")
             r = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(part)], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, timeout=60)
             if r.returncode:
@@ -70,9 +60,6 @@ def _library() -> ctypes.CDLL | None:
     except (OSError, subprocess.SubprocessError) as exc:
         log.info("the feedback tick runs in Python: %s", exc)
         return None
-    finally:
-        if tmp is not None:
-            tmp.cleanup()  # the library stays mapped
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:

@@ -291,13 +291,14 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
     """quick_commands (what an agent process answers a States with), in Python or by agents/tick.c, gives way, or
     returns exactly the Commands bytes and leaves exactly the bookkeeping of receive_message + respond +
     commands_message, over ticks near the last one, lost agents, another run's id and non-finite states."""
-    from tubempc.agents import tick as c_tick
+    from tubempc.agents import codegen, tick as c_tick
     from tubempc.protocol.actions import Answer
     tk, in_tk = None, []
     if in_c:
-        tk = c_tick.make()
-        if tk is None:
+        if codegen.compiler() is None:
             pytest.skip("no C compiler here: the feedback tick runs in Python")
+        tk = c_tick.make()
+        assert tk is not None, "a compiler is here, and agents/tick.c did not build"
         answer = tk.answer
         tk.answer = lambda *a: in_tk.append(answer(*a)) or in_tk[-1]
     s = short(scn, steps=3)

@@ -224,7 +224,8 @@ def _interrupted_code(exc: KeyboardInterrupt) -> tuple[int, str]:
 
 def _setup_process(verbose: bool) -> None:
     """Logging (tubempc/logs.py: written behind the process), and signals that stop the process at its next wait
-    (so every Zenoh session is closed) instead of raising wherever the interpreter happens to be; a second signal forces."""
+    (so every Zenoh session is closed) instead of raising wherever the interpreter happens to be; a second signal
+    forces."""
     import logging
     import signal
     from tubempc.logs import BehindLog
