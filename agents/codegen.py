@@ -16,7 +16,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from tubempc.problem import cache
+from tubempc.problem.cache import compiler, lib_dir as _lib_dir  # noqa: F401 - codegen's names for them
 
 log = logging.getLogger("tubempc.solver")
 _reshape = np.ndarray.reshape
@@ -72,10 +72,6 @@ def nlp_key(nlp: dict, plugin: str, opts: dict) -> str:
     """The cache key of a solver of `nlp`: its serialized expression graph, the method, the flags, casadi."""
     fn = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
     return cache.key(fn.serialize(), repr((plugin, opts)), _build_id())
-
-
-def _lib_dir() -> Path:
-    return cache.directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
 
 
 SPLIT = 3  # the version of _units' split (in the library key)
@@ -300,12 +296,6 @@ def say_once(msg: str) -> None:
     if msg not in _SAID:
         _SAID.add(msg)
         log.warning(msg)
-
-
-def compiler() -> str | None:
-    """The C compiler ($CC, default gcc) if it can be found."""
-    cc = os.environ.get("CC", "gcc")
-    return cc if shutil.which(cc) else None
 
 
 def _nice_prefix() -> list[str]:

@@ -14,13 +14,11 @@ import functools
 import logging
 import os
 import struct
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from tubempc.agents import codegen
 from tubempc.problem import cache
 
 log = logging.getLogger("tubempc.agent")
@@ -34,30 +32,16 @@ _I = ctypes.c_int64
 
 @functools.cache
 def _library() -> ctypes.CDLL | None:
-    """tick.c compiled (beside the solver libraries: codegen's folder, the cache or a temporary one) and loaded;
-    None, with the reason in the log, where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a
-    big-endian host)."""
+    """tick.c compiled (beside the solver libraries, `cache.build_c`) and loaded; None, with the reason in the log,
+    where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a big-endian host)."""
     if os.environ.get("TUBEMPC_TICK") == "python" or sys.byteorder != "little":
         return None
-    cc = os.environ.get("CC", "gcc")
+    lib = cache.build_c(SOURCE, FLAGS, "tick")
     try:
-        lib = codegen._lib_dir() / f"tick-{cache.key(SOURCE.read_bytes(), cc, ' '.join(FLAGS))}.so"
-        if not lib.exists():
-            if codegen.compiler() is None:
-                log.info("the feedback tick runs in Python: no C compiler '%s'", cc)
-                return None
-            lib.parent.mkdir(parents=True, exist_ok=True)
-            part = lib.with_name(f"{lib.name}.{os.getpid()}.part")
-            r = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(part)], stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, timeout=60)
-            if r.returncode:
-                part.unlink(missing_ok=True)
-                log.info("the feedback tick runs in Python: '%s' failed: %s", cc,
-                         " ".join(r.stderr.decode(errors="replace").split())[:300])
-                return None
-            part.replace(lib)  # atomic: concurrent builds agree
+        if isinstance(lib, str):
+            raise OSError(lib)
         return _bind(ctypes.CDLL(str(lib)))
-    except (OSError, subprocess.SubprocessError) as exc:
+    except OSError as exc:
         log.info("the feedback tick runs in Python: %s", exc)
         return None
 

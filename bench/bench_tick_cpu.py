@@ -53,8 +53,11 @@ def _tasks(p) -> dict[int, tuple[str, float]]:
         except (OSError, ValueError, IndexError):
             continue
         out[int(tid)] = (_kind(p.pid, int(tid), comm), ns / 1e9)
-    if not out:  # no schedstat here
-        t = p.cpu_times()
+    if not out:  # no schedstat here (or the process is gone)
+        try:
+            t = p.cpu_times()
+        except Exception:  # noqa: BLE001 - psutil.NoSuchProcess: left out of the sample
+            return out
         out[p.pid] = ("main", t.user + t.system)
     return out
 
@@ -115,6 +118,9 @@ def realtime_run(cmd: list[str], cwd, out: str, agents: int = 12):
             if time.monotonic() > deadline:
                 raise RuntimeError("the run did not start within 300 s")
             time.sleep(0.05)
+        if p.poll() is not None:
+            reader.join(timeout=10)
+            raise RuntimeError(f"the run ended before its steady state: {tail[-1].strip() if tail else p.returncode}")
         time.sleep(0.5)  # past the start's transient
         yield p, result
         p.wait(timeout=600)

@@ -16,6 +16,7 @@ import numpy as np
 from tubempc.problem.tube import Design
 from tubempc.problem import models, spatial
 from tubempc.problem.graph import coupling_limit, pairs
+from tubempc.plant.rows import Rows
 
 
 # solver: whose solution was used (the fast solver, "ipopt-rescue", or "candidate" = Appendix B);
@@ -55,6 +56,7 @@ class Recorder:
         self.data = np.full((ticks, len(self.ids), self.width), np.nan)  # (tick, agent in ids order, column)
         self.rows = {i: self.data[:, k, :] for k, i in enumerate(self.ids)}  # views: one agent's rows
         self._line = "%r,%d," + ",".join(["%r"] * self.width) + "\r\n"  # a trajectory.csv row, csv's dialect
+        self.rows_c, self._ids = Rows(), np.array(self.ids, dtype=np.int64)  # the rows in C (plant/rows.c)
         self.t = np.full(ticks, np.nan)
         self.count = 0
         self.solves: list[tuple] = []
@@ -83,12 +85,15 @@ class Recorder:
             return
         tf, tw, sf, sw = self._files
         a, b = self._written, self.count
-        if b > a:  # one block, formatted as csv.writer would (a float as its repr: exact), a third faster
-            ids, A = self.ids, len(self.ids)
-            t = np.repeat(self.t[a:b], A).tolist()
-            line = self._line
-            tf.write("".join([line % (t[r], ids[r % A], *row)
-                              for r, row in enumerate(self.data[a:b].reshape(-1, self.width).tolist())]))
+        if b > a:  # one block, formatted as csv.writer would (a float as its repr: exact)
+            text = self.rows_c.render(self.t[a:b], self.data[a:b], self._ids)
+            if text is None:
+                ids, A = self.ids, len(self.ids)
+                t = np.repeat(self.t[a:b], A).tolist()
+                line = self._line
+                text = "".join([line % (t[r], ids[r % A], *row)
+                                for r, row in enumerate(self.data[a:b].reshape(-1, self.width).tolist())])
+            tf.write(text)
         self._written = b
         for s in self.solves[self._solves_written:]:
             sw.writerow(_solve_row(s))

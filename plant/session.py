@@ -145,6 +145,7 @@ class PlantSession(Machine):
         self.sent: dict[int, Plan] = {}  # each agent's newest full plan: what its notices refer to
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
+        self._safe: dict[int, tuple] = {}  # _safe_parts
         self.last_tick = {i: -1 for i in scn.ids}
         self.deadline = 0.0
         self.next_start = 0.0
@@ -200,14 +201,30 @@ class PlantSession(Machine):
                            "applied to it and the others go on", "WARN")
 
     def _safe_command(self, i: int) -> Command:
-        spec = self.scn.agent(i)
-        return Command(agent_id=i, tick=self.world.tick, u=self._safe_input(i), x_bar=np.full(spec.n, np.nan),
-                       u_bar=np.full(spec.m, np.nan))
+        """u_loc (`_safe_input`) with NaN for the nominal pair; built trusted, from the session's own arrays (each
+        lost agent's, every tick: at a hundred agents the checked constructor was a third of the plant's tick)."""
+        nan_n, nan_m = self._safe_parts(i)[5:]
+        return Command.trusted(agent_id=i, tick=self.world.tick, u=self._safe_input(i), x_bar=nan_n, u_bar=nan_m,
+                               run_id=0)
+
+    def _safe_parts(self, i: int) -> tuple:
+        """Agent i's u_ss, K, x_des, input box bounds and the read-only NaN pair, gathered once."""
+        parts = self._safe.get(i)
+        if parts is None:
+            d, spec = self.design.agents[i], self.scn.agent(i)
+            nan_n, nan_m = np.full(spec.n, np.nan), np.full(spec.m, np.nan)
+            nan_n.setflags(write=False)
+            nan_m.setflags(write=False)
+            parts = self._safe[i] = (d.u_ss, d.terminal.K, spec.x_des, spec.input_box[:, 0].copy(),
+                                     spec.input_box[:, 1].copy(), nan_n, nan_m)
+        return parts
 
     def _safe_input(self, i: int) -> np.ndarray:
-        d, spec = self.design.agents[i], self.scn.agent(i)
-        u = d.u_ss - d.terminal.K @ (self.world.x[i] - spec.x_des)
-        return np.clip(u, spec.input_box[:, 0], spec.input_box[:, 1])
+        u_ss, K, x_des, lo, hi = self._safe_parts(i)[:5]
+        u = u_ss - K @ (self.world.x[i] - x_des)
+        np.minimum(np.maximum(u, lo, out=u), hi, out=u)  # np.clip's values, without its Python layers
+        u.setflags(write=False)
+        return u
 
     def _reject(self, key: str, exc: ProtocolError) -> list:
         self.stats.rejected += 1

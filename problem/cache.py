@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import subprocess
+import tempfile
 from pathlib import Path
 
 
@@ -18,6 +21,40 @@ def directory() -> Path | None:
     if d == "off":
         return None
     return Path(d) if d else Path.home() / ".cache" / "tubempc"
+
+
+def lib_dir() -> Path:
+    """Where built libraries go: the cache, or a temporary folder of this user's when it is off."""
+    return directory() or Path(tempfile.gettempdir()) / f"tubempc-{os.getuid()}"
+
+
+def compiler() -> str | None:
+    """The C compiler ($CC, default gcc) if it can be found."""
+    cc = os.environ.get("CC", "gcc")
+    return cc if shutil.which(cc) else None
+
+
+def build_c(source: Path, flags: list[str], name: str) -> Path | str:
+    """A small C source compiled once into lib_dir() as `name`-<key>.so (its path), keyed by its bytes, the compiler
+    and the flags; else why not, in a line (no compiler, a failed build)."""
+    cc = os.environ.get("CC", "gcc")
+    try:
+        lib = lib_dir() / f"{name}-{key(source.read_bytes(), cc, ' '.join(flags))}.so"
+        if lib.exists():
+            return lib
+        if compiler() is None:
+            return f"no C compiler '{cc}'"
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        part = lib.with_name(f"{lib.name}.{os.getpid()}.part")
+        r = subprocess.run([cc, *flags, str(source), "-o", str(part)], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, timeout=60)
+        if r.returncode:
+            part.unlink(missing_ok=True)
+            return f"'{cc}' failed: " + " ".join(r.stderr.decode(errors="replace").split())[:300]
+        part.replace(lib)  # atomic: concurrent builds agree
+        return lib
+    except (OSError, subprocess.SubprocessError) as exc:
+        return str(exc)
 
 
 def key(*parts: bytes | str) -> str:

@@ -24,7 +24,7 @@ LAYERS = [
     ("problem", ["tubempc.problem"]),
     ("vocabulary", ["tubempc.protocol.messages", "tubempc.protocol.actions", "tubempc.protocol.codec",
                     "tubempc.protocol.keys", "tubempc.protocol.rules", "tubempc.protocol"]),
-    ("core", ["tubempc.agents.codegen", "tubempc.agents.tick", "tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.recorder"]),
+    ("core", ["tubempc.agents.codegen", "tubempc.agents.tick", "tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.rows", "tubempc.plant.recorder"]),
     ("sessions", ["tubempc.agents.session", "tubempc.plant.session"]),
     ("shells", ["tubempc.protocol.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process",
                 "tubempc.plant.rerun_log", "tubempc.plant.rerun_child", "tubempc.plant.report", "tubempc.sim",
