@@ -229,7 +229,8 @@ class AgentSession(Machine):
         self.first_state: State | None = None  # the measured state of the first plan's instant
         self.last_tick = -1
         self.waiting_since: float | None = None
-        self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0, "stale_solves": 0}
+        self.counters = {"rejected": 0, "dropped_states": 0, "candidates": 0, "late_plans": 0, "stale_solves": 0,
+                         "late_steps": 0, "fallbacks": 0}
         self.solving = False  # a job from begin_work is out (with its shell's solver)
         ends = np.cumsum([0] + [a.n for a in scn.agents])
         k = scn.ids.index(self.id)
@@ -601,11 +602,15 @@ class AgentSession(Machine):
             out += self._near_publish(plan, data)
         if solve.late_plans:
             self.counters["late_plans"] += solve.late_plans
-            out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) late, "
-                                   "shifted previous plans used"))
+            self.counters["late_steps"] += 1
+            if worth_logging(n := self.counters["late_steps"]):  # an overload must not flood the log: counted
+                out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.late_plans} neighbour plan(s) "
+                                       f"late, shifted previous plans used (its step #{n} with late plans)"))
         if solve.fallback:
-            out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.status}; the Appendix B candidate "
-                                   "is its plan"))
+            self.counters["fallbacks"] += 1
+            if worth_logging(n := self.counters["fallbacks"]):
+                out.append(Log("WARN", f"agent {self.id}: step {plan.step}: {solve.status}; the Appendix B "
+                                       f"candidate is its plan (its fallback #{n})"))
         return out
 
     def respond(self, now: float) -> list:
@@ -674,8 +679,9 @@ class AgentSession(Machine):
         adopted = self.ctrl.complete(job, sol)
         if adopted is None:
             self.counters["stale_solves"] += 1
+            n = self.counters["stale_solves"]
             return [Log("WARN", f"agent {self.id}: the step-{job.step} solve ended after its plan was replaced "
-                                f"({sol.solve_time_s * 1e3:.1f} ms); dropped")]
+                                f"({sol.solve_time_s * 1e3:.1f} ms); dropped (its #{n})")] if worth_logging(n) else []
         if self.phase is Phase.RESTARTING:
             self.fire(Event.FIRST_PLAN)
         return self._publish_plan(*adopted)

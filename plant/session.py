@@ -95,6 +95,7 @@ class RunStats:
     tick_times: list[float] = field(default_factory=list)  # states out -> the tick had every command (or its deadline)
     missed: dict[int, int] = field(default_factory=dict)  # missed deadlines per agent (logs: the first ten, then
     # every hundredth)
+    late: dict[int, int] = field(default_factory=dict)  # commands per agent that came after their tick (logs: alike)
     rejected: int = 0  # messages the plant rejected
     agent_rejected: dict[int, int] = field(default_factory=dict)  # what each agent rejected (its newest solve says)
     first_solve_at: float | None = None  # when the first solve's record arrived
@@ -146,6 +147,7 @@ class PlantSession(Machine):
         self.cmds: dict[int, Command] = {}
         self.last: dict[int, Command] = {}
         self._safe: dict[int, tuple] = {}  # _safe_parts
+        self._said: dict[int, list[int]] = {}  # per agent: fallbacks, steps with late plans (_solve's log)
         self.last_tick = {i: -1 for i in scn.ids}
         self.deadline = 0.0
         self.next_start = 0.0
@@ -442,10 +444,11 @@ class PlantSession(Machine):
         self.last_tick[c.agent_id] = c.tick
         out = []
         if c.tick != self.world.tick or self.phase is not Phase.RUNNING:  # too late for its tick: counted as missed
-            if not worth_logging(self.stats.missed.get(c.agent_id, 1)):
+            late = self.stats.late[c.agent_id] = self.stats.late.get(c.agent_id, 0) + 1
+            if not worth_logging(late):
                 return out
             return out + self._event(f"agent {c.agent_id}: command for tick {c.tick} arrived during tick "
-                                     f"{self.world.tick}", "WARN")
+                                     f"{self.world.tick} (its late command #{late})", "WARN")
         if c.agent_id in self.lost:  # its body is driven by the safe input until it rejoins
             return out
         self.cmds[c.agent_id] = c
@@ -462,12 +465,18 @@ class PlantSession(Machine):
         self.stats.agent_rejected[i] = solve.rejected
         if self.stats.first_solve_at is None:
             self.stats.first_solve_at = now
-        out = []
+        out = []  # each agent's first ten, then every hundredth (the counts are exact in summary.json)
+        said = self._said.setdefault(i, [0, 0])
         if solve.fallback:
-            out += self._event(f"agent {i}: fallback at step {solve.step} ({solve.status})", "WARN", observe=False)
+            said[0] += 1
+            if worth_logging(said[0]):
+                out += self._event(f"agent {i}: fallback at step {solve.step} ({solve.status}; its fallback "
+                                   f"#{said[0]})", "WARN", observe=False)
         if solve.late_plans:
-            out += self._event(f"agent {i}: {solve.late_plans} late neighbour plan(s) at step {solve.step}", "WARN",
-                               observe=False)
+            said[1] += 1
+            if worth_logging(said[1]):
+                out += self._event(f"agent {i}: {solve.late_plans} late neighbour plan(s) at step {solve.step} (its "
+                                   f"step #{said[1]} with late plans)", "WARN", observe=False)
         return out
 
     def run_info(self) -> dict:

@@ -414,3 +414,25 @@ def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock
     assert plants[0].rec.data.tobytes() == plants[1].rec.data.tobytes()
     assert plants[0].world.X.tobytes() == plants[1].world.X.tobytes()
     assert sum(x is not None for x in hits) > 30 * len(layout) and sum(x is None for x in hits) > 10
+
+
+def test_an_overload_of_fallbacks_late_plans_and_late_commands_is_counted_exactly_and_logged_sparingly(scn, des):
+    """Each agent's first ten, then every hundredth: a fallback a step of every agent must not flood the log (nor
+    summary.json's events), while the counts stay exact."""
+    from tubempc.protocol.actions import Log
+    from tubempc.protocol.messages import SolveInfo
+    ps = PlantSession(scn, des, RUN, clock="realtime", run_id=RID)
+    logs = []
+    for step in range(1, 251):
+        for i in scn.ids:
+            info = SolveInfo(step=step, status="candidate", iterations=0, solve_time_s=0.0, fallback=True,
+                             late_plans=2, rejected=0, solver="candidate", attempt_times_s=())
+            logs += [a for a in ps._solve(i, info, 0.0) if isinstance(a, Log)]
+    per_agent = 2 * (10 + 2)  # fallbacks and steps with late plans: 1-10, 100, 200
+    assert len(logs) == per_agent * len(scn.ids) and len(ps.rec.events) == len(logs)
+    assert ps.rec.counters["fallbacks"] == 250 * len(scn.ids) and ps.rec.counters["late_plans"] == 500 * len(scn.ids)
+    assert any("its fallback #200" in a.text for a in logs)
+    i = scn.ids[0]  # commands after their tick (the session is not running: every one of them is late)
+    late = [a for k in range(250) for a in ps._command(Command(agent_id=i, tick=k, u=np.zeros(2), x_bar=np.zeros(2),
+                                                               u_bar=np.zeros(2)), 0.0) if isinstance(a, Log)]
+    assert len(late) == 12 and ps.stats.late[i] == 250 and "its late command #200" in late[-1].text
