@@ -206,6 +206,7 @@ class AgentSession(Machine):
     def __init__(self, scn: Scenario, design: AgentDesign, controller: AgentController, run: str,
                  make_controller=None, join_timeout: float = JOIN_TIMEOUT):
         self.scn, self.d, self.run, self.id = scn, design, run, design.id
+        self._plant_key = keys.plant_alive(run)
         self.spec = scn.agent(self.id)
         self.ctrl_ready, self.make_controller = controller, make_controller
         self.join_timeout = join_timeout
@@ -456,7 +457,7 @@ class AgentSession(Machine):
     def receive_liveliness(self, key: str, alive: bool, now: float) -> list:
         if self.phase is Phase.DONE:
             return []
-        if key == keys.plant_alive(self.run):
+        if key == self._plant_key:
             if alive:
                 self.plant_alive = True
             elif self.plant_alive and self.phase is not Phase.JOINING:

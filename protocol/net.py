@@ -221,6 +221,7 @@ class Shell:
         self.decls: list = []
         self.pubs: dict[tuple[str, bool], object] = {}
         self.subscribed: set[str] = set()
+        self.watched: set[str] = set()  # one liveliness subscriber per key: its events reach every session anyway
         self.refs: dict[str, int] = {}  # key -> Subscribes not yet undone (the sessions of a process share one)
         self.subscribers: dict[str, object] = {}
         self._declaring = threading.Lock()  # publishers are declared by the loop and by the feedback handler
@@ -253,8 +254,12 @@ class Shell:
                         self.decls.remove(sub)
                         sub.undeclare()
                 case Watch():
-                    self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
-                                                                             history=True))
+                    # the sessions of a process share one (25 hosted sessions, each watching alive/agent/*, made
+                    # every token's event reach each session 25 times: 62500 calls a run of grid100 per process)
+                    if a.key not in self.watched:
+                        self.watched.add(a.key)
+                        self.decls.append(self.s.liveliness().declare_subscriber(a.key, self.inbox.liveliness_sink,
+                                                                                 history=True))
                 case Token():
                     self.decls.append(self.s.liveliness().declare_token(a.key))
                 case Serve():
