@@ -163,6 +163,8 @@ class AgentController:
         self.reach: spatial.Reach | None = None  # collision avoidance: every agent's (x0, r, z, v), see set_bodies
         self.near_inbox: dict[int, dict[int, Plan]] = {}  # j -> step -> plan, every other agent
         self.own_positions: dict[int, np.ndarray] = {}  # step k -> p_i^k
+        self._near_version = 0  # bumped by each change of near_inbox, own_positions or lost: _watched's memo
+        self._watched_memo: tuple = (None, None)
 
     # ------------------------------------------------------------ collision avoidance (docs/collision.md)
     def set_bodies(self, bodies: dict[int, tuple]) -> None:
@@ -172,6 +174,7 @@ class AgentController:
         self._pos = {j: spatial.position_of(models.resolve(self.scn.agent(j).model)) for j in bodies}
         self._x0 = {j: np.asarray(x0, dtype=float)[list(self._pos[j])] for j, (x0, *_) in bodies.items()}
         self.near_inbox = {j: {} for j in sorted(bodies) if j != self.id}  # by id: the slots' order
+        self._near_version += 1
 
     def position(self, j: int, step: int) -> np.ndarray | None:
         """p_j^step: x0 before the first plan, else stage 1 of plan step-1 (None if it is not here)."""
@@ -187,7 +190,17 @@ class AgentController:
         return plan.x_bar[stage, list(self._pos[plan.agent_id])]
 
     def _watched(self, step: int) -> list[int]:
-        """The agents whose plan step-1 this one waits for: ||p_i^{k-E} - p_j^{k-E}|| < the watch radius."""
+        """The agents whose plan step-1 this one waits for: ||p_i^{k-E} - p_j^{k-E}|| < the watch radius.
+        Remembered until what it reads changes (the loop asks can_work of every hosted agent at each event: at
+        100 agents a pass over 99 positions each time was most of an agent process's main thread)."""
+        key = (step, self._near_version)
+        if self._watched_memo[0] == key:
+            return list(self._watched_memo[1])
+        out = self._watched_now(step)
+        self._watched_memo = (key, tuple(out))
+        return out
+
+    def _watched_now(self, step: int) -> list[int]:
         k = step - spatial.LAG
         pi = self.position(self.id, k)
         out = []
@@ -314,6 +327,7 @@ class AgentController:
         """Collision avoidance: the plans of steps k-E-1 .. k+1 of any other agent (positions and trajectories)."""
         box = self.near_inbox.get(plan.agent_id)
         if box is not None:
+            self._near_version += 1
             box[plan.step] = plan
             for old in [s for s in box if s < plan.step - spatial.LAG - 3]:
                 del box[old]
@@ -353,6 +367,7 @@ class AgentController:
         """Agent j left the run: a neighbour's coupling constraint is dropped, nobody waits for its plans, and
         with collision avoidance it is no longer avoided."""
         self.lost.add(j)
+        self._near_version += 1
         for s in [s for s in self.inbox.get(j, ())]:
             del self.inbox[j][s]
         self.basis.pop(j, None)
@@ -365,6 +380,7 @@ class AgentController:
         if j not in self.lost:
             return False
         self.lost.discard(j)
+        self._near_version += 1
         return True
 
     # ------------------------------------------------------------ the loop
@@ -612,6 +628,7 @@ class AgentController:
         if self.collide:  # p_i^k and p_i^{k+1}, kept for the watch decisions E steps on
             pos = list(self._pos[self.id])
             self.own_positions.update({step: sol.x_bar[0, pos], step + 1: sol.x_bar[1, pos]})
+            self._near_version += 1
             for old in [s for s in self.own_positions if s < step - spatial.LAG - 1]:
                 del self.own_positions[old]
         # SolveInfo.trusted(step, status, iterations, solve_time_s, fallback, late_plans, rejected=0, solver,

@@ -299,7 +299,8 @@ class _Schema:
             raise ProtocolError(f"{self.where}: expected {self.cls.__name__} map, got {_tname(v)}", "type")
         if v.keys() != self.keys:
             raise self.key_error(v)
-        return self.decode_fields(v)
+        msg = self.fast(v)  # a nested message (Plan.solve) by its generated function too
+        return msg if msg is not None else self.decode_fields(v)
 
 
 def _compile_fast(schema: "_Schema") -> Callable[[dict[str, Any]], Any]:
@@ -467,7 +468,8 @@ def encode(msg: Message) -> bytes:
         raise ProtocolError(f"cannot encode {cls.__name__}: not a top-level message", "type")
     try:
         wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG, **_to_wire(msg)}
-        schema.decode_fields(wire)
+        if schema.fast(wire) is None:  # accepts exactly what decode_fields accepts unchanged
+            schema.decode_fields(wire)
         data = msgpack.packb(wire, use_bin_type=True, use_single_float=False)
     except ProtocolError:
         raise
