@@ -1,8 +1,8 @@
 /* trajectory.csv's rows in C (plant/rows.py): each float as Python's repr writes it, the shortest decimal that
-   reads back to it and the nearest of those, so the same text as the recorder's Python path at a seventh of its cost.
-   1e-5 <= |x| < 2^55: exact integer arithmetic (x = m 2^e = 4m / 2^s, scaled by 10^k to 17 integer digits, so at
-   most 4 m 10^21 < 2^125; [lo, hi]: the 17-digit integers that read back to x, under round-half-even; the one
-   with the most trailing zeros, the nearest to x of those). Other values (tiny, huge, inf, NaN) through CPython's
+   reads back to it and the nearest of those, so the same text as the recorder's Python path at an eighth of its cost.
+   1e-15 <= |x| < 2^55: exact integer arithmetic (x = m 2^e scaled by 10^k to 17 integer digits, 4m 5^k / 2^s with
+   4 m 5^k < 2^127; [lo, hi]: the 17-digit integers that read back to x, under round-half-even; the one with the
+   most trailing zeros, the nearest to x of those). Other values (tiny, huge, inf, NaN) through CPython's
    own PyOS_double_to_string, hence loaded with the GIL held (ctypes.PyDLL). */
 #include <stdint.h>
 #include <string.h>
@@ -13,12 +13,13 @@ char *PyOS_double_to_string(double val, char format_code, int precision, int fla
 void PyMem_Free(void *p);
 #define Py_DTSF_ADD_DOT_0 0x02
 
-static u128 P10[22];
+#define KMAX 31                                      /* 5^31 < 2^72: 4m 5^k < 2^127 */
+static u128 P10[KMAX + 1], P5[KMAX + 1];
 static int ready;
 
 static void init(void) {
-    P10[0] = 1;
-    for (int i = 1; i < 22; i++) P10[i] = P10[i - 1] * 10;
+    P10[0] = P5[0] = 1;
+    for (int i = 1; i <= KMAX; i++) { P10[i] = P10[i - 1] * 10; P5[i] = P5[i - 1] * 5; }
     ready = 1;
 }
 
@@ -41,13 +42,14 @@ static int shortest(double x, char *o) {
     uint64_t f = bits & ((1ULL << 52) - 1);
     if (be == 0) return 0;
     uint64_t m = f | (1ULL << 52);
-    int e = be - 1075, s = 2 - e;                     /* x = m 2^e = 4m / 2^s */
-    if (s < 0 || s > 70) return 0;
+    int e = be - 1075;                                /* x = m 2^e; x 10^k = 4m 5^k / 2^s, s = 2 - e - k */
     int k = 16 - (((be - 1023) * 78913) >> 18);      /* 16 - floor(log10 2^E) (E's floor(E log10 2)), then */
     u128 ax = 0;                                      /* adjusted so that 10^16 <= x 10^k < 10^17 */
+    int s = 0;
     for (int tries = 0; tries < 3; tries++) {
-        if (k < 0 || k > 21) return 0;
-        ax = (u128)(4 * m) * P10[k];
+        s = 2 - e - k;
+        if (k < 0 || k > KMAX || s < 0 || s > 126) return 0;
+        ax = (u128)(4 * m) * P5[k];
         uint64_t v = (uint64_t)(ax >> s);
         if (v < (uint64_t)P10[16]) k++;
         else if (v >= (uint64_t)P10[17]) k--;
@@ -56,7 +58,7 @@ static int shortest(double x, char *o) {
     }
     if (ax == 0) return 0;
     u128 mask = (((u128)1) << s) - 1;
-    u128 alo = (u128)(4 * m - ((f == 0 && be > 1) ? 1 : 2)) * P10[k], ahi = (u128)(4 * m + 2) * P10[k];
+    u128 alo = (u128)(4 * m - ((f == 0 && be > 1) ? 1 : 2)) * P5[k], ahi = (u128)(4 * m + 2) * P5[k];
     int in = (m & 1) == 0;                            /* an even m takes the halfway points (round-half-even) */
     uint64_t lo = (uint64_t)(alo >> s) + ((in ? (alo & mask) != 0 : 1));  /* [lo, hi]: the 17-digit integers */
     uint64_t hi = (uint64_t)(ahi >> s) - ((!in && (ahi & mask) == 0) ? 1 : 0);  /* that read back to x */
@@ -66,14 +68,15 @@ static int shortest(double x, char *o) {
         if (nl > nh) break;
         lo = nl; hi = nh; j++;
     }
-    uint64_t p = (uint64_t)P10[j], c0 = j ? (uint64_t)(ax >> s) / p : (uint64_t)(ax >> s), best = 0;
-    u128 bd = 0;
-    int have = 0;
-    for (uint64_t c = c0; c <= c0 + 1; c++) {         /* the nearest of them to x; a tie to the even one */
-        uint64_t cc = c < lo ? lo : c > hi ? hi : c;
-        u128 y = ((u128)(cc * p)) << s, d = y > ax ? y - ax : ax - y;
-        if (!have || d < bd || (d == bd && (cc & 1) == 0 && cc != best)) { best = cc; bd = d; have = 1; }
-    }
+    /* the nearest of them to x, a tie to the even one: X = x 10^k = A + r / 2^s lies in [c0 p, (c0 + 1) p); the
+       sign of 2X - (2 c0 + 1) p, from D = 2 (A - c0 p) - p and r (no product that could overflow) */
+    uint64_t p = (uint64_t)P10[j], A = (uint64_t)(ax >> s), c0 = j ? A / p : A, best;
+    u128 r = ax & mask, half = ((u128)1) << (s ? s - 1 : 0);
+    int64_t D = 2 * (int64_t)(A - c0 * p) - (int64_t)p;
+    int side = D >= 1 ? 1 : D <= -2 ? -1 : D == 0 ? (r > 0) : s == 0 ? -1 : (r > half) - (r < half);
+    if (c0 < lo) best = c0 + 1;                       /* then lo = c0 + 1 */
+    else if (c0 + 1 > hi) best = c0;                  /* then hi = c0 */
+    else best = side > 0 ? c0 + 1 : side < 0 ? c0 : (c0 & 1) ? c0 + 1 : c0;
     uint64_t V = best * p;                            /* 10^15 < V <= 10^17 */
     char all[24];
     eight((uint32_t)(V % 100000000), all + 16);

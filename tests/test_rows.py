@@ -30,7 +30,7 @@ def paper():
 def _values(rng) -> np.ndarray:
     k = 200_000
     bits = rng.integers(0, 2**64, k, dtype=np.uint64, endpoint=False)  # every exponent and sign
-    scaled = (rng.random(k) - 0.5) * 10.0 ** rng.integers(-8, 19, k)  # across the exact range's edges
+    scaled = (rng.random(k) - 0.5) * 10.0 ** rng.integers(-17, 19, k)  # across the exact range's edges
     rounded = np.array([round(float(a), int(d)) for a, d in zip(rng.random(k // 4) * 100, rng.integers(0, 9, k // 4))])
     two = np.ldexp(1.0, rng.integers(-75, 60, k // 4)) * (1 + rng.integers(-3, 4, k // 4) * 2.0**-52)  # gaps halve
     ten = 10.0 ** rng.integers(-7, 18, k // 4)
@@ -38,8 +38,9 @@ def _values(rng) -> np.ndarray:
     ties = rng.integers(10**15, 10**16, k // 4) * 10 + 5  # decimals one digit longer than 16, ending in 5
     ties = ties / 10.0 ** rng.integers(1, 22, k // 4)
     special = np.array([0.0, -0.0, np.nan, -np.nan, np.inf, -np.inf, 5e-324, -5e-324, 2.2250738585072014e-308,
-                        1.7976931348623157e308, 1e-5, np.nextafter(1e-5, 0), 2.0**55, np.nextafter(2.0**55, 0),
-                        1e15, 1e16, 1e17, 9999999999999998.0, 0.1, 0.3, 1 / 3, 2 / 3, 0.5, 2.5, 1e-4, 4.35, 100.0])
+                        1.7976931348623157e308, 1e-5, np.nextafter(1e-5, 0), 1e-15, np.nextafter(1e-15, 0), 2.0**55,
+                        np.nextafter(2.0**55, 0), 1e15, 1e16, 1e17, 9999999999999998.0, 0.1, 0.3, 1 / 3, 2 / 3, 0.5,
+                        2.5, 1e-4, 4.35, 100.0])
     return np.concatenate([bits.view(np.float64), scaled, rounded, two, ten, ties, special])
 
 
