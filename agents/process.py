@@ -8,6 +8,7 @@ a forked process by default), round robin over the hosted agents.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -224,6 +225,8 @@ class AgentHost:
             raise AgentFailure(str(exc)) from None
 
     def run(self) -> None:
+        gc.freeze()  # the start-up's objects (imports, OCPs, the design) out of the collector: a collection on the
+        # feedback path scans only what the run made (a plant's gen-1 pass took 1.5 ms of CPU at 33k objects)
         with self.sending:
             with self.lock:
                 for s in self.sessions:

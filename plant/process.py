@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import collections
+import gc
 import logging
 import secrets
 import threading
@@ -48,6 +49,7 @@ class PlantProcess:
         when a tick has all of them, at its deadline, or for anything else."""
         ps, shell = self.session, self.shell
         flushed, rate = 0, ps.scn.feedback_rate
+        gc.freeze()  # the start-up's objects out of the collector (as the agents' hosts do)
         with self.lock:
             acts = ps.start(time.monotonic())
         shell.perform(acts, self._replies)
