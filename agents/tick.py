@@ -3,7 +3,7 @@ ctypes from `agents.session.quick_commands`.
 
 In a realtime run the feedback tick wakes an agent process whose caches the other processes have emptied; there
 each line of Python costs several times what it costs warm (BENCHMARKS.md, "The tick in C"). The C path scans
-the States, computes eq. (15) and renders the Commands in two calls, the same bytes as the Python path
+the States (protocol/scan.c, `protocol.native`), computes eq. (15) and renders the Commands in two calls, the same bytes as the Python path
 (tests/test_sessions.py); the session's checks stay in Python. Without a compiler, with TUBEMPC_TICK=python, or
 for a template it does not take, the Python path answers.
 """
@@ -13,18 +13,18 @@ import ctypes
 import functools
 import logging
 import os
-import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from tubempc.problem import cache
+from tubempc.protocol import native
+from tubempc.protocol.native import program
 
 log = logging.getLogger("tubempc.agent")
 SOURCE = Path(__file__).with_name("tick.c")
 FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math"]  # no fused multiply-add: eq. (15)'s bits
-KINDS = {"i": 0, "f": 1, "a": 2}
 SOURCES = {"tick": 0, "u": 1, "x_bar": 2, "u_bar": 3}  # tk_answer's fields of a Commands
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
@@ -47,33 +47,17 @@ def _library() -> ctypes.CDLL | None:
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
-    lib.tk_scan.restype = _I
-    lib.tk_scan.argtypes = [ctypes.c_char_p, ctypes.c_char_p, _I, _P, _P, _I]
     lib.tk_answer.restype = _I
     lib.tk_answer.argtypes = [ctypes.c_char_p, _I, _P, _I, _P, _P, _P, _P, _I]
     return lib
-
-
-def program(template, sources: dict | None = None) -> bytes | None:
-    """A template as tick.c reads it; sources: each varying field's source for tk_answer (None: scan only).
-    None for a template that has a field it does not take."""
-    out = [struct.pack("<I", len(template.parts))]
-    for before, name, kind, extra in template.parts:
-        src = 0 if sources is None else sources.get(name)
-        if src is None or (kind == "a" and len(extra[0]) != 1):
-            return None
-        out += [struct.pack("<I", len(before)), before, struct.pack("<BBI", KINDS[kind], src,
-                                                                    extra[1] if kind == "a" else 0)]
-    out += [struct.pack("<I", len(template.tail)), template.tail]
-    return b"".join(out)
 
 
 class Tick:
     """One agent process's C tick: the programs of the current States and Commands templates, and buffers that
     the two calls share (`quick_commands` uses it; one feedback handler at a time, under the host's lock)."""
 
-    def __init__(self, lib: ctypes.CDLL, cap: int = 65536 + 64):
-        self.scan, self.answer = lib.tk_scan, lib.tk_answer
+    def __init__(self, lib: ctypes.CDLL, scan: ctypes.CDLL, cap: int = 65536 + 64):
+        self.scan, self.answer = scan.tk_scan, lib.tk_answer
         self.st = self.ct = self.sprog = self.cprog = None
         self.ids: tuple = ()
         self.fcap = 4096
@@ -128,5 +112,5 @@ class Tick:
 
 
 def make() -> Tick | None:
-    lib = _library()
-    return Tick(lib) if lib is not None else None
+    lib, scan = _library(), native.library()
+    return Tick(lib, scan) if lib is not None and scan is not None else None

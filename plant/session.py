@@ -27,6 +27,7 @@ from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 from tubempc.protocol.codec import ProtocolError, Template, decode, encode
+from tubempc.protocol.native import Scanner
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
 
@@ -55,6 +56,8 @@ class _Quick:
     lo: tuple[float, ...]
     hi: tuple[float, ...]
     cuts: tuple[tuple[int, int, int, int, int], ...]
+    scanner: Scanner | None = None  # the template in C (protocol/scan.c); None: Template.scan in Python
+    spans: tuple = ()  # with it: the tick's index among the ints, then (start, end) of u, x_bar, u_bar in the floats
 
 
 class Phase(StrEnum):
@@ -353,19 +356,34 @@ class PlantSession(Machine):
             cuts.append((i, a, a + mi, b, b + ni))
             a, b = a + mi, b + ni
         at = tuple(template.names.index(f) for f in ("tick", "u", "x_bar", "u_bar"))
-        return _Quick(at, tuple(lo.tolist()), tuple(hi.tolist()), tuple(cuts))
+        sc, spans = Scanner.of(template), ()
+        if sc is not None:
+            (_, ti), *arrays = [sc.at[f] for f in ("tick", "u", "x_bar", "u_bar")]
+            spans = (ti, *((a, a + c) for _, a, c in arrays))
+        return _Quick(at, tuple(lo.tolist()), tuple(hi.tolist()), tuple(cuts), sc, spans)
 
     def _quick_commands(self, q: "_Quick", template: Template, data: bytes, now: float) -> list | None:
         """The common Commands, the running tick's, in the input boxes, each agent's next and none of them lost,
         decoded by its key's template with the checks in Python floats; None for any other payload, which
         `_commands` then judges. The same commands as `_commands` makes, to the bit (tests/test_sessions.py)."""
-        v = template.scan(data, floats=True)
-        if v is None:
-            return None
-        tick = v[q.at[0]]
-        if tick != self.world.tick or self.phase is not Phase.RUNNING:
-            return None
-        u, x_bar, u_bar = v[q.at[1]], v[q.at[2]], v[q.at[3]]
+        if q.scanner is not None:  # in C: the same values, the same checks
+            got = q.scanner.scan(data)
+            if got is None:
+                return None
+            ints, fl = got
+            ti, (a, b), (c, d), (e, f) = q.spans
+            tick = int(ints[ti])
+            if tick != self.world.tick or self.phase is not Phase.RUNNING:
+                return None
+            u, x_bar, u_bar = tuple(fl[a:b].tolist()), tuple(fl[c:d].tolist()), tuple(fl[e:f].tolist())
+        else:
+            v = template.scan(data, floats=True)
+            if v is None:
+                return None
+            tick = v[q.at[0]]
+            if tick != self.world.tick or self.phase is not Phase.RUNNING:
+                return None
+            u, x_bar, u_bar = v[q.at[1]], v[q.at[2]], v[q.at[3]]
         for x, lo, hi in zip(u if type(u) is tuple else u.tolist(), q.lo, q.hi):
             if not lo <= x <= hi:
                 return None

@@ -23,7 +23,7 @@ FOLDER_RANK = {"tubempc.problem": 0, "tubempc.protocol": 1, "tubempc.agents": 2,
 LAYERS = [
     ("problem", ["tubempc.problem"]),
     ("vocabulary", ["tubempc.protocol.messages", "tubempc.protocol.actions", "tubempc.protocol.codec",
-                    "tubempc.protocol.keys", "tubempc.protocol.rules", "tubempc.protocol"]),
+                    "tubempc.protocol.keys", "tubempc.protocol.rules", "tubempc.protocol.native", "tubempc.protocol"]),
     ("core", ["tubempc.agents.codegen", "tubempc.agents.tick", "tubempc.agents.ocp", "tubempc.agents.controller", "tubempc.plant.world", "tubempc.plant.rows", "tubempc.plant.recorder"]),
     ("sessions", ["tubempc.agents.session", "tubempc.plant.session"]),
     ("shells", ["tubempc.protocol.net", "tubempc.agents.worker", "tubempc.agents.process", "tubempc.plant.process",

@@ -351,14 +351,20 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
     assert not in_c or sum(n > 0 for n in in_tk) == hits  # every hit was tick.c's
 
 
+@pytest.mark.parametrize("scan", ["python", "c"])
 @pytest.mark.parametrize("clock, layout", [("lockstep", ((1,), (2, 3))), ("realtime", ((1,), (2,), (3,))),
                                            ("realtime", ((1, 2, 3),))])
-def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock, layout):
-    """PlantSession._quick_commands (a key's template, checks in Python floats) takes the common Commands and
-    gives way on the rest: fed the same stream of good, late, early, stale, out-of-the-box, non-finite and
-    foreign-run commands, a plant with it and one without return the same actions, keep the same books, record
-    the same bytes."""
+def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock, layout, scan, monkeypatch):
+    """PlantSession._quick_commands (a key's template scanned in Python or by protocol/scan.c, checks in Python
+    floats) takes the common Commands and gives way on the rest: fed the same stream of good, late, early, stale,
+    out-of-the-box, non-finite, non-canonical and foreign-run commands, a plant with it and one without return the
+    same actions, keep the same books, record the same bytes."""
     from tubempc.protocol.messages import Commands, Ready
+    from tubempc.problem import cache
+    if scan == "python":
+        monkeypatch.setattr(plant_session.Scanner, "of", classmethod(lambda cls, t: None))
+    elif cache.compiler() is None:
+        pytest.skip("no C compiler here: commands are scanned in Python")
     s = short(scn, steps=8)
     plants = [PlantSession(s, des, RUN, clock=clock, run_id=RID) for _ in range(2)]
     plants[1]._quickable = lambda *a: None  # the full path only
@@ -397,6 +403,10 @@ def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock
                 data = encode(msg)
                 if rng.random() < 0.05:  # a non-finite value where the template expects a float
                     data = data.replace(np.asarray(u, "<f8").tobytes()[:8], np.asarray([np.nan], "<f8").tobytes())
+                elif rng.random() < 0.05:  # and where it expects a nominal state
+                    data = data.replace(np.asarray(x_bar, "<f8").tobytes()[:8], np.asarray([np.inf], "<f8").tobytes())
+                elif rng.random() < 0.04 and msg.tick < 0x80:  # the tick as a non-canonical int (decode takes it)
+                    data = data.replace(b"\xa4tick" + bytes([msg.tick]), b"\xa4tick\xcc" + bytes([msg.tick]), 1)
                 now += 1e-4
                 both("receive_message", keys.cmds(RUN, ids), data, now)
                 assert books(plants[0]) == books(plants[1])
@@ -414,6 +424,8 @@ def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock
     assert plants[0].rec.data.tobytes() == plants[1].rec.data.tobytes()
     assert plants[0].world.X.tobytes() == plants[1].world.X.tobytes()
     assert sum(x is not None for x in hits) > 30 * len(layout) and sum(x is None for x in hits) > 10
+    quicks = [known[2] for known in plants[0]._cmd_keys.values() if known[2] is not None]
+    assert quicks and all((q.scanner is not None) == (scan == "c") for q in quicks)
 
 
 def test_an_overload_of_fallbacks_late_plans_and_late_commands_is_counted_exactly_and_logged_sparingly(scn, des):
