@@ -191,8 +191,8 @@ class AgentController:
 
     def _watched(self, step: int) -> list[int]:
         """The agents whose plan step-1 this one waits for: ||p_i^{k-E} - p_j^{k-E}|| < the watch radius.
-        Remembered until what it reads changes (the loop asks can_work of every hosted agent at each event: at
-        100 agents a pass over 99 positions each time was most of an agent process's main thread)."""
+        Remembered until what it reads changes: the loop asks can_work of every hosted agent at each event, and each
+        ask measured the distance to every other agent of the run."""
         key = (step, self._near_version)
         if self._watched_memo[0] == key:
             return list(self._watched_memo[1])

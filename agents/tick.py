@@ -3,8 +3,8 @@ ctypes from `agents.session.quick_commands`.
 
 In a realtime run the feedback tick wakes an agent process whose caches the other processes have emptied; there
 each line of Python costs several times what it costs warm (BENCHMARKS.md, "The tick in C"). The C path scans
-the States (protocol/scan.c, `protocol.native`), computes eq. (15) and renders the Commands in two calls, the same bytes as the Python path
-(tests/test_sessions.py); the session's checks stay in Python. Without a compiler, with TUBEMPC_TICK=python, or
+the States (protocol/scan.c, `protocol.native`), computes eq. (15) and renders the Commands in two calls, the
+same bytes as the Python path (tests/test_sessions.py); the session's checks stay in Python. Without a compiler, with TUBEMPC_TICK=python, or
 for a template it does not take, the Python path answers.
 """
 from __future__ import annotations
