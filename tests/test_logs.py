@@ -19,21 +19,21 @@ def test_a_stderr_nobody_reads_stops_no_one_and_loses_nothing_unsaid():
     log.addHandler(handler)
     lines = 20000  # about 900 kB: a pipe holds 64 KiB
     flood = threading.Thread(target=lambda: [log.warning("line %d of a flood of warnings", k) for k in range(lines)])
+    got: list[bytes] = []
+
+    def read():  # to the end: the write end is closed once every line is out
+        while chunk := os.read(r, 1 << 16):
+            got.append(chunk)
+    reader = threading.Thread(target=read, daemon=True)
     try:
         flood.start()
         flood.join(timeout=30)
         assert not flood.is_alive(), "logging blocked on a stderr nobody reads"
-        got: list[bytes] = []
-
-        def read():
-            while chunk := os.read(r, 1 << 16):
-                got.append(chunk)
-                if b"flood" in chunk and handler.q.unfinished_tasks == 0 and not handler.dropped:
-                    break
-        reader = threading.Thread(target=read, daemon=True)
-        reader.start()
+        reader.start()  # only now: until here nobody read it
         assert handler.wait(10.0)
+        stream.close()
         reader.join(timeout=10)
+        assert not reader.is_alive()
         text = b"".join(got).decode()
         written = len(re.findall(r"^line \d+ of a flood", text, re.M))
         dropped = sum(int(n) for n in re.findall(r"^\((\d+) log lines dropped: stderr was not read\)$", text, re.M))

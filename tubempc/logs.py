@@ -18,6 +18,7 @@ class BehindLog(logging.Handler):
     def __init__(self, stream, limit: int = 2000, drain: float = 2.0):
         super().__init__()
         self.stream, self.limit, self.dropped = stream, limit, 0
+        self._count = threading.Lock()  # `dropped`, between the loggers and the writer (a += is no atomic step)
         self._start()
         os.register_at_fork(after_in_child=self._start)  # a forked solver process: a queue and a writer of its own
         atexit.register(self.wait, drain)
@@ -30,7 +31,8 @@ class BehindLog(logging.Handler):
         try:
             self.q.put_nowait(self.format(record))
         except queue.Full:
-            self.dropped += 1
+            with self._count:
+                self.dropped += 1
         except Exception:  # noqa: BLE001 - as logging's own handlers do
             self.handleError(record)
 
@@ -39,13 +41,18 @@ class BehindLog(logging.Handler):
             line = q.get()
             try:
                 if self.dropped:
-                    dropped, self.dropped = self.dropped, 0
-                    self.stream.write(f"({dropped} log lines dropped: stderr was not read)\n")
+                    self._say_dropped()
                 self.stream.write(line + "\n")
                 self.stream.flush()
             except Exception:  # noqa: BLE001 - a closed stderr: there is no one to tell
                 pass
             q.task_done()
+
+    def _say_dropped(self) -> None:
+        with self._count:
+            dropped, self.dropped = self.dropped, 0
+        if dropped:
+            self.stream.write(f"({dropped} log lines dropped: stderr was not read)\n")
 
     def wait(self, timeout: float) -> bool:
         """True once every line queued so far is written (waits at most `timeout` s)."""
@@ -54,8 +61,7 @@ class BehindLog(logging.Handler):
             time.sleep(0.005)
         if self.dropped and not self.q.unfinished_tasks:  # drops after the last line written: said too
             try:
-                dropped, self.dropped = self.dropped, 0
-                self.stream.write(f"({dropped} log lines dropped: stderr was not read)\n")
+                self._say_dropped()
                 self.stream.flush()
             except Exception:  # noqa: BLE001
                 pass
