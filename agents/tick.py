@@ -12,8 +12,6 @@ from __future__ import annotations
 import ctypes
 import functools
 import logging
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,16 +32,8 @@ _I = ctypes.c_int64
 def _library() -> ctypes.CDLL | None:
     """tick.c compiled (beside the solver libraries, `cache.build_c`) and loaded; None, with the reason in the log,
     where that cannot be (no compiler, a failed build, TUBEMPC_TICK=python, a big-endian host)."""
-    if os.environ.get("TUBEMPC_TICK") == "python" or sys.byteorder != "little":
-        return None
-    lib = cache.build_c(SOURCE, FLAGS, "tick")
-    try:
-        if isinstance(lib, str):
-            raise OSError(lib)
-        return _bind(ctypes.CDLL(str(lib)))
-    except OSError as exc:
-        log.info("the feedback tick runs in Python: %s", exc)
-        return None
+    lib = cache.load_c(SOURCE, FLAGS, "tick", "TUBEMPC_TICK", "the feedback tick runs in Python", log)
+    return None if lib is None else _bind(lib)
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:

@@ -10,8 +10,6 @@ from __future__ import annotations
 import ctypes
 import functools
 import logging
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,15 +25,9 @@ _P, _I = ctypes.c_void_p, ctypes.c_int64
 
 @functools.cache
 def _library() -> ctypes.PyDLL | None:
-    if os.environ.get("TUBEMPC_ROWS") == "python" or sys.byteorder != "little":
-        return None
-    lib = cache.build_c(SOURCE, FLAGS, "rows")
-    try:
-        if isinstance(lib, str):
-            raise OSError(lib)
-        dll = ctypes.PyDLL(str(lib))  # the GIL held: rows.c calls CPython's repr for the values it does not write
-    except OSError as exc:
-        log.info("trajectory.csv is formatted in Python: %s", exc)
+    dll = cache.load_c(SOURCE, FLAGS, "rows", "TUBEMPC_ROWS", "trajectory.csv is formatted in Python", log,
+                       ctypes.PyDLL)  # the GIL held: rows.c calls CPython's repr for the values it does not write
+    if dll is None:
         return None
     dll.tr_rows.restype = dll.tr_floats.restype = _I
     dll.tr_rows.argtypes = [_P, _P, _P, _I, _I, _I, _P]

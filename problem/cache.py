@@ -8,10 +8,13 @@ under three quarters of that.
 """
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -55,6 +58,23 @@ def build_c(source: Path, flags: list[str], name: str) -> Path | str:
         return lib
     except (OSError, subprocess.SubprocessError) as exc:
         return str(exc)
+
+
+def load_c(source: Path, flags: list[str], name: str, off: str, fallback: str, log: logging.Logger,
+           loader=ctypes.CDLL):
+    """`build_c`'s library loaded (by ctypes.CDLL, or PyDLL to keep the GIL held); None where the environment
+    variable `off` is "python", on a big-endian host, or where it cannot be built or loaded: then `fallback` (what
+    runs instead) and the reason are one line of `log` at info level."""
+    if os.environ.get(off) == "python" or sys.byteorder != "little":
+        return None
+    lib = build_c(source, flags, name)
+    try:
+        if isinstance(lib, str):
+            raise OSError(lib)
+        return loader(str(lib))
+    except OSError as exc:
+        log.info("%s: %s", fallback, exc)
+        return None
 
 
 def key(*parts: bytes | str) -> str:

@@ -10,9 +10,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import logging
-import os
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,15 +27,8 @@ _P, _I = ctypes.c_void_p, ctypes.c_int64
 @functools.cache
 def library() -> ctypes.CDLL | None:
     """scan.c built and loaded; None, with the reason in the log, where that cannot be."""
-    if os.environ.get("TUBEMPC_TICK") == "python" or sys.byteorder != "little":
-        return None
-    lib = cache.build_c(SOURCE, FLAGS, "scan")
-    try:
-        if isinstance(lib, str):
-            raise OSError(lib)
-        dll = ctypes.CDLL(str(lib))
-    except OSError as exc:
-        log.info("payloads are scanned in Python: %s", exc)
+    dll = cache.load_c(SOURCE, FLAGS, "scan", "TUBEMPC_TICK", "payloads are scanned in Python", log)
+    if dll is None:
         return None
     dll.tk_scan.restype = _I
     dll.tk_scan.argtypes = [ctypes.c_char_p, ctypes.c_char_p, _I, _P, _P, _I]
