@@ -79,7 +79,7 @@ def bench_flush(path: str, rounds: int) -> None:
             for b in range(blocks):
                 rec.count = (b + 1) * rate
                 t = time.process_time()
-                rec.flush() if rec.solves == [] else None
+                rec.flush()
                 spent += time.process_time() - t
             times[how].append(1e6 * spent / blocks)
             texts[how] = sink.getvalue()
