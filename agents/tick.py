@@ -4,8 +4,8 @@ ctypes from `agents.session.quick_commands`.
 In a realtime run the feedback tick wakes an agent process whose caches the other processes have emptied; there
 each line of Python costs several times what it costs warm (BENCHMARKS.md, "The tick in C"). The C path scans
 the States (protocol/scan.c, `protocol.native`), computes eq. (15) and renders the Commands in two calls, the
-same bytes as the Python path (tests/test_sessions.py); the session's checks stay in Python. Without a compiler, with TUBEMPC_TICK=python, or
-for a template it does not take, the Python path answers.
+same bytes as the Python path (tests/test_sessions.py); the session's checks stay in Python. Without a compiler,
+with TUBEMPC_TICK=python, or for a template it does not take, the Python path answers.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import numpy as np
 
 from tubempc.problem import cache
 from tubempc.protocol import native
-from tubempc.protocol.native import program
+from tubempc.protocol.native import layout, program
 
 log = logging.getLogger("tubempc.agent")
 SOURCE = Path(__file__).with_name("tick.c")
@@ -68,22 +68,11 @@ class Tick:
         self.st = self.ct = None
         self._refused = (st, ct, len(sessions))
         sprog, cprog = program(st), program(ct, SOURCES)
-        names = [(name, kind, extra) for _, name, kind, extra in st.parts]
-        if sprog is None or cprog is None or "tick" not in st.names or "x" not in st.names \
-                or sum(1 for _, kind, _ in names if kind == "i") > len(self.ints):
+        at, ints, floats = layout(st)
+        if sprog is None or cprog is None or at.get("tick", ("f",))[0] != "i" or at.get("x", ("i",))[0] != "f" \
+                or ints > len(self.ints) or floats > self.fcap:
             return False
-        floats, ints = 0, 0  # read before the part, then in all
-        for name, kind, extra in names:
-            if name == "tick":
-                self.tick_at = ints
-            if name == "x":
-                self.x_at = floats
-            if kind == "i":
-                ints += 1
-            else:
-                floats += 1 if kind == "f" else extra[1]
-        if floats > self.fcap:
-            return False
+        self.tick_at, self.x_at = at["tick"][1], at["x"][1]
         meta = []
         for s in sessions:
             a, b = s._offset

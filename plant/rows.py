@@ -1,8 +1,8 @@
 """trajectory.csv's rows in C: plant/rows.c, compiled once per cache, called through ctypes by the recorder.
 
-A float's repr is most of the cost of writing the trajectory (830 ns of CPython each; ~2 ms of the plant's CPU a
-tick at 100 agents, BENCHMARKS.md). rows.c writes the same text, Python's shortest round-trip repr, in ~95 ns
-(tests/test_recorder.py holds it to repr on millions of values). Without a compiler, or with TUBEMPC_ROWS=python,
+A float's repr is most of the cost of writing the trajectory (~750 ns of CPython each; 0.88 ms of the plant's CPU a
+tick at 100 agents, bench/bench_rows.py). rows.c writes the same text, Python's shortest round-trip repr, in ~95 ns
+(tests/test_rows.py holds it to repr on ~600,000 values of every kind). Without a compiler, or with TUBEMPC_ROWS=python,
 `Rows.render` returns None and the recorder formats in Python.
 """
 from __future__ import annotations

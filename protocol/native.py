@@ -49,35 +49,35 @@ def program(template, sources: dict | None = None) -> bytes | None:
     return b"".join(out)
 
 
+def layout(template) -> tuple[dict, int, int]:
+    """Where scan.c puts each varying field of a template: name -> ("i", index) among the ints or ("f", start,
+    count) among the floats; and how many ints and floats it reads."""
+    at, ni, nf = {}, 0, 0
+    for _, name, kind, extra in template.parts:
+        if kind == "i":
+            at[name], ni = ("i", ni), ni + 1
+        else:
+            count = 1 if kind == "f" else extra[1]
+            at[name], nf = ("f", nf, count), nf + count
+    return at, ni, nf
+
+
 class Scanner:
     """One template's program and the buffers of its scans (one caller at a time): `scan(data)` is
     (ints, floats), views of the buffers valid until the next scan, or None where the Python path decides."""
 
-    def __init__(self, lib: ctypes.CDLL, template):
-        self.template, self.prog = template, program(template)
-        kinds = [kind for _, _, kind, _ in template.parts]
-        self.nints = kinds.count("i")
-        self.nfloats = sum(1 if kind == "f" else extra[1] if kind == "a" else 0
-                           for _, _, kind, extra in template.parts)
-        self.ints = np.zeros(max(self.nints, 1), dtype=np.int64)
+    def __init__(self, lib: ctypes.CDLL, template, prog: bytes):
+        self.prog = prog
+        self.at, nints, self.nfloats = layout(template)  # each varying field where scan puts it
+        self.ints = np.zeros(max(nints, 1), dtype=np.int64)
         self.floats = np.zeros(max(self.nfloats, 1))
         self._scan, self._ia, self._fa = lib.tk_scan, self.ints.ctypes.data, self.floats.ctypes.data
-        # each varying field where scan puts it: ("i", index) or ("f", start, count)
-        at, ni, nf = {}, 0, 0
-        for _, name, kind, extra in template.parts:
-            if kind == "i":
-                at[name], ni = ("i", ni), ni + 1
-            else:
-                count = 1 if kind == "f" else extra[1]
-                at[name], nf = ("f", nf, count), nf + count
-        self.at = at
 
     @classmethod
     def of(cls, template) -> "Scanner | None":
         lib = library()
-        if lib is None or template is None or program(template) is None:
-            return None
-        return cls(lib, template)
+        prog = None if lib is None or template is None else program(template)
+        return None if prog is None else cls(lib, template, prog)
 
     def scan(self, data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
         if self._scan(self.prog, data, len(data), self._ia, self._fa, self.nfloats) < 0:
