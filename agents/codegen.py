@@ -326,7 +326,8 @@ class _Batch:
                                           "tubempc.agents.codegen", *argv], stdin=subprocess.DEVNULL,
                                          stdout=subprocess.DEVNULL, stderr=e, process_group=0,
                                          pass_fds=tuple(lib._fd for lib in jobs),
-                                         env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid())})
+                                         env={**os.environ, "TUBEMPC_COMPILE_PARENT": str(os.getpid()),
+                                              "TUBEMPC_COMPILE_ERR": str(self.err)})
         self.text: list[str] | None = None
         self.jobs = jobs
 
@@ -902,6 +903,8 @@ if __name__ == "__main__":  # the background compiler: (SRC LIB INSTRUMENT LOCK 
             os.killpg(0, signal.SIGTERM)
         except OSError:
             pass
+        if os.environ.get("TUBEMPC_COMPILE_ERR"):  # stopped, nothing to report: no empty .err left in the cache
+            Path(os.environ["TUBEMPC_COMPILE_ERR"]).unlink(missing_ok=True)
         sys.exit(143)
     signal.signal(signal.SIGTERM, _stop)
     from tubempc.protocol.rules import die_with_parent

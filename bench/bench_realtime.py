@@ -42,6 +42,8 @@ def main() -> None:
     rate = args.feedback_rate or scn.feedback_rate
     commands = len(scn.ids) * (scn.steps * rate + 1)
     print(f"commands per run {commands}, solves per run {len(scn.ids) * (scn.steps + 1)}")
+    from warm import build
+    build(args.scenario, ROOT)
     print("run  solves in / rt  missed  candidates  solves  dropped  latency p50  p99      max |x-xbar|/z~  "
           "tube violated"
           + ("  probe max  >10 ms" if args.probe else ""))

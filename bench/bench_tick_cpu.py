@@ -273,6 +273,11 @@ def main() -> None:
           + (f", SCHED_FIFO {args.rt}" if args.rt else ""))
     print("round  what      plant us  agent proc us (median / max)  solver us  missed  cand.  |  floor plant us  "
           "floor responder us  |  plant/floor  agent/floor")
+    from warm import build
+    ra = args.run_args.split()
+    solver = ra[ra.index("--solver") + 1] if "--solver" in ra[:-1] else None
+    for repo in [ROOT] + ([args.compare.resolve()] if args.compare else []):
+        build(args.scenario, repo, repo / ".venv" / "bin" / "python" if repo != ROOT else None, solver)
     for r in range(args.rounds):
         fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40, args.rt)
         extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])

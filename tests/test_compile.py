@@ -211,6 +211,8 @@ def test_a_background_compiler_and_its_gcc_end_with_the_process_that_started_it(
     assert not alive, alive
     time.sleep(codegen.YOUNG_S)  # a lock this young counts as held whatever its flock
     assert not any(codegen.held(lk) for lk in tmp_path.glob("*.lock"))  # nobody else waits on a dead compiler
+    left = [f.name for f in tmp_path.iterdir() if f.suffix in (".err", ".c", ".o")]
+    assert not left, left  # its stderr file and its units gone with it: a cache does not fill with them run by run
 
 
 def test_the_generated_solver_is_cut_into_units_each_body_once():
