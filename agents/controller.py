@@ -353,11 +353,15 @@ class AgentController:
         instant makes no plan of k-1, and would wait for this one's plan of k."""
         out = []
         restart = self.plan is None and self.first_step > 0
-        for j in self.neighbours:
-            if j in self.lost or (restart and not self._higher(j)):
+        rank, mine, inbox, lost = self.rank, self.rank[self.id], self.inbox, self.lost
+        for j in self.neighbours:  # _higher, inlined: asked of every hosted agent at every pass of its host's loop
+            if j in lost:
                 continue
-            need = step if self._higher(j) else step - 1
-            if need >= 0 and need not in self.inbox[j]:
+            higher = rank[j] < mine
+            if restart and not higher:
+                continue
+            need = step if higher else step - 1
+            if need >= 0 and need not in inbox[j]:
                 out.append(j)
         if self.collide:
             out += [j for j in self._collision_waiting(step) if j not in out]

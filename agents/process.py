@@ -22,6 +22,7 @@ from tubempc.agents.worker import make_solver
 from tubempc.protocol.net import NetError, Shell, config, open_session, set_rt_priority
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
+from tubempc.protocol.actions import Publish
 from tubempc.agents.session import AgentSession, commands_message, quick_commands
 from tubempc.protocol.rules import JOIN_TIMEOUT
 
@@ -75,6 +76,7 @@ class AgentHost:
         self.lock, self.sending = threading.Lock(), threading.Lock()
         self.out: list[tuple[AgentSession, list]] = []  # actions not carried out yet, in order
         self.templates: dict = {}  # the last Commands sent, for the next (agents.session.commands_message)
+        self._plan_subs: dict[int, list[AgentSession]] = {}  # agent j -> the hosted sessions reading its plans
 
     # ------------------------------------------------------------ the sessions (under lock)
     def _take(self, s: AgentSession, acts: list) -> None:
@@ -112,7 +114,12 @@ class AgentHost:
         try:
             if len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
                 j = int(parts[3])
-                subs = [s for s in self.sessions if s.ctrl is not None and j in s.ctrl.neighbours]
+                subs = self._plan_subs.get(j)
+                if subs is None:
+                    subs = [s for s in self.sessions if s.ctrl is not None and j in s.ctrl.neighbours]
+                    if all(s.ctrl is not None for s in self.sessions) and len(self._plan_subs) < len(self.sessions) \
+                            * 64:  # once joined, a session's neighbours are fixed (AgentSession._join runs once)
+                        self._plan_subs[j] = subs
                 return subs or self.sessions[:1]
             if len(parts) == 6 and parts[2:4] == ["alive", "sub"] and int(parts[5]) in self.by_id:
                 return [self.by_id[int(parts[5])]]
@@ -145,11 +152,17 @@ class AgentHost:
                 return False
             batch, self.out = self.out, []
         for s, acts in batch:
+            if self.shell.answers and any(type(a) is Publish and a.urgent for a in acts):
+                self._send_answers()  # a later tick's commands (the feedback handler's) after the earlier ones
             self.shell.perform(acts, lambda replies, s=s: self._replies(s, replies))
+        self._send_answers()
+        return True
+
+    def _send_answers(self) -> None:
+        """The answers carried out so far as one Commands message per tick (agents.session.commands_message)."""
         if self.shell.answers:
             answers, self.shell.answers = self.shell.answers, []
             self.shell.perform(commands_message(answers, self.by_id, self.templates))
-        return True
 
     def _replies(self, s: AgentSession, replies) -> list:
         with self.lock:
@@ -196,10 +209,14 @@ class AgentHost:
         True if more could start (the loop comes back at once)."""
         live = [s for s in self.sessions if s.id not in self.done]
         n = len(live)
+        with self.lock:  # one pass over the sessions (they are asked at every pass of the loop), then the few that can
+            can = {s.id for s in live if s.id not in self.jobs and s.can_work()}
         for k in range(n):
             s = live[(self._next + k) % n]
+            if s.id not in can:
+                continue
             with self.lock:
-                if s.id in self.jobs or not s.can_work():
+                if s.id in self.jobs or not s.can_work():  # asked again: the feedback handler ran meanwhile
                     continue
                 if limit == 0:
                     self._next = (self._next + k) % n

@@ -249,6 +249,51 @@ def test_the_inbox_hands_out_urgent_events_first_and_each_lane_in_order():
     assert box.get(0.01) is None  # an empty inbox waits, then says so
 
 
+def test_an_agent_process_sends_its_commands_in_the_order_of_their_ticks():
+    """The loop carries out answers of tick 548 and, queued behind them, the feedback handler's Commands of tick 549
+    (the handler leaves its Commands to the loop when a non-simple action, e.g. a rejoin's Subscribe, is queued): 548
+    leaves first. It used to leave after 549, and the plant rejected it as stale ('command for tick 548, not after
+    549': 25 rejected messages in an overloaded realtime grid100 run)."""
+    import numpy as np
+    from types import SimpleNamespace
+    from tubempc.agents.process import AgentHost
+    from tubempc.agents.session import commands_message
+    from tubempc.protocol import keys
+    from tubempc.protocol.actions import Answer
+    from tubempc.protocol.codec import decode
+    from tubempc.protocol.messages import Command, Commands
+    from tubempc.protocol.net import Shell, config, open_session
+    port, = free_ports(1)
+    tx = open_session(config([f"tcp/127.0.0.1:{port}"], []))
+    rx = open_session(config([], [f"tcp/127.0.0.1:{port}"]))
+    got, done = [], threading.Event()
+
+    def on(sample):
+        got.append(decode(sample.payload.to_bytes(), expect=Commands).tick)
+        if len(got) == 2:
+            done.set()
+    sub = rx.declare_subscriber(keys.cmds("t", (1,)), on)
+    shell = Shell(tx, None)
+    try:
+        time.sleep(0.5)  # the subscription reaches tx before the first put
+        s = SimpleNamespace(id=1, run="t")
+        host = AgentHost([s], shell, SimpleNamespace(attach=lambda put: None))
+
+        def answer(tick):
+            return Answer("t", Command(agent_id=1, tick=tick, u=np.zeros(1), x_bar=np.zeros(1), u_bar=np.zeros(1),
+                                       run_id=1), True)
+        later, = commands_message([answer(549)], host.by_id)  # the handler's Publish (urgent), as its quick path
+        host.out = [(s, [answer(548)]), (s, [later])]
+        host._flush()
+        assert done.wait(5), got
+        assert got == [548, 549]
+    finally:
+        sub.undeclare()
+        shell.close()
+        tx.close()
+        rx.close()
+
+
 def test_the_feedback_handler_runs_on_the_callback_thread_and_its_errors_reach_the_loop():
     """An urgent key with a handler: called on the subscription's callback thread, nothing queued for the loop; an
     exception of the handler comes out of the loop's inbox as ("error", key, exc), never into Zenoh."""
