@@ -231,6 +231,9 @@ class Recorder:
         return summary
 
 
+SUMMARY_EVENTS = 10  # drops, rejoins and departures named in the printed summary
+
+
 def _fmt_num(v, digits=4) -> str:
     return "-" if v is None else f"{v:.{digits}g}"
 
@@ -244,8 +247,12 @@ def summary_text(s: dict, out_dir) -> str:
           f"certified: {'yes' if r['certified'] else 'NO'}; fallbacks {r['fallbacks']}, late plans "
           f"{r['late_plans']}, missed commands {r['missed_commands']}, rejected messages {r['rejected_messages']}")
     for fact, what in (("left", "left the run"), ("dropped", "dropped for silence"), ("rejoined", "rejoined")):
-        if r.get(fact):
-            print(f"{what}: " + ", ".join(f"agent {e['agent']} at t = {e['t']:.2f} s" for e in r[fact]))
+        if r.get(fact):  # the first few: an overloaded run drops and takes back agents by the hundred
+            events = r[fact]
+            more = f", and {len(events) - SUMMARY_EVENTS} more (summary.json has them all)" \
+                if len(events) > SUMMARY_EVENTS else ""
+            print(f"{what} ({len(events)}): " + ", ".join(f"agent {e['agent']} at t = {e['t']:.2f} s"
+                                                          for e in events[:SUMMARY_EVENTS]) + more)
     print(f"{'agent':>5} {'final |e|':>10} {'max |x-xbar|':>13} {'z_tilde':>8} {'/z_tilde':>8} {'/z_s':>6} "
           f"{'min dist':>9} {'max dist':>9} {'limit':>6} {'solve p50':>10} {'p95':>9}")
     for i, a in s["agents"].items():

@@ -336,3 +336,19 @@ def test_fig_inputs_content(data):
         assert {-1.0, 1.0} <= dotted
         curves = [ln for ln in ax.get_lines() if len(ln.get_ydata()) > 2]
         assert len(curves) == 4  # u_1, u_2, ubar_1, ubar_2
+
+
+def test_the_printed_summary_names_the_first_drops_and_counts_the_rest(tmp_path):
+    """An overloaded run drops and takes back agents by the hundred (756 of each in one grid100 run): the printed
+    summary names the first ten of each and counts the others; summary.json keeps them all."""
+    from tubempc.plant.recorder import SUMMARY_EVENTS, summary_text
+    run = {"mode": "plant-realtime", "steps": 10, "sim_time_s": 1.0, "wall_time_s": 1.0, "certified": True,
+           "fallbacks": 0, "late_plans": 0, "missed_commands": 0, "rejected_messages": 0,
+           "dropped": [{"agent": i, "t": 0.1 * i, "why": "silence"} for i in range(1, 26)],
+           "rejoined": [{"agent": 3, "t": 0.5}], "left": []}
+    lines = summary_text({"run": run, "agents": {}}, tmp_path).splitlines()
+    dropped = next(ln for ln in lines if ln.startswith("dropped for silence"))
+    assert dropped.startswith("dropped for silence (25): agent 1 at t = 0.10 s, ")
+    assert dropped.count("agent ") == SUMMARY_EVENTS and dropped.endswith(", and 15 more (summary.json has them all)")
+    assert "rejoined (1): agent 3 at t = 0.50 s" in lines
+    assert not any(ln.startswith("left the run") for ln in lines)
