@@ -93,7 +93,7 @@ class Scenario:
         object.__setattr__(scn, "source", plain)
         return scn
 
-    @property
+    @cached_property
     def N(self) -> int:
         """Prediction intervals N = T / delta."""
         return int(round(self.horizon / self.delta))
@@ -124,6 +124,11 @@ class Scenario:
     def pair_limit(self, i: int, j: int) -> float:
         """The real distance limit of the pair (i, j): d - eps of whoever enforces it."""
         return pair_limit({a.id: a.sensing_range for a in self.agents}, self.graph, self.epsilon, i, j)
+
+    @cached_property
+    def plan_shapes(self) -> dict[int, tuple[tuple[int, int], tuple[int, int]]]:
+        """Agent i's plan shapes: x_bar (N+1, n), u_bar (N, m) (checked for every plan received)."""
+        return {a.id: ((self.N + 1, a.n), (self.N, a.m)) for a in self.agents}
 
     def agent(self, i: int) -> AgentSpec:
         """Agent i's specification."""

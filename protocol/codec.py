@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import math
 import struct
+import threading
 import typing
 from typing import Any, Callable, Iterator
 
@@ -468,7 +469,8 @@ def encode(msg: Message) -> bytes:
         raise ProtocolError(f"cannot encode {cls.__name__}: not a top-level message", "type")
     try:
         wire: dict[str, Any] = {"v": SCHEMA_VERSION, "k": cls.TAG, **_to_wire(msg)}
-        if schema.fast(wire) is None:  # accepts exactly what decode_fields accepts unchanged
+        checked = schema.fast(wire)  # accepts exactly what decode_fields accepts unchanged
+        if checked is None:
             schema.decode_fields(wire)
         data = msgpack.packb(wire, use_bin_type=True, use_single_float=False)
     except ProtocolError:
@@ -479,7 +481,26 @@ def encode(msg: Message) -> bytes:
         raise ProtocolError(
             f"encoded {cls.__name__} is {len(data)} bytes, exceeds MAX_PAYLOAD {MAX_PAYLOAD}", "size"
         )
+    if checked is not None and cls.TAG in _OWN_TAGS:
+        _own_put(data, checked)
     return data  # type: ignore[no-any-return]
+
+
+# Plans this process encoded, and the messages encode's check made of them: `decode` of the same bytes returns that
+# message (the one decode would build: the check is decode's own function, on the map the bytes unpack to). A
+# process hosting an agent and its neighbours receives its own plans back from Zenoh: 25 of the 71 plans an agent
+# process of grid100 decoded per step were its own.
+_OWN_TAGS = frozenset({"plan", "unchanged"})
+_OWN_MAX = 256
+_own: dict[bytes, Any] = {}
+_own_lock = threading.Lock()
+
+
+def _own_put(data: bytes, msg: Any) -> None:
+    with _own_lock:  # plans are encoded by an agent process's loop and by its feedback handler (candidates)
+        _own[data] = msg
+        while len(_own) > _OWN_MAX:
+            del _own[next(iter(_own))]
 
 
 def encode_trusted(msg: Message) -> bytes:
@@ -582,7 +603,9 @@ def decode(
     if type(data) is bytes and data is _last[0]:
         msg = _last[1]  # the same payload handed to several hosted agents: parsed and checked once
     else:
-        msg = _parse(data)
+        msg = _own.get(data) if type(data) is bytes and _own else None
+        if msg is None:
+            msg = _parse(data)
         if type(data) is bytes:
             _last = (data, msg)
     cls = type(msg)

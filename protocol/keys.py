@@ -229,7 +229,11 @@ def near_cell(run: str, cx: int, cy: int) -> str:
 
 def cell_of_key(key: str) -> tuple[int, int] | None:
     """(cx, cy) of a concrete near key, None for any other key."""
-    text = key if isinstance(key, str) else str(key)
+    return _cell_of(key if type(key) is str else str(key))
+
+
+@functools.lru_cache(maxsize=4096)  # a process sees the same few hundred keys all run; bounded against a flood
+def _cell_of(text: str) -> tuple[int, int] | None:
     m = _NEAR_RE.fullmatch(text) if len(text) <= MAX_KEY_LENGTH else None
     return None if m is None else (int(m.group("x")), int(m.group("y")))
 
@@ -240,7 +244,11 @@ def agent_id_of(key: str) -> int:
     Accepts a str or anything whose ``str()`` is the key (e.g. a zenoh KeyExpr).
     Raises ProtocolError if the key carries no agent id.
     """
-    text = key if isinstance(key, str) else str(key)
+    return _agent_id_of(key if type(key) is str else str(key))
+
+
+@functools.lru_cache(maxsize=4096)  # an error is raised, not kept: a bad key is parsed each time it comes
+def _agent_id_of(text: str) -> int:
     m = _AGENT_KEY_RE.fullmatch(text) if len(text) <= MAX_KEY_LENGTH else None
     if m is None:
         raise ProtocolError(f"no agent id in key {text[:120]!r}", "agent_id")

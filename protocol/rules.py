@@ -30,7 +30,6 @@ def worth_logging(count: int) -> bool:
 
 def check_plan_shape(scn: Scenario, p: Plan) -> None:
     """A plan has its agent's dimensions over the horizon: x_bar (N+1, n), u_bar (N, m)."""
-    spec = scn.agent(p.agent_id)
-    want = ((scn.N + 1, spec.n), (scn.N, spec.m))
+    want = scn.plan_shapes[p.agent_id]  # KeyError for an unknown id, as scn.agent
     if (p.x_bar.shape, p.u_bar.shape) != want:
         raise ProtocolError(f"plan of shapes {p.x_bar.shape}, {p.u_bar.shape}; agent {p.agent_id} has {want}", "shape")

@@ -153,8 +153,11 @@ def assert_bit_exact(a: Any, b: Any) -> None:
 def test_round_trip_exact(msg: Any) -> None:
     data = encode(msg)
     assert len(data) <= MAX_PAYLOAD
-    out = decode(data, expect=type(msg))
+    own = decode(bytes(bytearray(data)), expect=type(msg))  # a plan: the message encode's check made (codec._own)
+    codec._own.clear()
+    out = decode(bytes(bytearray(data)), expect=type(msg))  # parsed
     assert_bit_exact(msg, out)
+    assert_bit_exact(out, own)
     assert encode(out) == data
 
 
@@ -854,3 +857,30 @@ def test_the_array_fast_path_decodes_as_the_exact_one(msg, how) -> None:
             except ProtocolError as exc:
                 outs.append(("err", exc.reason, exc.category))
         assert outs[0] == outs[1]
+
+
+def test_a_plan_this_process_encoded_decodes_to_the_message_its_check_made_and_nothing_else_does() -> None:
+    """codec._own: the bytes of a plan encoded here decode (a new bytes object, as Zenoh hands them back) to the
+    message encode's check built, equal bit for bit to the parsed one; a payload one byte away is parsed (and
+    rejected); only plans and notices are kept, at most _OWN_MAX of them."""
+    codec._own.clear()
+    data = encode(PLAN)
+    own = decode(bytes(bytearray(data)), expect=Plan, key_agent_id=2)
+    assert own is codec._own[data]
+    codec._own.clear()
+    assert_bit_exact(decode(bytes(bytearray(data)), expect=Plan), own)
+    encode(PLAN)
+    with pytest.raises(ProtocolError, match="agent id 2 arrived on key of agent 3"):  # the checks after the parse
+        decode(bytes(bytearray(data)), expect=Plan, key_agent_id=3)
+    bad = bytearray(data)
+    at = bad.index(struct.pack("<d", 5.0))  # x_bar[2, 1]
+    bad[at:at + 8] = struct.pack("<d", math.nan)
+    with pytest.raises(ProtocolError, match="non-finite"):
+        decode(bytes(bad))
+    encode(STATE)
+    encode(CMD)
+    assert all(type(m) is Plan for m in codec._own.values())
+    for k in range(codec._OWN_MAX + 10):
+        encode(dataclasses.replace(PLAN, step=k + 1, solve=dataclasses.replace(PLAN.solve, step=k + 1)))
+    assert len(codec._own) == codec._OWN_MAX
+    assert data not in codec._own  # the oldest went first
