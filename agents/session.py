@@ -91,8 +91,10 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
     if tk is not None:
         key = _cmds_key(s0.run, tuple(ids))
         ct = templates.get(key)
-        if ct is None:
-            return None
+        if ct is None or (ct is not tk.ct and ct.fixed["ids"] != tuple(s.id for s in sessions)):
+            ct = _all_answer(sessions, st.fixed["run_id"], key, templates)
+            if ct is None:
+                return None
         if (tk.st is st and tk.ct is ct) or tk.bind(st, ct, sessions):
             return _quick_c(sessions, data, st, ct, key, tk)
     vals = st.scan(data, floats=True)
@@ -105,6 +107,8 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
             return None
     key = _cmds_key(s0.run, tuple(ids))
     ct = templates.get(key)
+    if ct is None or ct.fixed["ids"] != tuple(s.id for s in sessions):
+        ct = _all_answer(sessions, run_id, key, templates)
     if ct is None or ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tuple(s.id for s in sessions):
         return None
     x, u, x_bar, u_bar = got["x"], [], [], []
@@ -124,6 +128,25 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
         starts = starts or s.last_tick // s.ctrl.rate != tick // s.ctrl.rate
         s.last_tick, s.waiting_since = tick, None
     return Publish(key, out, droppable=s0.clock == "realtime", urgent=True), starts
+
+
+def _all_answer(sessions: list["AgentSession"], run_id: int, key: str, templates: dict) -> Template | None:
+    """The Commands template of every live session answering one tick (kept in `templates`, as commands_message
+    keeps the one it sent): the sessions answer their first tick as their first solves end, in several passes, so
+    the last Commands sent holds some of them, and the next tick would take the full path. None until every
+    session runs with a plan (then its shape is known)."""
+    if not all(s.phase is Phase.RUNNING and s.ctrl is not None and s.ctrl.plan is not None for s in sessions):
+        return None
+    cmds = []
+    for s in sessions:
+        a, b = s._offset
+        cmds.append(Command.trusted(agent_id=s.id, tick=0, u=np.zeros(s.ctrl.m), x_bar=np.zeros(b - a),
+                                    u_bar=np.zeros(s.ctrl.m), run_id=run_id))
+    msg = Commands.pack(cmds)
+    ct = Template.of(msg, encode_trusted(msg))
+    if ct is not None:
+        templates[key] = ct
+    return ct
 
 
 def _quick_c(sessions: list["AgentSession"], data: bytes, st: Template, ct: Template, key: str,

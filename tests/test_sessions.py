@@ -286,11 +286,14 @@ def test_the_phase_tables_reach_every_phase_end_anywhere_and_refuse_the_rest(m):
 
 
 @pytest.mark.parametrize("in_c", [False, True], ids=["python", "c"])
-@pytest.mark.parametrize("clock, hosted", [("lockstep", (1,)), ("realtime", (1,)), ("realtime", (2, 3))])
-def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, clock, hosted, in_c):
+@pytest.mark.parametrize("clock, hosted, first", [("lockstep", (1,), 1), ("realtime", (1,), 1),
+                                                  ("realtime", (2, 3), 2), ("realtime", (2, 3), 1)])
+def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, clock, hosted, first, in_c):
     """quick_commands (what an agent process answers a States with), in Python or by agents/tick.c, gives way, or
     returns exactly the Commands bytes and leaves exactly the bookkeeping of receive_message + respond +
-    commands_message, over ticks near the last one, lost agents, another run's id and non-finite states."""
+    commands_message, over ticks near the last one, lost agents, another run's id and non-finite states. first:
+    how many of the hosted agents the last Commands sent held (1 of 2: they answered their first tick apart, as
+    their first solves ended; the next tick is still answered by template)."""
     from tubempc.agents import codegen, tick as c_tick
     from tubempc.protocol.actions import Answer
     tk, in_tk = None, []
@@ -310,8 +313,8 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
     rate, key, rng = s.feedback_rate, keys.states(RUN), np.random.default_rng(3)
     x0 = np.concatenate([a.x0 for a in s.agents])
 
-    def full(data, templates):
-        acts = [a for h in host for a in h.receive_message(key, data, 0.0) + h.respond(0.0)]
+    def full(data, templates, answering=None):
+        acts = [a for h in (answering or host) for a in h.receive_message(key, data, 0.0) + h.respond(0.0)]
         answers = [a for a in acts if isinstance(a, Answer)]
         return [a for a in acts if not isinstance(a, Answer)] + commands_message(answers, hosted, templates)
 
@@ -320,7 +323,8 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
     templates: dict = {}
     for h in host:
         h.last_tick = rate - 1
-    full(encode(States(tick=rate, t=s.delta, x=x0, run_id=host[0].run_id)), templates)  # the templates
+    full(encode(States(tick=rate, t=s.delta, x=x0, run_id=host[0].run_id)), templates, host[:first])  # templates
+    assert len(next(iter(templates.values())).fixed["ids"]) == first
     hits = 0
     for _ in range(300):
         for h in host:
