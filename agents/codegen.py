@@ -501,6 +501,12 @@ def library(path: Path, fn: ca.Function, instrument: bool, start: bool = True, n
     return lib
 
 
+def compiling() -> int:
+    """How many libraries this process queued or compiles that are not ready yet (none started by asking)."""
+    return sum(1 for lib in list(_LIBRARIES.values()) if lib.started and lib.owner == os.getpid() and lib.error is None
+               and not os.path.exists(lib.str))
+
+
 def pending() -> list[Library]:
     """The libraries this process started compiling, or that another process compiles (its lock is there),
     that are not ready yet (for `tubempc build`); not those left uncompiled (TUBEMPC_COMPILE=off)."""

@@ -15,7 +15,7 @@ import time
 
 import zenoh
 
-from tubempc.agents import tick
+from tubempc.agents import codegen, tick
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.problem.tube import DesignError, design_agent_cached
 from tubempc.agents.worker import make_solver
@@ -250,8 +250,15 @@ class AgentHost:
                     self._take(s, s.start(time.monotonic()))
             self.shell.inbox.on_urgent = self._on_states
             self._flush()
-        more = False
+        more, noted = False, False
         while len(self.done) < len(self.sessions):
+            if not noted and self.sessions[0].clock == "realtime":  # the plant's start says which clock
+                noted = True
+                if n := codegen.compiling():
+                    log.warning("%s: %d solver librar%s still compiling in the background: until ready, this "
+                                "realtime run solves uncompiled and shares the machine with the compiler (`tubempc "
+                                "build SCENARIO` compiles ahead of a run)", _ids_text(self.by_id), n,
+                                "y" if n == 1 else "ies")
             with self.lock:
                 deadlines = [d for d in (s.next_deadline() for s in self.sessions if s.id not in self.done)
                              if d is not None]
@@ -268,6 +275,15 @@ class AgentHost:
         failed = [f for f in self.done.values() if f.status != "completed"]
         if failed:
             raise AgentFailure(failed[0].reason)
+
+
+def _ids_text(ids) -> str:
+    """1-25 or 1,4,7 (as --id takes them)."""
+    ids = sorted(ids)
+    if len(ids) == 1:
+        return f"agent {ids[0]}"
+    return "agents " + (f"{ids[0]}-{ids[-1]}" if len(ids) > 2 and ids[-1] - ids[0] == len(ids) - 1
+                        else ",".join(map(str, ids)))
 
 
 MAX_IDS = 100000  # agents one process may host: a bound checked before any range is listed (B3)

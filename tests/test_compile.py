@@ -232,3 +232,21 @@ def test_the_generated_solver_is_cut_into_units_each_body_once():
         holders = sum(t.count(code[sig:b]) for t in texts)
         assert holders == 1 or code[a:sig].startswith("casadi_real casadi_sq("), code[a:sig]
     assert codegen._units(codegen._code(_tiny(), False)) == [(codegen._code(_tiny(), False), codegen.OPT[0], None)]
+
+
+def test_a_realtime_run_on_a_cold_cache_says_its_solvers_are_still_compiling(tmp_path, short_paper):
+    """On a cold cache a realtime run shares the machine with its background compilers (BENCHMARKS.md, "A cold
+    cache": chain12 missed 928-1187 commands cold, 2-17 warm): each agent process says so once, in one line, with
+    the remedy; a lockstep run, which loses nothing by it, says nothing."""
+    from harness.cli import ENV, EXE
+    env = {**ENV, "TUBEMPC_CACHE": str(tmp_path / "cache"), codegen.BACKGROUND: "on"}
+
+    def run(*extra):
+        r = subprocess.run(EXE + ["run", str(short_paper), "--out", str(tmp_path / "out"), "--rerun", "off", *extra],
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return [ln for ln in r.stderr.splitlines() if "still compiling in the background" in ln]
+    cold = run("--clock", "realtime")
+    assert sorted(ln.split(":")[0] for ln in cold) == ["agent 1", "agent 2", "agent 3"], cold
+    assert all("`tubempc build SCENARIO` compiles ahead of a run" in ln for ln in cold)
+    assert run() == []  # lockstep
