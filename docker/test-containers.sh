@@ -85,7 +85,14 @@ say "building the image (offline: --network none)"
 docker build -q --network none --build-arg BASE="$BASE" -t tubempc . >/dev/null
 
 say "tubempc sim (the reference)"
-"$TUBEMPC" sim scenarios/paper.toml --out "$TMP/sim" --rerun off >/dev/null
+# computed as the image computes: the containers inherit none of this machine's OPENBLAS_* settings, and these change
+# LAPACK's last bits (OPENBLAS_CORETYPE=Haswell here, where OpenBLAS would pick AVX-512 kernels: the terminal P and K
+# of the design differed in their last digits, and the trajectory from its first plan on), so none here either, and
+# a cache of its own (a design cached under other settings has other last bits)
+unset_blas=()
+for v in $(compgen -e | grep '^OPENBLAS_' || true); do unset_blas+=(-u "$v"); done
+env "${unset_blas[@]}" TUBEMPC_CACHE="$TMP/reference-cache" "$TUBEMPC" sim scenarios/paper.toml --out "$TMP/sim" \
+    --rerun off >/dev/null
 
 deploy() {  # deploy NAME compose-files...: up, wait for the plant, compare, down
     local name=$1; shift
