@@ -266,16 +266,21 @@ def test_an_agent_process_sends_its_commands_in_the_order_of_their_ticks():
     port, = free_ports(1)
     tx = open_session(config([f"tcp/127.0.0.1:{port}"], []))
     rx = open_session(config([], [f"tcp/127.0.0.1:{port}"]))
-    got, done = [], threading.Event()
+    got, done, key = [], threading.Event(), keys.cmds("t", (1,))
 
     def on(sample):
-        got.append(decode(sample.payload.to_bytes(), expect=Commands).tick)
-        if len(got) == 2:
+        data = sample.payload.to_bytes()
+        got.append(data)
+        if data != b"probe" and sum(d != b"probe" for d in got) == 2:
             done.set()
-    sub = rx.declare_subscriber(keys.cmds("t", (1,)), on)
+    sub = rx.declare_subscriber(key, on)
     shell = Shell(tx, None)
     try:
-        time.sleep(0.5)  # the subscription reaches tx before the first put
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:  # the subscription propagates
+            tx.put(key, b"probe")
+            time.sleep(0.05)
+        assert got, "the subscription never reached tx"
         s = SimpleNamespace(id=1, run="t")
         host = AgentHost([s], shell, SimpleNamespace(attach=lambda put: None))
 
@@ -286,7 +291,7 @@ def test_an_agent_process_sends_its_commands_in_the_order_of_their_ticks():
         host.out = [(s, [answer(548)]), (s, [later])]
         host._flush()
         assert done.wait(5), got
-        assert got == [548, 549]
+        assert [decode(d, expect=Commands).tick for d in got if d != b"probe"] == [548, 549]
     finally:
         sub.undeclare()
         shell.close()
