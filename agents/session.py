@@ -92,7 +92,7 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
         key = _cmds_key(s0.run, tuple(ids))
         ct = templates.get(key)
         if ct is None or (ct is not tk.ct and ct.fixed["ids"] != tuple(s.id for s in sessions)):
-            ct = _all_answer(sessions, st.fixed["run_id"], key, templates)
+            ct = _all_answer(sessions, st.fixed["run_id"], ids, templates)
             if ct is None:
                 return None
         if (tk.st is st and tk.ct is ct) or tk.bind(st, ct, sessions):
@@ -105,11 +105,11 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
     for s in sessions:
         if s.id in lost or not s.quick(tick, run_id):
             return None
-    key = _cmds_key(s0.run, tuple(ids))
+    key, hosted = _cmds_key(s0.run, tuple(ids)), tuple(s.id for s in sessions)
     ct = templates.get(key)
-    if ct is None or ct.fixed["ids"] != tuple(s.id for s in sessions):
-        ct = _all_answer(sessions, run_id, key, templates)
-    if ct is None or ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tuple(s.id for s in sessions):
+    if ct is None or ct.fixed["ids"] != hosted:
+        ct = _all_answer(sessions, run_id, ids, templates)
+    if ct is None or ct.fixed["run_id"] != run_id or ct.fixed["ids"] != hosted:
         return None
     x, u, x_bar, u_bar = got["x"], [], [], []
     if type(x) is not tuple:
@@ -130,23 +130,20 @@ def quick_commands(sessions: list["AgentSession"], ids, data: bytes, templates: 
     return Publish(key, out, droppable=s0.clock == "realtime", urgent=True), starts
 
 
-def _all_answer(sessions: list["AgentSession"], run_id: int, key: str, templates: dict) -> Template | None:
-    """The Commands template of every live session answering one tick (kept in `templates`, as commands_message
-    keeps the one it sent): the sessions answer their first tick as their first solves end, in several passes, so
-    the last Commands sent holds some of them, and the next tick would take the full path. None until every
-    session runs with a plan (then its shape is known)."""
+def _all_answer(sessions: list["AgentSession"], run_id: int, ids, templates: dict) -> Template | None:
+    """The Commands template of every live session answering one tick, kept in `templates` by commands_message
+    itself: the sessions answer their first tick as their first solves end, in several passes, so the last
+    Commands sent holds some of them, and the next tick would take the full path. None until every session runs
+    with a plan (then its shape is known)."""
     if not all(s.phase is Phase.RUNNING and s.ctrl is not None and s.ctrl.plan is not None for s in sessions):
         return None
-    cmds = []
+    answers = []
     for s in sessions:
         a, b = s._offset
-        cmds.append(Command.trusted(agent_id=s.id, tick=0, u=np.zeros(s.ctrl.m), x_bar=np.zeros(b - a),
-                                    u_bar=np.zeros(s.ctrl.m), run_id=run_id))
-    msg = Commands.pack(cmds)
-    ct = Template.of(msg, encode_trusted(msg))
-    if ct is not None:
-        templates[key] = ct
-    return ct
+        answers.append(Answer(s.run, Command.trusted(agent_id=s.id, tick=0, u=np.zeros(s.ctrl.m),
+                                                     x_bar=np.zeros(b - a), u_bar=np.zeros(s.ctrl.m), run_id=run_id)))
+    commands_message(answers, ids, templates)
+    return templates.get(_cmds_key(sessions[0].run, tuple(ids)))
 
 
 def _quick_c(sessions: list["AgentSession"], data: bytes, st: Template, ct: Template, key: str,
