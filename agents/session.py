@@ -44,6 +44,8 @@ from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 
+from tubempc.agents.tick import C_STARTS
+
 if TYPE_CHECKING:
     from tubempc.agents.tick import Tick
 
@@ -148,28 +150,17 @@ def _all_answer(sessions: list["AgentSession"], run_id: int, ids, templates: dic
 
 def _quick_c(sessions: list["AgentSession"], data: bytes, st: Template, ct: Template, key: str,
              tk: "Tick") -> tuple[Publish, bool] | None:
-    """quick_commands by agents/tick.c: the same checks in the same order, the arithmetic and the bytes in C."""
-    floats, ints, out = tk.addr
-    if tk.scan(tk.sprog, data, len(data), ints, floats, tk.fcap) < 0:
-        return None
-    tick, run_id, lost = int(tk.ints[tk.tick_at]), st.fixed["run_id"], st.fixed["lost"]
-    plans = tk.plans
-    for i, s in enumerate(sessions):
-        if s.id in lost or not s.quick(tick, run_id):
+    """quick_commands by agents/tick.c's tk_tick, in one call: the same checks, on the sessions' rows (a row
+    disarmed since the last tick is armed again here, once), the arithmetic and the bytes."""
+    if len(sessions) != len(tk.ids):
+        return None  # a session left: the next tick binds the template of those still here
+    while True:
+        n = tk.tick(tk.ctx_at, data, len(data))
+        if n >= 0:
+            return Publish(key, ctypes.string_at(tk.addr[2], n), droppable=sessions[0].clock == "realtime",
+                           urgent=True), bool(tk.ctx[C_STARTS])
+        if n == -1 or not sessions[-2 - n]._arm():
             return None
-        plans[i] = address = s.ctrl.plan_address(tick)
-        if not address:
-            return None
-    if ct.fixed["run_id"] != run_id or ct.fixed["ids"] != tk.ids or len(sessions) != len(tk.ids):
-        return None
-    n = tk.answer(tk.cprog, tick, floats, len(sessions), *tk.addr3, out, tk.cap)
-    if n < 0:
-        return None
-    starts = False
-    for s in sessions:
-        starts = starts or s.last_tick // s.ctrl.rate != tick // s.ctrl.rate
-        s.last_tick, s.waiting_since = tick, None
-    return Publish(key, ctypes.string_at(out, n), droppable=sessions[0].clock == "realtime", urgent=True), starts
 
 
 @functools.lru_cache(maxsize=64)
@@ -220,11 +211,35 @@ TRANSITIONS = {
 LIVE = (Phase.RESTARTING, Phase.RUNNING)  # the run is on: states arrive and are answered
 
 
+# AgentSession._row, what agents/tick.c's tk_tick reads of a session (tick.c's R_* indices)
+R_ARMED, R_LAST, R_MAX, R_RATE, R_REALTIME, R_RUN, R_STEP_A, R_PLAN_A, R_STEP_B, R_PLAN_B, R_SIZE = range(11)
+_ARMING = frozenset({"phase", "state", "ctrl", "clock", "run_id", "_max_tick", "waiting_since"})  # what quick reads
+_INT64 = (-2 ** 63, 2 ** 63)
+
+
 class AgentSession(Machine):
     TRANSITIONS = TRANSITIONS
 
+    def __setattr__(self, name: str, value) -> None:
+        if name in _ARMING:  # a change of what `quick` checks disarms the row (agents/tick.c reads it)
+            row = self.__dict__.get("_row")
+            if row is not None and row[R_ARMED] and self.__dict__.get(name, _ARMING) is not value:
+                row[R_ARMED] = 0
+        object.__setattr__(self, name, value)
+
+    @property
+    def last_tick(self) -> int:
+        """The newest tick answered (or taken), -1 before the first: kept in the row, where tk_tick writes it."""
+        return int(self._row[R_LAST])
+
+    @last_tick.setter
+    def last_tick(self, tick: int) -> None:
+        self._row[R_LAST] = tick
+
     def __init__(self, scn: Scenario, design: AgentDesign, controller: AgentController, run: str,
                  make_controller=None, join_timeout: float = JOIN_TIMEOUT):
+        self._row = np.zeros(R_SIZE, dtype=np.int64)  # AgentSession.quick's inputs as tk_tick reads them (_arm)
+        self._armed: tuple = ()  # the packed plans the row points at, kept alive with it
         self.scn, self.d, self.run, self.id = scn, design, run, design.id
         self._plant_key = keys.plant_alive(run)
         self.spec = scn.agent(self.id)
@@ -664,6 +679,27 @@ class AgentSession(Machine):
             and tick <= self._max_tick and (tick - last <= self.ctrl.rate if self.clock == "realtime"
                                             else tick == last + 1) and self.ctrl.has_plan(tick // self.ctrl.rate)
 
+    def _arm(self) -> bool:
+        """The row of `quick`'s inputs for agents/tick.c: True once armed (the phase running, no state pending,
+        no plan awaited, and the plans of the two newest instants packed); False: the full path decides."""
+        row, c = self._row, self.ctrl
+        row[R_ARMED] = 0
+        if self.phase is not Phase.RUNNING or self.state is not None or self.waiting_since is not None or c is None \
+                or not _INT64[0] <= self.run_id < _INT64[1]:
+            return False
+        steps = sorted(c.plans)[-2:]
+        addrs = [c.plan_address(k * c.rate) for k in steps]
+        if not steps or not all(addrs):
+            return False
+        if len(steps) == 1:
+            steps, addrs = steps * 2, addrs * 2
+        self._armed = tuple(c._packed[k] for k in steps)  # their arrays, alive while the row points at them
+        row[R_MAX], row[R_RATE], row[R_REALTIME], row[R_RUN] = self._max_tick, c.rate, self.clock == "realtime", \
+            self.run_id
+        row[R_STEP_A], row[R_PLAN_A], row[R_STEP_B], row[R_PLAN_B] = steps[0], addrs[0], steps[1], addrs[1]
+        row[R_ARMED] = 1
+        return True
+
     def can_work(self) -> bool:
         """A solve is possible now: the next plan's inputs are all here."""
         if self.phase not in LIVE or self.solving:
@@ -705,6 +741,8 @@ class AgentSession(Machine):
                                 f"({sol.solve_time_s * 1e3:.1f} ms); dropped (its #{n})")] if worth_logging(n) else []
         if self.phase is Phase.RESTARTING:
             self.fire(Event.FIRST_PLAN)
+        elif self._row[R_ARMED]:
+            self._arm()  # the new plan's instant among the row's two
         return self._publish_plan(*adopted)
 
     def next_deadline(self) -> float | None:

@@ -95,3 +95,57 @@ int64_t tk_answer(const uint8_t *prog, int64_t tick, const double *xs, int64_t n
     memcpy(out + pos, p + 4, len);
     return pos + len;
 }
+
+/* A hosted session's row (agents/session.py, AgentSession._row): what AgentSession.quick checks, kept as data
+ * by the session wherever it changes (a row is disarmed when the phase, the state, the controller, the clock,
+ * the run id or the waiting mark change, and re-armed by Python at the next tick). */
+enum { R_ARMED, R_LAST, R_MAX, R_RATE, R_REALTIME, R_RUN, R_STEP_A, R_PLAN_A, R_STEP_B, R_PLAN_B, R_SIZE };
+
+/* The context of tk_tick, an int64 array built by agents/tick.py (Tick.bind). */
+enum { C_SCAN, C_SPROG, C_CPROG, C_INTS, C_FLOATS, C_FCAP, C_NS, C_META, C_ROWS, C_PLANS, C_K, C_OUT, C_CAP,
+       C_TICK_AT, C_RUN, C_STARTS, C_SIZE };
+
+typedef int64_t (*scan_fn)(const uint8_t *, const uint8_t *, int64_t, int64_t *, double *, int64_t);
+
+/* The whole common tick of a host's sessions in one call: the States scanned by its template, every row's
+ * checks (AgentSession.quick: armed, run id, 0 <= last < tick <= max, the tick after the last in lockstep or
+ * within a sampling period of it in realtime, the plan of the tick's instant among the row's two), eq. (15)
+ * and the Commands rendered (tk_answer); then each row's last tick = tick, and ctx[C_STARTS] = 1 if the tick
+ * starts a sampling period for one of them.  Returns the payload's length; -1: the full path decides; -2 - s:
+ * row s is not armed (Python arms it, or gives way, and calls again).  Nothing is written before success. */
+int64_t tk_tick(int64_t *ctx, const uint8_t *data, int64_t len) {
+    int64_t *ints = (int64_t *)ctx[C_INTS];
+    double *floats = (double *)ctx[C_FLOATS];
+    int64_t ns = ctx[C_NS], **rows = (int64_t **)ctx[C_ROWS];
+    const double **plans = (const double **)ctx[C_PLANS];
+    for (int64_t s = 0; s < ns; s++)
+        if (!rows[s][R_ARMED])
+            return -2 - s;
+    if (((scan_fn)ctx[C_SCAN])((const uint8_t *)ctx[C_SPROG], data, len, ints, floats, ctx[C_FCAP]) < 0)
+        return -1;
+    int64_t tick = ints[ctx[C_TICK_AT]], starts = 0;
+    for (int64_t s = 0; s < ns; s++) {
+        const int64_t *r = rows[s];
+        int64_t last = r[R_LAST], rate = r[R_RATE];
+        if (r[R_RUN] != ctx[C_RUN] || last < 0 || tick <= last || tick > r[R_MAX] || rate < 1)
+            return -1;
+        if (r[R_REALTIME] ? tick - last > rate : tick != last + 1)
+            return -1;
+        int64_t step = tick / rate;
+        if (step == r[R_STEP_A] && r[R_PLAN_A])
+            plans[s] = (const double *)r[R_PLAN_A];
+        else if (step == r[R_STEP_B] && r[R_PLAN_B])
+            plans[s] = (const double *)r[R_PLAN_B];
+        else
+            return -1;
+        starts |= last / rate != step;
+    }
+    int64_t n = tk_answer((const uint8_t *)ctx[C_CPROG], tick, floats, ns, (const int64_t *)ctx[C_META], plans,
+                          (const double *)ctx[C_K], (uint8_t *)ctx[C_OUT], ctx[C_CAP]);
+    if (n < 0)
+        return -1;
+    for (int64_t s = 0; s < ns; s++)
+        rows[s][R_LAST] = tick;
+    ctx[C_STARTS] = starts;
+    return n;
+}

@@ -302,8 +302,8 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
             pytest.skip("no C compiler here: the feedback tick runs in Python")
         tk = c_tick.make()
         assert tk is not None, "a compiler is here, and agents/tick.c did not build"
-        answer = tk.answer
-        tk.answer = lambda *a: in_tk.append(answer(*a)) or in_tk[-1]
+        run = tk.tick
+        tk.tick = lambda *a: in_tk.append(run(*a)) or in_tk[-1]
     s = short(scn, steps=3)
     bus, plant, peers = on_bus(s, des, clock=clock)
     while not all(p.s.phase == "running" and p.s.ctrl.has_plan(1) and p.s.ctrl.has_plan(2) for p in peers.values()):
