@@ -77,9 +77,11 @@ class AgentHost:
         self.out: list[tuple[AgentSession, list]] = []  # actions not carried out yet, in order
         self.templates: dict = {}  # the last Commands sent, for the next (agents.session.commands_message)
         self._plan_subs: dict[int, list[AgentSession]] = {}  # agent j -> the hosted sessions reading its plans
+        self.dirty: set[int] = set(self.by_id)  # sessions whose can_work may have turned since last asked (_submit)
 
     # ------------------------------------------------------------ the sessions (under lock)
     def _take(self, s: AgentSession, acts: list) -> None:
+        self.dirty.add(s.id)  # it was called: what can_work reads may have changed
         if acts:
             self._finished(s, acts)
             self.out.append((s, acts))
@@ -132,10 +134,13 @@ class AgentHost:
         return self.sessions
 
     def _answer(self, now: float) -> None:
-        """The newest states answered (microseconds each), plus the time-outs."""
+        """The newest states answered (microseconds each), plus the time-outs: only the sessions with a state
+        pending or a deadline passed (respond and advance return [] and change nothing for the others)."""
         for s in self.sessions:
             if s.id not in self.done:
-                self._take(s, s.respond(now) + s.advance(now))
+                dl = s.next_deadline()
+                if s.state is not None or (dl is not None and now >= dl):
+                    self._take(s, s.respond(now) + s.advance(now))
 
     def _wanted(self) -> bool:
         """The loop has work: a solve that can start, or actions only it may carry out."""
@@ -167,6 +172,7 @@ class AgentHost:
     def _replies(self, s: AgentSession, replies) -> list:
         with self.lock:
             acts = s.receive_replies(replies, time.monotonic())
+            self.dirty.add(s.id)
             self._finished(s, acts)
         return acts
 
@@ -188,6 +194,8 @@ class AgentHost:
                         direct = quick[0]  # nothing before it to keep in order
                     else:
                         self.out.append((live[0], [quick[0]]))
+                    if quick[1]:  # a sampling period starts: plan k+1 may start now (can_work)
+                        self.dirty.update(self.by_id)
                     wake = quick[1] and self._wanted()
                 else:
                     for s in live:
@@ -209,8 +217,10 @@ class AgentHost:
         True if more could start (the loop comes back at once)."""
         live = [s for s in self.sessions if s.id not in self.done]
         n = len(live)
-        with self.lock:  # one pass over the sessions (they are asked at every pass of the loop), then the few that can
-            can = {s.id for s in live if s.id not in self.jobs and s.can_work()}
+        with self.lock:  # the sessions called since they were last found unable, then the few that can
+            dirty = self.dirty
+            can = {i for i in dirty if i not in self.jobs and i not in self.done and self.by_id[i].can_work()}
+            dirty &= can  # the others stay unable until called again (_take)
         for k in range(n):
             s = live[(self._next + k) % n]
             if s.id not in can:

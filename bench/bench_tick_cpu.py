@@ -11,7 +11,9 @@
 Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
 --rt P: both in SCHED_FIFO at P (the floor's processes through chrt, the run through `--rt-priority P`, its solvers
 SCHED_OTHER): on a machine loaded by others, the feedback path then runs when its message comes.
---threads: the plant's and the median agent process's figure split by kind of thread (main, Zenoh's rx, tx, net...).
+--threads: the plant's and the median agent process's figure split by kind of thread (main, Zenoh's rx, tx,
+net...; py: the Python threads, i.e. zenoh-python's callback threads and the solver pipe's reader), and the floor's
+processes the same way.
 """
 from __future__ import annotations
 
@@ -207,7 +209,7 @@ def floor_responder(k: int, endpoint: str, connect: list[str], size: int) -> Non
 
 
 def measure_floor(responders: int, h: float, window: float, state_size: int, answer_size: int,
-                  rt: int | None = None) -> dict:
+                  rt: int | None = None, threads: bool = False) -> dict:
     import psutil
     from tubempc.protocol.net import free_ports
     ports = free_ports(responders + 1)
@@ -224,7 +226,7 @@ def measure_floor(responders: int, h: float, window: float, state_size: int, ans
         if line.strip() != "ticking":
             raise RuntimeError("the floor plant did not start")
         time.sleep(1.0)
-        cpu = sample({k: psutil.Process(p.pid) for k, p in procs.items()}, window)
+        cpu = sample({k: psutil.Process(p.pid) for k, p in procs.items()}, window, threads)
         answers = plant.stdout.readline()
         plant.wait(timeout=60)
     finally:
@@ -236,8 +238,15 @@ def measure_floor(responders: int, h: float, window: float, state_size: int, ans
                 p.wait()
     ticks = window / h
     us = {k: 1e6 * v / ticks for k, v in cpu.items()}
-    return {"plant": us["plant"], "responder": statistics.median(v for k, v in us.items() if k != "plant"),
-            "answers": answers.strip()}
+    whole = {k: v for k, v in us.items() if "/" not in k}
+    kinds: dict = {}  # "plant" / "responder" -> {thread kind: us a tick} (the responders' median of each kind)
+    for k, v in us.items():
+        if "/" in k:
+            who, kind = k.split("/")
+            kinds.setdefault("plant" if who == "plant" else "responder", {}).setdefault(kind, []).append(v)
+    return {"plant": whole["plant"], "responder": statistics.median(v for k, v in whole.items() if k != "plant"),
+            "answers": answers.strip(), "kinds": {w: {k: statistics.median(v) for k, v in d.items()}
+                                                 for w, d in kinds.items()}}
 
 
 def main() -> None:
@@ -279,7 +288,11 @@ def main() -> None:
     for repo in [ROOT] + ([args.compare.resolve()] if args.compare else []):
         build(args.scenario, repo, repo / ".venv" / "bin" / "python" if repo != ROOT else None, solver)
     for r in range(args.rounds):
-        fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40, args.rt)
+        fl = measure_floor(nproc, h, args.window, 8 * n_total + 40, 24 * m_max * args.agents_per_process + 40, args.rt,
+                           args.threads)
+        for who, kinds in sorted(fl.get("kinds", {}).items()):
+            print(f"{r:>5}  floor {who}: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(kinds.items(),
+                                                                                  key=lambda kv: -kv[1])), flush=True)
         extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])
         for what, repo in [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else []):
             try:
