@@ -67,6 +67,8 @@ class AgentHost:
     def __init__(self, sessions: list[AgentSession], shell: Shell, solver, tick=None):
         self.sessions, self.shell, self.tick = sessions, shell, tick  # tick: agents/tick.py's C tick, or None
         self.by_id = {s.id: s for s in sessions}
+        self.ids = tuple(self.by_id)  # the hosted ids, as the commands key names them
+        self.live = list(sessions)  # those not done (_finished)
         self.done: dict[int, object] = {}
         self.jobs: dict[int, object] = {}  # agent id -> its job out with the solver
         self.solver = solver  # agents/worker.py: where the solves run
@@ -90,6 +92,7 @@ class AgentHost:
         for a in acts:
             if type(a).__name__ == "Finish" and s.id not in self.done:
                 self.done[s.id] = a
+                self.live = [s for s in self.sessions if s.id not in self.done]
 
     def _route(self, ev, now: float) -> None:
         kind, key, value = ev
@@ -167,7 +170,7 @@ class AgentHost:
         """The answers carried out so far as one Commands message per tick (agents.session.commands_message)."""
         if self.shell.answers:
             answers, self.shell.answers = self.shell.answers, []
-            self.shell.perform(commands_message(answers, self.by_id, self.templates))
+            self.shell.perform(commands_message(answers, self.ids, self.templates))
 
     def _replies(self, s: AgentSession, replies) -> list:
         with self.lock:
@@ -182,13 +185,12 @@ class AgentHost:
         if key != self.states_key:  # another urgent key (none today): the loop's
             self.shell.inbox.put(("msg", key, data))
             return
-        now = time.monotonic()
         got = self.sending.acquire(timeout=0.002)  # else the loop is carrying out a query, and sends after it
         try:
             direct = None
             with self.lock:
-                live = [s for s in self.sessions if s.id not in self.done]
-                quick = quick_commands(live, self.by_id, data, self.templates, self.tick) if live else None
+                live = self.live
+                quick = quick_commands(live, self.ids, data, self.templates, self.tick) if live else None
                 if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
                     if got and not self.out:
                         direct = quick[0]  # nothing before it to keep in order
@@ -198,6 +200,7 @@ class AgentHost:
                         self.dirty.update(self.by_id)
                     wake = quick[1] and self._wanted()
                 else:
+                    now = time.monotonic()
                     for s in live:
                         self._take(s, s.receive_message(key, data, now) + s.respond(now))
                     wake = self._wanted()
