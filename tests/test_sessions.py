@@ -355,6 +355,71 @@ def test_the_common_tick_by_template_is_the_full_path_bit_for_bit(scn, des, cloc
     assert not in_c or sum(n > 0 for n in in_tk) == hits  # every hit was tick.c's
 
 
+def test_a_change_of_what_quick_checks_disarms_the_c_ticks_row_and_a_new_plan_rearms_it(scn, des):
+    """agents/tick.c checks a session's row, not the session: a change of its phase, state, run id or clock (set
+    as any code sets it) must make the C tick give way until the row is armed again from the session, and a plan
+    adopted meanwhile must be in the row at the next sampling instant (answered by C, from that plan)."""
+    from tubempc.agents import codegen, tick as c_tick
+    from tubempc.agents.session import Phase
+    if codegen.compiler() is None:
+        pytest.skip("no C compiler here: the feedback tick runs in Python")
+    tk = c_tick.make()
+    assert tk is not None
+    ran, run = [], tk.tick
+    tk.tick = lambda *a: ran.append(run(*a)) or ran[-1]
+    s = short(scn, steps=3)
+    bus, plant, peers = on_bus(s, des, clock="realtime")
+    while not all(p.s.phase == "running" and p.s.ctrl.has_plan(1) for p in peers.values()):
+        if not bus.step():
+            bus.now += 0.001
+    h, rate = peers[1].s, s.feedback_rate
+    x0 = np.concatenate([a.x0 for a in s.agents])
+    templates: dict = {}
+    h.last_tick = rate - 1
+    h.receive_message(keys.states(RUN), encode(States(tick=rate - 1, t=0.0, x=x0, run_id=h.run_id)), 0.0)
+    h.respond(0.0)  # the States template
+    h.last_tick = rate - 1
+
+    def tick(t):
+        data = encode(States(tick=t, t=t * s.delta / rate, x=x0, run_id=h.run_id))
+        ran.clear()
+        return quick_commands([h], [1], data, templates, tk), list(ran)
+    quick, calls = tick(rate)
+    assert quick is not None and calls[-1] > 0  # armed, answered by C
+    quick, calls = tick(rate + 1)
+    assert quick is not None and calls == [calls[0]] and calls[0] > 0  # one call: the row was still armed
+    for name, other, ahead in [("phase", Phase.RESTARTING, 1), ("run_id", h.run_id + 1, 1), ("clock", "lockstep", 2)]:
+        before = getattr(h, name)
+        setattr(h, name, other)
+        last = h.last_tick
+        quick, calls = tick(last + ahead)  # 2 ahead: a tick realtime takes, lockstep does not
+        assert quick is None, name  # the row re-armed from the session, which quick refuses: the full path
+        assert h.last_tick == last
+        setattr(h, name, before)
+        quick, calls = tick(last + 1)
+        assert quick is not None and calls[0] == -2 and calls[-1] > 0, name  # armed again, then answered
+    t = h.last_tick + 1
+    h.receive_message(keys.states(RUN), encode(States(tick=t, t=t * s.delta / rate, x=x0, run_id=h.run_id)), 0.0)
+    assert h.state is not None
+    quick, _ = tick(t + 1)
+    assert quick is None  # a state pending: the full path answers it
+    h.respond(0.0)
+    while not h.ctrl.has_plan(2):  # plan 2 adopted while the row is armed (finish_work re-arms it)
+        job = h.begin_work(0.0)
+        h.finish_work(job, h.ctrl.ocp.solve_job(job), 0.0)
+    quick, calls = tick(h.last_tick + 1)
+    assert quick is not None
+    h.last_tick = 2 * rate - 1
+    data = encode(States(tick=2 * rate, t=s.delta, x=x0, run_id=h.run_id))  # the first tick of instant 2
+    ran.clear()
+    quick = quick_commands([h], [1], data, templates, tk)
+    assert quick is not None and ran == [ran[0]] and ran[0] > 0  # by C, in one call: plan 2 was in the row
+    h.last_tick = 2 * rate - 1
+    acts = h.receive_message(keys.states(RUN), data, 0.0) + h.respond(0.0)
+    assert commands_message([a for a in acts if type(a).__name__ == "Answer"], [1], dict(templates)) == [quick[0]]
+    assert decode(quick[0].data).u_bar.tolist() == h.ctrl.plans[2][0].u_bar[0].tolist()
+
+
 @pytest.mark.parametrize("scan", ["python", "c"])
 @pytest.mark.parametrize("clock, layout", [("lockstep", ((1,), (2, 3))), ("realtime", ((1,), (2,), (3,))),
                                            ("realtime", ((1, 2, 3),))])
