@@ -39,7 +39,7 @@ from tubempc.protocol import keys
 from tubempc.problem import spatial
 from tubempc.protocol.actions import (Answer, Finish, Log, Publish, Query, Serve, Subscribe, Token, Unsubscribe,
                                       Watch)
-from tubempc.protocol.codec import ProtocolError, Template, decode, encode, encode_trusted
+from tubempc.protocol.codec import KeyTemplates, ProtocolError, Template, decode, encode, encode_trusted
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
@@ -49,6 +49,7 @@ from tubempc.agents.tick import C_STARTS
 if TYPE_CHECKING:
     from tubempc.agents.tick import Tick
 
+PLAN_TEMPLATES = KeyTemplates()  # the plans' keys' templates, shared by the sessions of a process
 LOCKSTEP_PLAN_TIMEOUT = 60.0  # s: a lockstep neighbour this late has failed, not lagged
 PLAN_WINDOW = 2  # a neighbour's plan may be this many steps ahead of the newest state seen
 PLANT_GRACE = 1.0  # s between the plant's token going and giving up on it: its `stop` may be on its way
@@ -324,8 +325,8 @@ class AgentSession(Machine):
             j = keys.agent_id_of(key)
             cell = keys.cell_of_key(key)
             if cell is not None:
-                return self._near_plan(cell, decode(data, expect=Plan, key_agent_id=j))
-            msg = decode(data, expect=(Plan, Unchanged), key_agent_id=j)
+                return self._near_plan(cell, PLAN_TEMPLATES.decode(key, data, Plan, j))
+            msg = PLAN_TEMPLATES.decode(key, data, (Plan, Unchanged), j)
             return self._plan(msg) if isinstance(msg, Plan) else self._unchanged(msg)
         except ProtocolError as exc:
             return self._reject(key, exc)

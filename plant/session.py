@@ -26,7 +26,7 @@ from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
 from tubempc.protocol.actions import Finish, Log, Observe, Publish, Query, Subscribe, Token, Watch
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
-from tubempc.protocol.codec import ProtocolError, Template, decode, encode
+from tubempc.protocol.codec import KeyTemplates, ProtocolError, Template, decode, encode
 from tubempc.protocol.native import Scanner
 from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Command, Commands, Control, Plan, Ready, States, Unchanged
@@ -157,6 +157,7 @@ class PlantSession(Machine):
         self.tick_start = 0.0  # when the current tick's states went out
         self.complete_at: float | None = None  # when the current tick had every command
         self._states_template: Template | None = None  # the last States sent, for the next (codec.Template)
+        self._plan_templates = KeyTemplates(2 * len(self.ids) + 16)  # each agent's plans, by its last one
         self.t0: float | None = None  # wall time of tick 0 in realtime (ticks follow t0 + n h)
         self.lost: set[int] = set()  # agents lost mid-run: their bodies get the safe input
         self.rejoining: dict[int, int] = {}  # lost agents ready again -> the step from which they plan
@@ -302,7 +303,8 @@ class PlantSession(Machine):
             typ = {"ready": Ready, "plan": (Plan, Unchanged)}.get(kind)
             if typ is None:
                 raise ProtocolError(f"unexpected key {key[:120]!r}", "malformed")
-            msg = decode(data, expect=typ, key_agent_id=i)
+            msg = self._plan_templates.decode(key, data, typ, i) if kind == "plan" else \
+                decode(data, expect=typ, key_agent_id=i)
             if msg.run_id != self.run_id:
                 raise ProtocolError(f"{kind} of run id {msg.run_id}, not this run's", "run_id")
             if kind == "ready":

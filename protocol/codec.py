@@ -634,7 +634,7 @@ class Template:
     in the same fields of the same shapes), and None for any other: `decode` then decides (the property test in
     tests/test_protocol.py)."""
 
-    __slots__ = ("cls", "fixed", "parts", "tail", "names")
+    __slots__ = ("cls", "fixed", "parts", "tail", "names", "_top", "_nest")
 
     def __init__(self, msg: Message, data: bytes):
         self.cls = type(msg)
@@ -645,11 +645,26 @@ class Template:
         if not data.endswith(body):
             raise ValueError("not the canonical encoding of this message")
         head = data[:len(data) - len(body)]
-        kinds = _TEMPLATE_FIELDS[self.cls]
-        self.parts: list[tuple[bytes, str, str, Any]] = []  # (bytes before, field, kind, shape)
+        kinds, nested = _TEMPLATE_FIELDS[self.cls], _TEMPLATE_NESTED[self.cls]
+        self.parts: list[tuple[bytes, Any, str, Any]] = []  # (bytes before, field or (field, its field[, i]), kind, shape)
         for k, v in wire.items():
             kind = kinds.get(k)
-            if kind is None:
+            if kind is None and k in nested and type(v) is dict:  # a nested message's own varying fields (Plan.solve)
+                inner = nested[k]
+                head += pack(k) + _header(pack(v), b"".join(pack(a) + pack(b) for a, b in v.items()))
+                for ik, iv in v.items():
+                    ikind = inner.get(ik)
+                    if ikind is None or (ikind[-1] == "*" and type(iv) is not list):
+                        head += pack(ik) + pack(iv)
+                    elif ikind[-1] == "*":  # a tuple of floats: its length fixed, each value varying
+                        head += pack(ik) + _header(pack(iv), b"".join(pack(x) for x in iv))
+                        for j in range(len(iv)):
+                            self.parts.append((head, (k, ik, j), ikind[0], None))
+                            head = b""
+                    else:
+                        self.parts.append((head + pack(ik), (k, ik), ikind, None))
+                        head = b""
+            elif kind is None:
                 head += pack(k) + pack(v)
             elif kind == "a":
                 whole = pack(v)
@@ -664,8 +679,23 @@ class Template:
                 head = b""
         self.tail = head
         for _, name, _, _ in self.parts:
-            del self.fixed[name]
+            if type(name) is str:
+                del self.fixed[name]  # a nested message stays in `fixed` whole: render takes only that one
         self.names = tuple(name for _, name, _, _ in self.parts)  # the varying fields, in order
+        self._top = [(i, name) for i, name in enumerate(self.names) if type(name) is str]
+        nest: dict = {}  # field -> (its class, its fixed values, [(its field, index or indices among the values)])
+        for i, name in enumerate(self.names):
+            if type(name) is tuple:
+                k, ik = name[0], name[1]
+                inner = getattr(msg, k)
+                cls_in, fixed_in, fields = nest.setdefault(k, (type(inner), {n: getattr(inner, n)
+                                                                         for n, _ in inner.SCHEMA}, {}))
+                if len(name) == 3:
+                    fields.setdefault(ik, []).append(i)
+                else:
+                    fields[ik] = i
+        self._nest = [(k, c, f, [(n, tuple(ix) if type(ix) is list else ix) for n, ix in fields.items()])
+                      for k, (c, f, fields) in nest.items()]
 
     @classmethod
     def of(cls, msg: Message, data: bytes) -> "Template | None":
@@ -688,8 +718,15 @@ class Template:
         msg = object.__new__(self.cls)
         for name, v in self.fixed.items():
             _set(msg, name, v)
-        for (_, name, _, _), v in zip(self.parts, values):
-            _set(msg, name, v)
+        for i, name in self._top:
+            _set(msg, name, values[i])
+        for k, cls_in, fixed_in, fields in self._nest:
+            inner = object.__new__(cls_in)
+            for name, v in fixed_in.items():
+                _set(inner, name, v)
+            for name, ix in fields:
+                _set(inner, name, values[ix] if type(ix) is int else tuple([values[i] for i in ix]))
+            _set(msg, k, inner)
         _last = (data, msg)
         return msg
 
@@ -717,11 +754,11 @@ class Template:
                     if not w or pos + 1 + w > n or v < least or v > _INT_MAX:
                         return None
                     pos += 1 + w
-            elif kind == "f":
+            elif kind == "f" or kind == "g":  # g: a float >= 0 (Ge(0))
                 if data[pos] != 0xCB or pos + 9 > n:
                     return None
                 v = _unpack_f8(data, pos + 1)[0]
-                if not math.isfinite(v):
+                if not math.isfinite(v) or (kind == "g" and not v >= 0):
                     return None
                 pos += 9
             else:
@@ -756,7 +793,8 @@ class Template:
         for name, v in self.fixed.items():
             if getattr(msg, name) != v:
                 return None
-        return self.render_values([getattr(msg, name) for name in self.names])
+        return self.render_values([getattr(msg, name) if type(name) is str else _nested_value(msg, name)
+                                   for name in self.names])
 
     def render_values(self, values: list) -> bytes | None:
         """`render` of the message with the template's fixed fields and `values` as its varying ones, in the
@@ -771,8 +809,8 @@ class Template:
                 if type(v) is not int or not 0 <= v <= _INT_MAX:
                     return None
                 pieces.append(_pack_int(v))
-            elif kind == "f":
-                if type(v) is not float or not math.isfinite(v):
+            elif kind == "f" or kind == "g":
+                if type(v) is not float or not math.isfinite(v) or (kind == "g" and not v >= 0):
                     return None
                 pieces.append(_pack_f8(v))
             elif type(v) is np.ndarray:
@@ -814,7 +852,87 @@ def _template_fields(cls: type) -> dict[str, str]:
     return {k: v for k, v in out.items() if k not in involved}  # a cross-checked field stays fixed
 
 
+class KeyTemplates:
+    """The template of the last payload decoded on each key, for the next one there: a neighbour's plans have
+    the same shape every step and new values (Plan.solve's times and counts among them), so `decode` of a later
+    one is by its template (`Template.match`: what `decode` returns, or it gives way) and else by `decode`,
+    whose message makes the key's template anew. Bounded (the oldest key goes first); one per process."""
+
+    def __init__(self, cap: int = 1024):
+        self._by_key: dict[str, Template] = {}
+        self._cap = cap
+        self._lock = threading.Lock()
+
+    def decode(self, key: str, data: bytes, expect: type | tuple[type, ...], key_agent_id: int | None = None):
+        t, missed = self._by_key.get(key), False
+        if t is not None and type(data) is bytes and data is not _last[0] and data not in _own:
+            msg = t.match(data)  # its fixed fields hold the agent id and the class decode checked on this key
+            if msg is not None and (type(msg) is expect if isinstance(expect, type) else type(msg) in expect):
+                return msg
+            missed = True
+        msg = decode(data, expect=expect, key_agent_id=key_agent_id)
+        if type(data) is bytes and (t is None or t.cls is not type(msg) or missed):
+            made = Template.of(msg, data)
+            if made is not None:
+                with self._lock:
+                    self._by_key.pop(key, None)
+                    self._by_key[key] = made
+                    while len(self._by_key) > self._cap:
+                        del self._by_key[next(iter(self._by_key))]
+        return msg
+
+
+def _float_kind(marks: tuple) -> str | None:
+    """'f' for an unbounded float, 'g' for one >= 0, None for any other bound (it stays fixed)."""
+    bounds = [m for m in marks if isinstance(m, (Ge, Gt, Below))]
+    if not bounds:
+        return "f"
+    return "g" if all(type(m) is Ge and m.bound == 0 for m in bounds) else None
+
+
+def _nested_fields(cls: type) -> dict[str, dict[str, str]]:
+    """For each optional nested message field of `cls` (Plan.solve), the fields of it a template lets vary:
+    ints of the default range ('i'), floats unbounded ('f') or >= 0 ('g'), tuples of such floats ('f*', 'g*':
+    the length fixed, each value varying). Its other fields, and the nested message's presence, stay fixed."""
+    out = {}
+    for name, tp in cls.SCHEMA:
+        inner = optional_of(tp)
+        if not (isinstance(inner, type) and issubclass(inner, _Message)):
+            continue
+        kinds = {}
+        for n, t in inner.SCHEMA:
+            if optional_of(t) is not None:
+                continue
+            base, marks = split(t)
+            if base is int and not any(isinstance(m, (Ge, Gt, Below)) for m in marks):
+                kinds[n] = "i"
+            elif base is float and (k := _float_kind(marks)) is not None:
+                kinds[n] = k
+            elif typing.get_origin(base) is tuple and len(args := typing.get_args(base)) == 2 and args[1] is Ellipsis:
+                eb, em = split(args[0])
+                if eb is float and (k := _float_kind(em)) is not None:
+                    kinds[n] = k + "*"
+        involved = {m.other for _, t in inner.SCHEMA for m in split(t)[1] if isinstance(m, (Excludes, Below))}
+        kinds = {k: v for k, v in kinds.items() if k not in involved}
+        if kinds:
+            out[name] = kinds
+    return out
+
+
+def _nested_value(msg: Message, name: tuple) -> Any:
+    v = getattr(getattr(msg, name[0]), name[1])
+    return v[name[2]] if len(name) == 3 else v
+
+
+def _header(whole: bytes, body: bytes) -> bytes:
+    """A packed map's or array's header: its bytes before its entries'."""
+    if not whole.endswith(body):
+        raise ValueError("not the canonical encoding of this message")
+    return whole[:len(whole) - len(body)]
+
+
 _TEMPLATE_FIELDS = {cls: _template_fields(cls) for cls in MESSAGE_TYPES.values()}
+_TEMPLATE_NESTED = {cls: _nested_fields(cls) for cls in MESSAGE_TYPES.values()}
 _unpack_f8 = struct.Struct(">d").unpack_from
 _F8_BE = struct.Struct(">d").pack
 

@@ -41,7 +41,7 @@ def program(template, sources: dict | None = None) -> bytes | None:
     out = [struct.pack("<I", len(template.parts))]
     for before, name, kind, extra in template.parts:
         src = 0 if sources is None else sources.get(name)
-        if src is None or (kind == "a" and len(extra[0]) != 1):
+        if src is None or kind not in KINDS or (kind == "a" and len(extra[0]) != 1):
             return None
         out += [struct.pack("<I", len(before)), before, struct.pack("<BBI", KINDS[kind], src,
                                                                     extra[1] if kind == "a" else 0)]
@@ -57,7 +57,7 @@ def layout(template) -> tuple[dict, int, int]:
         if kind == "i":
             at[name], ni = ("i", ni), ni + 1
         else:
-            count = 1 if kind == "f" else extra[1]
+            count = 1 if kind in ("f", "g") else extra[1]
             at[name], nf = ("f", nf, count), nf + count
     return at, ni, nf
 

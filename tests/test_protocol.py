@@ -37,7 +37,7 @@ from tubempc.protocol import (
     keys,
     validate_run_name,
 )
-from tubempc.protocol.messages import Excludes, FloatArray, Gt, Shape, _Message, message
+from tubempc.protocol.messages import Excludes, FloatArray, Gt, Shape, Unchanged, _Message, message
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FEW = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -884,3 +884,53 @@ def test_a_plan_this_process_encoded_decodes_to_the_message_its_check_made_and_n
         encode(dataclasses.replace(PLAN, step=k + 1, solve=dataclasses.replace(PLAN.solve, step=k + 1)))
     assert len(codec._own) == codec._OWN_MAX
     assert data not in codec._own  # the oldest went first
+
+
+def test_a_keys_template_decodes_the_next_plan_there_as_decode_does_and_nothing_else() -> None:
+    """codec.KeyTemplates: the next plan on a key (a new step, new values, new solve times and counts) is read by
+    the key's template, equal bit for bit to `decode`'s message; another agent's plan on that key, a non-finite
+    or negative solve time, another shape or a foreign run fall to `decode` (which rejects or accepts as always,
+    and the key's template follows the payload decode took); at most `cap` keys are kept."""
+    from tubempc.protocol.codec import KeyTemplates, Template
+    codec._own.clear()
+    kt, key = KeyTemplates(cap=4), "tubempc/t/agent/2/plan"
+    taken = []
+    match = Template.match
+    try:
+        Template.match = lambda self, data: taken.append(match(self, data)) or taken[-1]
+        plan = dataclasses.replace(PLAN, solve=dataclasses.replace(PLAN.solve, attempt_times_s=(0.003,)))
+        first = encode(plan)
+        codec._own.clear()  # as another process's plan: parsed, not recognised
+        kt.decode(key, bytes(bytearray(first)), (Plan, Unchanged), 2)
+        later = dataclasses.replace(plan, step=PLAN.step + 1, t=PLAN.t + 0.1, x_bar=PLAN.x_bar + 1.0,
+                                    solve=dataclasses.replace(plan.solve, step=PLAN.step + 1, iterations=7,
+                                                              solve_time_s=0.25, attempt_times_s=(0.25,)))
+        data = encode(later)
+        codec._own.clear()
+        codec._last = (None, None)
+        got = kt.decode(key, bytes(bytearray(data)), (Plan, Unchanged), 2)
+        assert taken and taken[-1] is got  # by the template
+        codec._last = (None, None)
+        assert_bit_exact(got, decode(bytes(bytearray(data)), expect=Plan))
+        assert got.solve.attempt_times_s == (0.25,) and type(got.solve.attempt_times_s[0]) is float
+        other = encode(dataclasses.replace(later, agent_id=3))
+        codec._own.clear()
+        with pytest.raises(ProtocolError, match="agent id 3 arrived on key of agent 2"):
+            kt.decode(key, bytes(bytearray(other)), Plan, 2)
+        for bad in (math.nan, -1.0):
+            raw = bytearray(data)
+            at = raw.index(b"\xcb" + struct.pack(">d", 0.25))  # solve_time_s, then attempt_times_s[0]
+            raw[at + 1:at + 9] = struct.pack(">d", bad)
+            taken.clear()
+            with pytest.raises(ProtocolError):
+                kt.decode(key, bytes(raw), Plan, 2)
+            assert taken == [None]  # the template gave way; decode rejected it
+        foreign = encode(dataclasses.replace(later, run_id=later.run_id + 1))
+        codec._own.clear()
+        assert kt.decode(key, bytes(bytearray(foreign)), Plan, 2).run_id == later.run_id + 1  # decode's, kept anew
+        for k in range(10):
+            kt.decode(f"tubempc/t/agent/{k + 10}/plan", encode(dataclasses.replace(PLAN, agent_id=k + 10)), Plan, k + 10)
+        assert len(kt._by_key) == 4 and key not in kt._by_key
+    finally:
+        Template.match = match
+        codec._own.clear()
