@@ -275,6 +275,7 @@ class AgentSession(Machine):
         self.near_cells: frozenset[tuple[int, int]] = frozenset()  # collision avoidance: the cells subscribed
         self._key_states, self._key_control = keys.states(run), keys.control(run)
         self._states_template: Template | None = None  # the last States decoded, for the next (codec.Template)
+        self._sent_templates: dict[type, Template | None] = {}  # its last plan and notice sent, for the next
         self._max_tick = scn.steps * scn.feedback_rate
 
     # ------------------------------------------------------------ set-up
@@ -630,7 +631,12 @@ class AgentSession(Machine):
     def _publish_plan(self, plan: Plan, solve) -> list:
         solve = solve.but(rejected=self.counters["rejected"])
         msg = self.ctrl.outgoing(plan, solve)  # the plan, or a notice that it stays within delta_j (triggered)
-        data = encode(msg.but(run_id=self.run_id, solve=solve))
+        msg = msg.but(run_id=self.run_id, solve=solve)
+        template = self._sent_templates.get(type(msg))
+        data = template.render(msg) if template is not None else None  # encode's bytes, or None
+        if data is None:
+            data = encode(msg)
+            self._sent_templates[type(msg)] = Template.of(msg, data)
         basis = self.ctrl.sent.step if self.ctrl.sent is not None else -1  # a notice's plan, for a late joiner
         self.sent_plans = {s: d for s, d in self.sent_plans.items() if s >= plan.step - 1 or s == basis} \
             | {plan.step: data}

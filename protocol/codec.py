@@ -634,7 +634,7 @@ class Template:
     in the same fields of the same shapes), and None for any other: `decode` then decides (the property test in
     tests/test_protocol.py)."""
 
-    __slots__ = ("cls", "fixed", "parts", "tail", "names", "_top", "_nest")
+    __slots__ = ("cls", "fixed", "parts", "tail", "names", "_top", "_nest", "_nest_render")
 
     def __init__(self, msg: Message, data: bytes):
         self.cls = type(msg)
@@ -696,6 +696,10 @@ class Template:
                     fields[ik] = i
         self._nest = [(k, c, f, [(n, tuple(ix) if type(ix) is list else ix) for n, ix in fields.items()])
                       for k, (c, f, fields) in nest.items()]
+        # render's checks of a nested message: its class, its fixed fields, its tuples' lengths
+        self._nest_render = {k: (c, [(n, v) for n, v in f.items() if n not in fields],
+                                 [(n, len(ix)) for n, ix in fields.items() if type(ix) is list])
+                             for k, (c, f, fields) in nest.items()}
 
     @classmethod
     def of(cls, msg: Message, data: bytes) -> "Template | None":
@@ -790,8 +794,14 @@ class Template:
         ones are of its shapes and valid; None for any other (`encode` then names what is wrong)."""
         if type(msg) is not self.cls:
             return None
+        nest = self._nest_render
         for name, v in self.fixed.items():
-            if getattr(msg, name) != v:
+            if name in nest:  # a nested message: its class and fixed fields; its numbers are rendered
+                inner, (cls_in, fixed_in, tuples) = getattr(msg, name), nest[name]
+                if type(inner) is not cls_in or any(getattr(inner, n) != fv for n, fv in fixed_in) \
+                        or any(type(t := getattr(inner, n)) is not tuple or len(t) != k for n, k in tuples):
+                    return None
+            elif getattr(msg, name) != v:
                 return None
         return self.render_values([getattr(msg, name) if type(name) is str else _nested_value(msg, name)
                                    for name in self.names])
