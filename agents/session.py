@@ -44,7 +44,7 @@ from tubempc.protocol.machine import Machine, every
 from tubempc.protocol.messages import Announce, Command, Commands, Control, Plan, Ready, State, States, Unchanged
 from tubempc.protocol.rules import JOIN_TIMEOUT, check_plan_shape, worth_logging
 
-from tubempc.agents.tick import C_STARTS
+from tubempc.agents.tick import C_STARTS, INT64
 
 if TYPE_CHECKING:
     from tubempc.agents.tick import Tick
@@ -215,7 +215,6 @@ LIVE = (Phase.RESTARTING, Phase.RUNNING)  # the run is on: states arrive and are
 # AgentSession._row, what agents/tick.c's tk_tick reads of a session (tick.c's R_* indices)
 R_ARMED, R_LAST, R_MAX, R_RATE, R_REALTIME, R_RUN, R_STEP_A, R_PLAN_A, R_STEP_B, R_PLAN_B, R_SIZE = range(11)
 _ARMING = frozenset({"phase", "state", "ctrl", "clock", "run_id", "_max_tick", "waiting_since"})  # what quick reads
-_INT64 = (-2 ** 63, 2 ** 63)
 
 
 class AgentSession(Machine):
@@ -692,7 +691,7 @@ class AgentSession(Machine):
         row, c = self._row, self.ctrl
         row[R_ARMED] = 0
         if self.phase is not Phase.RUNNING or self.state is not None or self.waiting_since is not None or c is None \
-                or not _INT64[0] <= self.run_id < _INT64[1]:
+                or not INT64[0] <= self.run_id < INT64[1]:
             return False
         steps = sorted(c.plans)[-2:]
         addrs = [c.plan_address(k * c.rate) for k in steps]

@@ -39,8 +39,6 @@ def _library() -> ctypes.CDLL | None:
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
-    lib.tk_answer.restype = _I
-    lib.tk_answer.argtypes = [ctypes.c_char_p, _I, _P, _I, _P, _P, _P, _P, _I]
     lib.tk_tick.restype = _I
     lib.tk_tick.argtypes = [_P, ctypes.c_char_p, _I]
     return lib
@@ -49,16 +47,17 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
 # tk_tick's context (tick.c's C_* indices)
 (C_SCAN, C_SPROG, C_CPROG, C_INTS, C_FLOATS, C_FCAP, C_NS, C_META, C_ROWS, C_PLANS, C_K, C_OUT, C_CAP, C_TICK_AT,
  C_RUN, C_STARTS, C_SIZE) = range(17)
-INT64 = (-2 ** 63, 2 ** 63)
+INT64 = (-2 ** 63, 2 ** 63)  # what a row or the context holds (a run id outside: the full path)
 
 
 class Tick:
-    """One agent process's C tick: the programs of the current States and Commands templates, and buffers that
-    the two calls share (`quick_commands` uses it; one feedback handler at a time, under the host's lock)."""
+    """One agent process's C tick: the programs of the current States and Commands templates, the hosted
+    sessions' rows, the buffers, and `ctx`, the context `tk_tick` reads them through (`quick_commands` uses it;
+    one feedback handler at a time, under the host's lock)."""
 
     def __init__(self, lib: ctypes.CDLL, scan: ctypes.CDLL, cap: int = 65536 + 64):
-        self.scan, self.answer, self.tick = scan.tk_scan, lib.tk_answer, lib.tk_tick
-        self._scan_at = ctypes.cast(scan.tk_scan, ctypes.c_void_p).value
+        self.tick = lib.tk_tick
+        self._scan_at = ctypes.cast(scan.tk_scan, ctypes.c_void_p).value  # tk_tick calls protocol/scan.c's tk_scan
         self.st = self.ct = self.sprog = self.cprog = None
         self.ids: tuple = ()
         self.fcap = 4096
