@@ -9,6 +9,8 @@
    (the size of `States`) and takes the answers, and as many bare responder processes as the run has agent
    processes, each answering in its Zenoh callback (peer mode, tcp on loopback, a full mesh like `run`'s).
 Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
+agent/plant: with --compare, when the plant's code is the same in both trees, the plant of the same run is the
+control: this ratio moves less with the machine's speed than either figure does.
 --rt P: both in SCHED_FIFO at P (the floor's processes through chrt, the run through `--rt-priority P`, its solvers
 SCHED_OTHER): on a machine loaded by others, the feedback path then runs when its message comes.
 --threads: the plant's and the median agent process's figure split by kind of thread (main, Zenoh's rx, tx,
@@ -281,7 +283,7 @@ def main() -> None:
           f"window {args.window:g} s, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}"
           + (f", SCHED_FIFO {args.rt}" if args.rt else ""))
     print("round  what      plant us  agent proc us (median / max)  solver us  missed  cand.  |  floor plant us  "
-          "floor responder us  |  plant/floor  agent/floor")
+          "floor responder us  |  plant/floor  agent/floor  agent/plant")
     from warm import build
     ra = args.run_args.split()
     solver = ra[ra.index("--solver") + 1] if "--solver" in ra[:-1] else None
@@ -308,7 +310,8 @@ def main() -> None:
                   f"{max(ag):>6.0f}          {statistics.median(sv) if sv else 0:>8.0f}  {run['missed']:>6}  "
                   f"{run['candidates']:>5}  |  {fl['plant']:>14.0f}  {fl['responder']:>18.0f}  |  "
                   f"{us.get('plant', float('nan')) / fl['plant']:>11.2f}  "
-                  f"{statistics.median(ag) / fl['responder']:>11.2f}   (floor {fl['answers']}, "
+                  f"{statistics.median(ag) / fl['responder']:>11.2f}  "
+                  f"{statistics.median(ag) / us.get('plant', float('nan')):>11.3f}   (floor {fl['answers']}, "
                   f"p99 {1e3 * run['p99']:.1f} ms)", flush=True)
             if args.threads:
                 med = sorted((v, k) for k, v in us.items() if k.startswith("agent"))[len(ag) // 2][1]
