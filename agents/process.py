@@ -224,7 +224,6 @@ class AgentHost:
             dirty = self.dirty
             can = {i for i in dirty if i not in self.jobs and i not in self.done and self.by_id[i].can_work()}
             dirty &= can  # the others stay unable until called again (_take)
-        batch, more = [], False
         for k in range(n):
             s = live[(self._next + k) % n]
             if s.id not in can:
@@ -233,15 +232,13 @@ class AgentHost:
                 if s.id in self.jobs or not s.can_work():  # asked again: the feedback handler ran meanwhile
                     continue
                 if limit == 0:
-                    more = True
-                    break
+                    self._next = (self._next + k) % n
+                    return True
                 job = self.jobs[s.id] = s.begin_work(time.monotonic())
-            batch.append((s.id, job))
+            self.solver.submit(s.id, job)  # outside the lock: the states are answered meanwhile
             limit -= 1
-        if batch:
-            self.solver.submit_many(batch)  # outside the lock: the states are answered meanwhile; one message
-        self._next = (self._next + k) % n if more else (self._next + 1) % max(n, 1)
-        return more
+        self._next = (self._next + 1) % max(n, 1)
+        return False
 
     def _step(self, ev) -> None:
         kind, key, value = ev

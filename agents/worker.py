@@ -11,7 +11,6 @@ Both deliver ("solved", agent_id, solution) events to the host's inbox, and both
 Over the pipe a job is one flat buffer, not pickled objects: a small header and the bytes of the OCP's
 job buffer (`ocp.JobBuffer.flat`, where `AgentController.prepare` wrote it), copied on arrival into the
 worker's own copy of that buffer; a solution comes back as a header, its strings and its float64 arrays.
-Several jobs handed over at once travel as one batch (b"B", `submit_many`), and their results as one (b"R").
 """
 from __future__ import annotations
 
@@ -41,10 +40,6 @@ class InlineSolver:
     def submit(self, agent_id: int, job: PlanJob) -> None:
         self.sink(("solved", agent_id, self.ocps[agent_id].solve_job(job)))
 
-    def submit_many(self, jobs: list[tuple[int, PlanJob]]) -> None:
-        for agent_id, job in jobs:
-            self.submit(agent_id, job)
-
     def close(self) -> None:
         pass
 
@@ -52,26 +47,6 @@ class InlineSolver:
 _JOB = struct.Struct("<c5q")  # b"J", agent_id, step, epoch, late, flags (1: collide, 2: lam_x/lam_g given)
 _SOL = struct.Struct("<cqqddqqq")  # b"S", agent_id, iterations, solve_time_s, violation, accepted, attempts, text
 _ATT = struct.Struct("<qdq")  # per attempt: iterations, time_s, accepted
-_LEN = struct.Struct("<q")  # a batch's count, and each of its parts' length (b"B" jobs, b"R" their results)
-
-
-def pack_batch(tag: bytes, parts: list[bytes]) -> bytes:
-    return b"".join([tag, _LEN.pack(len(parts))] + [_LEN.pack(len(x)) + x for x in parts])
-
-
-def unpack_batch(data: bytes) -> list[bytes]:
-    """The parts of pack_batch's bytes; ValueError where they do not add up."""
-    (count,), at, out = _LEN.unpack_from(data, 1), 1 + _LEN.size, []
-    for _ in range(count):
-        (n,) = _LEN.unpack_from(data, at)
-        at += _LEN.size
-        if n < 0 or at + n > len(data):
-            raise ValueError("a batch whose parts do not add up")
-        out.append(data[at:at + n])
-        at += n
-    if at != len(data):
-        raise ValueError("a batch whose parts do not add up")
-    return out
 
 
 def encode_job(agent_id: int, job: PlanJob) -> bytes:
@@ -143,29 +118,19 @@ def _serve(conn, parent_end, ocps: dict[int, NominalOCP]) -> None:
             break
         if not data:  # the host closes
             break
+        agent_id = 0
         try:
-            jobs = unpack_batch(data) if data[:1] == b"B" else [data]
-        except (ValueError, struct.error) as exc:
-            jobs, out = [], _failed(0, f"{type(exc).__name__}: {exc}")
-        if jobs:  # a batch's results go back together: one wake-up of the host for them
-            outs = [_solve_one(x, ocps) for x in jobs]
-            out = outs[0] if data[:1] != b"B" else pack_batch(b"R", outs)
+            if data[:1] == b"J":
+                agent_id = struct.unpack_from("<q", data, 1)[0]
+            agent_id, job = decode_job(data, ocps)
+            out = encode_solution(agent_id, ocps[agent_id].solve_job(job))
+        except Exception as exc:  # noqa: BLE001 - reported to the host, which fails with it
+            out = _failed(agent_id, f"{type(exc).__name__}: {exc}")
         try:
             conn.send_bytes(out)
         except (BrokenPipeError, OSError):
             break
     os._exit(0)  # no atexit handlers or finalizers of the host's copied state
-
-
-def _solve_one(data: bytes, ocps: dict[int, NominalOCP]) -> bytes:
-    agent_id = 0
-    try:
-        if data[:1] == b"J":
-            agent_id = struct.unpack_from("<q", data, 1)[0]
-        agent_id, job = decode_job(data, ocps)
-        return encode_solution(agent_id, ocps[agent_id].solve_job(job))
-    except Exception as exc:  # noqa: BLE001 - reported to the host, which fails with it
-        return _failed(agent_id, f"{type(exc).__name__}: {exc}")
 
 
 class SolverWorker:
@@ -200,28 +165,13 @@ class SolverWorker:
             sink = self.sink  # None once closed: a result that comes after is dropped (it raised TypeError)
             if sink is None:
                 continue
-            try:
-                parts = unpack_batch(data) if data[:1] == b"R" else [data]
-            except (ValueError, struct.error) as exc:
-                sink(("solver_failed", 0, f"the solver process sent a batch that does not parse ({exc})"))
-                continue
-            for part in parts:
-                if part[:1] == b"F":
-                    sink(("solver_failed", struct.unpack_from("<q", part, 1)[0], part[9:].decode(errors="replace")))
-                else:
-                    sink(("solved", *decode_solution(part, self.ocps)))
+            if data[:1] == b"F":
+                sink(("solver_failed", struct.unpack_from("<q", data, 1)[0], data[9:].decode(errors="replace")))
+            else:
+                sink(("solved", *decode_solution(data, self.ocps)))
 
     def submit(self, agent_id: int, job: PlanJob) -> None:
         data = encode_job(agent_id, job)
-        with self._send:
-            self.conn.send_bytes(data)
-
-    def submit_many(self, jobs: list[tuple[int, PlanJob]]) -> None:
-        """Several jobs in one message (encoded now: each job's buffer is its OCP's, valid until its next prepare);
-        their results come back in one."""
-        if len(jobs) == 1:
-            return self.submit(*jobs[0])
-        data = pack_batch(b"B", [encode_job(i, job) for i, job in jobs])
         with self._send:
             self.conn.send_bytes(data)
 
