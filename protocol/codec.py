@@ -497,10 +497,17 @@ _own_lock = threading.Lock()
 
 
 def _own_put(data: bytes, msg: Any) -> None:
-    with _own_lock:  # plans are encoded by an agent process's loop and by its feedback handler (candidates)
-        _own[data] = msg
-        while len(_own) > _OWN_MAX:
-            del _own[next(iter(_own))]
+    # plans are encoded by an agent process's loop and by its feedback handler (candidates)
+    _bounded_put(_own, _own_lock, data, msg, _OWN_MAX)
+
+
+def _bounded_put(d: dict, lock: threading.Lock, key: Any, value: Any, cap: int) -> None:
+    """d[key] = value as its newest entry, the oldest ones dropped past cap (a cache that input cannot grow)."""
+    with lock:
+        d.pop(key, None)
+        d[key] = value
+        while len(d) > cap:
+            del d[next(iter(d))]
 
 
 def encode_trusted(msg: Message) -> bytes:
@@ -884,11 +891,7 @@ class KeyTemplates:
         if type(data) is bytes and (t is None or t.cls is not type(msg) or missed):
             made = Template.of(msg, data)
             if made is not None:
-                with self._lock:
-                    self._by_key.pop(key, None)
-                    self._by_key[key] = made
-                    while len(self._by_key) > self._cap:
-                        del self._by_key[next(iter(self._by_key))]
+                _bounded_put(self._by_key, self._lock, key, made, self._cap)
         return msg
 
 
