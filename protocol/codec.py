@@ -641,7 +641,7 @@ class Template:
     in the same fields of the same shapes), and None for any other: `decode` then decides (the property test in
     tests/test_protocol.py)."""
 
-    __slots__ = ("cls", "fixed", "parts", "tail", "names", "_top", "_nest", "_nest_render")
+    __slots__ = ("cls", "fixed", "parts", "tail", "names", "_top", "_nest", "_nest_render", "_native")
 
     def __init__(self, msg: Message, data: bytes):
         self.cls = type(msg)
@@ -707,6 +707,7 @@ class Template:
         self._nest_render = {k: (c, [(n, v) for n, v in f.items() if n not in fields],
                                  [(n, len(ix)) for n, ix in fields.items() if type(ix) is list])
                              for k, (c, f, fields) in nest.items()}
+        self._native = None  # match's scanner in C (_scan_native), made at the first match
 
     @classmethod
     def of(cls, msg: Message, data: bytes) -> "Template | None":
@@ -723,7 +724,10 @@ class Template:
         global _last
         if data is _last[0]:
             return _last[1] if type(_last[1]) is self.cls else None  # one payload for several hosted agents
-        values = self.scan(data)
+        nat = self._native
+        if nat is None:
+            nat = self._native = _native_scan(self)
+        values = nat(data) if nat else self.scan(data)
         if values is None:
             return None
         msg = object.__new__(self.cls)
@@ -867,6 +871,47 @@ def _template_fields(cls: type) -> dict[str, str]:
             out[name] = "f"
     involved = {m.other for _, tp in cls.SCHEMA for m in split(tp)[1] if isinstance(m, (Excludes, Below))}
     return {k: v for k, v in out.items() if k not in involved}  # a cross-checked field stays fixed
+
+
+def _native_scan(t: Template):
+    """`t.scan(data)` in C (protocol/scan.c: the same checks, the same values; arrays as read-only views of a copy
+    of the call's own), or False where there is no C scanner (no compiler, TUBEMPC_TICK=python) or the template
+    has a field scan.c does not take. Any thread may call it: each has its own buffers for the C call."""
+    from . import native  # here: native builds scan.c through the cache, at the first match of a process
+    lib = native.library()
+    prog = native.program(t) if lib is not None else None
+    if prog is None:
+        return False
+    at, ni, nf = native.layout(t)
+    fn, local = lib.tk_scan, threading.local()
+    steps = []  # per part, in order: (0, index) an int | (1, index) a float | (2, start, end, shape) an array
+    for _, name, kind, extra in t.parts:
+        where = at[name]
+        steps.append((0, where[1]) if kind == "i" else (1, where[1]) if kind in ("f", "g")
+                     else (2, where[1], where[1] + where[2], extra[0] if len(extra[0]) > 1 else None))
+
+    def scan(data: bytes) -> list | None:
+        if type(data) is not bytes:
+            return t.scan(data)
+        try:
+            ints, fl, ia, fa = local.b
+        except AttributeError:
+            ints, fl = np.zeros(max(ni, 1), np.int64), np.zeros(max(nf, 1))
+            ints, fl, ia, fa = local.b = (ints, fl, ints.ctypes.data, fl.ctypes.data)
+        if fn(prog, data, len(data), ia, fa, nf) < 0:
+            return None
+        il, f, values = ints.tolist(), fl.copy(), []
+        for st in steps:
+            if st[0] == 0:
+                values.append(il[st[1]])
+            elif st[0] == 1:
+                values.append(float(f[st[1]]))
+            else:
+                v = f[st[1]:st[2]] if st[3] is None else f[st[1]:st[2]].reshape(st[3])
+                v.flags.writeable = False
+                values.append(v)
+        return values
+    return scan
 
 
 class KeyTemplates:

@@ -20,7 +20,7 @@ from tubempc.problem import cache
 log = logging.getLogger("tubempc")
 SOURCE = Path(__file__).with_name("scan.c")
 FLAGS = ["-O2", "-shared", "-fPIC", "-fno-fast-math"]
-KINDS = {"i": 0, "f": 1, "a": 2}
+KINDS = {"i": 0, "f": 1, "a": 2, "g": 3}
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 
 
@@ -37,11 +37,13 @@ def library() -> ctypes.CDLL | None:
 
 def program(template, sources: dict | None = None) -> bytes | None:
     """A template as scan.c reads it; sources: each varying field's source for agents/tick.c's tk_answer (None:
-    scan only). None for a template that has a field it does not take (an array of more than one dimension)."""
+    scan only). None for a template that has a field it does not take (tk_answer: a float >= 0, or an array of
+    more than one dimension)."""
     out = [struct.pack("<I", len(template.parts))]
     for before, name, kind, extra in template.parts:
         src = 0 if sources is None else sources.get(name)
-        if src is None or kind not in KINDS or (kind == "a" and len(extra[0]) != 1):
+        if src is None or kind not in KINDS or (sources is not None and (kind == "g" or kind == "a" and
+                                                                          len(extra[0]) != 1)):
             return None
         out += [struct.pack("<I", len(before)), before, struct.pack("<BBI", KINDS[kind], src,
                                                                     extra[1] if kind == "a" else 0)]

@@ -4,10 +4,11 @@
  * feedback tick (agents/tick.c renders the answer) and by the plant's common Commands.
  *
  * A program (protocol/native.py: program) is a template as data, little-endian:
- *   u32 parts, then per part: u32 len, the len bytes before it, u8 kind (0 int, 1 float, 2 array),
+ *   u32 parts, then per part: u32 len, the len bytes before it, u8 kind (0 int, 1 float, 2 array, 3 float >= 0),
  *   u8 source (agents/tick.c's tk_answer: 0 tick, 1 u, 2 x_bar, 3 u_bar), u32 count (an array's values); then
  *   u32 len, the tail.
- * Arrays travel as little-endian float64 (the module is used on such hosts only). */
+ * Arrays (of any shape: their values in order) travel as little-endian float64 (the module is used on such hosts
+ * only). */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -66,7 +67,7 @@ int64_t tk_scan(const uint8_t *prog, const uint8_t *data, int64_t n, int64_t *in
                 return -1;
             ints[ni++] = (int64_t)v;
             pos += 1 + w;
-        } else if (kind == 1) {
+        } else if (kind == 1 || kind == 3) {
             uint64_t bits = 0;
             double d;
             if (data[pos] != 0xcb || pos + 9 > n || nf >= fcap)
@@ -74,7 +75,7 @@ int64_t tk_scan(const uint8_t *prog, const uint8_t *data, int64_t n, int64_t *in
             for (int i = 1; i <= 8; i++)
                 bits = bits << 8 | data[pos + i];
             memcpy(&d, &bits, 8);
-            if (!isfinite(d))
+            if (!isfinite(d) || (kind == 3 && !(d >= 0.0)))
                 return -1;
             floats[nf++] = d;
             pos += 9;

@@ -467,6 +467,35 @@ def test_a_template_takes_what_decode_takes_and_renders_what_encode_emits(first:
         assert template.match(encode(varied)) == varied
 
 
+@SETTINGS
+@given(messages, st.lists(mutation, min_size=0, max_size=4))
+def test_a_templates_scan_in_c_reads_what_its_python_scan_reads_value_for_value(msg: Any, ops) -> None:
+    """protocol/scan.c behind `Template.match` (codec._native_scan): on any payload, it gives way exactly where
+    `Template.scan` does, and else returns the same values: ints as ints, floats as floats (bit for bit), arrays
+    of the same shape and bits, read-only. Every kind of message a template is made of has such a scanner."""
+    from tubempc.protocol import native
+    from tubempc.protocol.codec import Template, _native_scan
+    if native.library() is None:
+        pytest.skip("no C compiler: the templates scan in Python")
+    template = Template.of(msg, encode(msg))
+    if template is None:
+        return
+    nat = _native_scan(template)
+    assert nat  # every template field kind (ints, floats, floats >= 0, arrays of any shape) is taken in C
+    data = bytearray(encode(msg))
+    for op in ops:
+        data = _mutate(data, op)
+    data = bytes(data)
+    want, got = template.scan(data), nat(data)
+    assert (want is None) == (got is None)
+    for w, g in zip(want or (), got or ()):
+        assert type(w) is type(g)
+        if isinstance(w, np.ndarray):
+            assert w.shape == g.shape and w.tobytes() == g.tobytes() and not g.flags.writeable
+        else:
+            assert struct.pack(">d", w) == struct.pack(">d", g) if type(w) is float else w == g
+
+
 def _same_shape(a: Any, b: Any) -> bool:
     return not isinstance(a, np.ndarray) or a.shape == b.shape
 
