@@ -18,7 +18,7 @@ import zenoh
 from tubempc.agents import codegen, tick
 from tubempc.agents.controller import AgentController, InfeasibleStart
 from tubempc.problem.tube import DesignError, design_agent_cached
-from tubempc.agents.worker import make_solver
+from tubempc.agents.worker import SolverExited, make_solver
 from tubempc.protocol.net import NetError, Shell, config, open_session, set_rt_priority
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
@@ -235,7 +235,10 @@ class AgentHost:
                     self._next = (self._next + k) % n
                     return True
                 job = self.jobs[s.id] = s.begin_work(time.monotonic())
-            self.solver.submit(s.id, job)  # outside the lock: the states are answered meanwhile
+            try:
+                self.solver.submit(s.id, job)  # outside the lock: the states are answered meanwhile
+            except SolverExited as exc:  # the reader thread's EOF says the same, maybe not yet
+                raise AgentFailure(str(exc)) from None
             limit -= 1
         self._next = (self._next + 1) % max(n, 1)
         return False

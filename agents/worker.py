@@ -30,6 +30,10 @@ SOLVERS = ("worker", "inline")
 NICE = 10  # the solver process's niceness: a solve has a sampling period of slack, a feedback tick has none
 
 
+class SolverExited(RuntimeError):
+    """The solver process is gone (killed, crashed): a job could not be handed to it."""
+
+
 class InlineSolver:
     def __init__(self, ocps: dict[int, NominalOCP]):
         self.ocps, self.sink = ocps, None
@@ -145,6 +149,7 @@ class SolverWorker:
         self.ocps = ocps  # their layouts decode the solutions
         self.sink = None
         self._send = threading.Lock()
+        self._reap = threading.Lock()  # exited(): one thread at a time waits for the process
 
     def attach(self, sink) -> None:
         """Deliver results to sink(event) from a reader thread (pipe reads release the GIL)."""
@@ -157,10 +162,7 @@ class SolverWorker:
                 data = self.conn.recv_bytes()
             except (EOFError, OSError):
                 if self.sink is not None:
-                    self.proc.join(1.0)
-                    code = self.proc.exitcode
-                    how = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
-                    self.sink(("solver_failed", 0, f"the solver process exited ({how})"))
+                    self.sink(("solver_failed", 0, self.exited()))
                 return
             sink = self.sink  # None once closed: a result that comes after is dropped (it raised TypeError)
             if sink is None:
@@ -170,10 +172,25 @@ class SolverWorker:
             else:
                 sink(("solved", *decode_solution(data, self.ocps)))
 
+    def exited(self) -> str:
+        """Why the solver process is gone, in a line (it is waited for up to 1 s; the reader thread and submit may
+        both ask: one reaps it, the other reads what it found)."""
+        with self._reap:
+            self.proc.join(1.0)
+            code = self.proc.exitcode
+        how = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
+        return f"the solver process exited ({how})"
+
     def submit(self, agent_id: int, job: PlanJob) -> None:
+        """Hand a job to the solver process; SolverExited if it is gone.  (Its death is also an EOF of the reader
+        thread, which reports it after waiting for the process; a job handed over meanwhile meets a closed pipe: a
+        BrokenPipeError, which `tubempc` took for `| head` closing its stdout, an exit 0 with nothing said.)"""
         data = encode_job(agent_id, job)
-        with self._send:
-            self.conn.send_bytes(data)
+        try:
+            with self._send:
+                self.conn.send_bytes(data)
+        except OSError:
+            raise SolverExited(self.exited()) from None
 
     def close(self) -> None:
         self.sink = None

@@ -705,6 +705,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         return _interrupted(args, exc)
     except BrokenPipeError:  # e.g. `tubempc design --json | head`
+        if not _stdout_closed():  # another pipe (an agent's to its solver process): a failure, said as one
+            raise
         sys.stderr.close()
         return 0
     except Exception as exc:  # noqa: BLE001 - a forced stop inside a C extension's callback comes out wrapped
@@ -712,6 +714,17 @@ def main(argv: list[str] | None = None) -> int:
         if ki is None:
             raise
         return _interrupted(args, ki)
+
+
+def _stdout_closed() -> bool:
+    """stdout is a pipe (or socket) whose reader has gone, as after `| head`: poll says so (POLLERR, POLLHUP)."""
+    import select
+    try:
+        p = select.poll()
+        p.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in p.poll(0))
+    except (AttributeError, OSError, ValueError):  # no stdout, no file descriptor (a capture), no poll
+        return False
 
 
 def _interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
