@@ -67,14 +67,14 @@ def test_a_job_handed_to_a_killed_solver_process_fails_with_the_line_of_its_deat
 
 def test_a_broken_pipe_other_than_stdout_is_no_silent_exit_0(monkeypatch, tmp_path):
     """`tubempc` exits 0 on a BrokenPipeError only where its stdout's reader has gone (`tubempc design --json |
-    head`); one from any other pipe (an agent's to its solver process) is a failure, not a silent success."""
+    head`); one from any other pipe (an agent's to its solver process) is a failure said in one line, exit 1."""
     import tubempc.cli
 
     def broken(path):
         raise BrokenPipeError(32, "Broken pipe")
     monkeypatch.setattr(tubempc.cli, "_load", broken)
-    with pytest.raises(BrokenPipeError):
-        run_main("design", PAPER)  # stdout: a StringIO, open
+    code, _, err = run_main("design", PAPER)  # stdout: a StringIO, open
+    assert code == 1 and err.splitlines() == ["tubempc design: failed: a pipe closed under it ([Errno 32] Broken pipe)"]
     monkeypatch.undo()
     with open(tmp_path / "err", "w") as err:  # stdout a pipe closed before the design is written: exit 0, silent
         p = subprocess.Popen([*EXE, "design", "--json", str(PAPER)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,

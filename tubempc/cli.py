@@ -704,9 +704,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt as exc:
         return _interrupted(args, exc)
-    except BrokenPipeError:  # e.g. `tubempc design --json | head`
+    except BrokenPipeError as exc:  # e.g. `tubempc design --json | head`
         if not _stdout_closed():  # another pipe (an agent's to its solver process): a failure, said as one
-            raise
+            print(f"tubempc {args.cmd}: failed: a pipe closed under it ({exc})", file=sys.stderr)
+            return 1
         sys.stderr.close()
         return 0
     except Exception as exc:  # noqa: BLE001 - a forced stop inside a C extension's callback comes out wrapped
