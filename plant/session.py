@@ -8,8 +8,8 @@ wall clock -> running) -> draining (plans still on their way, at most DRAIN s)
 
 lockstep: tick n+1 starts when every command of tick n has arrived, so the run
 equals `tubempc sim` bit for bit.  realtime: tick n's commands are due by the
-end of the tick (tick 0, which holds the first solves, excepted); a missing one
-is a missed deadline and the previous command is held.  Every solve is recorded
+end of the tick (tick 0, which holds the first solves and waits for the plans of
+step 1, excepted); a missing one is a missed deadline and the previous command is held.  Every solve is recorded
 however late its command arrives.
 """
 from __future__ import annotations
@@ -605,6 +605,8 @@ class PlantSession(Machine):
                     out += self._fail(f"no command from agents {sorted(self.ids - set(self.cmds))} for tick "
                                       f"{w.tick} within {self.deadline - self.tick_start:.0f} s")
                 return False
+            if self.clock == "realtime" and not self._first_plans_in(now):
+                return False
         else:
             if not complete and now < self.deadline:
                 return False
@@ -654,6 +656,20 @@ class PlantSession(Machine):
             return True
         out += self._states(now)
         return True
+
+    def _first_plans_in(self, now: float) -> bool:
+        """Realtime, tick 0 complete: the wall clock starts once every agent's step-1 plan is in as well, at most a
+        sampling period after the tick had its commands. Plan 1 needs no measurement past x(0) (Algorithm 2: its
+        x_bar(t_1) is plan 0's nominal successor), so it is the same plan made now or during [t_0, t_1); made now,
+        the run's first warm solves, every agent's at once and each key's first decodes, are off the clock as the
+        cold ones of tick 0 are, and no tick waits behind them."""
+        if self.scn.steps < 1:
+            return True
+        done = self.complete_at if self.complete_at is not None else now
+        if now >= done + self.scn.delta or all((i, 1) in self.recorded for i in self.ids - self.lost):
+            return True
+        self.deadline = min(self.deadline, done + self.scn.delta)  # the loop comes back then at the latest
+        return False
 
     def _waiting(self, now: float, out: list) -> bool:
         """realtime: the next tick starts on the wall clock."""

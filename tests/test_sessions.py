@@ -110,6 +110,31 @@ def test_a_lost_neighbour_is_dropped_and_the_run_goes_on_in_realtime(scn, des):
     assert plant.s.rec.counters["lost_agents"] == 1
 
 
+def test_in_realtime_the_clock_starts_once_every_step_1_plan_is_in_or_a_sampling_period_after_tick_0(scn, des):
+    """Tick 1 goes out when tick 0 has its commands and every agent's step-1 plan is in (plan 1 needs no
+    measurement past x(0), so the first warm solves are off the clock as tick 0's cold ones are); where the plans
+    do not come, a sampling period after tick 0 had its commands. The run is the same run either way."""
+    s4 = short(scn, 4)
+    for cut in (False, True):
+        bus, plant, agents = on_bus(s4, des, clock="realtime")
+        if cut:
+            bus.drop = lambda peer, key: peer.name == "plant" and key.endswith("/plan") and plant.s.world.tick == 0
+        seen = {}
+
+        def watch(b):
+            if plant.s.world.tick == 0 and plant.s.complete_at is not None:
+                seen.setdefault("complete", plant.s.complete_at)
+            if plant.s.world.tick >= 1 and "plans" not in seen:
+                seen["plans"], seen["at"] = {i for i in s4.ids if (i, 1) in plant.s.recorded}, b.now
+        bus.run(plant, each=watch)
+        assert plant.finished.status == "completed", plant.logs
+        assert plant.s.rec.counters["missed_commands"] == 0
+        if cut:
+            assert seen["plans"] == set() and seen["at"] >= seen["complete"] + s4.delta
+        else:
+            assert seen["plans"] == set(s4.ids) and seen["at"] < seen["complete"] + s4.delta
+
+
 def test_an_agent_whose_commands_alone_are_cut_off_is_told_so_and_rejoins(scn, des):
     """realtime: agent 3's commands do not reach the plant for 1.5 sampling periods while it still gets
     every state (a link cut toward the plant alone: it sees no gap). The plant drives its body with
@@ -484,6 +509,8 @@ def test_the_plants_quick_commands_are_the_full_path_bit_for_bit(scn, des, clock
             both("receive_message", keys.cmds(RUN, ids), encode(good), now)  # so that a lockstep tick ends
         if plants[0].t0 is not None:
             now = max(now, plants[0].t0 + (k + 1) * h)
+        elif clock == "realtime" and plants[0].complete_at is not None:
+            now = max(now, plants[0].complete_at + s.delta)  # no step-1 plan comes: the clock starts after a period
         both("advance", now)
         assert books(plants[0]) == books(plants[1])
         if plants[0].phase == "draining":
