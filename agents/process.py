@@ -22,7 +22,7 @@ from tubempc.agents.worker import SolverExited, make_solver
 from tubempc.protocol.net import NetError, Shell, config, open_session, set_rt_priority
 from tubempc.problem.scenario import Scenario
 from tubempc.protocol import keys
-from tubempc.protocol.actions import Publish
+from tubempc.protocol.actions import Answer, Publish
 from tubempc.agents.session import AgentSession, commands_message, quick_commands
 from tubempc.protocol.rules import JOIN_TIMEOUT
 
@@ -77,6 +77,7 @@ class AgentHost:
         self.states_key = keys.states(sessions[0].run)
         self.lock, self.sending = threading.Lock(), threading.Lock()
         self.out: list[tuple[AgentSession, list]] = []  # actions not carried out yet, in order
+        self.answers_out = False  # a flush under way holds commands not sent yet (_on_states then keeps the order)
         self.templates: dict = {}  # the last Commands sent, for the next (agents.session.commands_message)
         self._plan_subs: dict[int, list[AgentSession]] = {}  # agent j -> the hosted sessions reading its plans
         self.dirty: set[int] = set(self.by_id)  # sessions whose can_work may have turned since last asked (_submit)
@@ -159,11 +160,14 @@ class AgentHost:
             if simple_only and any(type(a).__name__ not in SIMPLE for _, acts in self.out for a in acts):
                 return False
             batch, self.out = self.out, []
+            if any(type(a) is Answer or type(a) is Publish and a.urgent for _, acts in batch for a in acts):
+                self.answers_out = True
         for s, acts in batch:
             if self.shell.answers and any(type(a) is Publish and a.urgent for a in acts):
                 self._send_answers()  # a later tick's commands (the feedback handler's) after the earlier ones
             self.shell.perform(acts, lambda replies, s=s: self._replies(s, replies))
         self._send_answers()
+        self.answers_out = False
         return True
 
     def _send_answers(self) -> None:
@@ -185,15 +189,16 @@ class AgentHost:
         if key != self.states_key:  # another urgent key (none today): the loop's
             self.shell.inbox.put(("msg", key, data))
             return
-        got = self.sending.acquire(timeout=0.002)  # else the loop is carrying out a query, and sends after it
+        got = self.sending.acquire(blocking=False)  # else the loop is sending (plans, a query's wait)
         try:
             direct = None
             with self.lock:
                 live = self.live
                 quick = quick_commands(live, self.ids, data, self.templates, self.tick) if live else None
                 if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
-                    if got and not self.out:
-                        direct = quick[0]  # nothing before it to keep in order
+                    if not self.out and (got or not self.answers_out):
+                        direct = quick[0]  # no command before it to keep in order: it need not wait for the loop's
+                        # plans (measured: up to 5 ms behind a flush of a host's plans at a sampling instant)
                     else:
                         self.out.append((live[0], [quick[0]]))
                     if quick[1]:  # a sampling period starts: plan k+1 may start now (can_work)
@@ -208,6 +213,7 @@ class AgentHost:
                 self.shell.publish(direct)
                 sent = True
             else:
+                got = got or self.sending.acquire(timeout=0.002)  # else a query's wait: the loop sends after it
                 sent = got and self._flush(simple_only=True)
         finally:
             if got:
