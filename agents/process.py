@@ -61,8 +61,9 @@ class AgentHost:
     The states are answered where they arrive (`_on_states`, on the subscription's callback thread: one
     wake-up per tick, none of the loop); the loop (`run`) takes the rest (plans, tokens, solutions,
     time-outs) and hands the solves to the solver.  `lock` guards the sessions; `sending` keeps their
-    actions in order, and is taken before `lock`, never after it.  A Query (which waits for replies from
-    Zenoh's threads) is carried out by the loop only."""
+    actions in order, and is never taken while `lock` is held; a common tick's commands go out without it
+    when no command waits before them (`answers_out`), so a flush of plans does not delay them.  A Query
+    (which waits for replies from Zenoh's threads) is carried out by the loop only."""
 
     def __init__(self, sessions: list[AgentSession], shell: Shell, solver, tick=None):
         self.sessions, self.shell, self.tick = sessions, shell, tick  # tick: agents/tick.py's C tick, or None
