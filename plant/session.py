@@ -9,8 +9,8 @@ wall clock -> running) -> draining (plans still on their way, at most DRAIN s)
 lockstep: tick n+1 starts when every command of tick n has arrived, so the run
 equals `tubempc sim` bit for bit.  realtime: tick n's commands are due by the
 end of the tick (tick 0, which holds the first solves and waits for the plans of
-step 1, excepted); a missing one is a missed deadline and the previous command is held.  Every solve is recorded
-however late its command arrives.
+step 1, excepted); a missing one is a missed deadline and the previous command is
+held.  Every solve is recorded however late its command arrives.
 """
 from __future__ import annotations
 

@@ -707,7 +707,7 @@ class Template:
         self._nest_render = {k: (c, [(n, v) for n, v in f.items() if n not in fields],
                                  [(n, len(ix)) for n, ix in fields.items() if type(ix) is list])
                              for k, (c, f, fields) in nest.items()}
-        self._native = None  # match's scanner in C (_scan_native), made at the first match
+        self._native = None  # match's scanner in C (_native_scan), made at the first match
 
     @classmethod
     def of(cls, msg: Message, data: bytes) -> "Template | None":
