@@ -197,7 +197,7 @@ class AgentHost:
                 live = self.live
                 quick = quick_commands(live, self.ids, data, self.templates, self.tick) if live else None
                 if quick is not None:  # the common tick: a solve may start only when it starts a sampling period
-                    if not self.out and (got or not self.answers_out):
+                    if not self.out and (got or not (self.answers_out or self.shell.answers)):
                         direct = quick[0]  # no command before it to keep in order: it need not wait for the loop's
                         # plans (measured: up to 5 ms behind a flush of a host's plans at a sampling instant)
                     else:
