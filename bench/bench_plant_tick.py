@@ -80,9 +80,10 @@ def bench_session(path: str, ticks: int, per_process: int) -> None:
         if not any(isinstance(a, Publish) and a.key == keys.states(run) for a in out):
             raise RuntimeError(f"tick {k}: the plant published no states ({ps.phase})")
         plans, cmds = [], []  # what the agents send, encoded before the clock runs
-        if k % scn.feedback_rate == 0:  # every agent's plan of this instant, with its solve
-            step = k // scn.feedback_rate
-            for i in scn.ids:
+        if k % scn.feedback_rate == 0:  # every agent's plan of the next instant, with its solve (at tick 0 plans
+            # 0 and 1: the realtime clock starts once the step-1 plans are in, PlantSession._first_plans_in)
+            j = k // scn.feedback_rate
+            for i, step in [(i, s) for s in ((0, 1) if k == 0 else (j + 1,)) if s <= scn.steps for i in scn.ids]:
                 a = spec[i]
                 p = Plan(agent_id=i, step=step, t=step * scn.delta, z_tilde=d.agents[i].z_tilde,
                          x_bar=np.zeros((N + 1, a.n)), u_bar=np.zeros((N, a.m)), run_id=rid,

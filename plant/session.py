@@ -377,6 +377,18 @@ class PlantSession(Machine):
             tick = int(ints[ti])
             if tick != self.world.tick or self.phase is not Phase.RUNNING:
                 return None
+            if b == c and d == e:  # u, x_bar, u_bar in a row (the template's order): one copy, three views
+                u = fl[a:b].tolist()
+                for x, lo, hi in zip(u, q.lo, q.hi):
+                    if not lo <= x <= hi:
+                        return None
+                last, lost = self.last_tick, self.lost
+                for i, *_ in q.cuts:
+                    if tick <= last[i] or i in lost:
+                        return None
+                buf = fl[a:f].copy()
+                buf.flags.writeable = False
+                return self._quick_out(q, tick, buf[:b - a], buf[b - a:d - a], buf[d - a:], now)
             u, x_bar, u_bar = tuple(fl[a:b].tolist()), tuple(fl[c:d].tolist()), tuple(fl[e:f].tolist())
         else:
             v = template.scan(data, floats=True)
@@ -400,6 +412,10 @@ class PlantSession(Machine):
             u, x_bar, u_bar = buf[:m], buf[m:m + n], buf[m + n:]
         else:
             u, x_bar, u_bar = _ro(u), _ro(x_bar), _ro(u_bar)
+        return self._quick_out(q, tick, u, x_bar, u_bar, now)
+
+    def _quick_out(self, q: "_Quick", tick: int, u, x_bar, u_bar, now: float) -> list:
+        """Each agent's Command of a checked common Commands (read-only arrays), taken into the tick."""
         out, rid = [], self.run_id
         for i, a, a1, b, b1 in q.cuts:
             out += self._command(_COMMAND(i, tick, u[a:a1], x_bar[b:b1], u_bar[a:a1], rid), now)
