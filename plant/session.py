@@ -368,6 +368,7 @@ class PlantSession(Machine):
         """The common Commands, the running tick's, in the input boxes, each agent's next and none of them lost,
         decoded by its key's template with the checks in Python floats; None for any other payload, which
         `_commands` then judges. The same commands as `_commands` makes, to the bit (tests/test_sessions.py)."""
+        row = None  # in C with u, x_bar, u_bar in a row (the template's order): their floats, one copy, three views
         if q.scanner is not None:  # in C: the same values, the same checks
             got = q.scanner.scan(data)
             if got is None:
@@ -377,19 +378,10 @@ class PlantSession(Machine):
             tick = int(ints[ti])
             if tick != self.world.tick or self.phase is not Phase.RUNNING:
                 return None
-            if b == c and d == e:  # u, x_bar, u_bar in a row (the template's order): one copy, three views
-                u = fl[a:b].tolist()
-                for x, lo, hi in zip(u, q.lo, q.hi):
-                    if not lo <= x <= hi:
-                        return None
-                last, lost = self.last_tick, self.lost
-                for i, *_ in q.cuts:
-                    if tick <= last[i] or i in lost:
-                        return None
-                buf = fl[a:f].copy()
-                buf.flags.writeable = False
-                return self._quick_out(q, tick, buf[:b - a], buf[b - a:d - a], buf[d - a:], now)
-            u, x_bar, u_bar = tuple(fl[a:b].tolist()), tuple(fl[c:d].tolist()), tuple(fl[e:f].tolist())
+            if b == c and d == e:
+                u, row = fl[a:b].tolist(), (fl[a:f], b - a, d - a)
+            else:
+                u, x_bar, u_bar = tuple(fl[a:b].tolist()), tuple(fl[c:d].tolist()), tuple(fl[e:f].tolist())
         else:
             v = template.scan(data, floats=True)
             if v is None:
@@ -398,24 +390,24 @@ class PlantSession(Machine):
             if tick != self.world.tick or self.phase is not Phase.RUNNING:
                 return None
             u, x_bar, u_bar = v[q.at[1]], v[q.at[2]], v[q.at[3]]
-        for x, lo, hi in zip(u if type(u) is tuple else u.tolist(), q.lo, q.hi):
+        for x, lo, hi in zip(u if type(u) is not np.ndarray else u.tolist(), q.lo, q.hi):
             if not lo <= x <= hi:
                 return None
         last, lost = self.last_tick, self.lost
         for i, *_ in q.cuts:
             if tick <= last[i] or i in lost:
                 return None
-        if type(u) is tuple and type(x_bar) is tuple and type(u_bar) is tuple:  # one array, three views
+        if row is not None:
+            buf, m, mn = row[0].copy(), row[1], row[2]
+            buf.flags.writeable = False
+            u, x_bar, u_bar = buf[:m], buf[m:mn], buf[mn:]
+        elif type(u) is tuple and type(x_bar) is tuple and type(u_bar) is tuple:  # one array, three views
             buf = np.array(u + x_bar + u_bar)
             buf.flags.writeable = False
             m, n = len(u), len(x_bar)
             u, x_bar, u_bar = buf[:m], buf[m:m + n], buf[m + n:]
         else:
             u, x_bar, u_bar = _ro(u), _ro(x_bar), _ro(u_bar)
-        return self._quick_out(q, tick, u, x_bar, u_bar, now)
-
-    def _quick_out(self, q: "_Quick", tick: int, u, x_bar, u_bar, now: float) -> list:
-        """Each agent's Command of a checked common Commands (read-only arrays), taken into the tick."""
         out, rid = [], self.run_id
         for i, a, a1, b, b1 in q.cuts:
             out += self._command(_COMMAND(i, tick, u[a:a1], x_bar[b:b1], u_bar[a:a1], rid), now)
