@@ -10,7 +10,9 @@
    processes, each answering in its Zenoh callback (peer mode, tcp on loopback, a full mesh like `run`'s).
 Rounds alternate run and floor, so both see the same machine; only the ratios compare across machines.
 agent/plant: with --compare, when the plant's code is the same in both trees, the plant of the same run is the
-control: this ratio moves less with the machine's speed than either figure does.
+control: this ratio moves less with the machine's speed than either figure does. The two trees take turns at going
+first in a round (in one series of two rounds each way, whichever ran first measured about a quarter cheaper,
+whatever its code: BENCHMARKS.md, 2026-12-25), so compare an even number of rounds.
 --rt P: both in SCHED_FIFO at P (the floor's processes through chrt, the run through `--rt-priority P`, its solvers
 SCHED_OTHER): on a machine loaded by others, the feedback path then runs when its message comes.
 --threads: the plant's and the median agent process's figure split by kind of thread (main, Zenoh's rx, tx,
@@ -296,7 +298,8 @@ def main() -> None:
             print(f"{r:>5}  floor {who}: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(kinds.items(),
                                                                                   key=lambda kv: -kv[1])), flush=True)
         extra = args.run_args.split() + (["--rt-priority", str(args.rt)] if args.rt else [])
-        for what, repo in [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else []):
+        trees = [("this", ROOT)] + ([(args.compare.name, args.compare.resolve())] if args.compare else [])
+        for what, repo in trees if r % 2 == 0 else trees[::-1]:  # each tree first in every other round
             try:
                 run = measure_run(args.scenario, args.agents_per_process, args.window, h, extra, repo, args.threads,
                                   len(scn.ids))
