@@ -111,7 +111,7 @@ def main() -> None:
         print("round  tree      CPU short s  CPU long s  ms per step  (plant / agent processes / solvers)")
         per: dict[str, list[float]] = collections.defaultdict(list)
         for r in range(args.rounds):
-            for name, repo, python in trees:
+            for name, repo, python in trees if r % 2 == 0 else trees[::-1]:  # each tree first in every other round
                 (ts, rs), (tl, rl) = (run_once(python, repo, files[n], args.agents_per_process) for n in (short, long))
                 ms = 1e3 * (tl - ts) / (long - short)
                 per[name].append(ms)
