@@ -1,6 +1,6 @@
 """Realtime runs as separate processes: missed commands, candidates, solves, agents dropped for silence, latency.
 
-    .venv/bin/python bench/bench_realtime.py SCENARIO [--runs 10] [--agents-per-process K] [--solve-in worker,inline]
+    .venv/bin/python bench/bench_realtime.py SCENARIO [--runs 10] [--agents-per-process K|auto] [--solve-in worker,inline]
                                              [--feedback-rate N] [--probe] [--rt off,10]
 
 With several placements (`--solve-in worker,inline`) the runs alternate between them, so that both see the same
@@ -23,11 +23,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _per_process(v: str) -> str:
+    if v != "auto" and not v.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a number of agents or auto, got {v!r}")
+    return v
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario")
     ap.add_argument("--runs", type=int, default=10)
-    ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--agents-per-process", type=_per_process, default="1",
+                    help="K, or auto (`tubempc run` picks it and says which)")
     ap.add_argument("--solve-in", default="worker", help="comma-separated placements of the solves: worker, inline")
     ap.add_argument("--feedback-rate", type=int, default=None, help="override the scenario's feedback_rate")
     ap.add_argument("--probe", action="store_true", help="measure the machine's wake-up lateness during each run")
