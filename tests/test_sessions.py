@@ -115,6 +115,7 @@ def test_in_realtime_the_clock_starts_once_every_step_1_plan_is_in_or_a_sampling
     measurement past x(0), so the first warm solves are off the clock as tick 0's cold ones are); where the plans
     do not come, a sampling period after tick 0 had its commands. The run is the same run either way."""
     s4 = short(scn, 4)
+    rows = []
     for cut in (False, True):
         bus, plant, agents = on_bus(s4, des, clock="realtime")
         if cut:
@@ -133,6 +134,8 @@ def test_in_realtime_the_clock_starts_once_every_step_1_plan_is_in_or_a_sampling
             assert seen["plans"] == set() and seen["at"] >= seen["complete"] + s4.delta
         else:
             assert seen["plans"] == set(s4.ids) and seen["at"] < seen["complete"] + s4.delta
+        rows.append(plant.s.rec.data.tobytes())
+    assert rows[0] == rows[1]  # the same trajectory, bit for bit: only the wall time of tick 1 moved
 
 
 def test_an_agent_whose_commands_alone_are_cut_off_is_told_so_and_rejoins(scn, des):
