@@ -874,33 +874,32 @@ def _template_fields(cls: type) -> dict[str, str]:
 
 
 def _native_scan(t: Template):
-    """`t.scan(data)` in C (protocol/scan.c: the same checks, the same values; arrays as read-only views of a copy
-    of the call's own), or False where there is no C scanner (no compiler, TUBEMPC_TICK=python) or the template
-    has a field scan.c does not take. Any thread may call it: each has its own buffers for the C call."""
+    """`t.scan(data)` in C (protocol/native.py's Scanner of protocol/scan.c: the same checks, the same values;
+    arrays as read-only views of a copy of the call's own), or False where there is no C scanner (no compiler,
+    TUBEMPC_TICK=python) or the template has a field scan.c does not take. Any thread may call it: each has its
+    own Scanner (its buffers)."""
     from . import native  # here: native builds scan.c through the cache, at the first match of a process
-    lib = native.library()
-    prog = native.program(t) if lib is not None else None
-    if prog is None:
+    first = native.Scanner.of(t)
+    if first is None:
         return False
-    at, ni, nf = native.layout(t)
-    fn, local = lib.tk_scan, threading.local()
+    local = threading.local()
+    local.sc = first
     steps = []  # per part, in order: (0, index) an int | (1, index) a float | (2, start, end, shape) an array
     for _, name, kind, extra in t.parts:
-        where = at[name]
+        where = first.at[name]
         steps.append((0, where[1]) if kind == "i" else (1, where[1]) if kind in ("f", "g")
                      else (2, where[1], where[1] + where[2], extra[0] if len(extra[0]) > 1 else None))
 
     def scan(data: bytes) -> list | None:
         if type(data) is not bytes:
             return t.scan(data)
-        try:
-            ints, fl, ia, fa = local.b
-        except AttributeError:
-            ints, fl = np.zeros(max(ni, 1), np.int64), np.zeros(max(nf, 1))
-            ints, fl, ia, fa = local.b = (ints, fl, ints.ctypes.data, fl.ctypes.data)
-        if fn(prog, data, len(data), ia, fa, nf) < 0:
+        sc = getattr(local, "sc", None)
+        if sc is None:
+            sc = local.sc = native.Scanner.of(t)
+        got = sc.scan(data)
+        if got is None:
             return None
-        il, f, values = ints.tolist(), fl.copy(), []
+        il, f, values = got[0].tolist(), got[1].copy(), []
         for st in steps:
             if st[0] == 0:
                 values.append(il[st[1]])
